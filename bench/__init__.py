@@ -1,0 +1,1 @@
+"""`make bench`: one module per area, each contributing rows to one table."""

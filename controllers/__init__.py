@@ -1,0 +1,1 @@
+"""Control laws, the observer, anti-stiction, baselines and trajectories: pure computation."""

@@ -1,0 +1,177 @@
+"""The one backend interface every rig implements (the simulator, the CAN/serial DAQ, third parties).
+
+Lifecycle: ``configured → armed → disarmed → (armed …) → closed``. The public methods do the shared
+work — lifecycle checks, the 0 V rule, idempotent close — and call one protected hook each
+(``_configure``, ``_arm``, ``_disarm``, ``_read``, ``_write``, ``_close``) that a backend implements.
+Output is 0 V unless armed; ``disarm`` and ``close`` write 0 V first; a backend used as a context
+manager leaves 0 V behind on every exit path.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from types import TracebackType
+from typing import ClassVar
+
+from labd.config import LabConfig
+from labd.errors import ConfigError, LifecycleError
+
+
+class Lifecycle(enum.Enum):
+    CONFIGURED = "configured"
+    ARMED = "armed"
+    DISARMED = "disarmed"
+    CLOSED = "closed"
+
+
+class Clock(enum.Enum):
+    """What paces a backend's samples, and so how the loop must wait for the next tick."""
+
+    SIMULATED = "simulated"  # each read() advances the rig by one period; the loop never sleeps
+    HOST = "host"  # the rig runs in real time; the loop waits for absolute host deadlines
+    DAQ = "daq"  # read() blocks until the DAQ's next sample arrives (hardware-timed)
+
+
+class StatusFlags(enum.IntFlag):
+    """Status bits carried by every sample (the DAQ's status byte on a real rig)."""
+
+    OK = 0
+    ARMED = 1 << 0
+    FAULT = 1 << 1  # the backend (or DAQ firmware) has latched a fault
+    WATCHDOG = 1 << 2  # output zeroed because commands stopped arriving
+    SATURATED = 1 << 3  # the last command was clipped (DAQ range or amplifier supply)
+    ON_BLOCKS = 1 << 4  # pendulum locked, cart lifted
+    STUCK = 1 << 5  # simulator only: the cart is held by static friction
+    STALE = 1 << 6  # this sample repeats an old one (no new data)
+    BAD_FRAME = 1 << 7  # a malformed frame was seen since the last sample
+
+
+@dataclass(frozen=True, slots=True)
+class Sample:
+    """One acquisition: raw encoder counts, timestamped on the backend's clock."""
+
+    t_ns: int  # acquisition time, ns on the backend's clock (simulated time for the sim clock)
+    seq: int  # sequence number, +1 per sample
+    cart_counts: int  # raw cart encoder count (integer)
+    pendulum_counts: int  # raw pendulum encoder count (integer)
+    status: StatusFlags
+
+
+class Backend(ABC):
+    """A rig behind a small, explicit lifecycle. Subclasses implement the ``_hooks``."""
+
+    name: ClassVar[str]
+    supports_on_blocks: ClassVar[bool] = False
+
+    def __init__(self, config: LabConfig) -> None:
+        self.config = config
+        self._state = Lifecycle.CONFIGURED
+        self.period_s = 1.0 / config.loop.rate_hz
+        self.on_blocks = False
+
+    # --- what the loop and the daemon call -------------------------------------------------------
+    @property
+    def state(self) -> Lifecycle:
+        return self._state
+
+    @property
+    def armed(self) -> bool:
+        return self._state is Lifecycle.ARMED
+
+    @property
+    @abstractmethod
+    def clock(self) -> Clock:
+        """Which clock paces this backend's samples."""
+
+    @property
+    def max_rate_hz(self) -> float:
+        """The highest tick rate this backend can pace (the transport's limit)."""
+        return 20000.0
+
+    def configure(self, *, period_s: float, on_blocks: bool = False) -> None:
+        """Set the tick period and on-blocks mode; allowed only while not armed."""
+        if self._state in (Lifecycle.ARMED, Lifecycle.CLOSED):
+            raise LifecycleError(f"{self.name}: cannot configure while {self._state.value}")
+        if not period_s > 0:
+            raise ConfigError(f"{self.name}: period_s {period_s!r} is not > 0 (seconds)")
+        if 1.0 / period_s > self.max_rate_hz * (1 + 1e-9):
+            raise ConfigError(
+                f"{self.name}: rate {1.0 / period_s:.6g} Hz is above what this backend can pace "
+                f"({self.max_rate_hz:.6g} Hz)"
+            )
+        if on_blocks and not self.supports_on_blocks:
+            raise ConfigError(f"{self.name}: this backend cannot do on-blocks runs")
+        self._configure(period_s, on_blocks)
+        self.period_s = period_s
+        self.on_blocks = on_blocks
+        self._state = Lifecycle.CONFIGURED
+
+    def arm(self) -> None:
+        """Allow commands. The output stays at 0 V until the first write."""
+        if self._state is Lifecycle.CLOSED:
+            raise LifecycleError(f"{self.name}: cannot arm a closed backend")
+        if self._state is Lifecycle.ARMED:
+            return
+        self._arm()
+        self._state = Lifecycle.ARMED
+
+    def disarm(self) -> None:
+        """Write 0 V and refuse further commands until armed again."""
+        if self._state is not Lifecycle.ARMED:
+            return
+        try:
+            self._write(0.0)
+        finally:
+            self._disarm()
+            self._state = Lifecycle.DISARMED
+
+    def read(self) -> Sample:
+        """The next sample (what "next" means depends on :attr:`clock`)."""
+        if self._state is Lifecycle.CLOSED:
+            raise LifecycleError(f"{self.name}: cannot read from a closed backend")
+        return self._read()
+
+    def write(self, volts: float) -> None:
+        """Command the amplifier (DAQ volts; newtons for an ideal-force plant). Refused unless armed."""
+        if self._state is not Lifecycle.ARMED:
+            raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
+        self._write(volts)
+
+    def close(self) -> None:
+        """Leave 0 V behind and release the rig. Safe to call any number of times."""
+        if self._state is Lifecycle.CLOSED:
+            return
+        try:
+            self.disarm()
+        finally:
+            self._state = Lifecycle.CLOSED
+            self._close()
+
+    def __enter__(self) -> Backend:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # --- what a backend implements ---------------------------------------------------------------
+    def _configure(self, period_s: float, on_blocks: bool) -> None:  # noqa: B027 - optional hook
+        """Apply a new period / on-blocks mode (optional)."""
+
+    def _arm(self) -> None:  # noqa: B027 - optional hook
+        """Enable the output stage (optional)."""
+
+    def _disarm(self) -> None:  # noqa: B027 - optional hook
+        """Disable the output stage after 0 V was written (optional)."""
+
+    @abstractmethod
+    def _read(self) -> Sample: ...
+
+    @abstractmethod
+    def _write(self, volts: float) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...

@@ -1,0 +1,47 @@
+"""The ``labd`` command line. Each command lives in a module with a ``register(subparsers)`` function."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from labd import __version__
+from labd.errors import LabError
+
+#: modules that add sub-commands; each defines register(subparsers) and sets ``func`` on its parser
+COMMAND_MODULES: list[str] = [
+    "labd.commands.config_cmd",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="labd", description="Hardware-in-the-loop lab service for the inverted pendulum cart."
+    )
+    parser.add_argument("--version", action="version", version=f"labd {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except LabError as err:
+        print(f"labd: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("labd: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,41 @@
+"""``labd config show|check`` and ``labd backends``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from labd.cli_common import add_config_args, config_from_args
+
+
+def register(sub: Any) -> None:
+    cfg = sub.add_parser("config", help="show or check a configuration")
+    cfg_sub = cfg.add_subparsers(dest="config_command", metavar="ACTION", required=True)
+    show = cfg_sub.add_parser("show", help="print the resolved configuration as JSON")
+    add_config_args(show)
+    show.set_defaults(func=_show)
+    check = cfg_sub.add_parser("check", help="validate a configuration and say so")
+    add_config_args(check)
+    check.set_defaults(func=_check)
+    backends = sub.add_parser("backends", help="list the hardware backends labd can open")
+    backends.set_defaults(func=_backends)
+
+
+def _show(args: argparse.Namespace) -> int:
+    print(json.dumps(config_from_args(args).to_toml_dict(), indent=2, ensure_ascii=False))
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    print(f"config {cfg.name!r} is valid (backend {cfg.backend!r})")
+    return 0
+
+
+def _backends(args: argparse.Namespace) -> int:
+    from hw.registry import available_backends
+
+    for name in available_backends():
+        print(name)
+    return 0

@@ -1,0 +1,199 @@
+"""labd's one configuration format: TOML, validated by pydantic, with named, unit-bearing errors.
+
+Every command takes ``--config FILE`` and repeated ``--set section.key=value`` overrides. An unknown
+key is an error; a bad value names the key, the value and the unit or range it should be in.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from labd.config._base import Section, q
+from labd.config.control import (
+    AntistictionConfig,
+    ControllerConfig,
+    DlaParams,
+    ObserverConfig,
+    TrajectoryConfig,
+)
+from labd.config.rig import EncoderParams, LimitParams, PlantParams, RigConfig
+from labd.config.run import LogConfig, LoopConfig, SafetyConfig
+from labd.config.sim import FrictionParams, SimConfig
+from labd.errors import ConfigError
+
+__all__ = [
+    "AntistictionConfig",
+    "ControllerConfig",
+    "DlaParams",
+    "EncoderParams",
+    "FrictionParams",
+    "LabConfig",
+    "LimitParams",
+    "LogConfig",
+    "LoopConfig",
+    "ObserverConfig",
+    "PlantParams",
+    "RigConfig",
+    "SafetyConfig",
+    "SimConfig",
+    "TrajectoryConfig",
+    "config_dir",
+    "default_config_path",
+    "load_config",
+]
+
+
+class LabConfig(Section):
+    """The whole resolved configuration of one labd process."""
+
+    name: str = q("lab-cart", "text: a label for this configuration")
+    backend: str = q("sim", "hardware backend name (see `labd backends`)")
+    rig: RigConfig = RigConfig()
+    sim: SimConfig = SimConfig()
+    controller: ControllerConfig = ControllerConfig()
+    observer: ObserverConfig = ObserverConfig()
+    antistiction: AntistictionConfig = AntistictionConfig()
+    trajectory: TrajectoryConfig = TrajectoryConfig()
+    loop: LoopConfig = LoopConfig()
+    safety: SafetyConfig = SafetyConfig()
+    log: LogConfig = LogConfig()
+
+    def to_toml_dict(self) -> dict[str, Any]:
+        """The config as plain data (aliases, no None values), e.g. for logging or TOML output."""
+        return _drop_none(self.model_dump(by_alias=True, mode="json"))
+
+
+def config_dir() -> Path:
+    """The directory of the shipped configs (``configs/`` of the source tree)."""
+    return Path(__file__).resolve().parents[2] / "configs"
+
+
+def default_config_path() -> Path:
+    return config_dir() / "lab-cart.toml"
+
+
+def load_config(
+    path: str | Path | None = None, overrides: Sequence[str] = (), *, base: Mapping[str, Any] | None = None
+) -> LabConfig:
+    """Read a TOML config (default: ``configs/lab-cart.toml``), apply ``section.key=value`` overrides.
+
+    Raises :class:`ConfigError` naming the file, key, bad value and expected unit or range.
+    """
+    if base is not None:
+        raw: dict[str, Any] = _deep_copy(base)
+        where = "<config>"
+    else:
+        cfg_path = Path(path) if path is not None else default_config_path()
+        where = str(cfg_path)
+        try:
+            raw = tomllib.loads(cfg_path.read_text(encoding="utf-8"))
+        except FileNotFoundError as err:
+            raise ConfigError(f"config file {cfg_path} does not exist") from err
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
+    for item in overrides:
+        apply_override(raw, item)
+    return validate_config(raw, where=where)
+
+
+def validate_config(raw: Mapping[str, Any], *, where: str = "<config>") -> LabConfig:
+    """Validate plain data as a :class:`LabConfig`, turning pydantic's errors into one ConfigError."""
+    try:
+        return LabConfig.model_validate(raw)
+    except ValidationError as err:
+        raise ConfigError(f"{where}: " + "; ".join(format_errors(err, LabConfig))) from err
+
+
+def apply_override(raw: dict[str, Any], item: str) -> None:
+    """Apply one ``section.key=value`` override to raw config data; the value is parsed as TOML."""
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {item!r} is not of the form section.key=value")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()  # a bare word such as lqr or /tmp/x.toml
+    node = raw
+    parts = key.split(".")
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {item!r}: {part} is a value, not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def format_errors(err: ValidationError, model: type[BaseModel]) -> list[str]:
+    """Readable one-line messages: ``sim.friction.static_pos_n: -1.0 is not >= 0 (newtons)``."""
+    out: list[str] = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        unit = _unit_at(model, e["loc"])
+        kind = e["type"]
+        ctx = e.get("ctx", {})
+        value = e.get("input")
+        if kind == "extra_forbidden":
+            out.append(f"{loc}: unknown key")
+            continue
+        if kind == "missing":
+            out.append(f"{loc}: missing")
+            continue
+        bound = {
+            "greater_than_equal": ">= {ge}",
+            "greater_than": "> {gt}",
+            "less_than_equal": "<= {le}",
+            "less_than": "< {lt}",
+        }.get(kind)
+        if bound is not None:
+            text = f"{value!r} is not {bound.format(**{k: _num(v) for k, v in ctx.items()})}"
+        elif kind in {"value_error", "assertion_error"}:
+            text = str(ctx.get("error", e["msg"]))
+        else:
+            text = f"{value!r}: {e['msg'][0].lower()}{e['msg'][1:]}"
+        out.append(f"{loc}: {text}" + (f" ({unit})" if unit else ""))
+    return out
+
+
+def _unit_at(model: type[BaseModel], loc: tuple[Any, ...]) -> str | None:
+    """Walk the schema along an error location and return the field's recorded unit."""
+    current: Any = model
+    unit: str | None = None
+    for part in loc:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)) or not isinstance(part, str):
+            return unit
+        field = current.model_fields.get(part)
+        if field is None:
+            field = next((f for f in current.model_fields.values() if f.alias == part), None)
+        if field is None:
+            return None
+        extra = field.json_schema_extra
+        unit = extra.get("unit") if isinstance(extra, dict) else None  # type: ignore[assignment]
+        current = field.annotation
+    return unit
+
+
+def _num(v: Any) -> Any:
+    """Bounds as people write them: 0 rather than 0.0."""
+    return f"{v:g}" if isinstance(v, float) else v
+
+
+def _drop_none(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _drop_none(v) for k, v in obj.items() if v is not None}
+    if isinstance(obj, list):
+        return [_drop_none(v) for v in obj]
+    return obj
+
+
+def _deep_copy(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {k: _deep_copy(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_deep_copy(v) for v in obj]
+    return obj

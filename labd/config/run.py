@@ -1,0 +1,39 @@
+"""Loop, safety and log blocks (owned by ``labd/loop`` and ``logs/``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from labd.config._base import Section, q
+
+
+class LoopConfig(Section):
+    """The fixed-rate loop."""
+
+    rate_hz: float = q(400.0, "Hz", gt=0, le=20000)
+    duration_s: float = q(60.0, "s", gt=0)
+    pacing: Literal["auto", "host", "daq", "simulated"] = q(
+        "auto", "'auto' follows the backend's clock"
+    )
+    overrun_policy: Literal["warn", "fault"] = q("warn", "what repeated late ticks do")
+    max_consecutive_late: int = q(10, "ticks (fault policy)", ge=1)
+    spin_us: float = q(60.0, "µs spun before each deadline instead of sleeping", ge=0)
+    cpu: int | None = q(None, "CPU to pin the loop process to", ge=0)
+    sched_fifo: bool = q(False, "bool: SCHED_FIFO for the loop process when permitted")
+
+
+class SafetyConfig(Section):
+    """Latched safety limits (DESIGN §5)."""
+
+    max_volts: float = q(10.0, "volts (DAQ range clamp)", gt=0)
+    slew_v_per_s: float = q(4000.0, "V/s", gt=0)
+    travel_limit_m: float = q(0.45, "m either side of centre, including braking distance", gt=0)
+    braking_decel_mps2: float = q(3.0, "m/s^2 assumed for the braking distance", gt=0)
+    pendulum_limit_rad: float = q(0.6, "rad from upright (balancing runs)", gt=0)
+
+
+class LogConfig(Section):
+    """MCAP logging."""
+
+    dir: str = q("runs", "directory for run logs")
+    chunk_size_bytes: int = q(262144, "bytes (zstd chunks)", ge=4096, le=262144)

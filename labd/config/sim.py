@@ -1,0 +1,86 @@
+"""The simulated rig: its own true plant, friction, amplifier, DAQ, encoders and clock."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import model_validator
+
+from labd.config._base import Section, q
+from labd.config.rig import PlantParams
+
+
+class FrictionParams(Section):
+    """Drive friction acting on the cart coordinate: Coulomb, breakaway (static) and Stribeck.
+
+    Defaults are assumed values (DESIGN §4), not measurements: replace them with a friction test.
+    Viscous friction is the plant's A3.
+    """
+
+    source: str = q("assumed (DESIGN §4 simulation study)", "text")
+    enabled: bool = q(True, "bool")
+    coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0)
+    coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0)
+    static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0)
+    static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0)
+    stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
+    stick_band_mps: float = q(1e-4, "m/s: |v| below this with net force below breakaway sticks", gt=0)
+
+    @model_validator(mode="after")
+    def _static_above_coulomb(self) -> FrictionParams:
+        if self.static_pos_n < self.coulomb_pos_n:
+            raise ValueError(
+                f"static_pos_n {self.static_pos_n} is below coulomb_pos_n {self.coulomb_pos_n} (newtons)"
+            )
+        if self.static_neg_n < self.coulomb_neg_n:
+            raise ValueError(
+                f"static_neg_n {self.static_neg_n} is below coulomb_neg_n {self.coulomb_neg_n} (newtons)"
+            )
+        return self
+
+
+class AmplifierParams(Section):
+    """Voltage amplifier between the DAQ and the motor (Advanced Motion Control 25A8K, gain 3)."""
+
+    gain: float = q(3.0, "V/V", gt=0)
+    max_output_v: float = q(28.0, "volts at the motor (30 V supply less headroom; assumed)", gt=0)
+
+
+class DaqParams(Section):
+    """DAQ analogue output: range and DAC resolution."""
+
+    range_v: float = q(10.0, "volts, symmetric", gt=0)
+    dac_bits: int = q(12, "bits", ge=1, le=24)
+
+
+class SimEncoderParams(Section):
+    """Where the simulated encoders' quantisation grid sits (fraction of a count), and noise."""
+
+    cart_offset_counts: float = q(0.0, "counts (fractional offset of the cart grid)")
+    pendulum_offset_counts: float = q(0.0, "counts (fractional offset of the pendulum grid)")
+    noise_counts_std: float = q(0.0, "counts, standard deviation of added sensor noise", ge=0)
+    seed: int = q(0, "integer seed for the noise")
+
+
+class InitialState(Section):
+    """State of the simulated plant when it is configured."""
+
+    cart_position_m: float = q(0.0, "m")
+    pendulum_angle_rad: float = q(0.0, "rad from upright")
+    cart_velocity_mps: float = q(0.0, "m/s")
+    pendulum_rate_radps: float = q(0.0, "rad/s")
+
+
+class SimConfig(Section):
+    """The embedded default rig: a simulated motor-chain cart with static friction."""
+
+    plant: PlantParams = PlantParams(source="thesis appendix (true plant = rig model by default)")
+    friction: FrictionParams = FrictionParams()
+    amplifier: AmplifierParams = AmplifierParams()
+    daq: DaqParams = DaqParams()
+    encoders: SimEncoderParams = SimEncoderParams()
+    initial: InitialState = InitialState()
+    clock: Literal["simulated", "host"] = q("simulated", "'simulated' (as fast as possible) or 'host'")
+    internal_step_s: float = q(2.5e-5, "seconds, the plant's integration step", gt=0, le=1e-3)
+    transport_delay_ticks: int = q(0, "ticks between a write and its effect", ge=0, le=1)
+    on_blocks: bool = q(False, "bool: pendulum locked, cart lifted (system identification)")

@@ -1,0 +1,1 @@
+"""System identification: step tests on blocks, friction tests, fits and parameter sets."""
