@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/labd sim demo
+	$(BIN)/labd run trajectory --backend sim --duration 60 --fast --plots runs/plots
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

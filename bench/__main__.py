@@ -12,7 +12,13 @@ import time
 
 from bench.common import Row, print_table
 
-MODULES: list[str] = []
+MODULES: list[str] = [
+    "bench.sim",
+    "bench.logs",
+    "bench.sysid",
+    "bench.loop",
+    "bench.controllers",
+]
 
 
 def main(argv: list[str]) -> int:

@@ -21,6 +21,7 @@ ENTRY_POINT_GROUP = "labd.backends"
 #: name -> "module:Class" of the backends shipped with labd
 BUILTIN_BACKENDS: dict[str, str] = {
     "sim": "hw.sim:SimBackend",
+    "can": "hw.can.backend:CanBackend",
 }
 
 

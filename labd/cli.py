@@ -13,6 +13,14 @@ from labd.errors import LabError
 #: modules that add sub-commands; each defines register(subparsers) and sets ``func`` on its parser
 COMMAND_MODULES: list[str] = [
     "labd.commands.config_cmd",
+    "labd.commands.daq_cmd",
+    "labd.commands.run_cmd",
+    "labd.commands.serve_cmd",
+    "labd.commands.client_cmd",
+    "labd.commands.sysid_cmd",
+    "labd.commands.logs_cmd",
+    "labd.commands.replay_cmd",
+    "labd.commands.sim_demo",
 ]
 
 

@@ -21,13 +21,19 @@ from labd.config.control import (
     ObserverConfig,
     TrajectoryConfig,
 )
+from labd.config.daq import CanConfig, CanFrameIdsConfig
 from labd.config.rig import EncoderParams, LimitParams, PlantParams, RigConfig
 from labd.config.run import LogConfig, LoopConfig, SafetyConfig
+from labd.config.service import ApiConfig
 from labd.config.sim import FrictionParams, SimConfig
+from labd.config.sysid import ParamsConfig, SysidConfig, apply_parameter_sets
 from labd.errors import ConfigError
 
 __all__ = [
     "AntistictionConfig",
+    "ApiConfig",
+    "CanConfig",
+    "CanFrameIdsConfig",
     "ControllerConfig",
     "DlaParams",
     "EncoderParams",
@@ -55,6 +61,7 @@ class LabConfig(Section):
     backend: str = q("sim", "hardware backend name (see `labd backends`)")
     rig: RigConfig = RigConfig()
     sim: SimConfig = SimConfig()
+    can: CanConfig = CanConfig()
     controller: ControllerConfig = ControllerConfig()
     observer: ObserverConfig = ObserverConfig()
     antistiction: AntistictionConfig = AntistictionConfig()
@@ -62,6 +69,9 @@ class LabConfig(Section):
     loop: LoopConfig = LoopConfig()
     safety: SafetyConfig = SafetyConfig()
     log: LogConfig = LogConfig()
+    sysid: SysidConfig = SysidConfig()
+    params: ParamsConfig = ParamsConfig()
+    api: ApiConfig = ApiConfig()
 
     def to_toml_dict(self) -> dict[str, Any]:
         """The config as plain data (aliases, no None values), e.g. for logging or TOML output."""
@@ -98,7 +108,7 @@ def load_config(
             raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
     for item in overrides:
         apply_override(raw, item)
-    return validate_config(raw, where=where)
+    return apply_parameter_sets(validate_config(raw, where=where), overrides)
 
 
 def validate_config(raw: Mapping[str, Any], *, where: str = "<config>") -> LabConfig:

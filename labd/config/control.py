@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from labd.config._base import Section, q
 
@@ -26,9 +26,39 @@ class DlaParams(Section):
     coriolis: Literal["physical", "appendix"] = q(
         "physical", "'physical' (5.26) or 'appendix' (extra C[1,1] = m_p l² θ̇/3, DESIGN §3)"
     )
-    integrator: Literal["euler", "rk4"] = q("euler", "controller-state integrator")
+    integrator: Literal["euler", "rk4"] = q(
+        "euler", "controller-state integrator: 'euler' as the thesis, 'rk4' with the state held per tick"
+    )
+    variant: Literal["robust", "thesis"] = q(
+        "robust",
+        "'robust': K_D − K_Df scaled radially into a box plus a det guard (DESIGN §4, docs/controllers.md);"
+        " 'thesis': (2.20) as printed",
+    )
+    kd_box_ratio: float = q(0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0)
+    kd_min_det_ratio: float = q(0.5, "det(K_D) kept ≥ this × det(K_Df) (robust variant guard)", gt=0, lt=1)
+    kd_fault_ratio: float = q(
+        1.0, "fault when an entry of K_D deviates from K_Df by more than this × |K_Df| (thesis variant)", gt=0
+    )
+    singularity_margin: float = q(
+        0.05, "fault when the (2.19) pivot's cancellation ratio falls below this (0…1)", gt=0, lt=1
+    )
+    bound_theta: float = q(0.9993, "θ of Lemma 2.1 (2.43), Table 3.2", gt=0, le=1)
 
     model_config = Section.model_config | {"populate_by_name": True}
+
+    @model_validator(mode="after")
+    def _matrices_positive_definite(self) -> DlaParams:
+        k = self.kdf
+        if len(k) != 2 or any(len(row) != 2 for row in k):
+            raise ValueError(f"kdf must be a 2×2 matrix, got {k}")
+        if k[0][1] != k[1][0]:
+            raise ValueError(f"kdf must be symmetric: kdf[0][1] = {k[0][1]} ≠ kdf[1][0] = {k[1][0]}")
+        det = k[0][0] * k[1][1] - k[0][1] * k[1][0]
+        if k[0][0] <= 0 or det <= 0:
+            raise ValueError(f"kdf {k} is not positive definite (kdf[0][0] = {k[0][0]}, det = {det:g})")
+        if len(self.lambda_) != 2 or min(self.lambda_) <= 0:
+            raise ValueError(f"lambda {self.lambda_} must be two positive numbers (Λ positive definite, 1/s)")
+        return self
 
 
 class LinearParams(Section):
@@ -50,6 +80,12 @@ class ControllerConfig(Section):
     """Which law runs, and the constants of each."""
 
     kind: Literal["dla", "linear", "lqr"] = q("dla", "control law")
+    runaway_factor: float = q(
+        2.0,
+        "fault when |law command| exceeds this × safety.max_volts for runaway_s (runaway detection)",
+        gt=1,
+    )
+    runaway_s: float = q(0.02, "seconds the law command may stay beyond the runaway limit", ge=0)
     dla: DlaParams = DlaParams()
     linear: LinearParams = LinearParams()
     lqr: LqrParams = LqrParams()
@@ -59,6 +95,20 @@ class ObserverConfig(Section):
     """Luenberger observer on the model linearised about upright."""
 
     poles: list[float] = q([-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0")
+    use_estimated_positions: bool = q(
+        False, "bool: feed the law the observer's x̂, θ̂ instead of the measured x, θ"
+    )
+
+    @model_validator(mode="after")
+    def _poles_stable(self) -> ObserverConfig:
+        if len(self.poles) != 4:
+            raise ValueError(f"poles needs 4 values (one per state x, θ, ẋ, θ̇), got {len(self.poles)}")
+        bad = [p for p in self.poles if not p < 0]
+        if bad:
+            raise ValueError(f"observer poles {bad} are not stable: every pole must be < 0 (1/s)")
+        if len(set(self.poles)) != len(self.poles):
+            raise ValueError(f"observer poles {self.poles} must be distinct")
+        return self
 
 
 class AntistictionConfig(Section):
@@ -71,7 +121,9 @@ class AntistictionConfig(Section):
     static_pos_n: float = q(4.0, "newtons", ge=0)
     static_neg_n: float = q(4.5, "newtons", ge=0)
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
-    deadband_mps: float = q(0.003, "m/s", ge=0)
+    deadband_mps: float = q(
+        0.0005, "m/s: |v̂| at or below this gives no feed-forward (0.5 mm/s: half the limit cycle of 3 mm/s)", ge=0
+    )
 
 
 class TrajectoryConfig(Section):

@@ -20,6 +20,9 @@ class LoopConfig(Section):
     spin_us: float = q(60.0, "µs spun before each deadline instead of sleeping", ge=0)
     cpu: int | None = q(None, "CPU to pin the loop process to", ge=0)
     sched_fifo: bool = q(False, "bool: SCHED_FIFO for the loop process when permitted")
+    sched_priority: int = q(50, "SCHED_FIFO priority (1..99) when sched_fifo is on", ge=1, le=99)
+    timer_slack_ns: int = q(1, "ns: prctl PR_SET_TIMERSLACK for the loop process (Linux)", ge=1)
+    ring_seconds: float = q(4.0, "s of ticks the log hand-off ring holds", gt=0)
 
 
 class SafetyConfig(Section):
@@ -30,6 +33,10 @@ class SafetyConfig(Section):
     travel_limit_m: float = q(0.45, "m either side of centre, including braking distance", gt=0)
     braking_decel_mps2: float = q(3.0, "m/s^2 assumed for the braking distance", gt=0)
     pendulum_limit_rad: float = q(0.6, "rad from upright (balancing runs)", gt=0)
+    stale_samples_allowed: int = q(0, "consecutive stale samples tolerated before a fault", ge=0)
+    max_sample_gap: int = q(0, "samples a sequence number may skip before a fault", ge=0)
+    stop_ramp_s: float = q(0.2, "s: a stop request ramps the command to 0 V over this time", ge=0)
+    rest_velocity_mps: float = q(0.005, "m/s: the cart counts as at rest below this (reset)", gt=0)
 
 
 class LogConfig(Section):

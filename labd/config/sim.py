@@ -14,7 +14,10 @@ class FrictionParams(Section):
     """Drive friction acting on the cart coordinate: Coulomb, breakaway (static) and Stribeck.
 
     Defaults are assumed values (DESIGN §4), not measurements: replace them with a friction test.
-    Viscous friction is the plant's A3.
+    Viscous friction is the plant's A3. Sliding: F(v) = sign(v)[F_c + (F_s − F_c)exp(−(v/v_s)²)].
+    Sticking (Karnopp): a resting cart stays put while the force needed to hold it — drive force plus
+    the swinging pendulum's reaction — is inside (−static_neg_n, static_pos_n); a sliding cart sticks
+    when its speed falls to ``stick_band_mps`` (or through zero) with that force below breakaway.
     """
 
     source: str = q("assumed (DESIGN §4 simulation study)", "text")
@@ -24,7 +27,7 @@ class FrictionParams(Section):
     static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0)
     static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0)
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
-    stick_band_mps: float = q(1e-4, "m/s: |v| below this with net force below breakaway sticks", gt=0)
+    stick_band_mps: float = q(1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0)
 
     @model_validator(mode="after")
     def _static_above_coulomb(self) -> FrictionParams:
@@ -54,7 +57,11 @@ class DaqParams(Section):
 
 
 class SimEncoderParams(Section):
-    """Where the simulated encoders' quantisation grid sits (fraction of a count), and noise."""
+    """Where the simulated encoders' quantisation grid sits (fraction of a count), and noise.
+
+    counts = rig zero counts + floor(value·resolution + offset + noise): a position inside count n
+    reads n, as a quadrature counter does; an offset of 0.5 rounds to the nearest count instead.
+    """
 
     cart_offset_counts: float = q(0.0, "counts (fractional offset of the cart grid)")
     pendulum_offset_counts: float = q(0.0, "counts (fractional offset of the pendulum grid)")
@@ -81,6 +88,11 @@ class SimConfig(Section):
     encoders: SimEncoderParams = SimEncoderParams()
     initial: InitialState = InitialState()
     clock: Literal["simulated", "host"] = q("simulated", "'simulated' (as fast as possible) or 'host'")
-    internal_step_s: float = q(2.5e-5, "seconds, the plant's integration step", gt=0, le=1e-3)
+    internal_step_s: float = q(
+        2.5e-5,
+        "seconds, the plant's RK4 step (the longest; a tick is split into equal steps no longer than this)",
+        gt=0,
+        le=1e-2,
+    )
     transport_delay_ticks: int = q(0, "ticks between a write and its effect", ge=0, le=1)
     on_blocks: bool = q(False, "bool: pendulum locked, cart lifted (system identification)")

@@ -1,0 +1,124 @@
+"""Controller benchmarks: the law comparison under friction and per-tick compute time.
+
+Comparison: DLA (robust default, with and without anti-stiction), the thesis-exact DLA, the appendix's
+linear feedback and LQR, at 400 Hz and 5 kHz, 60 s of the lab trajectory, friction on, observer and
+encoder quantisation in the loop (``controllers.closed_loop.simulate``). Compute time: median and p99
+of one call, measured in a tight loop with ``time.perf_counter_ns`` (noisy on a shared machine).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bench.common import Row
+from controllers.closed_loop import simulate
+from controllers.dla import cart_law_from_config
+from controllers.dla_cart import CartDla
+from controllers.model import CartPendulumModel, CartPendulumParams
+from controllers.observer import LuenbergerObserver
+from controllers.pipeline import ControlPipeline
+from labd.config import LabConfig, load_config
+from logs.record import CONTROL_FIELDS
+
+AREA = "controllers"
+
+
+def _cases(cfg: LabConfig) -> list[tuple[str, str, bool, list[str]]]:
+    return [
+        ("DLA robust + anti-stiction", "dla", True, []),
+        ("DLA robust, no anti-stiction", "dla", False, []),
+        ("DLA thesis-exact + anti-stiction", "dla", True, ["controller.dla.variant=thesis"]),
+        ("linear (appendix) + anti-stiction", "linear", True, []),
+        ("linear (appendix), no anti-stiction", "linear", False, []),
+        ("LQR + anti-stiction", "lqr", True, []),
+        ("LQR, no anti-stiction", "lqr", False, []),
+    ]
+
+
+def comparison(cfg: LabConfig, rates: tuple[float, ...] = (400.0, 5000.0)) -> list[Row]:
+    rows: list[Row] = []
+    poles = ", ".join(f"{p:g}" for p in cfg.observer.poles)
+    for rate in rates:
+        for label, kind, ff, extra in _cases(cfg):
+            res = simulate(cfg, controller=kind, antistiction=ff, rate_hz=rate, overrides=extra)
+            status = "ok"
+            if res.fault is not None:
+                status = f"fault at {res.fault_t_s:.2f} s"
+            elif res.diverged:
+                status = "diverged"
+            rows.append(
+                Row(
+                    AREA,
+                    f"{label} @ {rate:g} Hz",
+                    f"{res.rms_error_m * 1e3:.2f} mm RMS",
+                    "≤ 6 mm (DLA + ff)" if kind == "dla" and ff and not extra else "",
+                    f"max|θ| {res.max_abs_theta_rad * 1e3:.1f} mrad, max|V| {res.max_abs_volts:.2f} V, "
+                    f"{status}; "
+                    f"observer poles {poles}",
+                )
+            )
+    return rows
+
+
+def _timing(fn: object, n: int) -> tuple[float, float]:
+    call = fn  # a zero-argument callable
+    samples = np.empty(n)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        call()  # type: ignore[operator]
+        samples[i] = clock() - t0
+    return float(np.median(samples)) / 1e3, float(np.percentile(samples, 99)) / 1e3
+
+
+def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
+    plant = CartPendulumParams.from_config(cfg.rig.plant)
+    rec = [0.0] * len(CONTROL_FIELDS)
+    fast = CartDla(plant, cfg.controller.dla)
+    state = [0.01, 0.002, 0.02, -0.01, 0.012, 0.03, 0.01]
+    period = 1.0 / cfg.loop.rate_hz
+
+    def cart() -> None:
+        fast.command(state[0], state[1], state[2], state[3], state[4], state[5], state[6], period, rec)
+
+    generic = cart_law_from_config(plant, cfg.controller.dla)
+    q = np.array(state[:2])
+    dq = np.array(state[2:4])
+    spec = (np.array([state[4]]), np.array([state[5]]), np.array([state[6]]))
+
+    def gen() -> None:
+        generic.step(q, dq, spec[0], spec[1], spec[2], period)
+
+    obs = LuenbergerObserver(CartPendulumModel(plant), cfg.observer.poles, period)
+    obs.update(0.0, 0.0, 0.0)
+
+    def observe() -> None:
+        obs.update(0.01, 0.002, 0.05)
+
+    pipe = ControlPipeline.from_config(cfg)
+    k = [0]
+
+    def tick() -> None:
+        pipe.observe(200 + (k[0] & 1), 3, 0.05)
+        pipe.control(k[0] * period)
+        k[0] += 1
+
+    rows = []
+    for label, fn, count, target in (
+        ("cart DLA law (fast)", cart, n, ""),
+        ("generic DLA law (numpy)", gen, max(1000, n // 10), ""),
+        ("observer update", observe, n, ""),
+        ("pipeline observe + control (DLA + observer + ff)", tick, n, "≤ 25 µs median"),
+    ):
+        med, p99 = _timing(fn, count)
+        rows.append(
+            Row(AREA, f"compute: {label}", f"{med:.1f} µs median", target, f"p99 {p99:.1f} µs, {count} calls")
+        )
+    return rows
+
+
+def run() -> list[Row]:
+    cfg = load_config()
+    return compute_time(cfg) + comparison(cfg)

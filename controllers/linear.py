@@ -1,0 +1,78 @@
+"""The baselines behind the same interface: the appendix's linear state feedback and an LQR.
+
+Both act on the tracking error (x − x_d, θ, ẋ − ẋ_d, θ̇) and record no DLA quantities (those fields
+stay 0). The LQR is designed on the model linearised about upright, discretised at the tick period.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.linalg
+
+from controllers.base import Controller
+from controllers.model import CartPendulumModel
+from controllers.observer import discretize
+from labd.errors import ConfigError
+
+
+class LinearFeedback(Controller):
+    """V = g·(x − x_d, ẋ − ẋ_d, θ, θ̇); the appendix's gains are (10.5502, 15.7776, −100.3822, −31.3320)."""
+
+    name = "linear"
+
+    def __init__(self, gains_x_dx_th_dth: Sequence[float]) -> None:
+        if len(gains_x_dx_th_dth) != 4:
+            raise ConfigError(f"linear gains need 4 values (x, ẋ, θ, θ̇), got {list(gains_x_dx_th_dth)}")
+        self.gains = tuple(float(g) for g in gains_x_dx_th_dth)
+
+    def reset(self) -> None:
+        """No internal state."""
+
+    def command(
+        self,
+        cart_position_m: float,
+        pendulum_angle_rad: float,
+        cart_velocity_mps: float,
+        pendulum_rate_radps: float,
+        x_d_m: float,
+        dx_d_mps: float,
+        ddx_d_mps2: float,
+        period_s: float,
+        record: list[float],
+    ) -> float:
+        g = self.gains
+        return (
+            g[0] * (cart_position_m - x_d_m)
+            + g[1] * (cart_velocity_mps - dx_d_mps)
+            + g[2] * pendulum_angle_rad
+            + g[3] * pendulum_rate_radps
+        )
+
+
+def lqr_gain(model: CartPendulumModel, q_diag: Sequence[float], r: float, period_s: float) -> np.ndarray:
+    """Discrete LQR gain K (1 × 4, state order x, θ, ẋ, θ̇) for u = −K x on the ZOH model."""
+    if len(q_diag) != 4 or min(q_diag) < 0:
+        raise ConfigError(f"lqr.q_diag {list(q_diag)} needs 4 non-negative weights on (x, θ, ẋ, θ̇)")
+    a, b = model.linearized()
+    a_d, b_d = discretize(a, b, period_s)
+    qm = np.diag(np.asarray(q_diag, dtype=float))
+    rm = np.array([[float(r)]])
+    try:
+        p = scipy.linalg.solve_discrete_are(a_d, b_d, qm, rm)
+    except (np.linalg.LinAlgError, ValueError) as err:
+        raise ConfigError(f"LQR design failed for q_diag {list(q_diag)}, r {r}: {err}") from err
+    k: np.ndarray = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
+    return k
+
+
+class LqrFeedback(LinearFeedback):
+    """u = −K (x − x_d, θ, ẋ − ẋ_d, θ̇) with K from :func:`lqr_gain`."""
+
+    name = "lqr"
+
+    def __init__(self, model: CartPendulumModel, q_diag: Sequence[float], r: float, period_s: float) -> None:
+        k = lqr_gain(model, q_diag, r, period_s)[0]
+        self.k_x_th_dx_dth = tuple(float(v) for v in k)
+        super().__init__((-k[0], -k[2], -k[1], -k[3]))

@@ -1,0 +1,1 @@
+"""The CAN/serial DAQ: its wire protocol (``daq.dbc``), the ``can`` backend and the DAQ emulator."""

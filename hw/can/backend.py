@@ -1,0 +1,345 @@
+"""Backend ``can``: the DAQ board behind a python-can bus (any adapter python-can supports).
+
+The DAQ's clock paces the loop: :meth:`read` blocks until the board's next DAQ_SAMPLE frame. A bad
+CRC on a sample, a sequence gap, a missing sample (no frame within ``can.receive_timeout_ticks``) or a
+DAQ_FAULT frame latches a fault: the backend commands 0 V with the arm bit clear at once, raises
+(ProtocolError, LabTimeoutError or HardwareError) and from then on sends only 0 V until it is armed
+again. Frames that are not the protocol's (unknown id, wrong length, a bad CRC on a rare frame) are
+garbage: counted, flagged BAD_FRAME on the next sample and kept as events, never acted on.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from typing import Any
+
+import can
+
+from hw.base import Backend, Clock, Sample, StatusFlags
+from hw.can import busload
+from hw.can import protocol as proto
+from labd.config import LabConfig
+from labd.config.daq import CanConfig
+from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
+
+_FAULT_NAMES = {int(c): c.name.lower() for c in proto.FaultCode}
+MAX_EVENTS = 1000
+CONFIG_RESEND_S = 0.2
+
+
+def frame_ids(cfg: CanConfig) -> proto.FrameIds:
+    return proto.FrameIds(**cfg.ids.model_dump())
+
+
+def bus_timing(cfg: CanConfig) -> busload.BusTiming:
+    return busload.BusTiming(cfg.bitrate, fd=cfg.fd, data_bitrate=cfg.data_bitrate if cfg.fd else None)
+
+
+def open_bus(cfg: CanConfig, *, who: str = "can") -> can.BusABC:
+    """A python-can bus from the ``[can]`` config, with errors that say which setting is wrong."""
+    interface = cfg.interface
+    if interface not in can.interfaces.VALID_INTERFACES:
+        raise ConfigError(
+            f"can.interface: {interface!r} is not a python-can interface; known: "
+            + ", ".join(sorted(can.interfaces.VALID_INTERFACES))
+        )
+    kwargs: dict[str, Any] = {"bitrate": cfg.bitrate, **cfg.options}
+    if cfg.fd:
+        kwargs.update(fd=True, data_bitrate=cfg.data_bitrate)
+    elif interface == "udp_multicast":
+        kwargs.setdefault("fd", False)
+    try:
+        return can.Bus(interface=interface, channel=cfg.channel, **kwargs)
+    except can.CanInterfaceNotImplementedError as err:
+        raise ConfigError(f"can.interface: {interface!r} cannot be used here: {err}") from err
+    except (can.CanError, OSError, ValueError, TypeError) as err:
+        raise HardwareError(
+            f"{who}: cannot open {interface} channel {cfg.channel!r}: {err}"
+        ) from err
+
+
+class CanBackend(Backend):
+    """The lab's DAQ board over CAN (or python-can's serial framings), paced by the DAQ's clock."""
+
+    name = "can"
+    supports_on_blocks = True  # the board does not care; the emulator locks its simulated pendulum
+
+    def __init__(self, config: LabConfig) -> None:
+        super().__init__(config)
+        self.cfg = config.can
+        if config.safety.max_volts > proto.VOLTS_MAX:
+            raise ConfigError(
+                f"safety.max_volts: {config.safety.max_volts} is beyond what the command frame carries "
+                f"(±{proto.VOLTS_MAX} V)"
+            )
+        self.ids = frame_ids(self.cfg)
+        self.timing = bus_timing(self.cfg)
+        self._own_ids = self.ids.host_to_daq()
+        self._bus = open_bus(self.cfg)
+        self._fd = self.cfg.fd
+        self._cmd_seq = 0
+        self._config_counter = 0
+        self._ping_counter = 0
+        self._ping_tokens = itertools.count(1)
+        self._expect_first = True
+        self._last_seq8 = 0
+        self._ext_seq = 0
+        self._first_ext_seq = 0
+        self._pend_counts = 0
+        self._last_seq_sent = 0
+        self._bad_frame_pending = False
+        self._tx_armed = False  # the next command carries the arm bit
+        #: the latched fault ("" = none); cleared only by arm()
+        self.fault = ""
+        #: wrap-free counters the loop can log (see :meth:`pop_events` for the events themselves)
+        self.counters: dict[str, int] = {
+            "samples": 0,
+            "bad_frames": 0,
+            "bad_crc": 0,
+            "seq_gaps": 0,
+            "timeouts": 0,
+            "daq_faults": 0,
+        }
+        self._events: list[tuple[str, dict[str, Any]]] = []
+        #: the DAQ's last heartbeat, and host monotonic time (ns) of the last sample frame
+        self.daq_status: proto.DaqStatus | None = None
+        self.last_sample_rx_ns = 0
+
+    # --- Backend ---------------------------------------------------------------------------------
+    @property
+    def clock(self) -> Clock:
+        return Clock.DAQ
+
+    @property
+    def max_rate_hz(self) -> float:
+        """What one sample and one command frame per tick allow at ``can.max_bus_load``."""
+        return busload.max_rate_hz(self.timing, self.cfg.max_bus_load, float(self.cfg.heartbeat_hz))
+
+    def _configure(self, period_s: float, on_blocks: bool) -> None:
+        period_us = round(period_s * 1e6)
+        if not 1 <= period_us <= proto.PERIOD_US_MAX:
+            raise ConfigError(f"can: period {period_s!r} s cannot be sent to the DAQ (1 µs … 16.7 s)")
+        self._config_counter = (self._config_counter + 1) & 0xFF
+        counter = self._config_counter
+        frame = proto.pack_config(
+            self.ids.config, counter, period_us, self.cfg.watchdog_ticks, on_blocks, self.cfg.heartbeat_hz
+        )
+        self._drain()
+        deadline = time.monotonic() + self.cfg.handshake_timeout_s
+        resend_at = 0.0
+        while True:
+            now = time.monotonic()
+            remaining = deadline - now
+            if now >= resend_at and remaining > 0:
+                # resent until answered: a frame can be lost (an adapter's or a socket's full queue)
+                self._send(self.ids.config, frame)
+                resend_at = now + CONFIG_RESEND_S
+            if remaining <= 0:
+                raise LabTimeoutError(
+                    f"can: no DAQ answered the configuration frame on {self.cfg.interface} channel "
+                    f"{self.cfg.channel!r} within {self.cfg.handshake_timeout_s} s "
+                    "(board powered? bus terminated? `labd daq-emulator` running with the same [can] ids?)"
+                )
+            msg = self._recv(min(remaining, max(resend_at - now, 0.0)))
+            if msg is None or msg.arbitration_id != self.ids.config_ack:
+                continue
+            data = msg.data
+            if len(data) != proto.CONFIG_DLC or not proto.crc_ok(msg.arbitration_id, data):
+                self._garbage("bad config ack", msg)
+                continue
+            ack_counter, ack_period_us, ack_wd, result, _fw = proto.unpack_config_ack(data)
+            if ack_counter != counter:
+                continue
+            break
+        if result != proto.ConfigResult.OK:
+            reason = proto.ConfigResult(result).name.lower() if result in (1, 2) else str(result)
+            raise HardwareError(f"can: the DAQ refused period {period_us} µs: {reason}")
+        if ack_period_us != period_us or ack_wd != self.cfg.watchdog_ticks:
+            raise ProtocolError(
+                f"can: the DAQ acknowledged {ack_period_us} µs / {ack_wd} ticks, "
+                f"not {period_us} µs / {self.cfg.watchdog_ticks} ticks"
+            )
+        self._expect_first = True
+        self.period_s = period_s
+
+    def _arm(self) -> None:
+        # A clear arm bit first: after a latched DAQ fault only a rising edge re-arms the board.
+        self.fault = ""
+        self._tx_armed = False
+        self._send_command(0.0)
+        self._tx_armed = True  # the first write() carries the arm bit, so the DAQ watchdog starts then
+
+    def _disarm(self) -> None:
+        self._tx_armed = False
+        self._send_command(0.0)
+
+    def _write(self, volts: float) -> None:
+        if self.fault or not self._tx_armed:
+            self._send_command(0.0)
+            return
+        if not math.isfinite(volts) or abs(volts) > proto.VOLTS_MAX:
+            self._latch("command", f"{volts!r} V cannot be sent (±{proto.VOLTS_MAX} V)")
+            raise HardwareError(f"can: refused to send {volts!r} V; 0 V commanded")
+        self._send_command(volts)
+
+    def _read(self) -> Sample:
+        timeout_s = max(self.cfg.receive_timeout_ticks * self.period_s, self.cfg.receive_timeout_min_s)
+        deadline = time.monotonic() + timeout_s
+        ids = self.ids
+        while True:
+            remaining = deadline - time.monotonic()
+            msg = self._recv(remaining) if remaining > 0 else self._recv(0.0)
+            if msg is None:
+                if remaining > 0:
+                    continue
+                self.counters["timeouts"] += 1
+                self._expect_first = True
+                self._latch("timeout", f"no sample frame within {timeout_s * 1e3:.1f} ms")
+                raise LabTimeoutError(
+                    f"can: no sample from the DAQ within {timeout_s * 1e3:.1f} ms "
+                    f"({self.cfg.receive_timeout_ticks} ticks); 0 V commanded"
+                )
+            frame_id = msg.arbitration_id
+            data = msg.data
+            if frame_id == ids.sample:
+                return self._on_sample(data)
+            if frame_id in self._own_ids:
+                continue  # our own frames, handed back by some interfaces
+            if frame_id == ids.fault and len(data) == proto.FAULT_DLC and proto.crc_ok(frame_id, data):
+                _, code, detail = proto.unpack_fault(data)
+                self.counters["daq_faults"] += 1
+                name = _FAULT_NAMES.get(code, str(code))
+                self._latch("daq_fault", f"the DAQ reports fault {name} (detail {detail})")
+                raise HardwareError(f"can: the DAQ latched a fault: {name}; 0 V commanded")
+            if frame_id == ids.status and len(data) == proto.STATUS_DLC and proto.crc_ok(frame_id, data):
+                self.daq_status = proto.unpack_status(data)
+                continue
+            if frame_id in (ids.config_ack, ids.pong) and len(data) in (proto.CONFIG_DLC, proto.PING_DLC):
+                continue  # a late answer to an earlier request
+            self._garbage("unexpected frame", msg)
+
+    def _close(self) -> None:
+        try:
+            self._tx_armed = False
+            self._send_command(0.0)
+        except HardwareError:
+            pass  # the bus is already gone; the DAQ's watchdog zeroes the output by itself
+        finally:
+            self._bus.shutdown()
+
+    # --- what the loop and the bench may use -----------------------------------------------------
+    def pop_events(self) -> list[tuple[str, dict[str, Any]]]:
+        """Events since the last call (bad frames, faults) as (kind, payload) for ``/events``."""
+        out, self._events = self._events, []
+        return out
+
+    def ping(self, timeout_s: float = 0.5) -> float:
+        """Round trip host → DAQ → host of a HOST_PING / DAQ_PONG pair, in seconds (not during a run)."""
+        token = next(self._ping_tokens) & 0xFFFFFFFF
+        self._ping_counter = (self._ping_counter + 1) & 0xFF
+        frame = proto.pack_ping(self.ids.ping, self._ping_counter, token)
+        t0 = time.perf_counter()
+        self._send(self.ids.ping, frame)
+        deadline = t0 + timeout_s
+        while (remaining := deadline - time.perf_counter()) > 0:
+            msg = self._recv(remaining)
+            if msg is None or msg.arbitration_id != self.ids.pong or len(msg.data) != proto.PING_DLC:
+                continue
+            if proto.crc_ok(msg.arbitration_id, msg.data) and proto.unpack_ping(msg.data)[1] == token:
+                self._expect_first = True  # samples went by unread
+                return time.perf_counter() - t0
+        raise LabTimeoutError(f"can: no answer to ping within {timeout_s} s")
+
+    # --- internals -------------------------------------------------------------------------------
+    def _on_sample(self, data: bytearray) -> Sample:
+        rx_ns = time.perf_counter_ns()
+        if len(data) != proto.SAMPLE_DLC or not proto.crc_ok(self.ids.sample, data):
+            self.counters["bad_crc"] += 1
+            self._expect_first = True
+            self._latch("bad_sample", f"sample frame with bad CRC or length {len(data)}: {bytes(data).hex()}")
+            raise ProtocolError(f"can: sample frame failed its CRC ({bytes(data).hex()}); 0 V commanded")
+        seq8, status_bits, cart_counts, pend16 = proto.unpack_sample(data)
+        if self._expect_first:
+            self._expect_first = False
+            self._ext_seq = self._first_ext_seq = seq8
+            self._pend_counts = pend16
+        else:
+            delta = proto.seq_delta(seq8, self._last_seq8)
+            self._ext_seq += delta
+            self._pend_counts = proto.unwrap16(self._pend_counts, pend16)
+            if delta != 1:
+                self._last_seq8 = seq8
+                self.counters["seq_gaps"] += 1
+                self._latch("seq_gap", f"sample sequence jumped by {delta} (to {seq8})")
+                raise ProtocolError(
+                    f"can: sample sequence gap: expected {(self._last_seq8 - delta + 1) & 0xFF}, "
+                    f"got {seq8}; 0 V commanded"
+                )
+        self._last_seq8 = seq8
+        self.last_sample_rx_ns = rx_ns
+        self.counters["samples"] += 1
+        status = StatusFlags(status_bits)
+        if self._bad_frame_pending:
+            status |= StatusFlags.BAD_FRAME
+            self._bad_frame_pending = False
+        if self.fault:
+            status |= StatusFlags.FAULT
+        t_ns = round((self._ext_seq - self._first_ext_seq) * self.period_s * 1e9)
+        return Sample(t_ns, self._ext_seq, cart_counts, self._pend_counts, status)
+
+    def _drain(self) -> None:
+        """Drop what queued up while nobody read (samples of an idle rig); stale by now."""
+        for _ in range(100_000):
+            if self._recv(0.0) is None:
+                return
+
+    def _send_command(self, volts: float) -> None:
+        self._cmd_seq = (self._cmd_seq + 1) & 0xFF
+        frame = proto.pack_command(
+            self.ids.command, self._cmd_seq, self._tx_armed and not self.fault, volts, self._last_seq8
+        )
+        self._send(self.ids.command, frame)
+
+    def _send(self, frame_id: int, data: bytearray) -> None:
+        msg = can.Message(
+            arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=self._fd, bitrate_switch=self._fd
+        )
+        try:
+            self._bus.send(msg)
+        except (can.CanError, OSError) as err:
+            raise HardwareError(f"can: cannot send frame {frame_id:#05x}: {err}") from err
+
+    def _recv(self, timeout_s: float) -> can.Message | None:
+        try:
+            return self._bus.recv(timeout=timeout_s)
+        except (ValueError, IndexError) as err:  # an interface that failed to parse a garbled line
+            self.counters["bad_frames"] += 1
+            self._bad_frame_pending = True
+            self._event("can.bad_frame", {"why": f"unparsable: {err}", "count": self.counters["bad_frames"]})
+            return None
+        except (can.CanError, OSError) as err:
+            raise HardwareError(f"can: receive failed on {self.cfg.interface}: {err}") from err
+
+    def _latch(self, kind: str, message: str) -> None:
+        """Latch a fault: 0 V with the arm bit clear goes out at once."""
+        first = not self.fault
+        if first:
+            self.fault = f"{kind}: {message}"
+        self._tx_armed = False
+        self._event("can.fault", {"kind": kind, "message": message})
+        try:
+            self._send_command(0.0)
+        except HardwareError as err:
+            self._event("can.send_failed", {"message": str(err)})
+
+    def _garbage(self, why: str, msg: can.Message) -> None:
+        self.counters["bad_frames"] += 1
+        self._bad_frame_pending = True
+        payload = {"why": why, "id": msg.arbitration_id, "data": bytes(msg.data).hex()}
+        self._event("can.bad_frame", {**payload, "count": self.counters["bad_frames"]})
+
+    def _event(self, kind: str, payload: dict[str, Any]) -> None:
+        if len(self._events) < MAX_EVENTS:
+            self._events.append((kind, payload))

@@ -1,0 +1,512 @@
+"""The DAQ emulator: the simulated cart behind a real python-can bus, behaving like the board's firmware.
+
+It runs on its own clock (absolute host deadlines) in its own process. Every tick it applies the held
+output, advances the simulated plant one period (``hw.sim.SimBackend`` on its simulated clock), and
+sends a DAQ_SAMPLE. Between ticks it takes frames off the bus the way the firmware's receive interrupt
+would:
+
+- HOST_COMMAND with a good CRC and a sequence number 1..N ahead of the last accepted one sets the
+  output; a bad CRC, a wrong length, a repeated or out-of-window sequence number is ignored and
+  counted (BAD_FRAME on the next sample, counters in DAQ_STATUS and in the exit summary);
+- the watchdog: armed and no valid command for more than ``watchdog_ticks`` ticks → output 0 V,
+  fault latched (DAQ_FAULT sent once, FAULT|WATCHDOG on every sample) until the host re-arms with an
+  arm bit 0 → 1 edge;
+- HOST_CONFIG disarms (0 V), sets the tick period, watchdog window and on-blocks mode and restarts
+  the simulated plant at ``sim.initial``; HOST_PING is answered at once.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from types import FrameType
+from typing import Any, TextIO
+
+import can
+
+from hw.base import Backend, StatusFlags
+from hw.can import protocol as proto
+from hw.can.backend import frame_ids, open_bus
+from labd.config import LabConfig
+from labd.errors import ConfigError, HardwareError, LabError, LabTimeoutError
+
+MAX_RATE_HZ = 20000.0
+_PASS_THROUGH = StatusFlags.SATURATED | StatusFlags.STUCK | StatusFlags.ON_BLOCKS
+
+
+@dataclass
+class EmulatorStats:
+    """What the emulated firmware counted (printed as JSON when the emulator stops)."""
+
+    ticks: int = 0
+    commands_applied: int = 0
+    late_commands: int = 0  # armed ticks without a fresh command for the previous sample
+    bad_crc: int = 0
+    rejected_seq: int = 0
+    bad_frames: int = 0  # unknown ids or wrong lengths
+    watchdog_trips: int = 0
+    configs: int = 0
+    pings: int = 0
+    tx_dropped: int = 0
+    missed_deadlines: int = 0  # the emulator itself woke more than a period late
+    max_lateness_us: float = 0.0
+
+
+class DaqEmulator:
+    """The firmware's state machine around a simulated plant. ``run()`` until :meth:`stop`."""
+
+    def __init__(
+        self,
+        config: LabConfig,
+        bus: can.BusABC,
+        *,
+        plant: Backend | None = None,
+        log: TextIO | None = None,
+    ) -> None:
+        self.config = config
+        self.cfg = config.can
+        self.bus = bus
+        self.ids = frame_ids(self.cfg)
+        self._own_ids = self.ids.daq_to_host()
+        self._fd = self.cfg.fd
+        self.log = log
+        if plant is None:
+            from hw.sim import SimBackend
+
+            sim_config = config.model_copy(deep=True)
+            sim_config.sim.clock = "simulated"  # the emulator's loop is the clock
+            plant = SimBackend(sim_config)
+        self.plant = plant
+        self.period_s = 1.0 / config.loop.rate_hz
+        self.watchdog_ticks = self.cfg.watchdog_ticks
+        self.heartbeat_hz = self.cfg.heartbeat_hz
+        self.on_blocks = False
+        self.stats = EmulatorStats()
+        self.state = proto.DaqState.IDLE
+        self.fault_code = proto.FaultCode.NONE
+        self.output_volts = 0.0
+        self._last_cmd_seq: int | None = None
+        self._rearm_allowed = False  # a command with Arm 0 arrived since the fault latched
+        self._ticks_since_command = 0
+        self._fresh_command = False
+        self._bad_frame_pending = False
+        self._seq = 0
+        self._status_counter = 0
+        self._fault_counter = 0
+        self._heartbeat_every = 0
+        self._stop = threading.Event()
+        self._restart_plant()
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, on_tick: Callable[[DaqEmulator], None] | None = None) -> EmulatorStats:
+        """Stream samples on the emulator's clock until :meth:`stop` (or ``on_tick`` stops it)."""
+        period_ns = round(self.period_s * 1e9)
+        deadline = time.perf_counter_ns()
+        while not self._stop.is_set():
+            # take frames off the bus until the next tick is due
+            while True:
+                remaining_ns = deadline - time.perf_counter_ns()
+                if remaining_ns <= 0:
+                    break
+                msg = self.bus.recv(timeout=remaining_ns * 1e-9)
+                if msg is not None and self._on_frame(msg):
+                    period_ns = round(self.period_s * 1e9)
+                    deadline = time.perf_counter_ns() + period_ns
+            while (msg := self.bus.recv(timeout=0.0)) is not None:
+                if self._on_frame(msg):
+                    period_ns = round(self.period_s * 1e9)
+            now_ns = time.perf_counter_ns()
+            lateness_ns = now_ns - deadline
+            self.stats.max_lateness_us = max(self.stats.max_lateness_us, lateness_ns / 1e3)
+            if lateness_ns > period_ns:
+                self.stats.missed_deadlines += 1
+                if lateness_ns > max(1, self.watchdog_ticks // 2) * period_ns:
+                    # Firmware never runs late; an emulator descheduled by its host does. A short
+                    # stall is caught up; a long one stretches time (the deadlines are re-anchored)
+                    # rather than burst the missed ticks, which would starve the watchdog of commands
+                    # the host had no chance to send. The plant still advances one period per tick.
+                    deadline = now_ns
+            self.tick()
+            if on_tick is not None:
+                on_tick(self)
+            deadline += period_ns
+        return self.stats
+
+    def close(self) -> None:
+        try:
+            self.plant.close()
+        finally:
+            self.bus.shutdown()
+
+    # --- one tick --------------------------------------------------------------------------------
+    def tick(self) -> None:
+        """Watchdog, apply the held output for one period, send the sample (and the heartbeat)."""
+        st = self.stats
+        if self.state is proto.DaqState.ARMED:
+            if not self._fresh_command:
+                st.late_commands += 1
+            self._ticks_since_command += 1
+            if self._ticks_since_command > self.watchdog_ticks:
+                self._latch(proto.FaultCode.WATCHDOG)
+                st.watchdog_trips += 1
+        self._fresh_command = False
+        volts = self.output_volts if self.state is proto.DaqState.ARMED else 0.0
+        self.plant.write(volts)
+        sample = self.plant.read()
+        status = StatusFlags(sample.status) & _PASS_THROUGH
+        if self.state is proto.DaqState.ARMED:
+            status |= StatusFlags.ARMED
+        elif self.state is proto.DaqState.FAULT:
+            status |= StatusFlags.FAULT
+            if self.fault_code is proto.FaultCode.WATCHDOG:
+                status |= StatusFlags.WATCHDOG
+        if self._bad_frame_pending:
+            status |= StatusFlags.BAD_FRAME
+            self._bad_frame_pending = False
+        self._send(
+            self.ids.sample,
+            proto.pack_sample(
+                self.ids.sample, self._seq, int(status), sample.cart_counts, sample.pendulum_counts
+            ),
+        )
+        self._seq = (self._seq + 1) & 0xFF
+        st.ticks += 1
+        if self._heartbeat_every and st.ticks % self._heartbeat_every == 0:
+            self._send_status()
+
+    # --- frames ----------------------------------------------------------------------------------
+    def _on_frame(self, msg: can.Message) -> bool:
+        """Handle one received frame; True when it reconfigured the tick period."""
+        frame_id = msg.arbitration_id
+        data = msg.data
+        ids = self.ids
+        if frame_id in self._own_ids or msg.is_error_frame or msg.is_remote_frame:
+            return False  # our own frames (some interfaces echo them) or bus errors
+        if frame_id == ids.command:
+            if len(data) != proto.COMMAND_DLC:
+                self._garbage(f"command of length {len(data)}")
+            elif not proto.crc_ok(frame_id, data):
+                self._bad_crc("command")
+            else:
+                self._on_command(*proto.unpack_command(data))
+            return False
+        if frame_id == ids.config:
+            if len(data) != proto.CONFIG_DLC:
+                self._garbage(f"config of length {len(data)}")
+                return False
+            if not proto.crc_ok(frame_id, data):
+                self._bad_crc("config")
+                return False
+            return self._on_config(*proto.unpack_config(data))
+        if frame_id == ids.ping:
+            if len(data) == proto.PING_DLC and proto.crc_ok(frame_id, data):
+                counter, token = proto.unpack_ping(data)
+                self.stats.pings += 1
+                self._send(ids.pong, proto.pack_ping(ids.pong, counter, token))
+            else:
+                self._bad_crc("ping")
+            return False
+        self._garbage(f"unknown id {frame_id:#05x}")
+        return False
+
+    def _on_command(self, seq: int, arm: bool, volts: float, sample_seq: int) -> None:
+        if self._last_cmd_seq is not None:
+            delta = proto.seq_delta(seq, self._last_cmd_seq)
+            if delta == 0 or delta > self.watchdog_ticks:
+                # a repeat, a replay or a frame from far out of order: never drives the output
+                self.stats.rejected_seq += 1
+                self._bad_frame_pending = True
+                self._note(f"command seq {seq} rejected (last accepted {self._last_cmd_seq})")
+                return
+        self._last_cmd_seq = seq
+        if self.state is proto.DaqState.FAULT:
+            if not arm:
+                self._rearm_allowed = True
+                return
+            if not self._rearm_allowed:
+                return  # latched: only an arm-bit edge 0 → 1 re-arms
+            self._rearm_allowed = False
+            self.fault_code = proto.FaultCode.NONE
+            self.state = proto.DaqState.IDLE
+        if not arm:
+            self.state = proto.DaqState.IDLE
+            self.output_volts = 0.0
+            return
+        self.state = proto.DaqState.ARMED
+        self.output_volts = volts
+        self._ticks_since_command = 0
+        self.stats.commands_applied += 1
+        if sample_seq == (self._seq - 1) & 0xFF:
+            self._fresh_command = True
+
+    def _on_config(self, counter: int, period_us: int, watchdog_ticks: int, on_blocks: bool, hb: int) -> bool:
+        ids = self.ids
+        if period_us < 1e6 / MAX_RATE_HZ or watchdog_ticks < 1:
+            result = proto.ConfigResult.RATE_OUT_OF_RANGE
+        else:
+            result = proto.ConfigResult.OK
+        ack = proto.pack_config_ack(ids.config_ack, counter, period_us, watchdog_ticks, result)
+        if result is not proto.ConfigResult.OK:
+            self._send(ids.config_ack, ack)
+            return False
+        if self.state is proto.DaqState.ARMED:
+            # a (re)starting host: the output goes to 0 V before anything changes
+            self.state = proto.DaqState.IDLE
+            self.output_volts = 0.0
+        self.period_s = period_us * 1e-6
+        self.watchdog_ticks = watchdog_ticks
+        self.on_blocks = on_blocks
+        self.heartbeat_hz = hb
+        self._last_cmd_seq = None  # a (re)started host counts its commands afresh
+        self.stats.configs += 1
+        self._restart_plant()
+        self._send(ids.config_ack, ack)
+        self._note(f"configured: {1 / self.period_s:g} Hz, watchdog {watchdog_ticks} ticks")
+        return True
+
+    def _restart_plant(self) -> None:
+        self.plant.disarm()
+        self.plant.configure(period_s=self.period_s, on_blocks=self.on_blocks)
+        self.plant.arm()  # the plant's own lifecycle; the DAQ's output stage is self.state
+        rate_hz = 1.0 / self.period_s
+        self._heartbeat_every = max(1, round(rate_hz / self.heartbeat_hz)) if self.heartbeat_hz else 0
+        self.output_volts = 0.0
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _latch(self, code: proto.FaultCode) -> None:
+        self.state = proto.DaqState.FAULT
+        self.fault_code = code
+        self.output_volts = 0.0
+        self._rearm_allowed = False
+        self._fault_counter = (self._fault_counter + 1) & 0xFF
+        self._send(self.ids.fault, proto.pack_fault(self.ids.fault, self._fault_counter, int(code)))
+        self._send_status()
+        self._note(f"fault latched: {code.name.lower()} (output 0 V until re-armed)")
+
+    def _send_status(self) -> None:
+        self._status_counter = (self._status_counter + 1) & 0xFF
+        st = self.stats
+        status = proto.DaqStatus(
+            self._status_counter,
+            int(self.state),
+            int(self.fault_code),
+            st.bad_crc,
+            st.rejected_seq,
+            st.late_commands,
+        )
+        self._send(self.ids.status, proto.pack_status(self.ids.status, status))
+
+    def _send(self, frame_id: int, data: bytearray) -> None:
+        msg = can.Message(
+            arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=self._fd, bitrate_switch=self._fd
+        )
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.stats.tx_dropped += 1  # as a board whose transmit mailbox is full: drop, count, go on
+
+    def _bad_crc(self, what: str) -> None:
+        self.stats.bad_crc += 1
+        self._bad_frame_pending = True
+        self._note(f"{what} frame with a bad CRC ignored")
+
+    def _garbage(self, what: str) -> None:
+        self.stats.bad_frames += 1
+        self._bad_frame_pending = True
+        self._note(f"{what} ignored")
+
+    def _note(self, text: str) -> None:
+        if self.log is not None:
+            print(f"daq-emulator: {text}", file=self.log, flush=True)
+
+
+def open_emulator_bus(config: LabConfig) -> tuple[can.BusABC, str]:
+    """The emulator's end of the link, and the channel the host should open.
+
+    ``interface = "slcan"`` makes the emulator the adapter: ``channel = "pty"`` creates a
+    pseudo-terminal pair (the host opens the printed slave path); any other channel is a serial port
+    the emulator opens itself (e.g. a null-modem cable to the lab PC). Other interfaces join the bus
+    as a node.
+    """
+    cfg = config.can
+    if cfg.interface == "slcan":
+        from hw.can.slcan_device import SlcanDeviceBus, open_pty
+
+        if cfg.channel == "pty":
+            master, slave, path = open_pty()
+            return SlcanDeviceBus(master, channel=path, keep_open=(slave,)), path
+        import serial  # type: ignore[import-untyped]
+
+        device, _, baud = cfg.channel.partition("@")
+        try:
+            port = serial.Serial(device, baudrate=int(baud or 115200), timeout=0)
+        except (serial.SerialException, ValueError) as err:
+            raise ConfigError(f"can.channel: cannot open serial port {cfg.channel!r}: {err}") from err
+        return SlcanDeviceBus(port.fileno(), channel=device), cfg.channel
+    return open_bus(cfg, who="daq-emulator"), cfg.channel
+
+
+def run_emulator(config: LabConfig, *, out: TextIO = sys.stdout, log: TextIO = sys.stderr) -> EmulatorStats:
+    """Run until SIGINT/SIGTERM; print a ``ready`` JSON line first and the counters last."""
+    bus, channel = open_emulator_bus(config)
+    emulator = DaqEmulator(config, bus, log=log)
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        emulator.stop()
+
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        from hw.sim import warm_up_kernel
+
+        warm_up_kernel()  # compile or load the simulator's kernel before the first tick is due
+        ready: dict[str, Any] = {
+            "event": "ready",
+            "interface": config.can.interface,
+            "channel": channel,
+            "rate_hz": 1.0 / emulator.period_s,
+            "watchdog_ticks": emulator.watchdog_ticks,
+        }
+        print(json.dumps(ready), file=out, flush=True)
+        stats = emulator.run()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if isinstance(bus, can.BusABC) and hasattr(bus, "tx_dropped"):
+            emulator.stats.tx_dropped += int(bus.tx_dropped)
+        emulator.close()
+    print(json.dumps({"event": "stopped", **asdict(stats)}), file=out, flush=True)
+    return stats
+
+
+class EmulatorProcess:
+    """``labd daq-emulator`` in a child process (tests, the bench): started, ready, stopped, counted.
+
+    Use as a context manager; :meth:`stop` sends SIGTERM and returns the emulator's counters.
+    """
+
+    def __init__(self, args: list[str], *, ready_timeout_s: float = 60.0, via_cli: bool = False) -> None:
+        # lives as long as the child; closed by stop() / kill()
+        self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8")  # noqa: SIM115
+        self._log_text = ""
+        # via_cli: through ``labd`` (which imports every command); else the same command alone
+        entry = ("labd.cli", "daq-emulator") if via_cli else ("hw.can.emulator",)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", *entry, *args],
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            stdin=subprocess.DEVNULL,
+            text=True,
+        )
+        self.stats: dict[str, Any] | None = None
+        try:
+            self.ready = self._read_json(ready_timeout_s)
+        except BaseException:
+            self.kill()
+            raise
+        if self.ready.get("event") != "ready":
+            self.kill()
+            raise HardwareError(f"daq-emulator did not start: {self.ready} {self.log()}")
+        self.channel: str = self.ready["channel"]
+
+    def _read_json(self, timeout_s: float) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        if not ready:
+            raise LabTimeoutError(f"daq-emulator said nothing within {timeout_s} s: {self.log()}")
+        line = self.proc.stdout.readline()
+        if not line:
+            self.proc.wait(5)
+            raise HardwareError(f"daq-emulator exited ({self.proc.returncode}): {self.log()}")
+        result: dict[str, Any] = json.loads(line)
+        return result
+
+    def log(self) -> str:
+        """What the emulator wrote on stderr so far."""
+        if self._stderr.closed:
+            return self._log_text
+        self._stderr.flush()
+        self._stderr.seek(0)
+        self._log_text = self._stderr.read()
+        return self._log_text
+
+    def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
+        """SIGTERM, wait, and the counters the emulator printed on its way out."""
+        if self.stats is not None:
+            return self.stats
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            out, _ = self.proc.communicate(timeout=timeout_s)
+        except BaseException:
+            self.kill()
+            raise
+        lines = [json.loads(x) for x in out.splitlines() if x.strip()]
+        stopped = [x for x in lines if x.get("event") == "stopped"]
+        if not stopped:
+            code = self.proc.returncode
+            raise HardwareError(f"daq-emulator ended without its counters ({code}): {self.log()}")
+        self.stats = stopped[-1]
+        self.log()
+        self._stderr.close()
+        return self.stats
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self.log()
+        self._stderr.close()
+
+    def __enter__(self) -> EmulatorProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.stats is None:
+            try:
+                self.stop()
+            except (LabError, OSError, ValueError):
+                self.kill()
+
+
+_link_counter = itertools.count()
+
+
+def private_udp_link() -> list[str]:
+    """``--set`` overrides for a udp_multicast link no other process is on (a fresh group and port).
+
+    For tests and the bench: sockets bound to one port hear every group joined on it, so the port is
+    a free one the kernel hands out, and the group is unique to this process and call as well.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        port = s.getsockname()[1]
+    n = next(_link_counter)
+    group = f"239.74.{os.getpid() % 250 + 1}.{n % 250 + 1}"
+    return ["can.interface=udp_multicast", f'can.channel="{group}"', f"can.options.port={port}"]
+
+
+def set_args(overrides: list[str]) -> list[str]:
+    """Overrides as ``--set`` command-line arguments."""
+    return [arg for item in overrides for arg in ("--set", item)]
+
+
+if __name__ == "__main__":
+    from labd.commands.daq_cmd import main
+
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""The app factory: routers, error handlers, CORS, and the lifespan that owns the rig."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from starlette.concurrency import run_in_threadpool
+
+from labd import __version__
+from labd.api.daemon import Daemon, RigFactory, default_rig_factory
+from labd.api.deps import Access, WriteGate
+from labd.api.errors import install_error_handlers
+from labd.api.notify import Notifier
+from labd.api.routes import live, rig, safety
+from labd.api.routes.runs import build_runs_router
+from labd.api.run_kinds import load_run_kinds
+from labd.config import LabConfig
+
+log = logging.getLogger("labd.api")
+
+#: how often the event loop proves it is alive to the watchdog logic
+HEARTBEAT_S = 0.5
+
+
+def create_app(
+    config: LabConfig,
+    *,
+    token: str,
+    notifier: Notifier | None = None,
+    rig_factory: RigFactory = default_rig_factory,
+) -> FastAPI:
+    """The labd REST API for one rig. The rig opens in the lifespan, before the first request."""
+    kinds = load_run_kinds()
+    notifier = notifier or Notifier(address="")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        daemon = Daemon(config, kinds, rig_factory=rig_factory, notifier=notifier)
+        app.state.daemon = daemon
+        try:
+            await run_in_threadpool(daemon.start)
+        except Exception as err:
+            app.state.startup_error = f"{type(err).__name__}: {err}"
+            log.error("labd: the rig did not open: %s", err)
+            await run_in_threadpool(daemon.close)
+            raise
+        heartbeat = asyncio.create_task(_heartbeat(daemon))
+        app.state.started = True
+        notifier.ready(f"rig {config.backend!r} open at 0 V; API ready")
+        try:
+            yield
+        finally:
+            notifier.stopping("stopping: active run to 0 V, log finished")
+            heartbeat.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await heartbeat
+            await run_in_threadpool(daemon.close)
+
+    app = FastAPI(
+        title="labd",
+        version=__version__,
+        summary="Hardware-in-the-loop lab daemon for the inverted pendulum cart",
+        description=(
+            "Start runs, watch them live, stop them, fetch their MCAP logs. State-changing endpoints "
+            "need `Authorization: Bearer <token>` (`labd token new`)."
+        ),
+        lifespan=lifespan,
+    )
+    access = Access(token=token, public_read=config.api.public_read)
+    app.state.access = access
+    app.state.config = config
+    app.state.started = False
+    install_error_handlers(app, set(kinds))
+    app.include_router(build_runs_router(kinds))
+    app.include_router(safety.router)
+    app.include_router(rig.router)
+    app.include_router(live.router)
+    app.add_middleware(WriteGate, access=access)
+    if config.api.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=config.api.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    return app
+
+
+async def _heartbeat(daemon: Daemon) -> None:
+    while True:
+        daemon.api_alive_at = time.monotonic()
+        await asyncio.sleep(HEARTBEAT_S)

@@ -1,0 +1,465 @@
+"""The daemon's run manager facade: the rig process, the run history, faults, and the loop watchdog.
+
+The API never touches the backend or the loop: it asks :class:`Daemon`, which asks the rig process
+(:class:`labd.rig.RigProcess`). A monitor thread (not the event loop, so slow HTTP work cannot delay
+it) looks at the rig every :data:`MONITOR_PERIOD_S`: it notices a dead loop process, brings run
+records up to date, stops the active run on SIGTERM, and feeds the systemd watchdog while healthy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from labd import __version__
+from labd.api.notify import Notifier
+from labd.api.run_kinds import RunContext, RunKind, RunRequestBase
+from labd.config import LabConfig
+from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
+from labd.runs import RunSpec, RunState
+
+if TYPE_CHECKING:
+    from labd.rig import RigProcess, RigStatus
+
+log = logging.getLogger("labd.daemon")
+
+#: how often the monitor thread looks at the loop process
+MONITOR_PERIOD_S = 0.01
+
+#: seconds between attempts to restart a loop process that would not start
+RESTART_RETRY_S = 5.0
+
+#: how long a SIGTERM waits for the active run to ramp to 0 V and close its log
+SHUTDOWN_STOP_S = 10.0
+
+
+#: how long POST /estop waits for the loop's confirmation that 0 V is written
+ESTOP_CONFIRM_S = 0.1
+
+
+@dataclass(frozen=True)
+class EstopOutcome:
+    faults: list[str]
+    latency_s: float | None  # request → 0 V written; None if not confirmed in ESTOP_CONFIRM_S
+    zero_volts_monotonic_ns: int | None
+
+
+class RunConflict(LabError):
+    """A request that the rig's state does not allow right now (409)."""
+
+
+class RunNotFound(LabError, LookupError):
+    """No run with that id (404)."""
+
+
+@dataclass
+class RunRecord:
+    """What the daemon remembers about one run."""
+
+    run_id: str
+    kind: str
+    state: RunState
+    created_at: float
+    duration_s: float
+    rate_hz: float
+    request: dict[str, Any]
+    log_path: Path | None = None
+    ended_at: float | None = None
+    error: str | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def log_available(self) -> bool:
+        return self.log_path is not None and self.state.finished and self.log_path.is_file()
+
+
+RigFactory = Callable[[LabConfig], "RigProcess"]
+
+
+def default_rig_factory(config: LabConfig) -> RigProcess:
+    from labd.rig import RigProcess
+
+    return RigProcess(config)
+
+
+def format_fault(fault: dict[str, Any]) -> str:
+    """``estop: e-stop requested (t = 1.234 s)`` from a RigStatus fault dict."""
+    name = fault.get("name", "fault")
+    message = fault.get("message", "")
+    t_s = fault.get("t_s")
+    when = f" (t = {t_s:.3f} s)" if isinstance(t_s, float) and t_s > 0 else ""
+    return f"{name}: {message}{when}" if message else f"{name}{when}"
+
+
+class Daemon:
+    """One rig, one run at a time, a history of runs, and the rig's latched faults."""
+
+    def __init__(
+        self,
+        config: LabConfig,
+        kinds: dict[str, RunKind[Any]],
+        *,
+        rig_factory: RigFactory = default_rig_factory,
+        notifier: Notifier | None = None,
+    ) -> None:
+        self.config = config
+        self.kinds = kinds
+        self._rig_factory = rig_factory
+        self.notifier = notifier or Notifier(address="")
+        self._lock = threading.RLock()  # guards the history (short holds only)
+        self._submit_lock = threading.Lock()  # one submit/reset at a time (may take a while)
+        self._rig: RigProcess | None = None
+        self._runs: OrderedDict[str, RunRecord] = OrderedDict()
+        self._active: str | None = None
+        self._fault_counts: Counter[str] = Counter()  # latched faults by name, since start-up
+        self._seen_faults: set[str] = set()
+        self._daemon_faults: list[dict[str, Any]] = []  # latched by the daemon itself (see faults())
+        self._stop = threading.Event()
+        self._shutdown_requested = threading.Event()
+        self._shutdown_done = threading.Event()
+        self._restart_needed = threading.Event()
+        self._monitor: threading.Thread | None = None
+        self._started_at = time.time()
+        self._last_watchdog = 0.0
+        self.loop_deaths = 0
+        self.death_noticed_at: float | None = None  # time.monotonic() the monitor saw the death
+        self.api_alive_at = time.monotonic()  # bumped by the event loop's heartbeat task
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Open the rig (its own process; backend disarmed at 0 V) and start the monitor."""
+        rig = self._rig_factory(self.config)
+        rig.add_death_callback(self._on_rig_death)
+        rig.start()
+        self._rig = rig
+        self._monitor = threading.Thread(target=self._monitor_loop, name="labd-monitor", daemon=True)
+        self._monitor.start()
+
+    def request_shutdown(self) -> None:
+        """From the signal handler: the monitor stops the active run now, before requests drain."""
+        self._shutdown_requested.set()
+
+    @property
+    def shutting_down(self) -> bool:
+        return self._shutdown_requested.is_set() or self._stop.is_set()
+
+    def close(self) -> None:
+        """Stop the active run (ramp to 0 V, log finished), close the rig. Safe to call twice."""
+        self._shutdown_requested.set()
+        self._stop_active_run_for_shutdown()
+        self._stop.set()
+        if self._monitor is not None:
+            self._monitor.join(timeout=SHUTDOWN_STOP_S)
+            self._monitor = None
+        rig, self._rig = self._rig, None
+        if rig is not None:
+            rig.close()
+            self._refresh(rig)
+
+    @property
+    def rig(self) -> RigProcess:
+        rig = self._rig
+        if rig is None:
+            raise HardwareError("the rig is not open (the daemon is starting or stopping)")
+        return rig
+
+    # --- runs ------------------------------------------------------------------------------------
+    def context(self) -> RunContext:
+        info = self.rig.backend_info
+        return RunContext(
+            config=self.config,
+            backend=str(info.get("backend", self.config.backend)),
+            max_rate_hz=float(info.get("max_rate_hz", float("inf"))),
+            supports_on_blocks=bool(info.get("supports_on_blocks", False)),
+            log_dir=Path(self.config.log.dir),
+        )
+
+    def submit(self, request: RunRequestBase) -> RunRecord:
+        """Validate (ConfigError: 422) and start a run (RunConflict: 409); returns once it is armed."""
+        from labd.rig import RigBusyError
+
+        if self.shutting_down:
+            raise RunConflict("the daemon is shutting down")
+        kind_name = str(getattr(request, "kind", ""))
+        kind = self.kinds.get(kind_name)
+        if kind is None:
+            raise ConfigError(f"kind: unknown run kind {kind_name!r}")
+        with self._submit_lock:
+            rig = self.rig
+            self._check_can_start(rig)
+            spec: RunSpec = kind.to_spec(request, self.context())
+            try:
+                run_id = rig.submit(spec)
+            except (RigBusyError, SafetyFault) as err:
+                raise RunConflict(str(err)) from err
+            except LifecycleError as err:
+                raise RunConflict(f"the rig cannot start a run: {err}") from err
+            record = RunRecord(
+                run_id=run_id,
+                kind=spec.kind,
+                state=RunState.RUNNING,
+                created_at=time.time(),
+                duration_s=_duration(spec, self.config),
+                rate_hz=float(spec.rate_hz if spec.rate_hz is not None else self.config.loop.rate_hz),
+                request=request.model_dump(mode="json", exclude_none=True),
+                log_path=_log_path(spec, self.config, run_id),
+            )
+            with self._lock:
+                self._runs[run_id] = record
+                self._active = run_id
+                self._trim_history()
+        self._refresh(rig)
+        return record
+
+    def _check_can_start(self, rig: RigProcess) -> None:
+        if not rig.alive:
+            raise RunConflict("the loop process is not running; POST /reset restarts it")
+        faults = self.faults()
+        if faults:
+            raise RunConflict(f"a fault is latched ({'; '.join(faults)}); POST /reset clears it")
+        active = self.active_run
+        if active is not None:
+            raise RunConflict(f"run {active.run_id} is {active.state.value}")
+
+    def runs(self) -> list[RunRecord]:
+        """Newest first."""
+        self._refresh(self._rig)
+        with self._lock:
+            return list(reversed(self._runs.values()))
+
+    def run(self, run_id: str) -> RunRecord:
+        self._refresh(self._rig)
+        return self.record(run_id)
+
+    def record(self, run_id: str) -> RunRecord:
+        """The record as it stands (no call into the rig)."""
+        with self._lock:
+            record = self._runs.get(run_id)
+        if record is None:
+            raise RunNotFound(f"no run {run_id!r}")
+        return record
+
+    def stop(self, run_id: str) -> RunRecord:
+        """Ramp the active run to 0 V and end it (409 when that run is not the active one)."""
+        record = self.run(run_id)
+        if record.state.finished:
+            raise RunConflict(f"run {run_id} already ended ({record.state.value})")
+        self.rig.stop_run(run_id, wait_s=0.0)
+        with self._lock:
+            if not record.state.finished:
+                record.state = RunState.STOPPING
+        return record
+
+    @property
+    def active_run(self) -> RunRecord | None:
+        with self._lock:
+            if self._active is None:
+                return None
+            record = self._runs[self._active]
+            return None if record.state.finished else record
+
+    def live(self) -> dict[str, Any] | None:
+        """The latest x, x_d, θ, θ_d, volts of the active run (None when no run is active)."""
+        rig = self._rig
+        if rig is None or self.active_run is None:
+            return None
+        return rig.live()
+
+    def status(self) -> RigStatus:
+        self._refresh(self._rig)
+        return self.rig.status()
+
+    # --- safety ----------------------------------------------------------------------------------
+    def estop(self) -> EstopOutcome:
+        """0 V on the next tick, latched, in any state (with no run, and with a dead loop process).
+
+        Waits up to :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write.
+        """
+        from labd.rig import zero_through_fresh_handle
+
+        rig = self.rig
+        t_call_ns = time.monotonic_ns()
+        latency_s = rig.estop(wait_s=ESTOP_CONFIRM_S)
+        if not rig.alive:
+            zero_through_fresh_handle(self.config, rig.backend_name)
+        self._refresh(rig)
+        done_ns = None if latency_s is None else t_call_ns + round(latency_s * 1e9)
+        return EstopOutcome(self.faults(), latency_s, done_ns)
+
+    def reset(self) -> list[str]:
+        """Clear latched faults (restarting a dead loop process); 409 unless at rest and disarmed."""
+        from labd.rig import RigBusyError
+
+        with self._submit_lock:
+            rig = self.rig
+            self._refresh(rig)
+            active = self.active_run
+            if active is not None:
+                raise RunConflict(f"run {active.run_id} is still {active.state.value}")
+            if not rig.alive:
+                log.warning("reset: restarting the loop process")
+                rig.start()
+            try:
+                rig.reset()
+            except (RigBusyError, SafetyFault, LifecycleError) as err:
+                raise RunConflict(str(err)) from err
+            with self._lock:
+                self._daemon_faults.clear()
+        return self.faults()
+
+    def fault_dicts(self) -> list[dict[str, Any]]:
+        """Latched faults, oldest first: the daemon's own, then the rig's."""
+        rig = self._rig
+        with self._lock:
+            own = list(self._daemon_faults)
+        return own + (list(rig.status().faults) if rig is not None else [])
+
+    def faults(self) -> list[str]:
+        return [format_fault(f) for f in self.fault_dicts()]
+
+    # --- monitor ---------------------------------------------------------------------------------
+    def _monitor_loop(self) -> None:
+        interval = self.notifier.watchdog_interval_s
+        was_alive = True
+        while not self._stop.wait(MONITOR_PERIOD_S):
+            rig = self._rig
+            if rig is None:
+                continue
+            alive = rig.alive
+            if was_alive and not alive and not self._stop.is_set():
+                self._on_loop_death(rig)
+            if self._restart_needed.is_set() and not self.shutting_down:
+                self._restart_rig(rig)
+                alive = rig.alive
+            was_alive = alive
+            if self._shutdown_requested.is_set() and not self._shutdown_done.is_set():
+                self._stop_active_run_for_shutdown()
+            with contextlib.suppress(LabError, OSError):
+                self._refresh(rig)
+                self._count_faults(rig)
+            if interval is not None and self.config.api.watchdog:
+                now = time.monotonic()
+                if now - self._last_watchdog >= interval and self.healthy():
+                    self.notifier.watchdog()
+                    self._last_watchdog = now
+
+    def _count_faults(self, rig: RigProcess) -> None:
+        names = {str(f.get("name", "fault")) for f in self.fault_dicts()}
+        with self._lock:
+            for name in names - self._seen_faults:
+                self._fault_counts[name] += 1
+            self._seen_faults = names
+
+    def healthy(self) -> bool:
+        """The loop process is alive and the API's event loop beat within the last few seconds."""
+        rig = self._rig
+        api_ok = time.monotonic() - self.api_alive_at < 5.0
+        return rig is not None and rig.alive and api_ok
+
+    def _on_loop_death(self, rig: RigProcess) -> None:
+        self.death_noticed_at = time.monotonic()
+        self.loop_deaths += 1
+        if self.active_run is None:
+            # the rig latches loop_died for a run it loses; a death while idle latches here
+            with self._lock:
+                self._daemon_faults.append(
+                    {
+                        "code": 13,
+                        "name": "loop_died",
+                        "t_s": 0.0,
+                        "message": "the loop process died while idle",
+                    }
+                )
+        log.error("the loop process (pid %s) died: run failed, 0 V through a fresh handle", rig.pid)
+        self.notifier.status("loop process died; restarting it; fault latched until POST /reset")
+
+    def _on_rig_death(self, rig: RigProcess) -> None:
+        """The rig's watcher has written 0 V and settled the dead run: restart the loop process."""
+        self._restart_needed.set()
+
+    def _restart_rig(self, rig: RigProcess) -> None:
+        self._restart_needed.clear()
+        try:
+            rig.start()  # a fresh loop process holding the backend disarmed at 0 V; faults stay latched
+        except (LabError, OSError) as err:
+            log.error("could not restart the loop process: %s (the watchdog stops; systemd restarts)", err)
+            self._restart_needed.set()
+            self._stop.wait(RESTART_RETRY_S)
+            return
+        log.info("loop process restarted (pid %s); POST /reset clears the latched fault", rig.pid)
+
+    def _stop_active_run_for_shutdown(self) -> None:
+        rig = self._rig
+        active = self.active_run
+        if rig is not None and active is not None and rig.alive:
+            log.info("stopping run %s for shutdown (ramp to 0 V, finish the log)", active.run_id)
+            with contextlib.suppress(LabError, OSError):
+                rig.stop_run(active.run_id, wait_s=SHUTDOWN_STOP_S)
+            self._refresh(rig)
+        self._shutdown_done.set()
+
+    def _refresh(self, rig: RigProcess | None) -> None:
+        """Bring the active run's record up to date with the rig (cheap: shared words and a dict)."""
+        if rig is None:
+            return
+        with self._lock:
+            run_id = self._active
+            if run_id is None:
+                return
+            record = self._runs[run_id]
+            if record.state.finished:
+                return
+            result = rig.result(run_id)
+            if result is None:
+                return
+            record.state = result.state
+            record.log_path = result.log_path
+            record.summary = dict(result.summary)
+            record.ended_at = time.time()
+            faults = [f for f in result.summary.get("faults") or [] if isinstance(f, dict)]
+            if result.state is not RunState.DONE:
+                reason = result.summary.get("stop_reason")
+                record.error = "; ".join(format_fault(f) for f in faults) or (str(reason) if reason else None)
+
+    def _trim_history(self) -> None:
+        while len(self._runs) > self.config.api.max_runs_listed:
+            oldest = next(iter(self._runs))
+            if oldest == self._active:
+                break
+            del self._runs[oldest]
+
+    # --- reporting -------------------------------------------------------------------------------
+    @property
+    def uptime_s(self) -> float:
+        return time.time() - self._started_at
+
+    @property
+    def version(self) -> str:
+        return __version__
+
+    def runs_by_state(self) -> Counter[str]:
+        with self._lock:
+            return Counter(r.state.value for r in self._runs.values())
+
+    def fault_counts(self) -> Counter[str]:
+        with self._lock:
+            return Counter(self._fault_counts)
+
+
+def _duration(spec: RunSpec, config: LabConfig) -> float:
+    if spec.duration_s is not None:
+        return float(spec.duration_s)
+    if spec.profile is not None:
+        return spec.profile.duration_s
+    return config.loop.duration_s
+
+
+def _log_path(spec: RunSpec, config: LabConfig, run_id: str) -> Path:
+    return Path(spec.out) if spec.out is not None else Path(config.log.dir) / f"{run_id}.mcap"

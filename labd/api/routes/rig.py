@@ -1,0 +1,85 @@
+"""``/rig``, ``/health`` and ``/metrics``: what the rig is doing, whether the daemon is well, numbers."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from fastapi import APIRouter
+from fastapi.responses import PlainTextResponse
+
+from labd.api.daemon import format_fault
+from labd.api.deps import DaemonDep, ReadAccess
+from labd.api.metrics import CONTENT_TYPE, render_metrics
+from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigSampleSI
+
+router = APIRouter(tags=["rig"])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "no bearer token (unless api.public_read)"},
+    403: {"model": ErrorBody, "description": "wrong bearer token"},
+}
+
+
+def _f(value: Any) -> float:
+    v = float(value)
+    return v if math.isfinite(v) else 0.0
+
+
+@router.get("/rig", response_model=RigInfo, dependencies=[ReadAccess], responses=_ERRORS, summary="The rig")
+def rig_info(daemon: DaemonDep) -> RigInfo:
+    """Backend, lifecycle, armed, the latest sample in SI units, latched faults, loop lateness."""
+    status = daemon.status()
+    faults = daemon.fault_dicts()
+    info = daemon.rig.backend_info
+    sample = status.sample
+    latest = RigSampleSI(**{k: _f(sample.get(k, 0.0)) for k in RigSampleSI.model_fields}) if sample else None
+    lat = status.lateness
+    return RigInfo(
+        backend=status.backend,
+        clock=str(info.get("clock", "unknown")),
+        lifecycle=status.lifecycle,
+        armed=status.armed,
+        loop_alive=status.alive,
+        loop_pid=status.pid,
+        run_state=status.run_state.value,
+        active_run=status.run_id,
+        fault_latched=bool(faults),
+        faults=[format_fault(f) for f in faults],
+        latest=latest,
+        ticks=status.ticks,
+        lateness=LatenessInfo(
+            last_us=_f(lat.get("last_us", 0.0)),
+            max_us=_f(lat.get("max_us", 0.0)),
+            late_ticks=int(lat.get("late_ticks", 0)),
+            p50_us=lat.get("p50_us"),
+            p99_us=lat.get("p99_us"),
+        ),
+        max_rate_hz=_f(info.get("max_rate_hz", 0.0)),
+    )
+
+
+@router.get("/health", response_model=Health, summary="Liveness of the daemon and its loop process")
+def health(daemon: DaemonDep) -> Health:
+    """Always open (no token): ``ok`` while the loop process is alive and no fault is latched."""
+    rig = daemon.rig
+    alive = rig.alive
+    latched = bool(daemon.faults())
+    return Health(
+        status="ok" if alive and not latched else "degraded",
+        loop_alive=alive,
+        fault_latched=latched,
+        uptime_s=daemon.uptime_s,
+        version=daemon.version,
+    )
+
+
+@router.get(
+    "/metrics",
+    response_class=PlainTextResponse,
+    dependencies=[ReadAccess],
+    responses={**_ERRORS, 200: {"content": {CONTENT_TYPE: {}}, "description": "Prometheus text format"}},
+    summary="Prometheus metrics",
+)
+def metrics(daemon: DaemonDep) -> PlainTextResponse:
+    return PlainTextResponse(render_metrics(daemon), media_type=CONTENT_TYPE)

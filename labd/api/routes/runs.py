@@ -1,0 +1,137 @@
+"""``/runs``: start, list, inspect and stop runs, and download their MCAP logs."""
+
+# No ``from __future__ import annotations`` here: the request body type is built at app creation
+# from the registered run kinds, and FastAPI must see it as an object, not a string.
+
+from typing import Annotated, Any, Union
+
+from fastapi import APIRouter, Body, HTTPException, Response, status
+from fastapi.responses import FileResponse
+from pydantic import Field
+
+from labd.api.daemon import RunRecord
+from labd.api.deps import DaemonDep, ReadAccess, WriteAccess
+from labd.api.run_kinds import RunKind
+from labd.api.schemas import ErrorBody, RunCreated, RunInfo, RunList, RunStopped
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "no bearer token"},
+    403: {"model": ErrorBody, "description": "wrong bearer token"},
+}
+
+
+def run_info(record: RunRecord) -> RunInfo:
+    return RunInfo(
+        run_id=record.run_id,
+        kind=record.kind,
+        state=record.state.value,
+        created_at=record.created_at,
+        ended_at=record.ended_at,
+        duration_s=record.duration_s,
+        rate_hz=record.rate_hz,
+        log_available=record.log_available,
+        error=record.error,
+        summary=_jsonable(record.summary),
+        request=record.request,
+    )
+
+
+def build_runs_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
+    """The /runs router; ``POST /runs`` takes a union of the registered kinds, discriminated on ``kind``."""
+    models = tuple(k.request_model for k in kinds.values())
+    if not models:
+        raise RuntimeError("no run kinds registered")
+    request_type: Any = (
+        models[0] if len(models) == 1 else Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
+    )
+    router = APIRouter(prefix="/runs", tags=["runs"])
+
+    @router.post(
+        "",
+        status_code=status.HTTP_201_CREATED,
+        response_model=RunCreated,
+        dependencies=[WriteAccess],
+        responses={
+            **_ERRORS,
+            409: {"model": ErrorBody, "description": "a run is active or a fault is latched"},
+            422: {"model": ErrorBody, "description": "bad request: the field and its limit are named"},
+        },
+        summary="Start a run",
+    )
+    def start_run(daemon: DaemonDep, request: Annotated[request_type, Body()]) -> RunCreated:
+        record = daemon.submit(request)
+        return RunCreated(
+            run_id=record.run_id,
+            state=record.state.value,
+            links={
+                "run": f"/runs/{record.run_id}",
+                "log": f"/runs/{record.run_id}/log",
+                "stop": f"/runs/{record.run_id}/stop",
+                "live": "/live",
+            },
+        )
+
+    @router.get("", response_model=RunList, dependencies=[ReadAccess], responses=_ERRORS, summary="List runs")
+    def list_runs(daemon: DaemonDep) -> RunList:
+        return RunList(runs=[run_info(r) for r in daemon.runs()])
+
+    @router.get(
+        "/{run_id}",
+        response_model=RunInfo,
+        dependencies=[ReadAccess],
+        responses={**_ERRORS, 404: {"model": ErrorBody}},
+        summary="One run",
+    )
+    def get_run(daemon: DaemonDep, run_id: str) -> RunInfo:
+        return run_info(daemon.run(run_id))
+
+    @router.get(
+        "/{run_id}/log",
+        dependencies=[ReadAccess],
+        response_class=FileResponse,
+        responses={
+            **_ERRORS,
+            200: {"content": {"application/octet-stream": {}}, "description": "the run's MCAP log"},
+            404: {"model": ErrorBody, "description": "no such run, or its log is not finished yet"},
+        },
+        summary="Download the run's MCAP log",
+    )
+    def get_log(daemon: DaemonDep, run_id: str) -> Response:
+        record = daemon.run(run_id)
+        if not record.log_available or record.log_path is None:
+            raise HTTPException(
+                status.HTTP_404_NOT_FOUND,
+                detail=f"run {run_id} has no finished log yet (state {record.state.value})",
+            )
+        return FileResponse(
+            record.log_path, media_type="application/octet-stream", filename=record.log_path.name
+        )
+
+    @router.post(
+        "/{run_id}/stop",
+        response_model=RunStopped,
+        dependencies=[WriteAccess],
+        responses={**_ERRORS, 404: {"model": ErrorBody}, 409: {"model": ErrorBody}},
+        summary="Ramp the active run to 0 V and end it",
+    )
+    def stop_run(daemon: DaemonDep, run_id: str) -> RunStopped:
+        record = daemon.stop(run_id)
+        return RunStopped(run_id=record.run_id, state=record.state.value)
+
+    return router
+
+
+def _jsonable(value: Any) -> Any:
+    """Summaries may hold numpy scalars or paths; the response must be plain JSON."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, bool | int | str) or value is None:
+        return value
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    item = getattr(value, "item", None)
+    if callable(item):
+        return _jsonable(item())
+    return str(value)

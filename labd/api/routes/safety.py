@@ -1,0 +1,46 @@
+"""``/estop`` and ``/reset``: the latched emergency stop and the only way out of a latched fault."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter
+
+from labd.api.deps import DaemonDep, WriteAccess
+from labd.api.schemas import Ack, ErrorBody, EstopAck
+
+router = APIRouter(tags=["safety"])
+
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "no bearer token"},
+    403: {"model": ErrorBody, "description": "wrong bearer token"},
+}
+
+
+@router.post(
+    "/estop", response_model=EstopAck, dependencies=[WriteAccess], responses=_ERRORS, summary="E-stop"
+)
+def estop(daemon: DaemonDep) -> EstopAck:
+    """0 V on the next tick in any state; the fault latches until ``POST /reset``."""
+    out = daemon.estop()
+    return EstopAck(
+        ok=True,
+        message="e-stop latched: 0 V; POST /reset when the rig is at rest",
+        faults=out.faults,
+        zero_volts_confirmed=out.latency_s is not None,
+        latency_ms=None if out.latency_s is None else out.latency_s * 1e3,
+        zero_volts_monotonic_ns=out.zero_volts_monotonic_ns,
+    )
+
+
+@router.post(
+    "/reset",
+    response_model=Ack,
+    dependencies=[WriteAccess],
+    responses={**_ERRORS, 409: {"model": ErrorBody, "description": "the rig is not at rest and disarmed"}},
+    summary="Clear latched faults",
+)
+def reset(daemon: DaemonDep) -> Ack:
+    """Clears latched faults, only while no run is active and the rig is disarmed and at rest."""
+    faults = daemon.reset()
+    return Ack(ok=not faults, message="faults cleared" if not faults else "faults remain", faults=faults)

@@ -1,0 +1,101 @@
+"""Response bodies of the REST API (request bodies live with their run kinds in ``run_kinds``)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field
+
+RunStateName = Literal["idle", "starting", "running", "stopping", "done", "failed", "aborted"]
+
+
+class RunCreated(BaseModel):
+    run_id: str = Field(description="id of the new run; use it with /runs/{run_id}")
+    state: RunStateName
+    links: dict[str, str] = Field(description="where to look next: the run, its log, the live stream")
+
+
+class RunInfo(BaseModel):
+    run_id: str
+    kind: str
+    state: RunStateName
+    created_at: float = Field(description="Unix time (s) the request was accepted")
+    ended_at: float | None = Field(None, description="Unix time (s) the run ended")
+    duration_s: float = Field(description="requested duration (s)")
+    rate_hz: float = Field(description="loop rate (Hz)")
+    log_available: bool = Field(description="GET /runs/{run_id}/log returns the MCAP file")
+    error: str | None = Field(None, description="why the run failed or was aborted")
+    summary: dict[str, Any] = Field(default_factory=dict, description="the run's summary once it ended")
+    request: dict[str, Any] = Field(default_factory=dict, description="the request body as accepted")
+
+
+class RunList(BaseModel):
+    runs: list[RunInfo] = Field(description="newest first")
+
+
+class RunStopped(BaseModel):
+    run_id: str
+    state: RunStateName
+
+
+class RigSampleSI(BaseModel):
+    t_s: float
+    x_m: float = Field(description="cart position (m)")
+    x_d_m: float = Field(description="desired cart position (m)")
+    theta_rad: float = Field(description="pendulum angle from upright (rad)")
+    theta_d_rad: float = Field(description="desired pendulum angle (rad)")
+    volts_applied: float = Field(description="command written to the amplifier (DAQ volts)")
+
+
+class LatenessInfo(BaseModel):
+    last_us: float
+    max_us: float
+    late_ticks: int
+    p50_us: float | None
+    p99_us: float | None
+
+
+class RigInfo(BaseModel):
+    backend: str
+    clock: str = Field(description="what paces the samples: simulated | host | daq")
+    lifecycle: str = Field(description="the rig process: starting | ready | running | dead | closed")
+    armed: bool
+    loop_alive: bool
+    loop_pid: int | None
+    run_state: RunStateName
+    active_run: str | None
+    fault_latched: bool
+    faults: list[str] = Field(description="latched faults, oldest first; POST /reset clears them")
+    latest: RigSampleSI | None = Field(None, description="the latest sample in SI units")
+    ticks: int = Field(description="ticks of the current (or last) run")
+    lateness: LatenessInfo = Field(description="loop lateness of the current (or last) run")
+    max_rate_hz: float
+
+
+class Health(BaseModel):
+    status: Literal["ok", "degraded"]
+    loop_alive: bool
+    fault_latched: bool
+    uptime_s: float
+    version: str
+
+
+class Ack(BaseModel):
+    ok: bool
+    message: str
+    faults: list[str] = Field(default_factory=list)
+
+
+class EstopAck(Ack):
+    zero_volts_confirmed: bool = Field(description="the loop confirmed 0 V is written (or already was)")
+    latency_ms: float | None = Field(None, description="request received → 0 V written (ms)")
+    zero_volts_monotonic_ns: int | None = Field(
+        None, description="CLOCK_MONOTONIC (ns) of the 0 V write, comparable with a client on this host"
+    )
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx answer: a one-line ``message`` plus ``detail`` (FastAPI's list for 422)."""
+
+    message: str
+    detail: Any = None

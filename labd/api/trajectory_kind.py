@@ -1,0 +1,94 @@
+"""The ``trajectory`` run kind of ``POST /runs``: closed-loop tracking of a desired cart trajectory."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, create_model
+
+from labd.api.run_kinds import RunContext, RunRequestBase, register_run_kind
+from labd.config import TrajectoryConfig
+from labd.errors import ConfigError
+from labd.runs import RunSpec, resolve_run
+
+OverrideValue = float | int | bool | str | list[float] | list[list[float]]
+
+
+def _partial(model: type[BaseModel], name: str) -> type[BaseModel]:
+    """A request model with every field of a config section optional (None = the daemon's value)."""
+    fields: dict[str, Any] = {}
+    for key, info in model.model_fields.items():
+        annotation: Any = Annotated[info.annotation, *info.metadata] if info.metadata else info.annotation
+        fields[key] = (annotation | None, Field(None, description=info.description, alias=info.alias))
+    return create_model(
+        name,
+        __config__=ConfigDict(extra="forbid", allow_inf_nan=False, populate_by_name=True),
+        __doc__=f"Any subset of the [{name}] config block; omitted fields keep the daemon's values.",
+        **fields,
+    )
+
+
+TrajectoryFields = _partial(TrajectoryConfig, "TrajectoryFields")
+
+
+class TrajectoryRunRequest(RunRequestBase):
+    """Track a desired cart trajectory with the configured (or named) control law."""
+
+    kind: Literal["trajectory"]
+    trajectory: TrajectoryFields | None = Field(  # type: ignore[valid-type]
+        None, description="desired trajectory; omitted fields keep the daemon's [trajectory] values"
+    )
+    duration_s: float | None = Field(None, gt=0, le=24 * 3600, description="s (default: loop.duration_s)")
+    rate_hz: float | None = Field(
+        None, gt=0, description="Hz (default: loop.rate_hz); at most what the backend can pace"
+    )
+    controller: Literal["dla", "linear", "lqr"] | None = Field(None, description="control law")
+    antistiction: bool | None = Field(None, description="friction feed-forward on/off")
+    overrides: dict[str, OverrideValue] = Field(
+        default_factory=dict,
+        description='{"section.key": value} for controller, observer, antistiction, trajectory',
+    )
+    realtime: bool = Field(True, description="pace by the host clock (False: as fast as the simulator can)")
+    label: str = Field("", max_length=200, description="free text stored with the run")
+
+
+def trajectory_to_spec(request: TrajectoryRunRequest, ctx: RunContext) -> RunSpec:
+    """Validate against the daemon's config and the controllers, and make the RunSpec."""
+    overrides: dict[str, Any] = dict(request.overrides)
+    if request.trajectory is not None:
+        for key, value in request.trajectory.model_dump(exclude_none=True).items():
+            overrides[f"trajectory.{key}"] = value
+    ctx.config_with(overrides)  # names the bad key (overrides.section.key) before anything else
+    if request.rate_hz is not None:
+        ctx.check_rate(request.rate_hz)
+    else:
+        ctx.check_rate(ctx.config.loop.rate_hz, field="loop.rate_hz")
+    spec = RunSpec(
+        kind="trajectory",
+        duration_s=request.duration_s,
+        rate_hz=request.rate_hz,
+        controller=request.controller,
+        antistiction=request.antistiction,
+        overrides=[f"{key}={json.dumps(value)}" for key, value in overrides.items()],
+        realtime=request.realtime,
+        label=request.label,
+    )
+    resolved = resolve_run(ctx.config, spec)
+    _check_controllers(resolved.config)
+    return spec
+
+
+def _check_controllers(config: Any) -> None:
+    """Ask the controllers to validate the whole pipeline (trajectory within travel, gains …)."""
+    from controllers.pipeline import ControlPipeline
+
+    try:
+        ControlPipeline.from_config(config)
+    except ConfigError:
+        raise
+    except (ValueError, ArithmeticError) as err:  # a LabError subclass is expected; keep it a 422
+        raise ConfigError(f"controller: {err}") from err
+
+
+register_run_kind(TrajectoryRunRequest, trajectory_to_spec)

@@ -1,0 +1,344 @@
+"""The daemon's CLI client: ``labd runs start|list|show|stop|log``, ``labd estop``, ``labd reset``,
+``labd status``. It talks HTTP to ``labd serve``; URL and token come from ``LABD_URL`` / ``LABD_TOKEN``
+or from the config (``api.host``, ``api.port``, ``api.token_file``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import httpx
+from rich.console import Console
+from rich.table import Table
+
+from labd.cli_common import add_config_args, config_from_args
+from labd.errors import ConfigError, LabError
+
+FINISHED = {"done", "failed", "aborted"}
+
+
+class DaemonError(LabError, RuntimeError):
+    """The daemon refused a request or could not be reached."""
+
+
+class Client:
+    """A small synchronous client of the labd REST API."""
+
+    def __init__(self, url: str, token: str | None, *, timeout_s: float = 10.0) -> None:
+        self.url = url.rstrip("/")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout_s)
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._http.close()
+
+    def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        try:
+            response = self._http.request(method, path, **kwargs)
+        except httpx.TransportError as err:
+            raise DaemonError(
+                f"cannot reach the daemon at {self.url} ({err}); is `labd serve` running?"
+            ) from err
+        if response.status_code >= 400:
+            raise DaemonError(f"{method} {path}: {response.status_code} {_error_message(response)}")
+        return response
+
+    def json(self, method: str, path: str, **kwargs: Any) -> Any:
+        return self.request(method, path, **kwargs).json()
+
+
+def _error_message(response: httpx.Response) -> str:
+    try:
+        body = response.json()
+    except ValueError:
+        return response.text.strip()[:500]
+    if isinstance(body, dict) and "message" in body:
+        return str(body["message"])
+    return json.dumps(body)[:500]
+
+
+def client_from_args(args: argparse.Namespace) -> Client:
+    """URL: LABD_URL, else http://api.host:api.port; token: LABD_TOKEN, else api.token_file if readable."""
+    url = os.environ.get("LABD_URL")
+    token = os.environ.get("LABD_TOKEN")
+    if url is None or token is None:
+        config = config_from_args(args)
+        if url is None:
+            host = config.api.host
+            host = "127.0.0.1" if host in ("0.0.0.0", "") else host
+            url = f"http://[{host}]:{config.api.port}" if ":" in host else f"http://{host}:{config.api.port}"
+        if token is None:
+            from labd.api.auth import read_token
+
+            try:
+                token = read_token(config.api.token_file)
+            except ConfigError:
+                token = None  # read-only commands may still work when api.public_read is on
+    return Client(url, token)
+
+
+def register(sub: Any) -> None:
+    runs = sub.add_parser("runs", help="start, list, inspect and stop runs on the daemon")
+    runs_sub = runs.add_subparsers(dest="runs_command", metavar="ACTION", required=True)
+
+    start = runs_sub.add_parser("start", help="start a run (POST /runs)")
+    _client_args(start)
+    start.add_argument("--kind", default="trajectory", help="run kind (default: %(default)s)")
+    start.add_argument("--duration", type=float, dest="duration_s", help="seconds")
+    start.add_argument("--rate", type=float, dest="rate_hz", help="loop rate, Hz")
+    start.add_argument("--controller", choices=["dla", "linear", "lqr"])
+    start.add_argument("--antistiction", action=argparse.BooleanOptionalAction, default=None)
+    start.add_argument(
+        "--traj",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="trajectory field, e.g. amplitude_m=0.1",
+    )
+    start.add_argument(
+        "--override", action="append", default=[], metavar="SECTION.KEY=VALUE", help="run config override"
+    )
+    start.add_argument("--body", help="the whole request body as JSON (other options are merged into it)")
+    start.add_argument("--fast", action="store_true", help="simulated rig only: not paced by the host clock")
+    start.add_argument("--wait", action="store_true", help="wait for the run to end and print its summary")
+    start.set_defaults(func=_runs_start)
+
+    lst = runs_sub.add_parser("list", help="list runs, newest first")
+    _client_args(lst)
+    lst.set_defaults(func=_runs_list)
+
+    show = runs_sub.add_parser("show", help="one run in detail")
+    _client_args(show)
+    show.add_argument("run_id")
+    show.set_defaults(func=_runs_show)
+
+    stop = runs_sub.add_parser("stop", help="ramp the active run to 0 V and end it")
+    _client_args(stop)
+    stop.add_argument("run_id")
+    stop.set_defaults(func=_runs_stop)
+
+    log = runs_sub.add_parser("log", help="download a run's MCAP log")
+    _client_args(log)
+    log.add_argument("run_id")
+    log.add_argument("-o", "--output", help="file to write (default: <run_id>.mcap)")
+    log.set_defaults(func=_runs_log)
+
+    estop = sub.add_parser("estop", help="emergency stop: 0 V now, latched until `labd reset`")
+    _client_args(estop)
+    estop.set_defaults(func=_estop)
+
+    reset = sub.add_parser("reset", help="clear latched faults (rig at rest, no run active)")
+    _client_args(reset)
+    reset.set_defaults(func=_reset)
+
+    status = sub.add_parser("status", help="the daemon's rig, active run and faults")
+    _client_args(status)
+    status.set_defaults(func=_status)
+
+
+def _client_args(parser: argparse.ArgumentParser) -> None:
+    add_config_args(parser)
+    parser.add_argument("--json", action="store_true", dest="as_json", help="print the raw JSON answer")
+
+
+def _console() -> Console:
+    return Console(width=max(100, Console().width))
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _key_values(items: list[str], what: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"{what} {item!r} is not of the form key=value")
+        out[key.strip()] = _parse_value(value.strip())
+    return out
+
+
+def build_start_body(args: argparse.Namespace) -> dict[str, Any]:
+    body: dict[str, Any] = json.loads(args.body) if args.body else {}
+    if not isinstance(body, dict):
+        raise ConfigError("--body must be a JSON object")
+    body.setdefault("kind", args.kind)
+    for key in ("duration_s", "rate_hz", "controller", "antistiction"):
+        value = getattr(args, key)
+        if value is not None:
+            body[key] = value
+    if args.traj:
+        body.setdefault("trajectory", {}).update(_key_values(args.traj, "--traj"))
+    if args.override:
+        body.setdefault("overrides", {}).update(_key_values(args.override, "--override"))
+    if args.fast:
+        body["realtime"] = False
+    return body
+
+
+def _runs_start(args: argparse.Namespace) -> int:
+    body = build_start_body(args)
+    with client_from_args(args) as client:
+        created = client.json("POST", "/runs", json=body)
+        if args.as_json and not args.wait:
+            print(json.dumps(created, indent=2))
+            return 0
+        console = _console()
+        console.print(f"started run [bold]{created['run_id']}[/bold] ({created['state']})")
+        if not args.wait:
+            return 0
+        run = _wait(client, created["run_id"], console)
+        if args.as_json:
+            print(json.dumps(run, indent=2))
+        else:
+            _print_run(run, console)
+        return 0 if run["state"] == "done" else 1
+
+
+def _wait(client: Client, run_id: str, console: Console) -> dict[str, Any]:
+    with console.status(f"run {run_id} …") as spinner:
+        while True:
+            run: dict[str, Any] = client.json("GET", f"/runs/{run_id}")
+            if run["state"] in FINISHED:
+                return run
+            spinner.update(f"run {run_id}: {run['state']} ({run['duration_s']:g} s requested)")
+            time.sleep(0.2)
+
+
+def _runs_list(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        runs = client.json("GET", "/runs")["runs"]
+    if args.as_json:
+        print(json.dumps(runs, indent=2))
+        return 0
+    table = Table(title=f"runs ({len(runs)}, newest first)")
+    for col in ("run id", "kind", "state", "started (UTC)", "duration s", "rate Hz", "rms err mm", "log"):
+        table.add_column(col, justify="right" if col.endswith(("s", "Hz", "mm")) else "left")
+    for run in runs:
+        rms = run["summary"].get("rms_tracking_error_m")
+        table.add_row(
+            run["run_id"],
+            run["kind"],
+            _state(run["state"]),
+            time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(run["created_at"])),
+            f"{run['duration_s']:g}",
+            f"{run['rate_hz']:g}",
+            "" if rms is None else f"{rms * 1e3:.2f}",
+            "yes" if run["log_available"] else "",
+        )
+    _console().print(table)
+    return 0
+
+
+def _state(state: str) -> str:
+    colour = {"done": "green", "failed": "red", "aborted": "yellow", "running": "cyan"}.get(state)
+    return f"[{colour}]{state}[/{colour}]" if colour else state
+
+
+def _print_run(run: dict[str, Any], console: Console) -> None:
+    table = Table(title=f"run {run['run_id']}", show_header=False)
+    table.add_column("field")
+    table.add_column("value")
+    table.add_row("kind", run["kind"])
+    table.add_row("state", _state(run["state"]))
+    if run.get("error"):
+        table.add_row("error", f"[red]{run['error']}[/red]")
+    table.add_row("duration s", f"{run['duration_s']:g}")
+    table.add_row("rate Hz", f"{run['rate_hz']:g}")
+    table.add_row("log", f"GET /runs/{run['run_id']}/log" if run["log_available"] else "not yet")
+    for key, value in run["summary"].items():
+        table.add_row(key, _fmt(value))
+    console.print(table)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, list | dict):
+        return json.dumps(value)
+    return str(value)
+
+
+def _runs_show(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        run = client.json("GET", f"/runs/{args.run_id}")
+    if args.as_json:
+        print(json.dumps(run, indent=2))
+    else:
+        _print_run(run, _console())
+    return 0
+
+
+def _runs_stop(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        answer = client.json("POST", f"/runs/{args.run_id}/stop")
+    print(json.dumps(answer, indent=2) if args.as_json else f"run {answer['run_id']}: {answer['state']}")
+    return 0
+
+
+def _runs_log(args: argparse.Namespace) -> int:
+    out = Path(args.output or f"{args.run_id}.mcap")
+    with client_from_args(args) as client:
+        response = client.request("GET", f"/runs/{args.run_id}/log")
+    out.write_bytes(response.content)
+    print(f"wrote {out} ({len(response.content)} bytes); inspect it with `labd logs info {out}`")
+    return 0
+
+
+def _estop(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        answer = client.json("POST", "/estop")
+    print(json.dumps(answer, indent=2) if args.as_json else answer["message"])
+    return 0
+
+
+def _reset(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        answer = client.json("POST", "/reset")
+    if args.as_json:
+        print(json.dumps(answer, indent=2))
+    else:
+        print(answer["message"] + (f": {', '.join(answer['faults'])}" if answer["faults"] else ""))
+    return 0 if answer["ok"] else 1
+
+
+def _status(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        rig = client.json("GET", "/rig")
+        health = client.json("GET", "/health")
+    if args.as_json:
+        print(json.dumps({"rig": rig, "health": health}, indent=2))
+        return 0
+    table = Table(title=f"labd at {client.url}", show_header=False)
+    table.add_column("field")
+    table.add_column("value")
+    table.add_row("health", health["status"])
+    table.add_row("backend", f"{rig['backend']} ({rig['lifecycle']}{', armed' if rig['armed'] else ''})")
+    table.add_row("loop process", f"pid {rig['loop_pid']}" if rig["loop_alive"] else "[red]not running[/red]")
+    table.add_row(
+        "run", f"{rig['active_run']} ({rig['run_state']})" if rig["active_run"] else rig["run_state"]
+    )
+    faults = rig["faults"]
+    table.add_row("faults", "[red]" + "; ".join(faults) + "[/red]" if faults else "none")
+    latest = rig.get("latest")
+    if latest:
+        table.add_row(
+            "latest",
+            f"x {latest['x_m'] * 1e3:.1f} mm, θ {latest['theta_rad']:.4f} rad, "
+            f"{latest['volts_applied']:.2f} V",
+        )
+    _console().print(table)
+    return 0

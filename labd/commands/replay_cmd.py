@@ -1,0 +1,134 @@
+"""``labd replay LOG.mcap [--rerun] [--set k=v ...] [--csv FILE] [--plots DIR] [--json]``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+#: reruns longer than this show a progress bar
+_PROGRESS_TICKS = 20000
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="print a run's summary; rerun its log through the controller; export CSV and plots",
+        description=(
+            "Print the run summary of a labd log. --rerun feeds the logged encoder counts and applied "
+            "volts through a fresh observer and controller built from the logged config and reports the "
+            "largest difference from the logged outputs (exactly 0 when nothing is changed); with --set "
+            "it shows what the controller would have commanded with other constants."
+        ),
+    )
+    p.add_argument("log", metavar="LOG.mcap", help="a labd run log")
+    p.add_argument("--rerun", action="store_true", help="recompute the controller outputs and compare")
+    p.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        action="append",
+        default=[],
+        dest="overrides",
+        help="change a logged config value for the rerun, e.g. controller.dla.beta=-500 (implies --rerun)",
+    )
+    p.add_argument("--csv", metavar="FILE", help="export every /tick field as CSV")
+    p.add_argument("--plots", metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=_replay)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from logs.reader import open_log
+    from logs.replay import rerun, write_csv
+
+    log = open_log(args.log)
+    ticks = log.ticks()
+    out: dict[str, Any] = {
+        "log": str(log.path),
+        "labd_version": log.version,
+        "ticks": len(ticks),
+        "summary": log.summary,
+    }
+    con = Console(stderr=args.json)
+    res = None
+    if args.rerun or args.overrides:
+        show = not args.json and len(ticks) >= _PROGRESS_TICKS and sys.stderr.isatty()
+        if show:
+            with Progress(
+                TextColumn("rerun"),
+                BarColumn(),
+                TextColumn("{task.completed}/{task.total} ticks"),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            ) as bar:
+                task = bar.add_task("rerun", total=len(ticks))
+                res = rerun(log, args.overrides, progress=lambda k, n: bar.update(task, completed=k))
+        else:
+            res = rerun(log, args.overrides)
+        out["rerun"] = res.as_dict()
+        if args.overrides:
+            out["rerun"]["volts_cmd_change"] = res.volts_cmd_change(ticks)
+    if args.csv:
+        out["csv"] = str(write_csv(ticks, args.csv))
+    if args.plots:
+        from logs.plots import write_run_plots
+
+        out["plots"] = [str(p) for p in write_run_plots(log, args.plots, rerun=res)]
+    if args.json:
+        print(json.dumps(out, default=str))
+        return 0 if res is None or res.exact or args.overrides else 1
+    _print(con, log, res, ticks, out)
+    if res is not None and not res.exact and not args.overrides:
+        return 1  # a plain rerun that is not bit-exact means log, config and code disagree
+    return 0
+
+
+def _print(con: Console, log: Any, res: Any, ticks: Any, out: dict[str, Any]) -> None:
+    from labd.commands.logs_cmd import _print_summary
+
+    md = log.run_metadata
+    con.print(
+        f"[bold]{log.path.name}[/bold]: run {md.get('run_id', '?')}, {len(ticks)} ticks, "
+        f"written by labd {log.version}"
+    )
+    _print_summary(con, log)
+    if res is not None:
+        differing = {k: d for k, d in res.field_max_abs_diff.items() if d}
+        if differing:  # only the fields that changed: a bit-exact rerun is one line
+            table = Table(title="rerun" + (f" with {', '.join(res.overrides)}" if res.overrides else ""))
+            table.add_column("field")
+            table.add_column("max |rerun − logged|", justify="right")
+            for name, d in differing.items():
+                table.add_row(name, f"{d:.6g}")
+            con.print(table)
+        where = (
+            "" if res.first_mismatch_tick is None else f"; first difference at tick {res.first_mismatch_tick}"
+        )
+        con.print(
+            f"reran {res.ticks} ticks ({res.law_ticks} through the {res.controller} law) at "
+            f"{res.ticks_per_s:,.0f} ticks/s: largest difference {res.max_abs_diff:.6g}{where}"
+        )
+        if res.overrides:
+            ch = res.volts_cmd_change(ticks)
+            con.print(
+                f"with {', '.join(res.overrides)} the controller would have commanded up to "
+                f"{ch['max_abs_v']:.4g} V different (RMS {ch['rms_v']:.4g} V) on the same measurements"
+            )
+        elif res.exact:
+            con.print("[green]bit-exact: the rerun reproduces every logged controller output[/green]")
+        else:
+            con.print(
+                "[red]NOT bit-exact: the log, its config and this labd's controller code disagree[/red]"
+            )
+        if res.stopped_early:
+            con.print(f"[yellow]the rerun stopped at a controller fault: {res.stopped_early}[/yellow]")
+    if "csv" in out:
+        con.print(f"CSV: {out['csv']}")
+    for p in out.get("plots", []):
+        con.print(f"plot: {p}")

@@ -1,0 +1,225 @@
+"""``labd run trajectory``: one trajectory run on the configured rig, with a progress bar and a summary.
+
+Fast runs (simulated clock) execute the loop in this process: nothing competes with it here, and it
+saves starting the loop process (≈1 s). Real-time runs start a one-shot :class:`~labd.rig.RigProcess`,
+so the loop has a process of its own while this one draws the progress bar.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from labd.cli_common import add_config_args, config_from_args
+from labd.errors import ConfigError
+from labd.loop import Ctl, LoopControl
+from labd.runs import RunResult, RunSpec, RunState, resolve_run
+
+#: runs shorter than this (wall-clock estimate, s) get no progress bar
+PROGRESS_MIN_S = 3.0
+
+
+def register(sub: Any) -> None:
+    run = sub.add_parser("run", help="run an experiment on the rig (trajectory)")
+    run_sub = run.add_subparsers(dest="run_command", metavar="KIND", required=True)
+    traj = run_sub.add_parser(
+        "trajectory",
+        help="track the configured desired trajectory while balancing the pendulum",
+        description="Run one closed-loop trajectory run and print its summary.",
+    )
+    add_config_args(traj)
+    traj.add_argument("--backend", metavar="NAME", help="hardware backend (default: the config's)")
+    traj.add_argument("--controller", choices=("dla", "linear", "lqr"), help="control law")
+    traj.add_argument("--no-antistiction", action="store_true", help="switch the friction feed-forward off")
+    traj.add_argument("--duration", type=float, metavar="S", help="run length, s (default: loop.duration_s)")
+    traj.add_argument("--rate", type=float, metavar="HZ", help="tick rate, Hz (default: loop.rate_hz)")
+    pace = traj.add_mutually_exclusive_group()
+    pace.add_argument("--realtime", action="store_true", help="pace by the host clock (the sim in real time)")
+    pace.add_argument("--fast", action="store_true", help="simulated clock, as fast as the CPU allows")
+    traj.add_argument("--out", metavar="FILE.mcap", help="log file (default: <log.dir>/<run id>.mcap)")
+    traj.add_argument("--plots", metavar="DIR", help="also write the run's plots (PNG) into DIR")
+    traj.add_argument("--label", default="", help="a free-text label stored with the run")
+    traj.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    traj.set_defaults(func=_run_trajectory)
+
+
+def _spec_from_args(args: argparse.Namespace) -> RunSpec:
+    realtime: bool | None = True if args.realtime else (False if args.fast else None)
+    return RunSpec(
+        kind="trajectory",
+        duration_s=args.duration,
+        rate_hz=args.rate,
+        controller=args.controller,
+        antistiction=False if args.no_antistiction else None,
+        realtime=realtime,
+        out=Path(args.out) if args.out else None,
+        label=args.label,
+    )
+
+
+def _run_trajectory(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    backend_name = args.backend or config.backend
+    spec = _spec_from_args(args)
+    resolved = resolve_run(config, spec)  # every ConfigError before anything starts
+    if args.plots:
+        plots_dir = Path(args.plots)
+        try:
+            plots_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--plots {plots_dir}: cannot create the directory: {err}") from err
+    fast = _runs_fast(config, backend_name, spec)
+    show_progress = not args.json and sys.stderr.isatty() and _expected_wall_s(resolved.duration_s, fast) > (
+        PROGRESS_MIN_S
+    )
+    if fast:
+        result = _run_here(config, spec, backend_name, resolved.n_ticks, show_progress)
+    else:
+        result = _run_in_rig_process(config, spec, backend_name, resolved.n_ticks, show_progress)
+    plots: list[str] = []
+    if args.plots and result.log_path is not None and result.log_path.exists():
+        plots = _write_plots(result.log_path, Path(args.plots))
+    summary = dict(result.summary)
+    if plots:
+        summary["plots"] = plots
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        _print_summary(summary)
+    return 0 if result.state is RunState.DONE else 1
+
+
+def _runs_fast(config: Any, backend_name: str, spec: RunSpec) -> bool:
+    """Whether this run paces by a simulated clock (then it runs in this process)."""
+    if spec.realtime:
+        return False
+    if spec.realtime is False or config.loop.pacing == "simulated":
+        return True  # a backend without a simulated clock refuses this with a clear error
+    return config.loop.pacing == "auto" and backend_name == "sim" and config.sim.clock == "simulated"
+
+
+def _expected_wall_s(duration_s: float, fast: bool) -> float:
+    return duration_s / 40.0 if fast else duration_s
+
+
+def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool) -> RunResult:
+    from labd.rig import run_in_process
+
+    control = LoopControl()
+    with _progress(control, n_ticks, progress):
+        return run_in_process(config, spec, backend_name, control=control)
+
+
+def _run_in_rig_process(
+    config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool
+) -> RunResult:
+    from labd.rig import RigProcess
+
+    rig = RigProcess(config, backend_name)
+    rig.start()
+    try:
+        run_id = rig.submit(spec)
+        with _progress(rig._control, n_ticks, progress):
+            try:
+                return rig.wait(run_id)
+            except KeyboardInterrupt:
+                rig.stop_run(run_id, wait_s=0)
+                return rig.wait(run_id, timeout=10.0)
+    finally:
+        rig.close()
+
+
+@contextmanager
+def _progress(control: LoopControl, n_ticks: int, enabled: bool) -> Iterator[None]:
+    """A rich progress bar fed from the loop's shared tick counter (a thread of its own, 10 Hz)."""
+    if not enabled:
+        yield
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    stop = threading.Event()
+    with Progress(
+        TextColumn("[bold]run[/bold]"),
+        BarColumn(),
+        TextColumn("{task.completed:.0f}/{task.total:.0f} ticks"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        transient=True,
+    ) as bar:
+        task = bar.add_task("run", total=n_ticks)
+
+        def feed() -> None:
+            while not stop.wait(0.1):
+                bar.update(task, completed=control[Ctl.TICKS])
+
+        t = threading.Thread(target=feed, name="labd-progress", daemon=True)
+        t.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            t.join()
+
+
+def _write_plots(log_path: Path, out_dir: Path) -> list[str]:
+    from logs.plots import write_run_plots
+
+    paths = write_run_plots(log_path, out_dir)
+    return [str(p) for p in paths]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, list):
+        parts = [f"{f.get('name')}: {f.get('message')}" if isinstance(f, dict) else str(f) for f in v]
+        return "; ".join(parts) or "none"
+    return str(v)
+
+
+SUMMARY_ROWS: tuple[tuple[str, str], ...] = (
+    ("run_id", "run"),
+    ("status", "status"),
+    ("stop_reason", "ended by"),
+    ("log", "log"),
+    ("ticks", "ticks"),
+    ("ticks_logged", "ticks logged"),
+    ("rate_hz", "rate (Hz)"),
+    ("duration_s", "duration (s)"),
+    ("pacing", "pacing"),
+    ("rms_tracking_error_m", "RMS tracking error (m)"),
+    ("max_abs_tracking_error_m", "max |x − x_d| (m)"),
+    ("max_abs_pendulum_rad", "max |θ| (rad)"),
+    ("max_abs_volts", "max |V| applied"),
+    ("late_ticks", "late ticks (> ½ period)"),
+    ("lateness_p50_us", "lateness p50 (µs)"),
+    ("lateness_p99_us", "lateness p99 (µs)"),
+    ("lateness_max_us", "lateness max (µs)"),
+    ("work_p99_us", "work per tick p99 (µs)"),
+    ("faults", "faults"),
+    ("plots", "plots"),
+)
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="run summary", show_header=False)
+    table.add_column("figure", style="bold")
+    table.add_column("value")
+    for key, label in SUMMARY_ROWS:
+        if key in summary:
+            value = summary[key]
+            if key == "plots":
+                value = ", ".join(value)
+            table.add_row(label, _fmt(value))
+    Console().print(table)

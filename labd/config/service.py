@@ -1,0 +1,29 @@
+"""The daemon's ``[api]`` block: where ``labd serve`` listens and who may do what (owned by ``labd/api``)."""
+
+from __future__ import annotations
+
+from pydantic import field_validator
+
+from labd.config._base import Section, q
+
+
+class ApiConfig(Section):
+    """The REST API of ``labd serve`` and the defaults of the ``labd runs …`` client."""
+
+    host: str = q("127.0.0.1", "address to bind; loopback unless the lab network is trusted")
+    port: int = q(8400, "TCP port", ge=1, le=65535)
+    token_file: str = q(
+        "~/.config/labd/token", "file holding the bearer token (create it with `labd token new`)"
+    )
+    public_read: bool = q(False, "bool: read-only endpoints (GET) answer without a token")
+    cors_origins: list[str] = q([], "browser origins allowed by CORS; empty = CORS off")
+    live_rate_hz: float = q(50.0, "Hz: decimation of the live stream", gt=0, le=200)
+    watchdog: bool = q(True, "bool: ping systemd's watchdog while the loop and the API are healthy")
+    max_runs_listed: int = q(200, "runs kept in the daemon's history", ge=1)
+
+    @field_validator("host")
+    @classmethod
+    def _host_not_empty(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("api.host must not be empty (use 127.0.0.1 for loopback only)")
+        return value.strip()

@@ -1,0 +1,165 @@
+"""System identification defaults (``[sysid]``) and which parameter sets the rig and the simulator use
+(``[params]``).
+
+A parameter set is a TOML file written by a fit (``labd sysid step|friction|fit``) in ``params.dir``.
+:func:`apply_parameter_sets` — called by :func:`labd.config.load_config` — copies a set's values into
+``rig.plant`` / ``antistiction`` (for ``params.rig``) or ``sim.plant`` / ``sim.friction`` (for
+``params.sim``) and records the set's name in ``params.rig_applied`` / ``params.sim_applied``, so every
+run log (which stores the config) says which set it ran with.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+from labd.config._base import Section, q
+from labd.errors import ConfigError
+
+if TYPE_CHECKING:
+    from labd.config import LabConfig
+
+#: file in params.dir naming the current set (written by ``labd params use``)
+CURRENT_FILE = "CURRENT"
+#: what ``params.*_applied`` says when no set applies
+NO_SET = "none"
+
+#: set table -> key -> the config keys it sets, for the controller's side and the simulator's side
+_RIG_TARGETS: dict[str, dict[str, str]] = {
+    "plant": {k: f"rig.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
+    "friction": {
+        k: f"antistiction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
+    },
+}
+_SIM_TARGETS: dict[str, dict[str, str]] = {
+    "plant": {k: f"sim.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
+    "friction": {
+        k: f"sim.friction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
+    },
+}
+
+
+class StepTestConfig(Section):
+    """Defaults of ``labd sysid step``: voltage steps on blocks, thesis (5.27)–(5.28)."""
+
+    volts: list[float] = q(
+        [1.0, 2.0, 3.0, 4.0],
+        "DAQ volts; ×3 at the motor, i.e. the thesis's 3, 6, 9 and 12 V steps",
+    )
+    directions: Literal["both", "forward", "backward"] = q(
+        "both", "'both' runs each step forward then backward (identifies friction per direction)"
+    )
+    duration_each_s: float = q(3.0, "s per step (≥ ~5·A2/A3 to reach steady state)", gt=0)
+    rest_s: float = q(2.0, "s at 0 V after each step (the cart must stop)", gt=0)
+    lead_in_s: float = q(0.5, "s at 0 V before the first step", gt=0)
+    repeat: int = q(1, "times the series runs", ge=1)
+    steady_window_s: float = q(0.5, "s at the end of each step taken as steady state", gt=0)
+    steady_tolerance: float = q(0.01, "relative velocity change allowed across the steady window", gt=0, lt=1)
+
+
+class FrictionTestConfig(Section):
+    """Defaults of ``labd sysid friction``: slow ramps up and down in each direction, on blocks."""
+
+    peak_volts: float = q(2.0, "DAQ volts at the top of each ramp", gt=0)
+    ramp_s: float = q(8.0, "s from 0 V to the peak (and again back down)", gt=0)
+    rest_s: float = q(2.0, "s at 0 V between ramps", gt=0)
+    repeat: int = q(1, "times each direction is ramped", ge=1)
+
+
+class SysidConfig(Section):
+    """System identification on blocks."""
+
+    step: StepTestConfig = StepTestConfig()
+    friction: FrictionTestConfig = FrictionTestConfig()
+    plots: bool = q(True, "bool: write PNG plots beside the parameter set")
+
+
+class ParamsConfig(Section):
+    """Where parameter sets live, and which one the controller and the simulator use."""
+
+    dir: str = q("params", "directory of parameter-set TOML files")
+    rig: str = q(
+        "current",
+        "set for the controller (rig.plant, antistiction): a name, 'current' (the one `labd params use` "
+        "chose, if any) or '' (the config's own values)",
+    )
+    sim: str = q("", "set for the simulator's true plant (sim.plant, sim.friction): a name, 'current' or ''")
+    rig_applied: str = q("", "text: the set applied to rig.plant/antistiction, or 'none' (filled in by labd)")
+    sim_applied: str = q("", "text: the set applied to sim.plant/sim.friction, or 'none' (filled in by labd)")
+
+
+def read_current(params_dir: Path) -> str:
+    """The name ``labd params use`` made current in ``params_dir`` ('' if none)."""
+    try:
+        return (params_dir / CURRENT_FILE).read_text(encoding="utf-8").strip()
+    except FileNotFoundError:
+        return ""
+
+
+def set_path(params_dir: Path, name: str) -> Path:
+    return params_dir / f"{name}.toml"
+
+
+def read_set(params_dir: Path, name: str) -> dict[str, Any]:
+    """A parameter set's TOML content. Raises ConfigError naming the file."""
+    path = set_path(params_dir, name)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"parameter set {name!r}: {path} does not exist (see `labd params list`)") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"parameter set {name!r}: {path} is not valid TOML: {err}") from err
+    if not isinstance(data.get("set"), dict):
+        raise ConfigError(f"parameter set {name!r}: {path} has no [set] table: not a labd parameter set")
+    return data
+
+
+def apply_parameter_sets(config: LabConfig, overrides: Sequence[str] = ()) -> LabConfig:
+    """The config with the parameter sets named in ``[params]`` applied (explicit ``--set`` keys win).
+
+    Resolved once: ``params.rig_applied``/``sim_applied`` record the outcome (a set's name, or
+    ``"none"``), and a config that carries them (a run's config derived from a resolved one) is left
+    alone, so its overrides stand and a later ``labd params use`` does not change a running process.
+    An explicit ``--set params.rig=…`` resolves again.
+    """
+    from labd.config import validate_config
+
+    params_dir = Path(config.params.dir)
+    explicit = {item.partition("=")[0].strip() for item in overrides}
+    updates: dict[str, Any] = {}
+    for side, requested, applied, targets in (
+        ("rig", config.params.rig, config.params.rig_applied, _RIG_TARGETS),
+        ("sim", config.params.sim, config.params.sim_applied, _SIM_TARGETS),
+    ):
+        if applied and f"params.{side}" not in explicit:
+            continue  # resolved once already (this config is a copy of a resolved one): keep it
+        name = read_current(params_dir) if requested == "current" else requested
+        if not name:
+            updates[f"params.{side}_applied"] = NO_SET
+            continue
+        data = read_set(params_dir, name)
+        for table, keys in targets.items():
+            values = data.get(table, {})
+            for key, target in keys.items():
+                if key in values and target not in explicit:
+                    updates[target] = values[key]
+        source_key = "rig.plant.source" if side == "rig" else "sim.plant.source"
+        if source_key not in explicit:
+            updates[source_key] = f"parameter set {name} ({set_path(params_dir, name)})"
+        if "friction" in data and side == "rig" and "antistiction.source" not in explicit:
+            updates["antistiction.source"] = f"parameter set {name}"
+        if "friction" in data and side == "sim" and "sim.friction.source" not in explicit:
+            updates["sim.friction.source"] = f"parameter set {name}"
+        updates[f"params.{side}_applied"] = name
+    if not updates:
+        return config
+    raw = config.to_toml_dict()
+    for dotted, value in updates.items():
+        node = raw
+        *parents, leaf = dotted.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return validate_config(raw, where=f"parameter sets in {params_dir}")

@@ -1,0 +1,847 @@
+"""The fixed-rate loop: the only caller of the backend and the controllers during a run.
+
+Each tick: wait for the tick (host deadline, DAQ sample, or not at all on a simulated clock) → read the
+sample → :meth:`ControlPipeline.observe` (counts → x, θ → observer) → desired trajectory and law
+(:meth:`ControlPipeline.control`, or the open-loop :class:`~labd.runs.VoltageProfile`) → safety
+(:class:`~labd.safety.SafetyMonitor`: limits, clamp, slew) → write volts → hand the tick record to the
+log ring. Every exit path — the end of the run, a fault, a stop request, an exception, SIGTERM or
+SIGINT — leaves 0 V written (``try/finally`` around the ticks, then ``backend.disarm()``).
+
+:func:`execute_run` runs one resolved run in the calling process; :mod:`labd.rig` calls it inside the
+rig's own process, ``labd run trajectory --fast`` may call it in the command's own process.
+"""
+
+from __future__ import annotations
+
+import array
+import bisect
+import ctypes
+import enum
+import gc
+import math
+import os
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
+from multiprocessing.sharedctypes import RawArray
+from types import FrameType
+from typing import Any
+
+import numpy as np
+
+from hw.base import Backend, Clock
+from labd.errors import ConfigError, ControllerFault, LabError, LogError
+from labd.runs import ResolvedRun, RunState
+from labd.safety import Fault, FaultCode, SafetyMonitor
+from logs.record import CONTROL_FIELDS, CONTROL_SLICE, TICK_FIELD_NAMES
+from logs.ring import TickRing
+
+# --- the shared control block ------------------------------------------------------------------
+
+#: lateness histogram bucket upper bounds, ns (Prometheus-style; the last bucket is +Inf)
+LATENESS_BUCKETS_NS: tuple[int, ...] = (
+    5_000,
+    10_000,
+    20_000,
+    50_000,
+    100_000,
+    200_000,
+    500_000,
+    1_000_000,
+    2_000_000,
+    5_000_000,
+    10_000_000,
+    20_000_000,
+)
+
+
+class Ctl(enum.IntEnum):
+    """Word indices of :class:`LoopControl` (float64 words shared by the loop and its owner)."""
+
+    ATTENTION = 0  # set by the owner whenever it sets a request below: one load per tick
+    ESTOP = 1  # e-stop requested (latched until reset)
+    STOP = 2  # stop the run: ramp to 0 V over safety.stop_ramp_s
+    ABORT = 3  # stop the run now (signal): 0 V on the next tick
+    LOG_FAULT = 4  # the owner saw the log writer fail
+    ESTOP_REQUEST_NS = 5  # time.monotonic_ns() of the e-stop request
+    ESTOP_DONE_NS = 6  # time.monotonic_ns() when 0 V was written after it
+    RUN_STATE = 7  # index into RUN_STATES
+    ARMED = 8
+    FAULT = 9  # latched FaultCode (0 = none)
+    RUN_SERIAL = 10  # +1 per run started
+    TICKS = 11  # ticks done in the current run
+    LIVE_SEQ = 12  # seqlock over the LIVE_* words: odd while they are being written
+    T_S = 13
+    X_M = 14
+    X_D_M = 15
+    THETA_RAD = 16
+    THETA_D_RAD = 17
+    VOLTS_APPLIED = 18
+    DX_HAT_MPS = 19
+    SEQ = 20
+    CART_COUNTS = 21
+    PENDULUM_COUNTS = 22
+    LATE_TICKS = 23
+    LATENESS_LAST_NS = 24
+    LATENESS_MAX_NS = 25
+    WORK_LAST_NS = 26
+    HEARTBEAT_NS = 27  # time.monotonic_ns() of the last tick (or idle beat)
+    HIST = 32  # LATENESS_BUCKETS_NS + 1 counts from here (current run)
+
+
+_CTL_WORDS = int(Ctl.HIST) + len(LATENESS_BUCKETS_NS) + 1
+RUN_STATES: tuple[RunState, ...] = tuple(RunState)
+LIVE_WORDS: tuple[tuple[str, Ctl], ...] = (
+    ("t_s", Ctl.T_S),
+    ("x_m", Ctl.X_M),
+    ("x_d_m", Ctl.X_D_M),
+    ("theta_rad", Ctl.THETA_RAD),
+    ("theta_d_rad", Ctl.THETA_D_RAD),
+    ("volts_applied", Ctl.VOLTS_APPLIED),
+)
+
+
+class LoopControl:
+    """A few shared float64 words between the loop and whoever owns it: requests in, live state out.
+
+    Built on :func:`multiprocessing.sharedctypes.RawArray`, so it can be handed to a spawned process
+    as an argument; single aligned 8-byte stores, no locks (the live words use a seqlock).
+    """
+
+    def __init__(self, words: Any | None = None) -> None:
+        self.words: Any = words if words is not None else RawArray(ctypes.c_double, _CTL_WORDS)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"words": self.words}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.words = state["words"]
+
+    def __getitem__(self, i: int) -> float:
+        return float(self.words[i])
+
+    def __setitem__(self, i: int, v: float) -> None:
+        self.words[i] = v
+
+    def request(self, which: Ctl) -> None:
+        self.words[which] = 1.0
+        self.words[Ctl.ATTENTION] = 1.0
+
+    def live(self) -> dict[str, float]:
+        """A consistent copy of the latest tick's live values (seqlock read)."""
+        w = self.words
+        for _ in range(1000):
+            s0 = w[Ctl.LIVE_SEQ]
+            if int(s0) % 2:
+                continue
+            out = {name: float(w[i]) for name, i in LIVE_WORDS}
+            if w[Ctl.LIVE_SEQ] == s0:
+                return out
+        return {name: float(w[i]) for name, i in LIVE_WORDS}
+
+    def run_state(self) -> RunState:
+        return RUN_STATES[int(self.words[Ctl.RUN_STATE])]
+
+    def lateness_histogram(self) -> list[tuple[float, int]]:
+        """(upper bound in µs, count) per bucket of the current run; the last bound is +inf."""
+        bounds = [b / 1000.0 for b in LATENESS_BUCKETS_NS] + [math.inf]
+        return [(b, int(self.words[Ctl.HIST + i])) for i, b in enumerate(bounds)]
+
+    def clear_run_words(self) -> None:
+        w = self.words
+        i: int
+        for i in (Ctl.STOP, Ctl.ABORT, Ctl.LOG_FAULT, Ctl.TICKS, Ctl.LATE_TICKS, Ctl.LATENESS_LAST_NS,
+                  Ctl.LATENESS_MAX_NS, Ctl.WORK_LAST_NS):
+            w[i] = 0.0
+        for i in range(len(LATENESS_BUCKETS_NS) + 1):
+            w[Ctl.HIST + i] = 0.0
+        w[Ctl.ATTENTION] = 1.0 if w[Ctl.ESTOP] else 0.0
+
+
+# --- pacing --------------------------------------------------------------------------------------
+
+
+class Pacing(enum.Enum):
+    HOST = "host"  # absolute host-clock deadlines: sleep, then spin
+    DAQ = "daq"  # backend.read() blocks until the DAQ's next sample
+    SIMULATED = "simulated"  # no waiting: as fast as the CPU allows
+
+
+def choose_pacing(pacing: str, clock: Clock, realtime: bool | None, backend_name: str) -> Pacing:
+    """The pacing for a run, from the config's ``loop.pacing``, the backend clock and --realtime/--fast."""
+    if pacing == "auto":
+        if clock is Clock.DAQ:
+            chosen = Pacing.DAQ
+        elif clock is Clock.HOST:
+            chosen = Pacing.HOST
+        else:
+            chosen = Pacing.HOST if realtime else Pacing.SIMULATED
+    else:
+        chosen = Pacing(pacing)
+    if chosen is Pacing.SIMULATED and clock is not Clock.SIMULATED:
+        raise ConfigError(
+            f"backend {backend_name!r} runs on the {clock.value} clock: it cannot run fast "
+            "(loop.pacing 'simulated' / --fast need a simulated clock, e.g. sim.clock = 'simulated')"
+        )
+    if chosen is Pacing.DAQ and clock is not Clock.DAQ:
+        raise ConfigError(f"loop.pacing 'daq': backend {backend_name!r} has no DAQ clock ({clock.value})")
+    if realtime is False and chosen is not Pacing.SIMULATED:
+        raise ConfigError(
+            f"--fast: backend {backend_name!r} runs in real time ({clock.value} clock); fast runs need a "
+            "simulated clock"
+        )
+    return chosen
+
+
+@dataclass
+class ProcessTuning:
+    """What :func:`tune_process` managed to do (reported in the run's start event)."""
+
+    timer_slack_ns: int | None = None
+    cpu: int | None = None
+    sched_fifo: bool = False
+    notes: list[str] = field(default_factory=list)
+    saved_cpus: set[int] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"timer_slack_ns": self.timer_slack_ns, "cpu": self.cpu, "sched_fifo": self.sched_fifo,
+                "notes": list(self.notes)}
+
+
+_PR_SET_TIMERSLACK = 29
+
+
+def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int) -> ProcessTuning:
+    """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits."""
+    tuning = ProcessTuning()
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0) == 0:
+                tuning.timer_slack_ns = timer_slack_ns
+            else:
+                tuning.notes.append(f"timer slack: errno {ctypes.get_errno()}")
+        except (OSError, AttributeError) as err:
+            tuning.notes.append(f"timer slack: {err}")
+    if cpu is not None:
+        try:
+            tuning.saved_cpus = set(os.sched_getaffinity(0))
+            os.sched_setaffinity(0, {cpu})
+            tuning.cpu = cpu
+        except (OSError, AttributeError, ValueError) as err:
+            tuning.notes.append(f"cpu {cpu}: {err}")
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            tuning.sched_fifo = True
+        except (OSError, AttributeError) as err:
+            tuning.notes.append(f"SCHED_FIFO not permitted: {err}")
+    return tuning
+
+
+def untune_process(tuning: ProcessTuning | None = None) -> None:
+    """Back to SCHED_OTHER and the CPUs it had (an idle rig process must not hold a real-time core)."""
+    if tuning is not None and tuning.saved_cpus is not None:
+        with suppress(OSError, AttributeError):
+            os.sched_setaffinity(0, tuning.saved_cpus)
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
+# --- signals ---------------------------------------------------------------------------------------
+
+
+class _Wake(BaseException):
+    """Raised by the signal handler only inside the loop's sleep, to start the next tick at once."""
+
+
+class LoopSignals:
+    """SIGTERM/SIGINT abort the run (0 V on the next tick); SIGUSR1 wakes a sleeping loop (e-stop).
+
+    Handlers only set flags — and raise :class:`_Wake` when the loop is inside its sleep, so an
+    e-stop does not wait for the rest of the period.
+    """
+
+    def __init__(self, control: LoopControl) -> None:
+        self.control = control
+        self.sleeping = False
+        self.signal_name: str | None = None
+        self.on_idle_estop: Callable[[], None] | None = None
+        self._saved: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        if signum != signal.SIGUSR1:
+            self.signal_name = signal.Signals(signum).name
+            self.control.request(Ctl.ABORT)
+        elif self.on_idle_estop is not None:
+            self.on_idle_estop()
+        if self.sleeping:
+            self.sleeping = False
+            raise _Wake
+
+    @contextmanager
+    def installed(self) -> Iterator[LoopSignals]:
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            yield self  # signals can only be handled on the main thread; flags still work
+            return
+        for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+            self._saved[signum] = signal.signal(signum, self._handler)
+        try:
+            yield self
+        finally:
+            for saved, handler in self._saved.items():
+                signal.signal(saved, handler)
+            self._saved.clear()
+
+
+# --- one run ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class LoopOutcome:
+    """How the ticks ended (the owner adds the log's numbers to :attr:`summary`)."""
+
+    state: RunState
+    ticks: int
+    faults: list[Fault]
+    stop_reason: str
+    summary: dict[str, Any]
+    pacing: Pacing
+    measured_work_us: float | None = None
+
+
+class RunRefused(ConfigError):
+    """A run that cannot be paced (impossible rate) was refused before arming."""
+
+
+def measure_work_ns(pipeline: Any, backend: Backend, *, open_loop: bool, n: int = 200) -> tuple[float, float]:
+    """Median per-tick work (ns) of the controller and of a read, measured before arming.
+
+    Reads are only measured on a simulated clock (a read there does no waiting); the backend must be
+    re-configured afterwards to start from t = 0.
+    """
+    perf = time.perf_counter_ns
+    cart = backend.config.rig.encoders.cart_zero_counts
+    pend = backend.config.rig.encoders.pendulum_zero_counts
+    ctrl: list[int] = []
+    t_s = 0.0
+    dt = backend.period_s
+    for i in range(n):
+        t0 = perf()
+        pipeline.observe(cart + (i % 3), pend, 0.0)
+        if not open_loop:
+            with suppress(ControllerFault):
+                pipeline.control(t_s)
+        ctrl.append(perf() - t0)
+        t_s += dt
+    pipeline.reset()
+    reads: list[int] = []
+    if backend.clock is Clock.SIMULATED:
+        for _ in range(min(n, 100)):
+            t0 = perf()
+            backend.read()
+            reads.append(perf() - t0)
+    return float(statistics.median(ctrl)), float(statistics.median(reads)) if reads else 0.0
+
+
+class _RunLoop:
+    """The state of one run's ticks; :meth:`run` is the hot loop."""
+
+    def __init__(
+        self,
+        run: ResolvedRun,
+        backend: Backend,
+        pipeline: Any,
+        ring: TickRing,
+        control: LoopControl,
+        signals: LoopSignals,
+        pacing: Pacing,
+    ) -> None:
+        self.run_ = run
+        self.backend = backend
+        self.pipeline = pipeline
+        self.ring = ring
+        self.control = control
+        self.signals = signals
+        self.pacing = pacing
+        cfg = run.config
+        self.safety = SafetyMonitor(
+            cfg.safety,
+            period_s=run.period_s,
+            balancing=run.kind.balancing and not run.spec.on_blocks,
+            travel_checked=not run.spec.on_blocks,
+        )
+        n = run.n_ticks
+        self.lateness = array.array("q", bytes(8 * n))
+        self.work = array.array("q", bytes(8 * n))
+        self.ticks = 0
+        self.stop_reason = "completed"
+        self.state = RunState.DONE
+        self.late_ticks = 0
+        self.sum_sq_err = 0.0
+        self.max_abs_err = 0.0
+        self.max_abs_theta = 0.0
+        self.max_abs_volts = 0.0
+        self.overrun_events = 0
+
+    # the hot loop: locals for everything touched per tick
+    def run(self) -> None:
+        run = self.run_
+        backend = self.backend
+        read = backend.read
+        write = backend.write
+        pipeline = self.pipeline
+        observe = pipeline.observe
+        control_law = pipeline.control
+        record = pipeline.record
+        profile = run.spec.profile
+        open_loop = run.kind.open_loop
+        ring = self.ring
+        push = ring.push
+        safety = self.safety
+        check_sample = safety.check_sample
+        check_state = safety.check_state
+        limit = safety.limit
+        words = self.control.words
+        signals = self.signals
+        lateness_arr = self.lateness
+        work_arr = self.work
+        hist_index = bisect.bisect_right
+        buckets = LATENESS_BUCKETS_NS
+        perf = time.perf_counter_ns
+        mono = time.monotonic_ns
+        sleep = time.sleep
+        isfinite = math.isfinite
+        cfg = run.config
+        n_ticks = run.n_ticks
+        period_ns = run.period_ns
+        half_period_ns = period_ns // 2
+        spin_ns = int(cfg.loop.spin_us * 1000)
+        host = self.pacing is Pacing.HOST
+        daq = self.pacing is Pacing.DAQ
+        fast = self.pacing is Pacing.SIMULATED
+        overrun_fault = cfg.loop.overrun_policy == "fault"
+        max_late = cfg.loop.max_consecutive_late
+        ramp_ticks = max(1, round(cfg.safety.stop_ramp_s * run.rate_hz))
+        capacity_margin = ring.capacity - 2
+        ATT, ESTOP, STOP, ABORT, LOGF = Ctl.ATTENTION, Ctl.ESTOP, Ctl.STOP, Ctl.ABORT, Ctl.LOG_FAULT
+        LIVE_SEQ = Ctl.LIVE_SEQ
+        HIST = int(Ctl.HIST)
+        # record layout (TICK_FIELDS order)
+        nf = len(TICK_FIELD_NAMES)
+        row: list[float | int] = [0] * nf
+        idx = TICK_FIELD_NAMES.index
+        I_T, I_SEQ, I_CART, I_PEND, I_STATUS = (idx(k) for k in ("t_ns", "seq", "cart_counts",
+                                                                   "pendulum_counts", "status"))
+        I_LAW, I_AS, I_CMD = idx("volts_law"), idx("volts_antistiction"), idx("volts_cmd")
+        I_APPLIED, I_SAT, I_FAULT = idx("volts_applied"), idx("saturated"), idx("fault")
+        I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = (idx(k) for k in ("lateness_ns", "read_ns",
+                                                                           "observe_ns", "control_ns",
+                                                                           "write_ns", "log_ns"))
+        cf = CONTROL_FIELDS.index
+        R_X, R_TH, R_DXH, R_XD, R_THD = cf("x_m"), cf("theta_rad"), cf("dx_hat_mps"), cf("x_d_m"), cf(
+            "theta_d_rad")
+        cs = CONTROL_SLICE
+
+        applied = 0.0
+        log_ns = 0
+        t0_sample: int | None = None
+        late_run = 0
+        late_ticks = 0
+        stopping = False
+        ramp_left = 0
+        ramp_volts = 0.0
+        min_offset = 1 << 62
+        max_lateness = 0
+        t0 = perf() + 2 * period_ns if host else perf()
+        deadline = t0
+        k = 0
+        while k < n_ticks:
+            # --- wait for the tick --------------------------------------------------------------
+            if host:
+                now = perf()
+                woke = False
+                if now < deadline - spin_ns:
+                    try:
+                        signals.sleeping = True
+                        sleep((deadline - spin_ns - now) * 1e-9)
+                        signals.sleeping = False
+                    except _Wake:
+                        woke = True  # e-stop or signal: run this tick now
+                if not woke:
+                    while perf() < deadline:
+                        pass
+            t_wake = perf()
+            # --- read --------------------------------------------------------------------------
+            try:
+                sample = read()
+            except LabError as err:
+                safety.latch(FaultCode.HARDWARE, k / run.rate_hz, f"read failed: {err}")
+                _zero(backend)
+                self.state = RunState.FAILED
+                self.stop_reason = FaultCode.HARDWARE.label
+                break
+            t_read = perf()
+            if t0_sample is None:
+                t0_sample = sample.t_ns
+            t_ns = sample.t_ns - t0_sample
+            t_s = t_ns * 1e-9
+            if host:
+                lateness = t_wake - deadline
+                if lateness > period_ns:
+                    deadline = t_wake  # behind by more than a period: re-anchor rather than burst
+            elif daq:
+                offset = t_read - sample.t_ns
+                if offset < min_offset:
+                    min_offset = offset
+                lateness = offset - min_offset
+            else:
+                lateness = 0
+            code = check_sample(sample.seq, sample.t_ns, int(sample.status), t_s)
+            if lateness > half_period_ns:
+                late_ticks += 1
+                late_run += 1
+                if late_run == max_late:
+                    if overrun_fault:
+                        code = safety.latch(
+                            FaultCode.OVERRUN, t_s,
+                            f"{late_run} consecutive late ticks (> {half_period_ns / 1000:.0f} µs late)",
+                        )
+                    else:
+                        self.overrun_events += 1
+                        ring.push_event("overrun", {"t_s": t_s, "consecutive_late": late_run,
+                                                    "lateness_us": lateness / 1000})
+            else:
+                late_run = 0
+            # --- observe -----------------------------------------------------------------------
+            observe(sample.cart_counts, sample.pendulum_counts, applied)
+            x_m = record[R_X]
+            theta = record[R_TH]
+            if not code:
+                code = check_state(x_m, record[R_DXH], theta, t_s)
+            t_obs = perf()
+            # --- control -----------------------------------------------------------------------
+            if open_loop:
+                volts_cmd = profile.volts_at(t_s) if profile is not None else 0.0
+            elif not code:
+                try:
+                    volts_cmd = control_law(t_s)
+                except ControllerFault as err:
+                    volts_cmd = 0.0
+                    code = safety.latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}")
+            else:
+                volts_cmd = 0.0
+            # requests from the owner (one load when there are none)
+            if words[ATT]:
+                if words[ESTOP]:
+                    code = safety.latch(FaultCode.ESTOP, t_s, "e-stop")
+                if words[ABORT] and not code:
+                    self.stop_reason = f"signal {signals.signal_name}" if signals.signal_name else "abort"
+                    self.state = RunState.ABORTED
+                    ramp_left = 0
+                    stopping = True
+                if words[LOGF] and not code:
+                    code = safety.latch(FaultCode.LOG, t_s, "the log writer failed")
+                if words[STOP] and not stopping:
+                    stopping = True
+                    ramp_left = ramp_ticks
+                    ramp_volts = abs(applied)
+                    self.stop_reason = "stop requested"
+                    self.state = RunState.ABORTED
+            if ring.writer_failed and not code:
+                code = safety.latch(FaultCode.LOG, t_s, "the log writer failed (full disk?)")
+            if stopping and not code:
+                if ramp_left <= 0:
+                    volts_cmd_limited = 0.0
+                else:
+                    env = ramp_volts * (ramp_left - 1) / ramp_ticks
+                    volts_cmd_limited = (
+                        volts_cmd if -env <= volts_cmd <= env else math.copysign(env, volts_cmd)
+                    )
+                applied = limit(volts_cmd_limited, t_s) if isfinite(volts_cmd) else limit(volts_cmd, t_s)
+                ramp_left -= 1
+            else:
+                applied = limit(volts_cmd, t_s)
+            code = safety.code
+            t_ctrl = perf()
+            # --- write -------------------------------------------------------------------------
+            try:
+                write(applied)
+            except LabError as err:
+                code = safety.latch(FaultCode.HARDWARE, t_s, f"write failed: {err}")
+                applied = 0.0
+            t_write = perf()
+            if code and words[ESTOP] and not words[Ctl.ESTOP_DONE_NS]:
+                words[Ctl.ESTOP_DONE_NS] = float(mono())
+            # --- the tick record ---------------------------------------------------------------
+            row[I_T] = t_ns
+            row[I_SEQ] = sample.seq
+            row[I_CART] = sample.cart_counts
+            row[I_PEND] = sample.pendulum_counts
+            row[I_STATUS] = int(sample.status)
+            row[cs] = record
+            if open_loop:
+                row[I_LAW] = volts_cmd
+                row[I_AS] = 0.0
+                row[I_CMD] = volts_cmd
+            else:
+                row[I_CMD] = volts_cmd  # what the loop got (NaN included), also when the law was skipped
+            row[I_APPLIED] = applied
+            row[I_SAT] = safety.saturated
+            row[I_FAULT] = code
+            row[I_LATE] = lateness
+            row[I_READ] = t_read - t_wake
+            row[I_OBS] = t_obs - t_read
+            row[I_CTRL] = t_ctrl - t_obs
+            row[I_WRITE] = t_write - t_ctrl
+            row[I_LOG] = log_ns
+            if fast and ring.backlog >= capacity_margin:
+                self._wait_for_writer(t_s)
+            try:
+                push(row)
+            except LogError as err:
+                code = safety.latch(FaultCode.LOG, t_s, f"log hand-off failed: {err}")
+                if applied:
+                    with suppress(LabError):
+                        write(0.0)
+                    applied = 0.0
+            t_end = perf()
+            log_ns = t_end - t_write
+            # --- statistics and live words ------------------------------------------------------
+            lateness_arr[k] = lateness
+            work_arr[k] = t_end - t_wake
+            if lateness > max_lateness:
+                max_lateness = lateness
+            bucket = HIST + hist_index(buckets, lateness)
+            words[bucket] += 1.0
+            if not open_loop:
+                err_m = x_m - record[R_XD]
+                self.sum_sq_err += err_m * err_m
+                if abs(err_m) > self.max_abs_err:
+                    self.max_abs_err = abs(err_m)
+            if abs(theta) > self.max_abs_theta:
+                self.max_abs_theta = abs(theta)
+            if abs(applied) > self.max_abs_volts:
+                self.max_abs_volts = abs(applied)
+            words[LIVE_SEQ] += 1.0
+            words[Ctl.T_S] = t_s
+            words[Ctl.X_M] = x_m
+            words[Ctl.X_D_M] = record[R_XD]
+            words[Ctl.THETA_RAD] = theta
+            words[Ctl.THETA_D_RAD] = record[R_THD]
+            words[Ctl.VOLTS_APPLIED] = applied
+            words[LIVE_SEQ] += 1.0
+            words[Ctl.TICKS] = k + 1
+            words[Ctl.LATE_TICKS] = late_ticks
+            words[Ctl.LATENESS_LAST_NS] = lateness
+            words[Ctl.WORK_LAST_NS] = t_end - t_wake
+            k += 1
+            if code:
+                self.state = RunState.ABORTED if code == FaultCode.ESTOP else RunState.FAILED
+                self.stop_reason = FaultCode(code).label
+                break
+            if stopping and ramp_left <= 0:
+                break
+            deadline += period_ns
+        self.ticks = k
+        self.late_ticks = late_ticks
+        words[Ctl.LATENESS_MAX_NS] = max_lateness
+        words[Ctl.DX_HAT_MPS] = record[R_DXH]
+
+    def _wait_for_writer(self, t_s: float) -> None:
+        """Fast mode only: the loop outruns the writer, so let it catch up (nothing is real-time)."""
+        ring = self.ring
+        consumed = ring.consumed
+        stalled_since = time.monotonic()
+        while ring.backlog >= ring.capacity // 2:
+            if ring.writer_failed:
+                return  # the push below raises and the run faults
+            if ring.consumed != consumed:
+                consumed = ring.consumed
+                stalled_since = time.monotonic()
+            elif time.monotonic() - stalled_since > 2.0:
+                return  # the writer made no progress for 2 s: stalled or dead
+            time.sleep(0.002)
+
+    def summary(self) -> dict[str, Any]:
+        n = self.ticks
+        run = self.run_
+        lat = np.frombuffer(self.lateness, dtype=np.int64)[:n]
+        work = np.frombuffer(self.work, dtype=np.int64)[:n]
+        def pct(a: np.ndarray, p: float) -> float | None:
+            return round(float(np.percentile(a, p)) / 1000.0, 3) if a.size else None
+        closed = not run.kind.open_loop
+        return {
+            "run_id": run.run_id,
+            "kind": run.kind.name,
+            "status": self.state.value,
+            "stop_reason": self.stop_reason,
+            "ticks": n,
+            "rate_hz": run.rate_hz,
+            "duration_s": n / run.rate_hz,
+            "planned_duration_s": run.duration_s,
+            "pacing": self.pacing.value,
+            "rms_tracking_error_m": math.sqrt(self.sum_sq_err / n) if closed and n else None,
+            "max_abs_tracking_error_m": self.max_abs_err if closed and n else None,
+            "max_abs_pendulum_rad": self.max_abs_theta if n else None,
+            "max_abs_volts": self.max_abs_volts,
+            "late_ticks": self.late_ticks,
+            "overrun_warnings": self.overrun_events,
+            "lateness_p50_us": pct(lat, 50),
+            "lateness_p99_us": pct(lat, 99),
+            "lateness_p999_us": pct(lat, 99.9),
+            "lateness_max_us": round(float(lat.max()) / 1000.0, 3) if n else None,
+            "work_p50_us": pct(work, 50),
+            "work_p99_us": pct(work, 99),
+            "work_max_us": round(float(work.max()) / 1000.0, 3) if n else None,
+            "faults": [self.safety.fault.as_dict()] if self.safety.fault else [],
+        }
+
+
+def execute_run(
+    run: ResolvedRun,
+    backend: Backend,
+    ring: TickRing,
+    control: LoopControl,
+    *,
+    pipeline: Any | None = None,
+    on_armed: Callable[[dict[str, Any]], None] | None = None,
+    signals: LoopSignals | None = None,
+) -> LoopOutcome:
+    """Run one resolved run on ``backend``, handing every tick to ``ring``; 0 V on every exit.
+
+    Everything that can be refused is refused before the backend is armed: the pacing, the rate
+    (above ``backend.max_rate_hz`` or shorter than the measured per-tick work), the controller config.
+    ``on_armed`` is called once the backend is armed, just before the first tick.
+    """
+    cfg = run.config
+    if run.rate_hz > backend.max_rate_hz * (1 + 1e-9):
+        raise RunRefused(
+            f"rate_hz: {run.rate_hz:g} Hz is above what backend {backend.name!r} can pace "
+            f"({backend.max_rate_hz:g} Hz)"
+        )
+    pacing = choose_pacing(cfg.loop.pacing, backend.clock, run.spec.realtime, backend.name)
+    if pipeline is None:
+        from controllers.pipeline import ControlPipeline
+
+        pipeline = ControlPipeline.from_config(cfg)
+    if tuple(getattr(pipeline, "record", ())) and len(pipeline.record) != len(CONTROL_FIELDS):
+        raise ConfigError(
+            f"pipeline record has {len(pipeline.record)} fields, expected {len(CONTROL_FIELDS)}"
+        )
+    backend.configure(period_s=run.period_s, on_blocks=run.spec.on_blocks)
+    measured_us: float | None = None
+    if pacing is not Pacing.SIMULATED:
+        ctrl_ns, read_ns = measure_work_ns(pipeline, backend, open_loop=run.kind.open_loop)
+        work_ns = ctrl_ns + read_ns
+        measured_us = work_ns / 1000.0
+        if work_ns > 0.9 * run.period_ns:
+            raise RunRefused(
+                f"rate_hz: {run.rate_hz:g} Hz is impossible here: the period ({run.period_ns / 1000:.0f} µs) "
+                f"is shorter than the measured per-tick work (≈{work_ns / 1000:.0f} µs: controller "
+                f"{ctrl_ns / 1000:.0f} µs, read {read_ns / 1000:.0f} µs); at most ≈"
+                f"{0.9e9 / work_ns:.0f} Hz on this machine"
+            )
+        if read_ns:
+            backend.configure(period_s=run.period_s, on_blocks=run.spec.on_blocks)  # back to t = 0
+    pipeline.reset()
+    own_signals = signals is None
+    sig = signals if signals is not None else LoopSignals(control)
+    loop = _RunLoop(run, backend, pipeline, ring, control, sig, pacing)
+    words = control.words
+    if words[Ctl.ESTOP]:
+        raise RunRefused("an e-stop is latched: reset the rig first")
+    tuning = tune_process(
+        timer_slack_ns=cfg.loop.timer_slack_ns,
+        cpu=cfg.loop.cpu,
+        sched_fifo=cfg.loop.sched_fifo and pacing is not Pacing.SIMULATED,
+        priority=cfg.loop.sched_priority,
+    )
+    gc_was_enabled = gc.isenabled()
+    # collect and freeze now, before arming: a full collection can take tens of ms
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    ctx = sig.installed() if own_signals else _null_context(sig)
+    with ctx:
+        armed = False
+        try:
+            backend.arm()
+            armed = True
+            words[Ctl.ARMED] = 1.0
+            words[Ctl.RUN_STATE] = RUN_STATES.index(RunState.RUNNING)
+            ring.push_event("run_start", {
+                "run_id": run.run_id, "kind": run.kind.name, "rate_hz": run.rate_hz,
+                "duration_s": run.duration_s, "pacing": pacing.value, "backend": backend.name,
+                "on_blocks": run.spec.on_blocks, "tuning": tuning.as_dict(),
+                "measured_work_us": measured_us, "label": run.spec.label,
+            })
+            if on_armed is not None:
+                on_armed(
+                    {"pacing": pacing.value, "tuning": tuning.as_dict(), "measured_work_us": measured_us}
+                )
+            loop.run()
+        except BaseException as err:  # an exception inside the loop: 0 V first, then report
+            _zero(backend)
+            if not armed:
+                raise  # arming failed: nothing moved; the caller reports a refused run
+            if isinstance(err, (KeyboardInterrupt, SystemExit, _Wake)):
+                loop.state = RunState.ABORTED
+                loop.stop_reason = type(err).__name__
+            else:
+                loop.safety.latch(FaultCode.INTERNAL, 0.0, f"{type(err).__name__}: {err}")
+                loop.state = RunState.FAILED
+                loop.stop_reason = "internal error"
+                if not isinstance(err, Exception):
+                    raise
+        finally:
+            _zero(backend)
+            with suppress(LabError):
+                backend.disarm()
+            words[Ctl.ARMED] = 0.0
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
+            untune_process(tuning)
+    fault = loop.safety.fault
+    if fault is not None:
+        words[Ctl.FAULT] = float(int(fault.code))
+        with suppress(LogError):
+            ring.push_event("fault", fault.as_dict())
+    summary = loop.summary()
+    with suppress(LogError):
+        ring.push_event("run_stop", {"status": loop.state.value, "reason": loop.stop_reason,
+                                     "ticks": loop.ticks})
+    words[Ctl.RUN_STATE] = RUN_STATES.index(loop.state)
+    return LoopOutcome(
+        state=loop.state,
+        ticks=loop.ticks,
+        faults=[fault] if fault is not None else [],
+        stop_reason=loop.stop_reason,
+        summary=summary,
+        pacing=pacing,
+        measured_work_us=measured_us,
+    )
+
+
+@contextmanager
+def _null_context(sig: LoopSignals) -> Iterator[LoopSignals]:
+    yield sig
+
+
+def _zero(backend: Backend) -> None:
+    """Write 0 V if the backend is armed; never raise (this runs on the way out of every path)."""
+    try:
+        if backend.armed:
+            backend.write(0.0)
+    except Exception:
+        pass

@@ -1,0 +1,269 @@
+"""Runs as plain data: what to run (:class:`RunSpec`), how it went (:class:`RunResult`).
+
+A run is described completely before anything moves, validated by :func:`resolve_run`, and executed by
+the loop (:mod:`labd.loop`) inside the rig's own process (:mod:`labd.rig`). Kinds are open: a closed-loop
+trajectory, or an open-loop voltage profile for system identification; others register with
+:func:`register_run_kind`.
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+import math
+import secrets
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from labd.config import LabConfig, load_config
+from labd.errors import ConfigError
+
+
+class RunState(enum.Enum):
+    """Lifecycle of one run (and of the rig's current run slot)."""
+
+    IDLE = "idle"
+    STARTING = "starting"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    DONE = "done"
+    FAILED = "failed"
+    ABORTED = "aborted"
+
+    @property
+    def finished(self) -> bool:
+        return self in (RunState.DONE, RunState.FAILED, RunState.ABORTED)
+
+
+@dataclass(frozen=True, slots=True)
+class RunKind:
+    """What a kind of run needs: an open-loop profile or a control law; a balancing pendulum or not."""
+
+    name: str
+    open_loop: bool  # the command comes from RunSpec.profile, not from the control law
+    balancing: bool  # the pendulum is held upright: the pendulum angle limit applies
+    description: str = ""
+
+
+RUN_KINDS: dict[str, RunKind] = {}
+
+
+def register_run_kind(kind: RunKind) -> RunKind:
+    """Add (or replace) a run kind; returns it."""
+    RUN_KINDS[kind.name] = kind
+    return kind
+
+
+register_run_kind(RunKind("trajectory", open_loop=False, balancing=True, description="closed-loop tracking"))
+register_run_kind(RunKind("sysid_step", open_loop=True, balancing=False, description="voltage steps (5.27)"))
+register_run_kind(RunKind("friction_ramp", open_loop=True, balancing=False, description="slow voltage ramps"))
+
+
+def run_kind(name: str) -> RunKind:
+    try:
+        return RUN_KINDS[name]
+    except KeyError:
+        raise ConfigError(f"unknown run kind {name!r}; known: {', '.join(sorted(RUN_KINDS))}") from None
+
+
+@dataclass(frozen=True)
+class VoltageProfile:
+    """An open-loop command: segments of (duration_s, start_volts, end_volts), linear within each.
+
+    A constant segment (start == end) is a step or a rest; a sloped one a ramp. After the last segment
+    the command is 0 V.
+    """
+
+    segments: tuple[tuple[float, float, float], ...]
+
+    def __post_init__(self) -> None:
+        segs = tuple((float(d), float(a), float(b)) for d, a, b in self.segments)
+        if not segs:
+            raise ConfigError("voltage profile: no segments")
+        for i, (d, a, b) in enumerate(segs):
+            if not (math.isfinite(d) and d > 0):
+                raise ConfigError(f"voltage profile segment {i}: duration {d!r} is not > 0 (seconds)")
+            if not (math.isfinite(a) and math.isfinite(b)):
+                raise ConfigError(f"voltage profile segment {i}: volts ({a!r}, {b!r}) are not finite")
+        object.__setattr__(self, "segments", segs)
+        ends: list[float] = []
+        t = 0.0
+        for d, _, _ in segs:
+            t += d
+            ends.append(t)
+        object.__setattr__(self, "_ends", tuple(ends))
+
+    @classmethod
+    def from_segments(cls, segments: Sequence[Sequence[float]]) -> VoltageProfile:
+        out: list[tuple[float, float, float]] = []
+        for i, seg in enumerate(segments):
+            if len(seg) != 3:
+                raise ConfigError(
+                    f"voltage profile segment {i}: {list(seg)!r} is not (duration_s, start_volts, end_volts)"
+                )
+            out.append((float(seg[0]), float(seg[1]), float(seg[2])))
+        return cls(tuple(out))
+
+    @property
+    def duration_s(self) -> float:
+        ends: tuple[float, ...] = object.__getattribute__(self, "_ends")
+        return ends[-1]
+
+    @property
+    def max_abs_volts(self) -> float:
+        return max(max(abs(a), abs(b)) for _, a, b in self.segments)
+
+    def volts_at(self, t_s: float) -> float:
+        """The command at ``t_s`` seconds after the run started (0 V before 0 and after the end)."""
+        ends: tuple[float, ...] = object.__getattribute__(self, "_ends")
+        if t_s < 0.0 or t_s >= ends[-1]:
+            return 0.0
+        i = bisect.bisect_right(ends, t_s)
+        d, a, b = self.segments[i]
+        t0 = ends[i] - d
+        return a + (b - a) * ((t_s - t0) / d)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"segments": self.segments}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        object.__setattr__(self, "segments", tuple(state["segments"]))
+        self.__post_init__()
+
+
+@dataclass
+class RunSpec:
+    """One run, as data. ``None`` fields take the config's value."""
+
+    kind: str = "trajectory"
+    duration_s: float | None = None  # default: loop.duration_s, or the profile's duration
+    rate_hz: float | None = None  # default: loop.rate_hz
+    controller: str | None = None  # dla | linear | lqr (default: controller.kind)
+    antistiction: bool | None = None  # default: antistiction.enabled
+    overrides: list[str] = field(default_factory=list)  # section.key=value, as --set
+    realtime: bool | None = None  # None: the backend's own clock; True: host-paced; False: fast
+    out: Path | None = None  # log path (default: <log.dir>/<run_id>.mcap)
+    on_blocks: bool = False  # pendulum locked, cart lifted (system identification)
+    profile: VoltageProfile | None = None  # open-loop command (sysid kinds)
+    label: str = ""
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """How a run ended: its state, where its log is, and the summary (see :data:`SUMMARY_KEYS`)."""
+
+    run_id: str
+    state: RunState
+    log_path: Path | None
+    summary: dict[str, Any]
+
+
+#: keys every run summary has (issue 4 item 2); values are None where they do not apply
+SUMMARY_KEYS: tuple[str, ...] = (
+    "run_id",
+    "log",
+    "status",
+    "ticks",
+    "ticks_logged",
+    "rate_hz",
+    "duration_s",
+    "rms_tracking_error_m",
+    "max_abs_tracking_error_m",
+    "max_abs_pendulum_rad",
+    "max_abs_volts",
+    "late_ticks",
+    "lateness_p50_us",
+    "lateness_p99_us",
+    "lateness_max_us",
+    "work_p99_us",
+    "faults",
+)
+
+
+@dataclass(frozen=True)
+class ResolvedRun:
+    """A validated run: the spec, the run's own config (overrides applied) and what follows from them."""
+
+    run_id: str
+    spec: RunSpec
+    kind: RunKind
+    config: LabConfig
+    rate_hz: float
+    duration_s: float
+    n_ticks: int
+    log_path: Path
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def period_ns(self) -> int:
+        return round(1e9 / self.rate_hz)
+
+
+def new_run_id(kind: str) -> str:
+    """A sortable, unique run id: ``20261214-174715-trajectory-3fa2``."""
+    return f"{time.strftime('%Y%m%d-%H%M%S', time.gmtime())}-{kind}-{secrets.token_hex(2)}"
+
+
+def resolve_run(config: LabConfig, spec: RunSpec, *, run_id: str | None = None) -> ResolvedRun:
+    """Validate a spec against a config (before anything moves) and derive the run's own config.
+
+    Raises :class:`ConfigError` naming the bad field and its limit.
+    """
+    kind = run_kind(spec.kind)
+    overrides = list(spec.overrides)
+    if spec.controller is not None:
+        if kind.open_loop:
+            raise ConfigError(f"run kind {kind.name!r} is open-loop: it takes no controller")
+        overrides.append(f"controller.kind={spec.controller}")
+    if spec.antistiction is not None:
+        overrides.append(f"antistiction.enabled={'true' if spec.antistiction else 'false'}")
+    if spec.rate_hz is not None:
+        overrides.append(f"loop.rate_hz={_toml_float(spec.rate_hz, 'rate_hz', 'Hz')}")
+    if kind.open_loop:
+        if spec.profile is None:
+            raise ConfigError(f"run kind {kind.name!r} needs a voltage profile")
+    elif spec.profile is not None:
+        raise ConfigError(f"run kind {kind.name!r} is closed-loop: it takes no voltage profile")
+    if spec.duration_s is not None:
+        duration = _finite(spec.duration_s, "duration_s", "s")
+        if duration <= 0:
+            raise ConfigError(f"duration_s: {spec.duration_s!r} is not > 0 (s)")
+    elif spec.profile is not None:
+        duration = spec.profile.duration_s
+    else:
+        duration = config.loop.duration_s
+    overrides.append(f"loop.duration_s={_toml_float(duration, 'duration_s', 's')}")
+    run_config = load_config(base=config.to_toml_dict(), overrides=overrides)
+    rate = run_config.loop.rate_hz
+    if spec.profile is not None and spec.profile.max_abs_volts > run_config.safety.max_volts:
+        raise ConfigError(
+            f"profile: {spec.profile.max_abs_volts:g} V is beyond safety.max_volts "
+            f"{run_config.safety.max_volts:g} V"
+        )
+    n_ticks = round(duration * rate)
+    if n_ticks < 1:
+        raise ConfigError(f"duration_s: {duration!r} s is shorter than one tick at {rate:g} Hz")
+    rid = run_id or new_run_id(kind.name)
+    log_path = Path(spec.out) if spec.out is not None else Path(run_config.log.dir) / f"{rid}.mcap"
+    return ResolvedRun(rid, spec, kind, run_config, rate, duration, n_ticks, log_path)
+
+
+def _finite(value: float, name: str, unit: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name}: {value!r} is not a number ({unit})") from None
+    if not math.isfinite(v):
+        raise ConfigError(f"{name}: {value!r} is not finite ({unit})")
+    return v
+
+
+def _toml_float(value: float, name: str, unit: str) -> str:
+    return repr(_finite(value, name, unit))

@@ -1,0 +1,86 @@
+"""``labd serve``: the REST API on uvicorn, systemd notifications, and a clean exit on SIGTERM/SIGINT.
+
+The FastAPI lifespan opens the rig (held disarmed at 0 V) before the socket accepts requests and
+closes it after the last request: on SIGTERM or SIGINT uvicorn stops accepting, the lifespan stops
+the active run (ramp to 0 V, log finished), closes the rig and the process exits 0.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+from collections.abc import Generator
+from types import FrameType
+
+import uvicorn
+
+from labd.api import create_app
+from labd.api.auth import read_token
+from labd.api.notify import Notifier
+from labd.config import LabConfig
+
+#: seconds uvicorn waits for open requests (a live stream, a log download) before closing them
+GRACEFUL_SHUTDOWN_S = 3
+
+
+class _Server(uvicorn.Server):
+    """uvicorn's server without its habit of re-raising the captured signal after a graceful exit.
+
+    uvicorn re-raises SIGTERM once it has shut down so the process dies "by" the signal (exit 143);
+    a systemd service that stopped cleanly should exit 0, so labd swallows it once the rig is at 0 V.
+    """
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Generator[None, None, None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        handled = (signal.SIGINT, signal.SIGTERM)
+        original = {sig: signal.signal(sig, self._on_signal) for sig in handled}
+        try:
+            yield
+        finally:
+            for sig, handler in original.items():
+                signal.signal(sig, handler)
+
+    def _on_signal(self, sig: int, frame: FrameType | None) -> None:
+        # tell the daemon first: its monitor thread ramps the active run to 0 V at once, instead of
+        # after uvicorn has drained open requests (a live stream can hold them for seconds)
+        daemon = getattr(getattr(self.config.app, "state", None), "daemon", None)
+        if daemon is not None:
+            daemon.request_shutdown()
+        self.handle_exit(sig, frame)
+
+
+def serve(config: LabConfig, *, host: str | None = None, port: int | None = None) -> int:
+    """Run the daemon until SIGTERM/SIGINT; returns the exit status (0 after a clean stop).
+
+    Refuses to start (ConfigError naming the key) when the token file is missing or too open.
+    """
+    token = read_token(config.api.token_file)
+    notifier = Notifier()
+    app = create_app(config, token=token, notifier=notifier)
+    uv_config = uvicorn.Config(
+        app,
+        host=host or config.api.host,
+        port=port or config.api.port,
+        lifespan="on",
+        log_level="info",
+        access_log=False,
+        timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
+        ws="none",
+    )
+    server = _Server(uv_config)
+    try:
+        server.run()
+    finally:
+        notifier.close()
+    started = getattr(app.state, "started", False)
+    if not started:
+        # the lifespan failed (rig would not open, config rejected): say so and exit non-zero
+        error = getattr(app.state, "startup_error", None)
+        print(f"labd: error: daemon did not start: {error or 'see the log above'}", file=sys.stderr)
+        return 2
+    return 0

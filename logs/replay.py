@@ -1,0 +1,293 @@
+"""Offline replay: put a logged run back through the same observer and controller code.
+
+:func:`rerun` builds a fresh :class:`~controllers.pipeline.ControlPipeline` from the config the run
+logged (plus optional ``--set`` overrides) and feeds it, tick by tick, exactly what the loop fed the
+live one: the logged raw encoder counts, the previous tick's applied volts (``prev_applied_volts``)
+and the tick time ``t_ns · 1e-9``. With nothing changed the recomputed CONTROL_FIELDS are bit-identical
+to the logged ones (the pipeline is pure and deterministic), which checks that the log, the config and
+the code agree. With overrides it answers "what would the controller have commanded with these
+constants, on these measurements" — an open-loop question: the plant does not react to the new
+commands.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from labd.config import LabConfig, apply_override, validate_config
+from labd.errors import ControllerFault, LogError
+from logs.reader import RunLog
+from logs.record import CONTROL_FIELDS, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
+
+#: CONTROL_FIELDS the observer step fills (compared on every tick, even where the law did not run)
+OBSERVER_FIELDS: tuple[str, ...] = (
+    "x_m",
+    "theta_rad",
+    "x_hat_m",
+    "dx_hat_mps",
+    "theta_hat_rad",
+    "dtheta_hat_radps",
+)
+
+
+@dataclass
+class RerunResult:
+    """What a rerun found: the largest difference from the logged outputs, field by field."""
+
+    ticks: int
+    law_ticks: int  # ticks where the law ran (closed-loop ticks without a fault)
+    max_abs_diff: float  # over every compared field and tick
+    exact: bool  # every compared value bit-identical
+    field_max_abs_diff: dict[str, float]
+    first_mismatch_tick: int | None
+    overrides: list[str]
+    open_loop: bool
+    controller: str
+    seconds: float  # wall time of the rerun
+    stopped_early: str | None = None  # a ControllerFault the rerun hit (with overrides)
+    records: np.ndarray = field(repr=False, default_factory=lambda: np.empty(0, dtype=TICK_DTYPE))
+
+    @property
+    def ticks_per_s(self) -> float:
+        return self.ticks / self.seconds if self.seconds > 0 else float("inf")
+
+    def volts_cmd_change(self, logged: np.ndarray) -> dict[str, float]:
+        """How much the recomputed command differs from the logged one (law ticks only)."""
+        mask = _law_mask(logged, self.open_loop)[: len(self.records)]
+        if not mask.any():
+            return {"max_abs_v": 0.0, "rms_v": 0.0}
+        d = self.records["volts_cmd"][mask] - logged["volts_cmd"][: len(self.records)][mask]
+        return {"max_abs_v": float(np.max(np.abs(d))), "rms_v": float(np.sqrt(np.mean(d * d)))}
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "law_ticks": self.law_ticks,
+            "max_abs_diff": self.max_abs_diff,
+            "exact": self.exact,
+            "field_max_abs_diff": self.field_max_abs_diff,
+            "first_mismatch_tick": self.first_mismatch_tick,
+            "overrides": self.overrides,
+            "open_loop": self.open_loop,
+            "controller": self.controller,
+            "ticks_per_s": self.ticks_per_s,
+            "stopped_early": self.stopped_early,
+        }
+
+
+def logged_config(log: RunLog, overrides: Sequence[str] = ()) -> LabConfig:
+    """The config the run logged, validated, with ``section.key=value`` overrides applied."""
+    raw = log.config
+    if not raw:
+        raise LogError(f"{log.path} has no logged config: it cannot be rerun")
+    raw = _deep_copy(raw)
+    for item in overrides:
+        apply_override(raw, item)
+    return validate_config(raw, where=f"{log.path} (logged config)")
+
+
+def _law_mask(ticks: np.ndarray, open_loop: bool) -> np.ndarray:
+    if open_loop:
+        return np.zeros(len(ticks), dtype=bool)
+    return np.asarray(ticks["fault"] == 0)
+
+
+def rerun(
+    log: RunLog,
+    overrides: Sequence[str] = (),
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> RerunResult:
+    """Feed the logged counts and applied volts through a fresh pipeline; compare with the log."""
+    from controllers.pipeline import ControlPipeline
+
+    config = logged_config(log, overrides)
+    md = log.run_metadata
+    kind = md.get("kind", "trajectory")
+    open_loop = _is_open_loop(kind)
+    controller = md.get("controller")
+    controller = None if controller in (None, "", "null", "None") else controller.strip('"')
+    antistiction = _bool_or_none(md.get("antistiction"))
+    pipeline = ControlPipeline.from_config(
+        config,
+        controller=None if open_loop else controller,
+        antistiction=antistiction,
+    )
+    ticks = log.ticks()
+    n = len(ticks)
+    law = _law_mask(ticks, open_loop)
+    out = ticks.copy()
+    control_out = np.empty((n, len(CONTROL_FIELDS)), dtype=np.float64)
+    cart = ticks["cart_counts"].tolist()
+    pend = ticks["pendulum_counts"].tolist()
+    applied = ticks["volts_applied"].tolist()
+    t_ns = ticks["t_ns"].tolist()
+    law_list = law.tolist()
+    record = pipeline.record
+    observe = pipeline.observe
+    control = pipeline.control
+    stopped: str | None = None
+    t0 = time.perf_counter()
+    prev = 0.0
+    done = 0
+    step = max(1, n // 100)
+    for k in range(n):
+        observe(cart[k], pend[k], prev)
+        if law_list[k]:
+            try:
+                control(t_ns[k] * 1e-9)  # the loop's t_s = t_ns * 1e-9 with t_ns an int
+            except ControllerFault as err:
+                stopped = f"tick {k} (t = {t_ns[k] * 1e-9:.4f} s): {err}"
+                control_out[k] = record
+                done = k + 1
+                break
+        control_out[k] = record
+        prev = applied[k]
+        done = k + 1
+        if progress is not None and k % step == 0:
+            progress(k, n)
+    seconds = time.perf_counter() - t0
+    if progress is not None:
+        progress(done, n)
+    out = out[:done]
+    for j, name in enumerate(CONTROL_FIELDS):
+        out[name] = control_out[:done, j]
+    field_diff, exact, first = _compare(ticks[:done], out, law[:done])
+    return RerunResult(
+        ticks=done,
+        law_ticks=int(law[:done].sum()),
+        max_abs_diff=max(field_diff.values()) if field_diff else 0.0,
+        exact=exact,
+        field_max_abs_diff=field_diff,
+        first_mismatch_tick=first,
+        overrides=list(overrides),
+        open_loop=open_loop,
+        controller=pipeline.controller_name if not open_loop else "open-loop",
+        seconds=seconds,
+        stopped_early=stopped,
+        records=out,
+    )
+
+
+def _compare(
+    logged: np.ndarray, new: np.ndarray, law: np.ndarray
+) -> tuple[dict[str, float], bool, int | None]:
+    diffs: dict[str, float] = {}
+    exact = True
+    first: int | None = None
+    for name in CONTROL_FIELDS:
+        a = logged[name]
+        b = new[name]
+        rows = np.ones(len(a), dtype=bool) if name in OBSERVER_FIELDS else law
+        if not rows.any():
+            continue
+        a, b = a[rows], b[rows]
+        same = a.view(np.uint64) == b.view(np.uint64)
+        if not same.all():
+            exact = False
+            idx = int(np.flatnonzero(rows)[np.argmin(same)])
+            first = idx if first is None else min(first, idx)
+        with np.errstate(invalid="ignore"):
+            d = np.abs(a - b)
+        d = np.where(same, 0.0, d)
+        diffs[name] = float(np.nanmax(d)) if np.isfinite(d).any() else float("inf")
+        if np.isnan(d).any():
+            diffs[name] = float("inf")
+    return diffs, exact, first
+
+
+def _is_open_loop(kind: str) -> bool:
+    try:
+        from labd.runs import RUN_KINDS
+
+        if kind in RUN_KINDS:
+            return bool(RUN_KINDS[kind].open_loop)
+    except ImportError:
+        pass
+    return kind in ("sysid_step", "friction_ramp")
+
+
+def _bool_or_none(text: str | None) -> bool | None:
+    if text is None:
+        return None
+    t = text.strip().lower()
+    if t in ("true", "1"):
+        return True
+    if t in ("false", "0"):
+        return False
+    return None
+
+
+def _deep_copy(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _deep_copy(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_deep_copy(v) for v in obj]
+    return obj
+
+
+def write_csv(ticks: np.ndarray, path: str | Path) -> Path:
+    """Every /tick field as CSV: one header row of field names, exact (round-trip) numbers."""
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        with open(p, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(TICK_FIELD_NAMES)
+            cols = []
+            for name, kind in TICK_FIELDS:
+                col = ticks[name]
+                cols.append(col.tolist() if kind == "i8" else [repr(v) for v in col.tolist()])
+            w.writerows(zip(*cols, strict=True))
+    except OSError as err:
+        raise LogError(f"cannot write {p}: {err.strerror or err}") from err
+    return p
+
+
+def run_summary_rows(log: RunLog) -> list[tuple[str, str]]:
+    """The run summary as (key, value) text rows, most useful first."""
+    s = log.summary
+    order = [
+        "run_id",
+        "status",
+        "log_status",
+        "ticks",
+        "ticks_logged",
+        "rate_hz",
+        "duration_s",
+        "rms_tracking_error_m",
+        "max_abs_tracking_error_m",
+        "max_abs_pendulum_rad",
+        "max_abs_volts",
+        "late_ticks",
+        "lateness_p50_us",
+        "lateness_p99_us",
+        "lateness_max_us",
+        "work_p99_us",
+        "faults",
+    ]
+    keys = [k for k in order if k in s] + sorted(k for k in s if k not in order)
+    return [(k, _fmt(s[k])) for k in keys]
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+__all__ = [
+    "OBSERVER_FIELDS",
+    "RerunResult",
+    "logged_config",
+    "rerun",
+    "run_summary_rows",
+    "write_csv",
+]

@@ -1,0 +1,44 @@
+"""On-blocks data straight from the simulator, tick by tick, without the loop process.
+
+For benchmarks and quick studies: the same read → write sequence and zero-order hold as the loop, but
+no log. Real runs go through :mod:`sysid.acquire` (the loop, logged to MCAP).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hw.base import StatusFlags
+from labd.config import LabConfig
+from labd.runs import VoltageProfile
+from logs.record import TICK_DTYPE
+from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData
+from sysid.design import FrictionTestDesign, StepTestDesign
+
+
+def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesign) -> OnBlocksData:
+    """Drive the simulator on blocks with a design's profile: read a sample, then write that tick's volts."""
+    from hw.sim import SimBackend
+
+    rate = config.loop.rate_hz
+    period = 1.0 / rate
+    profile = VoltageProfile.from_segments(design.segments())
+    n = round(profile.duration_s * rate)
+    ticks = np.zeros(n, dtype=TICK_DTYPE)
+    saturated = int(StatusFlags.SATURATED)
+    backend = SimBackend(config)
+    with backend:
+        backend.configure(period_s=period, on_blocks=True)
+        backend.arm()
+        for k in range(n):
+            sample = backend.read()
+            volts = profile.volts_at(k * period)
+            backend.write(volts)
+            row = ticks[k]
+            row["t_ns"] = sample.t_ns
+            row["seq"] = sample.seq
+            row["cart_counts"] = sample.cart_counts
+            row["status"] = int(sample.status) | (saturated if backend.saturated else 0)
+            row["volts_applied"] = volts
+    kind = STEP_KIND if isinstance(design, StepTestDesign) else FRICTION_KIND
+    return OnBlocksData.from_ticks(ticks, config, run_id="direct", kind=kind, metadata={"backend": "sim"})

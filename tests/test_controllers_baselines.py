@@ -1,0 +1,63 @@
+"""The baselines behind the same interface: the appendix's linear feedback and the LQR."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+import pytest
+
+from controllers.base import LAW_FIELDS
+from controllers.closed_loop import simulate
+from controllers.linear import LinearFeedback, LqrFeedback, lqr_gain
+from controllers.model import CartPendulumModel
+from controllers.observer import discretize
+from controllers.pipeline import ControlPipeline
+from labd.config import load_config
+from logs.record import CONTROL_FIELDS
+
+LAB = load_config()
+MODEL = CartPendulumModel.from_config(LAB.rig.plant)
+
+
+def test_appendix_gains_stabilise_the_linearised_rig() -> None:
+    a, b = MODEL.linearized()
+    g = np.array(LAB.controller.linear.gains)  # on (x, ẋ, θ, θ̇)
+    k = np.array([[g[0], g[2], g[1], g[3]]])  # on (x, θ, ẋ, θ̇); V = +k·x
+    assert np.max(np.linalg.eigvals(a + b @ k).real) < 0
+
+
+def test_lqr_gain_matches_python_control() -> None:
+    period = 1 / 400
+    k = lqr_gain(MODEL, LAB.controller.lqr.q_diag, LAB.controller.lqr.r, period)
+    a, b = MODEL.linearized()
+    a_d, b_d = discretize(a, b, period)
+    k_ref, _, _ = control.dlqr(
+        a_d, b_d, np.diag(LAB.controller.lqr.q_diag), np.array([[LAB.controller.lqr.r]])
+    )
+    np.testing.assert_allclose(k, np.asarray(k_ref), rtol=1e-8)
+    assert np.max(np.abs(np.linalg.eigvals(a_d - b_d @ k))) < 1
+
+
+def test_baselines_use_the_tracking_error() -> None:
+    rec = [0.0] * len(CONTROL_FIELDS)
+    lin = LinearFeedback([1.0, 2.0, 3.0, 4.0])
+    assert lin.command(0.3, 0.1, 0.5, 0.2, 0.1, 0.4, 9.0, 1 / 400, rec) == pytest.approx(
+        1.0 * 0.2 + 2.0 * 0.1 + 3.0 * 0.1 + 4.0 * 0.2
+    )
+    lqr = LqrFeedback(MODEL, [2500.0, 100.0, 0.0, 0.0], 1.0, 1 / 400)
+    assert lqr.command(0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 1 / 400, rec) == 0.0
+    assert all(v == 0.0 for v in rec[LAW_FIELDS])
+
+
+@pytest.mark.parametrize("controller", ["linear", "lqr"])
+def test_baselines_track_with_antistiction_under_friction(controller: str) -> None:
+    res = simulate(LAB, controller=controller, antistiction=True, duration_s=30.0)
+    assert res.fault is None and not res.diverged
+    assert res.rms_error_m < 0.03
+    ff = res.field("volts_antistiction")
+    assert np.count_nonzero(ff) > 0  # the same anti-stiction option acts for the baselines
+
+
+def test_pipeline_builds_every_law() -> None:
+    for kind in ("dla", "linear", "lqr"):
+        assert ControlPipeline.from_config(LAB, controller=kind).controller_name == kind

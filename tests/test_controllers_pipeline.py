@@ -1,0 +1,194 @@
+"""ControlPipeline: validation before anything runs, determinism, reset, the record contract, faults."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controllers.base import FIELD_INDEX
+from controllers.dla_cart import CartDla
+from controllers.model import CartPendulumParams
+from controllers.pipeline import ControlPipeline
+from hw.sim import SimBackend
+from labd.config import load_config
+from labd.errors import ConfigError, ControllerFault, TrajectoryError
+from logs.record import CONTROL_FIELDS
+
+
+def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:
+    """Drive the pipeline with a real SimBackend (with friction) and return every record."""
+    cfg = load_config(overrides=list(cfg_overrides))
+    backend = SimBackend(cfg)
+    backend.configure(period_s=pipe.period_s)
+    backend.arm()
+    out = []
+    prev = 0.0
+    try:
+        for k in range(n):
+            s = backend.read()
+            pipe.observe(s.cart_counts, s.pendulum_counts, prev)
+            v = max(-10.0, min(10.0, pipe.control(k * pipe.period_s)))
+            backend.write(v)
+            prev = v
+            out.append(list(pipe.record))
+    finally:
+        backend.close()
+    return out
+
+
+def test_record_layout_and_period() -> None:
+    cfg = load_config()
+    pipe = ControlPipeline.from_config(cfg)
+    assert pipe.period_s == 1.0 / cfg.loop.rate_hz
+    assert isinstance(pipe.record, list) and len(pipe.record) == len(CONTROL_FIELDS)
+    assert all(v == 0.0 for v in pipe.record)
+
+
+@pytest.mark.parametrize("controller", ["dla", "linear", "lqr"])
+def test_same_inputs_give_bit_identical_records(controller: str) -> None:
+    cfg = load_config()
+    a = ControlPipeline.from_config(cfg, controller=controller)
+    kick = ("sim.initial.pendulum_angle_rad=0.02",)
+    first = _run(a, 800, kick)
+    a.reset()
+    again = _run(a, 800, kick)
+    fresh = _run(ControlPipeline.from_config(cfg, controller=controller), 800, kick)
+    assert first == again == fresh  # exact equality of every float
+    # and the run did something: the cart moved and the law commanded voltage
+    x = [r[FIELD_INDEX["x_m"]] for r in first]
+    assert max(abs(v) for v in x) > 1e-3
+    assert max(abs(r[FIELD_INDEX["volts_cmd"]]) for r in first) > 0.01
+
+
+def test_replay_from_logged_inputs_reproduces_the_records() -> None:
+    """What replay --rerun does: feed the logged counts and applied volts back in."""
+    cfg = load_config()
+    live = ControlPipeline.from_config(cfg)
+    backend = SimBackend(cfg)
+    backend.configure(period_s=live.period_s)
+    backend.arm()
+    log = []
+    prev = 0.0
+    try:
+        for k in range(400):
+            s = backend.read()
+            live.observe(s.cart_counts, s.pendulum_counts, prev)
+            cmd = live.control(k * live.period_s)
+            applied = max(-10.0, min(10.0, cmd))
+            backend.write(applied)
+            log.append((s.cart_counts, s.pendulum_counts, prev, k * live.period_s, list(live.record)))
+            prev = applied
+    finally:
+        backend.close()
+    replay = ControlPipeline.from_config(cfg)
+    for cart, pend, prev_v, t, rec in log:
+        replay.observe(cart, pend, prev_v)
+        replay.control(t)
+        assert replay.record == rec
+
+
+def test_counts_are_converted_with_the_rig_encoders() -> None:
+    cfg = load_config(
+        overrides=["rig.encoders.cart_zero_counts=1000", "rig.encoders.pendulum_zero_counts=-20"]
+    )
+    pipe = ControlPipeline.from_config(cfg)
+    pipe.observe(1000 + 2000, -20 + 1024, 0.0)
+    assert pipe.record[FIELD_INDEX["x_m"]] == pytest.approx(0.1)
+    assert pipe.record[FIELD_INDEX["theta_rad"]] == pytest.approx(math.pi / 2)
+
+
+def test_antistiction_feedforward_and_observer_input() -> None:
+    """The command is law + V_ff; the observer sees the previous applied volts minus the previous V_ff."""
+    cfg = load_config()
+    pipe = ControlPipeline.from_config(cfg, controller="linear", antistiction=True)
+    pipe.observe(0, 0, 0.0)
+    pipe.observer.initialize([0.0, 0.0, 0.02, 0.0])  # moving forward at 2 cm/s
+    pipe.record[FIELD_INDEX["dx_hat_mps"]] = 0.02
+    cmd = pipe.control(0.0)
+    ff = pipe.record[FIELD_INDEX["volts_antistiction"]]
+    a = cfg.antistiction
+    want = (a.coulomb_pos_n + (a.static_pos_n - a.coulomb_pos_n) * math.exp(-4.0)) / cfg.rig.plant.a4_n_per_v
+    assert ff == pytest.approx(want, rel=1e-12)
+    assert cmd == pipe.record[FIELD_INDEX["volts_law"]] + ff
+    # next observe: the model input is applied − V_ff
+    est_before = list(pipe.observer.estimate)
+    pipe.observe(0, 0, cmd)
+    ref = pipe.observer
+    expect = [sum(ref._f[i][j] * est_before[j] for j in range(4)) + ref._g[i] * (cmd - ff) for i in range(4)]
+    assert pipe.observer.estimate == pytest.approx(expect, rel=1e-12, abs=1e-15)
+    off = ControlPipeline.from_config(cfg, antistiction=False)
+    off.observe(0, 0, 0.0)
+    off.control(0.0)
+    assert off.record[FIELD_INDEX["volts_antistiction"]] == 0.0 and not off.antistiction
+
+
+@pytest.mark.parametrize(
+    ("override", "error", "match"),
+    [
+        ("controller.dla.kdf=[[40, -50], [-50, 50]]", ConfigError, "not positive definite"),
+        ("controller.dla.kdf=[[40, -50], [-40, 75]]", ConfigError, "symmetric"),
+        ("lambda", ConfigError, "lambda"),
+        ("controller.dla.beta=0", ConfigError, "beta"),
+        ("observer.poles=[-10, -11, -12, 1]", ConfigError, "not stable"),
+        ("trajectory.amplitude_m=0.3", TrajectoryError, "travel"),
+        ("trajectory.omega_radps=6", TrajectoryError, "velocity"),
+    ],
+)
+def test_bad_configuration_is_refused_before_anything_runs(override: str, error: type, match: str) -> None:
+    if override == "lambda":
+        override = "controller.dla.lambda=[0.85, -1.7]"
+    with pytest.raises(error, match=match):
+        ControlPipeline.from_config(load_config(overrides=[override]))
+
+
+def test_unknown_controller_is_refused() -> None:
+    with pytest.raises(ConfigError, match="unknown controller"):
+        ControlPipeline.from_config(load_config(), controller="pid")
+
+
+def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
+    pipe = ControlPipeline.from_config(load_config())
+    pipe.observe_state(0.0, 1.1, 0.0, 0.0)  # θ ≈ 63°: the (2.19) singularity of the lab constants
+    with pytest.raises(ControllerFault, match="singularity"):
+        pipe.control(0.0)
+    assert all(math.isfinite(v) for v in pipe.record)
+
+
+def test_reset_restores_the_initial_controller_state() -> None:
+    cfg = load_config(overrides=["controller.dla.coriolis=appendix"])
+    pipe = ControlPipeline.from_config(cfg)
+    for k in range(5):
+        pipe.observe_state(0.0, 0.002, 0.0, 0.3)
+        pipe.control(k * pipe.period_s)
+    law = pipe.law
+    assert (law.kd11, law.kd12, law.kd22) != (40.0, -50.0, 75.0)  # type: ignore[attr-defined]
+    pipe.reset()
+    assert (law.kd11, law.kd12, law.kd22) == (40.0, -50.0, 75.0)  # type: ignore[attr-defined]
+    assert law.theta_d_rad == 0.0 and law.dtheta_d_radps == 0.0  # type: ignore[attr-defined]
+    assert pipe.observer.estimate == [0.0] * 4 and all(v == 0.0 for v in pipe.record)
+
+
+def test_robust_variant_keeps_kd_in_its_box_where_the_thesis_law_faults() -> None:
+    """Drive K_D hard along (2.20) with a swinging pendulum: robust stays in ±10 %, thesis faults."""
+    over = ["controller.dla.coriolis=appendix"]
+    plant = CartPendulumParams.from_config(load_config().rig.plant)
+    robust = CartDla(plant, load_config(overrides=over).controller.dla)
+    thesis = CartDla(plant, load_config(overrides=[*over, "controller.dla.variant=thesis"]).controller.dla)
+    rec = [0.0] * len(CONTROL_FIELDS)
+    kdf = np.array([40.0, -50.0, 75.0])
+    faulted_at = None
+    for k in range(4000):
+        state = (0.0, 0.3 * math.sin(0.02 * k), 0.0, 6.0 * math.cos(0.02 * k))
+        robust.command(*state, 0.0, 0.0, 0.0, 1 / 400, rec)
+        kd = np.array([robust.kd11, robust.kd12, robust.kd22])
+        assert np.all(np.abs(kd - kdf) <= 0.1 * np.abs(kdf) + 1e-9)
+        assert kd[0] * kd[2] - kd[1] ** 2 >= 0.5 * 500 - 1e-9
+        if faulted_at is None:
+            try:
+                thesis.command(*state, 0.0, 0.0, 0.0, 1 / 400, rec)
+            except ControllerFault as err:
+                assert "ran away" in str(err)
+                faulted_at = k
+    assert faulted_at is not None

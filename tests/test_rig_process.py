@@ -1,0 +1,155 @@
+"""The rig's own process: real-time runs, e-stop, stop, SIGTERM and kill -9 of the loop process."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labd.config import load_config
+from labd.errors import ConfigError, LifecycleError
+from labd.rig import RigBusyError, RigProcess
+from labd.runs import RunSpec, RunState
+from labd.safety import FaultCode
+from logs.reader import open_log
+
+
+@pytest.fixture(scope="module")
+def rig() -> Iterator[RigProcess]:
+    r = RigProcess(load_config()).start()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _wait_ticks(rig: RigProcess, n: int, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while rig.live()["ticks"] < n:
+        assert time.monotonic() < deadline, "the run did not reach the tick count in time"
+        time.sleep(0.01)
+
+
+@pytest.mark.realtime
+def test_realtime_5s_at_1khz_has_no_fault(rig: RigProcess, tmp_path: Path) -> None:
+    run_id = rig.submit(RunSpec(duration_s=5.0, rate_hz=1000.0, realtime=True, out=tmp_path / "rt.mcap"))
+    _wait_ticks(rig, 500)
+    st = rig.status()
+    assert st.run_id == run_id and st.run_state is RunState.RUNNING and st.armed
+    assert st.sample is not None and abs(st.sample["x_m"]) < 0.45
+    result = rig.wait(run_id, timeout=30)
+    s = result.summary
+    assert result.state is RunState.DONE and s["faults"] == []
+    assert s["ticks"] == s["ticks_logged"] == 5000 and s["pacing"] == "host"
+    ticks = open_log(result.log_path).ticks()
+    assert len(ticks) == 5000
+    # paced by the host clock: 5000 ticks of 1 ms of simulated time
+    assert ticks["t_ns"][-1] == 4999 * 1_000_000
+    assert s["lateness_p50_us"] is not None and s["lateness_p50_us"] < 500
+    assert not rig.status().armed
+
+
+def test_estop_latches_until_reset(rig: RigProcess, tmp_path: Path) -> None:
+    run_id = rig.submit(RunSpec(duration_s=5.0, rate_hz=400.0, realtime=True, out=tmp_path / "e.mcap"))
+    _wait_ticks(rig, 100)
+    latency = rig.estop(wait_s=2.0)
+    assert latency is not None and latency < 0.0025 + 0.05  # within a period (+ scheduling on a busy box)
+    result = rig.wait(run_id, timeout=10)
+    assert result.state is RunState.ABORTED
+    assert [f["name"] for f in result.summary["faults"]] == ["estop"]
+    ticks = open_log(result.log_path).ticks()
+    assert ticks["fault"][-1] == FaultCode.ESTOP and ticks["volts_applied"][-1] == 0.0
+    assert np.all(ticks["fault"][:-1] == 0)
+    assert [f["name"] for f in rig.status().faults] == ["estop"]
+    with pytest.raises(RigBusyError, match="fault is latched"):
+        rig.submit(RunSpec(duration_s=1.0))
+    rig.reset()
+    assert rig.status().faults == []
+    run_id = rig.submit(RunSpec(duration_s=0.5, realtime=False, out=tmp_path / "after.mcap"))
+    assert rig.wait(run_id, timeout=10).state is RunState.DONE
+
+
+def test_busy_while_a_run_is_active_and_stop_ramps_to_zero(rig: RigProcess, tmp_path: Path) -> None:
+    run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=400.0, realtime=True, out=tmp_path / "s.mcap"))
+    with pytest.raises(RigBusyError, match="is active"):
+        rig.submit(RunSpec(duration_s=1.0))
+    with pytest.raises(RigBusyError):
+        rig.reset()
+    _wait_ticks(rig, 200)
+    result = rig.stop_run(run_id, wait_s=10)
+    assert result is not None and result.state is RunState.ABORTED
+    assert result.summary["stop_reason"] == "stop requested" and result.summary["faults"] == []
+    ticks = open_log(result.log_path).ticks()
+    assert len(ticks) == result.summary["ticks"] == result.summary["ticks_logged"]
+    v = np.abs(ticks["volts_applied"])
+    ramp = v[-80:]  # safety.stop_ramp_s = 0.2 s at 400 Hz
+    envelope = v[-81] * (np.arange(79, -1, -1) / 80)
+    assert np.all(ramp <= envelope + 1e-12) and ramp[-1] == 0.0
+
+
+def test_bad_requests_are_refused_with_nothing_moving(rig: RigProcess, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="duration_s"):
+        rig.submit(RunSpec(duration_s=-1.0))
+    # a plant integrated at a 20 ns step costs ~2500 steps per 20 kHz tick: far more than 50 µs
+    slow_plant = RunSpec(
+        duration_s=1.0, rate_hz=20000.0, realtime=True, out=tmp_path / "no.mcap",
+        overrides=["sim.internal_step_s=2e-8"],
+    )
+    with pytest.raises(ConfigError, match=r"impossible here: the period \(50 µs\) is shorter than the"):
+        rig.submit(slow_plant, timeout=30)
+    assert not (tmp_path / "no.mcap").exists()
+    st = rig.status()
+    assert st.run_id is None and not st.armed and st.faults == []
+
+
+def test_sigterm_mid_run_leaves_zero_volts(tmp_path: Path) -> None:
+    with RigProcess(load_config()) as rig:
+        run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=400.0, realtime=True, out=tmp_path / "t.mcap"))
+        _wait_ticks(rig, 200)
+        assert rig.pid is not None
+        os.kill(rig.pid, signal.SIGTERM)
+        result = rig.wait(run_id, timeout=10)
+        assert result.state is RunState.ABORTED and result.summary["stop_reason"] == "signal SIGTERM"
+        ticks = open_log(result.log_path).ticks()
+        assert ticks["volts_applied"][-1] == 0.0 and np.any(ticks["volts_applied"][:-1] != 0.0)
+        assert len(ticks) == result.summary["ticks_logged"]
+        deadline = time.monotonic() + 5
+        while rig.alive and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not rig.alive  # the loop process exits after a SIGTERM, having left 0 V
+        with pytest.raises(LifecycleError):
+            rig.submit(RunSpec(duration_s=1.0))
+
+
+def test_kill_9_of_the_loop_process_leaves_a_readable_log(tmp_path: Path) -> None:
+    deaths: list[float] = []
+    rig = RigProcess(load_config(), on_death=lambda r: deaths.append(time.monotonic()))
+    rig.start()
+    try:
+        run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=1000.0, realtime=True, out=tmp_path / "k.mcap"))
+        _wait_ticks(rig, 1000)
+        assert rig.pid is not None
+        ticks_before = rig.live()["ticks"]
+        t_kill = time.monotonic()
+        os.kill(rig.pid, signal.SIGKILL)
+        result = rig.wait(run_id, timeout=20)
+        assert rig.death_detected_at is not None and rig.death_detected_at - t_kill < 0.1
+        assert deaths and not rig.alive
+        assert result.state is RunState.FAILED
+        assert result.summary["faults"][0]["name"] == "loop_died"
+        assert [f["name"] for f in rig.status().faults] == ["loop_died"]
+        log = open_log(result.log_path)
+        ticks = log.ticks()
+        # all but at most the last 0.2 s (200 ticks at 1 kHz) of what the loop had done
+        assert len(ticks) >= ticks_before - 200
+        assert len(ticks) == result.summary["ticks_logged"]
+        np.testing.assert_array_equal(ticks["seq"], np.arange(len(ticks)))
+        assert log.summary["status"] == "failed"
+        assert log.summary["faults"][0]["name"] == "loop_died"
+    finally:
+        rig.close()
