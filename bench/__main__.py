@@ -18,6 +18,8 @@ MODULES: list[str] = [
     "bench.sysid",
     "bench.loop",
     "bench.controllers",
+    "bench.api",
+    "bench.can",
 ]
 
 

@@ -53,10 +53,76 @@ def comparison(cfg: LabConfig, rates: tuple[float, ...] = (400.0, 5000.0)) -> li
                     AREA,
                     f"{label} @ {rate:g} Hz",
                     f"{res.rms_error_m * 1e3:.2f} mm RMS",
-                    "≤ 6 mm (DLA + ff)" if kind == "dla" and ff and not extra else "",
+                    "",
                     f"max|θ| {res.max_abs_theta_rad * 1e3:.1f} mrad, max|V| {res.max_abs_volts:.2f} V, "
                     f"{status}; "
                     f"observer poles {poles}",
+                )
+            )
+    return rows
+
+
+FAST_POLES = "observer.poles=[-30, -32, -34, -36]"
+OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
+
+
+def friction_study(cfg: LabConfig) -> list[Row]:
+    """Seven encoder zero offsets, 60 s at 400 Hz each: median/max RMS and failures (DESIGN §4)."""
+    rows = []
+    cases = [
+        ("DLA robust, poles −30…−36", "dla", [FAST_POLES]),
+        ("DLA robust, config poles", "dla", []),
+        (
+            "DLA thesis-exact, appendix Coriolis",
+            "dla",
+            ["controller.dla.variant=thesis", "controller.dla.coriolis=appendix"],
+        ),
+        ("DLA robust, appendix Coriolis", "dla", ["controller.dla.coriolis=appendix"]),
+        ("LQR, poles −30…−36", "lqr", [FAST_POLES]),
+    ]
+    for label, kind, extra in cases:
+        rms, fails = [], 0
+        for cart_off, pend_off in OFFSETS:
+            over = [
+                *extra,
+                f"sim.encoders.cart_offset_counts={cart_off}",
+                f"sim.encoders.pendulum_offset_counts={pend_off}",
+            ]
+            res = simulate(cfg, controller=kind, antistiction=True, overrides=over)
+            if res.diverged:
+                fails += 1
+            else:
+                rms.append(res.rms_error_m * 1e3)
+        value = f"{np.median(rms):.2f} mm median" if rms else "all failed"
+        note = f"max {max(rms):.2f} mm, {fails}/7 faulted or diverged" if rms else ""
+        rows.append(
+            Row(
+                AREA,
+                f"7 offsets: {label} + anti-stiction",
+                value,
+                "≤ 6 mm, 0 fail" if "−30" in label and kind == "dla" else "",
+                note,
+            )
+        )
+    return rows
+
+
+def limit_cycles(cfg: LabConfig) -> list[Row]:
+    """Resting, balancing cart (x_d = 0 after a 0.02 rad offset), friction on: half peak-to-peak of x."""
+    rows = []
+    for poles_label, extra in (("config poles", []), ("poles −30…−36", [FAST_POLES])):
+        for kind in ("dla", "lqr", "linear"):
+            over = [*extra, "trajectory.amplitude_m=0", "sim.initial.pendulum_angle_rad=0.02"]
+            res = simulate(cfg, controller=kind, antistiction=True, duration_s=40.0, overrides=over)
+            late = res.x_m[res.t_s > 20.0]
+            half = 0.5 * (late.max() - late.min()) * 1e3
+            rows.append(
+                Row(
+                    AREA,
+                    f"resting limit cycle: {kind}, {poles_label}",
+                    f"{half:.2f} mm",
+                    "",
+                    "half peak-to-peak, 20–40 s",
                 )
             )
     return rows
@@ -121,4 +187,4 @@ def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
 
 def run() -> list[Row]:
     cfg = load_config()
-    return compute_time(cfg) + comparison(cfg)
+    return compute_time(cfg) + comparison(cfg) + friction_study(cfg) + limit_cycles(cfg)

@@ -162,16 +162,19 @@ def run() -> list[Row]:
         enc = _encode_in_process(recs, tmp / "enc.mcap")
         rows_out.append(Row(AREA, "MCAP encode + zstd, in process", f"{enc:,.0f} ticks/s"))
         big = tmp / "sustained.mcap"
-        t0 = time.perf_counter()
-        ticks = open_log(big).ticks()
-        dt = time.perf_counter() - t0
+        rates, cpu_rates = [], []
+        for _ in range(3):  # median of three: the machine is shared
+            t0, c0 = time.perf_counter(), time.process_time()
+            ticks = open_log(big).ticks()
+            rates.append(len(ticks) / (time.perf_counter() - t0))
+            cpu_rates.append(len(ticks) / max(time.process_time() - c0, 1e-9))
         rows_out.append(
             Row(
                 AREA,
                 "replay bulk read (open + decode)",
-                f"{len(ticks) / dt:,.0f} ticks/s",
+                f"{float(np.median(rates)):,.0f} ticks/s",
                 "≥ 200,000",
-                f"{len(ticks)} ticks",
+                f"median of 3 reads of {len(ticks)} ticks; {float(np.median(cpu_rates)):,.0f} per CPU-s",
             )
         )
         rows_out.extend(_rerun_figures(tmp))

@@ -25,55 +25,55 @@ _REPEATS = 5
 
 
 def _ticks_per_s(rate_hz: float, overrides: list[str], sim_seconds: float) -> tuple[float, float, int]:
-    """(best simulated s per wall s, median of the same, stick/slip transitions per run).
+    """(best simulated s per wall s, median simulated s per CPU s, stick/slip transitions per run).
 
     Best of the repeats, as timeit reports: on a shared machine the slower repeats measure the
-    neighbours, not the simulator. The median is reported alongside.
+    neighbours, not the simulator; the CPU-time figure is the steadier of the two under load.
     """
     cfg = load_config(overrides=[f"sim.initial.pendulum_angle_rad={math.pi - 0.6}", *overrides])
     sim = SimBackend(cfg)
     n = round(sim_seconds * rate_hz)
     # 1.3 V (6.5 N) at 0.4 Hz: past breakaway both ways, so the cart sticks and slips every cycle
     volts = [1.3 * math.sin(2 * math.pi * 0.4 * k / rate_hz) for k in range(n)]
-    speeds: list[float] = []
-    transitions = 0
+    read, write = sim.read, sim.write
+    wall_speeds: list[float] = []
+    cpu_speeds: list[float] = []
     for _ in range(_REPEATS):
         sim.configure(period_s=1.0 / rate_hz)
         sim.arm()
         sim.read()
-        read, write = sim.read, sim.write
-        mode = sim.friction_mode
-        transitions = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for v in volts:
             write(v)
             read()
-        wall = time.perf_counter() - t0
-        speeds.append(sim_seconds / wall)
+        wall_speeds.append(sim_seconds / (time.perf_counter() - t0))
+        cpu_speeds.append(sim_seconds / max(time.process_time() - c0, 1e-9))
         sim.disarm()
-        # transitions, counted in a separate untimed pass over the same run
-        sim.configure(period_s=1.0 / rate_hz)
-        sim.arm()
-        sim.read()
-        for v in volts:
-            write(v)
-            read()
-            if sim.friction_mode != mode:
-                transitions += 1
-                mode = sim.friction_mode
-        sim.disarm()
-    return max(speeds), statistics.median(speeds), transitions
+    # the stick/slip transitions, counted in a separate untimed pass over the same run
+    sim.configure(period_s=1.0 / rate_hz)
+    sim.arm()
+    sim.read()
+    mode = sim.friction_mode
+    transitions = 0
+    for v in volts:
+        write(v)
+        read()
+        if sim.friction_mode != mode:
+            transitions += 1
+            mode = sim.friction_mode
+    sim.close()
+    return max(wall_speeds), statistics.median(cpu_speeds), transitions
 
 
 def _kernel_ns_per_step() -> float:
-    """The compiled kernel alone: one call integrating 10 s at 25 µs, friction on, no Python per tick."""
+    """The compiled kernel alone: 1 s ticks of 40000 steps each, friction on, no Python per step."""
     cfg = load_config(overrides=[f"sim.initial.pendulum_angle_rad={math.pi - 0.6}"])
     sim = SimBackend(cfg)
-    sim.configure(period_s=1.0)
-    sim.external_force_n = 3.0
     best = math.inf
     for _ in range(_REPEATS):
         sim.configure(period_s=1.0)
+        sim.external_force_n = 3.0  # below breakaway: the swing's pull breaks the cart loose now and then
+        sim.read()
         t0 = time.perf_counter()
         for _ in range(10):
             sim.read()
@@ -94,9 +94,9 @@ def _compile_seconds(cache_dir: str | None) -> float:
 def _speed_row(
     figure: str, rate_hz: float, overrides: list[str], seconds: float, target: str, note: str
 ) -> Row:
-    best, median, transitions = _ticks_per_s(rate_hz, overrides, seconds)
+    best, cpu, transitions = _ticks_per_s(rate_hz, overrides, seconds)
     us = 1e6 / (best * rate_hz)
-    detail = f"{us:.1f} µs per read+write, median {median:,.0f}×"
+    detail = f"{us:.1f} µs per read+write; {cpu:,.0f}× by CPU time"
     if transitions:
         detail += f", {transitions} stick/slips in {seconds:g} s"
     return Row("sim", figure, f"{best:,.0f}× real time", target, f"{detail}{note}")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -69,6 +70,48 @@ class ClosedLoopResult:
     @property
     def max_abs_volts(self) -> float:
         return self.summary["max_abs_volts"]
+
+    def plot(self, path: str | Path, title: str | None = None) -> Path:
+        """A PNG of the run: x and x_d, θ and θ_d, volts (law, feed-forward, applied), K_D."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        out = Path(path)
+        fig, ax = plt.subplots(4, 1, figsize=(10, 10), sharex=True)
+        t = self.t_s
+        ax[0].plot(t, self.x_m * 1e3, label="x")
+        ax[0].plot(t, self.x_d_m * 1e3, "--", label="x_d")
+        ax[0].set_ylabel("cart (mm)")
+        ax[1].plot(t, self.theta_rad * 1e3, label="θ")
+        ax[1].plot(t, self.field("theta_d_rad") * 1e3, "--", label="θ_d")
+        ax[1].set_ylabel("pendulum (mrad)")
+        ax[2].plot(t, self.volts_applied, label="applied")
+        ax[2].plot(t, self.field("volts_law"), lw=0.8, label="law")
+        ax[2].plot(t, self.field("volts_antistiction"), lw=0.8, label="anti-stiction")
+        ax[2].set_ylabel("command (V)")
+        for name in ("kd11", "kd12", "kd22"):
+            ax[3].plot(t, self.field(name), label=name)
+        ax[3].set_ylabel("K_D")
+        ax[3].set_xlabel("t (s)")
+        for a in ax:
+            a.legend(loc="upper right", fontsize=8)
+            a.grid(alpha=0.3)
+        s = self.summary
+        head = (
+            title
+            or f"{self.controller}{' + anti-stiction' if self.antistiction else ''} @ {self.rate_hz:g} Hz"
+        )
+        fig.suptitle(
+            f"{head}: RMS {s['rms_error_m'] * 1e3:.2f} mm, max|θ| {s['max_abs_theta_rad'] * 1e3:.1f} mrad, "
+            f"max|V| {s['max_abs_volts']:.2f} V"
+            + (f" — fault at {self.fault_t_s:.3f} s" if self.fault else "")
+        )
+        fig.tight_layout()
+        fig.savefig(out, dpi=90)
+        plt.close(fig)
+        return out
 
     @property
     def diverged(self) -> bool:

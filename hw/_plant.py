@@ -15,6 +15,11 @@ Friction acts on the cart coordinate. The friction *mode* is part of the state:
 Inside a mode the right-hand side is smooth, so RK4 keeps its order; mode changes happen at events
 located inside the internal step (Illinois regula falsi on the RK4 step length), which is what makes
 the result converge as the step shrinks.
+
+Speed: a step is latency-bound, so the kernel avoids what lengthens the chain — libm sines for the
+RK4 stages (a Taylor shift of the start's sin/cos instead, refreshed from libm every few steps),
+divisions by constant parameters (reciprocals in the parameter array), and per-call array reference
+counting (parameters travel as a tuple of floats).
 """
 
 from __future__ import annotations
@@ -45,7 +50,9 @@ P_VS = 10  # Stribeck velocity, m/s
 P_BAND = 11  # Karnopp stick band, m/s
 P_ON_BLOCKS = 12  # 1.0: pendulum locked, cart lifted
 P_FRICTION = 13  # 1.0: Coulomb/static friction on (informational: the kernel goes by MODE_FREE)
-N_PARAMS = 14
+P_INV_M11 = 14  # 1 / P_M11 (a division costs ~20 multiplications on RK4's critical path)
+P_INV_INERTIA = 15  # 1 / J
+N_PARAMS = 16
 
 # event kinds
 _EV_BAND = 1  # sliding: s·ẋ falls to the stick band
@@ -61,6 +68,7 @@ _MAX_EVENTS_PER_STEP = 8
 # fused multiply-add only: shortens RK4's dependency chain; no reassociation, NaN/inf semantics kept
 _FASTMATH = {"contract"}
 _LOCATE_ITERATIONS = 60
+_RESYNC_STEPS = 32
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -84,11 +92,11 @@ def _accel(s: float, c: float, v: float, w: float, p: Params, mode: int) -> tupl
         f = p[P_FORCE] - p[P_A3] * v
         if mode != MODE_FREE:
             f -= _friction_n(v, p, mode)
-        return f / p[P_M11], 0.0
+        return f * p[P_INV_M11], 0.0
     hml = p[P_HALF_ML]
     rhs2 = hml * p[P_GRAVITY] * s  # −G₂
     if mode == MODE_STUCK:
-        return 0.0, rhs2 / p[P_INERTIA]
+        return 0.0, rhs2 * p[P_INV_INERTIA]
     f = p[P_FORCE] - p[P_A3] * v - hml * s * w * w  # row 1 less C12·θ̇ and C_D·q̇
     if mode != MODE_FREE:
         f -= _friction_n(v, p, mode)
@@ -113,56 +121,73 @@ def _sincos_shifted(th: float, s0: float, c0: float, d: float) -> tuple[float, f
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _holding_force(th: float, w: float, p: Params) -> float:
-    """Force static friction must supply to keep the cart at rest (ẍ = ẋ = 0).
+def _holding_force_sc(s: float, c: float, w: float, p: Params) -> float:
+    """Force static friction must supply to keep the cart at rest (ẍ = ẋ = 0); s, c = sin θ, cos θ.
 
     Row 1 of (5.26) with ẍ = 0: F_hold = F − M12·θ̈ − C12·θ̇, with θ̈ from row 2 (J θ̈ = m_p g l/2 sin θ).
     """
     if p[P_ON_BLOCKS] != 0.0:
         return p[P_FORCE]
     hml = p[P_HALF_ML]
-    s = math.sin(th)
-    c = math.cos(th)
-    thdd = hml * p[P_GRAVITY] * s / p[P_INERTIA]
+    thdd = hml * p[P_GRAVITY] * s * p[P_INV_INERTIA]
     return p[P_FORCE] + hml * c * thdd - hml * s * w * w
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _holding_force(th: float, w: float, p: Params) -> float:
+    """:func:`_holding_force_sc` at the angle θ."""
+    return _holding_force_sc(math.sin(th), math.cos(th), w, p)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _rk4_sc(
+    x: float, th: float, v: float, w: float, s0: float, c0: float, h: float, p: Params, mode: int
+) -> tuple[float, float, float, float, float, float]:
+    """One classical Runge-Kutta step of length h in a fixed friction mode.
+
+    Takes sin θ and cos θ of the start and returns those of the end with the new state, so that a
+    run of steps needs libm only now and then (see :func:`advance`).
+    """
+    s2 = s3 = s4 = s1 = s0
+    c2 = c3 = c4 = c1 = c0
+    on_blocks = p[P_ON_BLOCKS] != 0.0
+    a1, b1 = _accel(s0, c0, v, w, p, mode)
+    v2 = v + 0.5 * h * a1
+    w2 = w + 0.5 * h * b1
+    if not on_blocks:
+        s2, c2 = _sincos_shifted(th, s0, c0, 0.5 * h * w)
+    a2, b2 = _accel(s2, c2, v2, w2, p, mode)
+    v3 = v + 0.5 * h * a2
+    w3 = w + 0.5 * h * b2
+    if not on_blocks:
+        s3, c3 = _sincos_shifted(th, s0, c0, 0.5 * h * w2)
+    a3, b3 = _accel(s3, c3, v3, w3, p, mode)
+    v4 = v + h * a3
+    w4 = w + h * b3
+    if not on_blocks:
+        s4, c4 = _sincos_shifted(th, s0, c0, h * w3)
+    a4, b4 = _accel(s4, c4, v4, w4, p, mode)
+    k6 = h * (1.0 / 6.0)
+    dth = k6 * (w + 2.0 * w2 + 2.0 * w3 + w4)
+    if not on_blocks:
+        s1, c1 = _sincos_shifted(th, s0, c0, dth)
+    return (
+        x + k6 * (v + 2.0 * v2 + 2.0 * v3 + v4),
+        th + dth,
+        v + k6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+        w + k6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+        s1,
+        c1,
+    )
 
 
 @njit(cache=True, fastmath=_FASTMATH)
 def _rk4(
     x: float, th: float, v: float, w: float, h: float, p: Params, mode: int
 ) -> tuple[float, float, float, float]:
-    """One classical Runge-Kutta step of length h in a fixed friction mode."""
-    if p[P_ON_BLOCKS] != 0.0:
-        s0 = 0.0
-        c0 = 1.0
-        s2 = s3 = s4 = 0.0
-        c2 = c3 = c4 = 1.0
-    else:
-        s0 = math.sin(th)
-        c0 = math.cos(th)
-    a1, b1 = _accel(s0, c0, v, w, p, mode)
-    v2 = v + 0.5 * h * a1
-    w2 = w + 0.5 * h * b1
-    if p[P_ON_BLOCKS] == 0.0:
-        s2, c2 = _sincos_shifted(th, s0, c0, 0.5 * h * w)
-    a2, b2 = _accel(s2, c2, v2, w2, p, mode)
-    v3 = v + 0.5 * h * a2
-    w3 = w + 0.5 * h * b2
-    if p[P_ON_BLOCKS] == 0.0:
-        s3, c3 = _sincos_shifted(th, s0, c0, 0.5 * h * w2)
-    a3, b3 = _accel(s3, c3, v3, w3, p, mode)
-    v4 = v + h * a3
-    w4 = w + h * b3
-    if p[P_ON_BLOCKS] == 0.0:
-        s4, c4 = _sincos_shifted(th, s0, c0, h * w3)
-    a4, b4 = _accel(s4, c4, v4, w4, p, mode)
-    k6 = h * (1.0 / 6.0)
-    return (
-        x + k6 * (v + 2.0 * v2 + 2.0 * v3 + v4),
-        th + k6 * (w + 2.0 * w2 + 2.0 * w3 + w4),
-        v + k6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-        w + k6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
-    )
+    """:func:`_rk4_sc` from a state alone (sin and cos from libm)."""
+    x1, th1, v1, w1, _, _ = _rk4_sc(x, th, v, w, math.sin(th), math.cos(th), h, p, mode)
+    return x1, th1, v1, w1
 
 
 @njit(cache=True, fastmath=_FASTMATH)
@@ -304,6 +329,8 @@ def _params(a: NDArray[np.float64]) -> Params:
         a[11],
         a[12],
         a[13],
+        a[14],
+        a[15],
     )
 
 
@@ -332,36 +359,52 @@ def advance(
         fs_pos = p[P_FS_POS]
         fs_neg = p[P_FS_NEG]
         band = p[P_BAND]
+        # sin θ and cos θ travel from step to step by the Taylor shift the RK4 stages use, and come
+        # fresh from libm every _RESYNC_STEPS steps and after any event, so rounding cannot pile up
+        s = math.sin(th)
+        c = math.cos(th)
+        since_sync = 0
         if mode == MODE_FREE:
             for _ in range(n_steps):
-                x, th, v, w = _rk4(x, th, v, w, h, p, mode)
+                if since_sync == _RESYNC_STEPS:
+                    s = math.sin(th)
+                    c = math.cos(th)
+                    since_sync = 0
+                since_sync += 1
+                x, th, v, w, s, c = _rk4_sc(x, th, v, w, s, c, h, p, mode)
         else:
             # Fast path: a step without an event is one RK4 step plus a threshold test; a step in
             # which something happens is redone by _substep_events, which locates the event.
-            fh = _holding_force(th, w, p) if mode == MODE_STUCK else 0.0
+            fh = _holding_force_sc(s, c, w, p) if mode == MODE_STUCK else 0.0
             for _ in range(n_steps):
+                if since_sync == _RESYNC_STEPS:
+                    s = math.sin(th)
+                    c = math.cos(th)
+                    since_sync = 0
+                since_sync += 1
                 if mode == MODE_STUCK:
                     if -fs_neg < fh < fs_pos:
-                        x1, th1, v1, w1 = _rk4(x, th, v, w, h, p, mode)
-                        fh1 = _holding_force(th1, w1, p)
+                        _, th1, _, w1, s1, c1 = _rk4_sc(x, th, v, w, s, c, h, p, mode)
+                        fh1 = _holding_force_sc(s1, c1, w1, p)
                         if -fs_neg < fh1 < fs_pos:
-                            th = th1
-                            w = w1
-                            fh = fh1
+                            th, w, s, c, fh = th1, w1, s1, c1, fh1
                             continue
                 elif mode * v > band:
-                    x1, th1, v1, w1 = _rk4(x, th, v, w, h, p, mode)
+                    x1, th1, v1, w1, s1, c1 = _rk4_sc(x, th, v, w, s, c, h, p, mode)
                     if mode * v1 > band:
-                        x, th, v, w = x1, th1, v1, w1
+                        x, th, v, w, s, c = x1, th1, v1, w1, s1, c1
                         continue
                 elif mode * v >= 0.0:
-                    x1, th1, v1, w1 = _rk4(x, th, v, w, h, p, mode)
+                    x1, th1, v1, w1, s1, c1 = _rk4_sc(x, th, v, w, s, c, h, p, mode)
                     if mode * v1 > 0.0:
-                        x, th, v, w = x1, th1, v1, w1
+                        x, th, v, w, s, c = x1, th1, v1, w1, s1, c1
                         continue
                 x, th, v, w, mode = _substep_events(x, th, v, w, h, p, mode)
+                s = math.sin(th)
+                c = math.cos(th)
+                since_sync = 0
                 if mode == MODE_STUCK:
-                    fh = _holding_force(th, w, p)
+                    fh = _holding_force_sc(s, c, w, p)
     y[0] = x
     y[1] = th
     y[2] = v
@@ -391,6 +434,8 @@ def warm_up() -> float:
     p[P_GRAVITY] = 9.8
     p[P_M11] = 13.0
     p[P_INERTIA] = 0.1
+    p[P_INV_M11] = 1.0 / 13.0
+    p[P_INV_INERTIA] = 10.0
     p[P_VS] = 0.01
     p[P_FRICTION] = 1.0
     advance(y, p, MODE_STUCK, 1e-3, 2)

@@ -109,6 +109,7 @@ class SimBackend(Backend):
         self._p[_plant.P_HALF_ML] = self._params.half_ml
         self._p[_plant.P_GRAVITY] = self._params.gravity_mps2
         self._p[_plant.P_INERTIA] = self._params.pendulum_inertia_kgm2
+        self._p[_plant.P_INV_INERTIA] = 1.0 / self._params.pendulum_inertia_kgm2
         self._p[_plant.P_A3] = self._params.a3_ns_per_m
         self._p[_plant.P_FC_POS] = f.coulomb_pos_n
         self._p[_plant.P_FC_NEG] = f.coulomb_neg_n
@@ -163,6 +164,7 @@ class SimBackend(Backend):
         self._status_bits = _ON_BLOCKS if on_blocks else 0
         # (5.27): on blocks the cart is lifted and only the drive inertia A2 moves with x
         self._p[_plant.P_M11] = self._params.a2_kg if on_blocks else self._params.cart_mass_kg
+        self._p[_plant.P_INV_M11] = 1.0 / self._p[_plant.P_M11]
         self._n_sub = max(1, math.ceil(period_s / self._internal_step_s - 1e-9))
         init = self.config.sim.initial
         self._y[:] = (

@@ -273,12 +273,14 @@ class LoopSignals:
         self.control = control
         self.sleeping = False
         self.signal_name: str | None = None
+        self.terminate = False  # SIGTERM: the process is asked to exit once the run has stopped
         self.on_idle_estop: Callable[[], None] | None = None
         self._saved: dict[int, Any] = {}
 
     def _handler(self, signum: int, frame: FrameType | None) -> None:
         if signum != signal.SIGUSR1:
             self.signal_name = signal.Signals(signum).name
+            self.terminate = self.terminate or signum == signal.SIGTERM
             self.control.request(Ctl.ABORT)
         elif self.on_idle_estop is not None:
             self.on_idle_estop()
@@ -365,7 +367,9 @@ class _RunLoop:
         control: LoopControl,
         signals: LoopSignals,
         pacing: Pacing,
+        owner_pid: int | None = None,
     ) -> None:
+        self.owner_pid = owner_pid
         self.run_ = run
         self.backend = backend
         self.pipeline = pipeline
@@ -396,6 +400,8 @@ class _RunLoop:
     # the hot loop: locals for everything touched per tick
     def run(self) -> None:
         run = self.run_
+        owner_pid = self.owner_pid
+        getppid = os.getppid
         backend = self.backend
         read = backend.read
         write = backend.write
@@ -559,15 +565,18 @@ class _RunLoop:
                     self.state = RunState.ABORTED
             if ring.writer_failed and not code:
                 code = safety.latch(FaultCode.LOG, t_s, "the log writer failed (full disk?)")
+            if owner_pid is not None and not k & 31 and getppid() != owner_pid and not code:
+                code = safety.latch(FaultCode.OWNER_DIED, t_s, f"the owning process (pid {owner_pid}) died")
             if stopping and not code:
-                if ramp_left <= 0:
-                    volts_cmd_limited = 0.0
+                if not isfinite(volts_cmd):
+                    applied = limit(volts_cmd, t_s)  # latches NON_FINITE, 0 V
+                elif ramp_left <= 1:
+                    applied = safety.zero()  # the end of the ramp, or an abort: 0 V now, no slew
                 else:
                     env = ramp_volts * (ramp_left - 1) / ramp_ticks
-                    volts_cmd_limited = (
-                        volts_cmd if -env <= volts_cmd <= env else math.copysign(env, volts_cmd)
+                    applied = limit(
+                        volts_cmd if -env <= volts_cmd <= env else math.copysign(env, volts_cmd), t_s
                     )
-                applied = limit(volts_cmd_limited, t_s) if isfinite(volts_cmd) else limit(volts_cmd, t_s)
                 ramp_left -= 1
             else:
                 applied = limit(volts_cmd, t_s)
@@ -716,12 +725,14 @@ def execute_run(
     pipeline: Any | None = None,
     on_armed: Callable[[dict[str, Any]], None] | None = None,
     signals: LoopSignals | None = None,
+    owner_pid: int | None = None,
 ) -> LoopOutcome:
     """Run one resolved run on ``backend``, handing every tick to ``ring``; 0 V on every exit.
 
     Everything that can be refused is refused before the backend is armed: the pacing, the rate
     (above ``backend.max_rate_hz`` or shorter than the measured per-tick work), the controller config.
-    ``on_armed`` is called once the backend is armed, just before the first tick.
+    ``on_armed`` is called once the backend is armed, just before the first tick. With ``owner_pid``
+    (the parent of a loop process) the run faults when that process dies.
     """
     cfg = run.config
     if run.rate_hz > backend.max_rate_hz * (1 + 1e-9):
@@ -756,7 +767,7 @@ def execute_run(
     pipeline.reset()
     own_signals = signals is None
     sig = signals if signals is not None else LoopSignals(control)
-    loop = _RunLoop(run, backend, pipeline, ring, control, sig, pacing)
+    loop = _RunLoop(run, backend, pipeline, ring, control, sig, pacing, owner_pid)
     words = control.words
     if words[Ctl.ESTOP]:
         raise RunRefused("an e-stop is latched: reset the rig first")

@@ -660,18 +660,25 @@ def _close_run_log(active: _ActiveRun, summary: dict[str, Any], state: RunState)
 def finish_writer(writer: WriterHandle, ring: TickRing, summary: dict[str, Any]) -> int:
     """Tell the writer the run is over; it writes the summary metadata and closes the file."""
     ring.mark_producer_done()
+    if writer.alive:
+        try:
+            result: WriterResult = writer.finish(summary)
+            return result.ticks_logged
+        except (ValueError, OSError) as err:  # its pipe closed under us: it has gone
+            if writer.alive:
+                raise LogError(f"the log writer did not take the finish request: {err}") from err
+        except LogError:
+            if writer.alive:
+                raise
+    # the writer has exited: it finished the log itself (its producer died first) or it died
     try:
-        result: WriterResult = writer.finish(summary)
-    except LogError:
-        if writer.alive:
-            raise
-        # the writer finished on its own (its producer died first): collect what it reported
-        collected: WriterResult | None = writer._collect(10.0, raise_on_error=False)
-        if collected is None:
-            raise
-        summary["log_note"] = "the writer finished the log itself after the loop process died"
-        return collected.ticks_logged
-    return result.ticks_logged
+        collected: WriterResult = writer._collect(10.0, raise_on_error=False)
+    except (ValueError, OSError) as err:
+        raise LogError(
+            f"the log writer died before finishing {writer.path}: run `labd logs recover` on it ({err})"
+        ) from err
+    summary["log_note"] = "the writer finished the log by itself"
+    return collected.ticks_logged
 
 
 def zero_through_fresh_handle(config: LabConfig, backend_name: str) -> bool:
@@ -733,11 +740,13 @@ def rig_process_main(conn: Connection, control: LoopControl, config: LabConfig, 
                 )
             )
             backend_config = config
+            owner_pid = os.getppid()
             while True:
-                if signals.signal_name is not None:
-                    return  # SIGTERM/SIGINT while idle (or after a run it ended): exit cleanly
+                if signals.terminate:
+                    return  # SIGTERM while idle (or during a run it ended): exit cleanly
+                signals.signal_name = None  # a SIGINT only aborts the run it arrived in
                 try:
-                    msg = _recv_interruptible(conn, signals)
+                    msg = _recv_interruptible(conn, signals, owner_pid)
                 except EOFError:
                     return  # the owner is gone
                 if msg is None:
@@ -752,7 +761,7 @@ def rig_process_main(conn: Connection, control: LoopControl, config: LabConfig, 
                             backend.close()
                             backend = open_backend(backend_name, resolved.config)
                             backend_config = resolved.config
-                        _serve_run(conn, control, backend, resolved, ring_name, signals)
+                        _serve_run(conn, control, backend, resolved, ring_name, signals, owner_pid)
                     finally:
                         idle["flag"] = True
                 elif msg[0] == "reset":
@@ -767,9 +776,9 @@ def rig_process_main(conn: Connection, control: LoopControl, config: LabConfig, 
             control[Ctl.ARMED] = 0.0
 
 
-def _recv_interruptible(conn: Connection, signals: LoopSignals) -> tuple[Any, ...] | None:
+def _recv_interruptible(conn: Connection, signals: LoopSignals, owner_pid: int) -> tuple[Any, ...] | None:
     while True:
-        if signals.signal_name is not None:
+        if signals.terminate or os.getppid() != owner_pid:
             return None
         if conn.poll(0.1):
             msg: tuple[Any, ...] = conn.recv()
@@ -787,6 +796,7 @@ def _serve_run(
     resolved: ResolvedRun,
     ring_name: str,
     signals: LoopSignals,
+    owner_pid: int,
 ) -> None:
     try:
         ring = TickRing.attach(ring_name)
@@ -804,7 +814,9 @@ def _serve_run(
 
     try:
         try:
-            outcome = execute_run(resolved, backend, ring, control, on_armed=on_armed, signals=signals)
+            outcome = execute_run(
+                resolved, backend, ring, control, on_armed=on_armed, signals=signals, owner_pid=owner_pid
+            )
         except Exception as err:  # refused before arming (rate, pacing, controller config)
             if not accepted["sent"]:
                 conn.send(("refused", resolved.run_id, _portable(err)))

@@ -35,6 +35,7 @@ class FaultCode(enum.IntEnum):
     LOG = 11  # the log hand-off or the writer failed (full disk, writer died)
     INTERNAL = 12  # an unexpected exception inside the loop
     LOOP_DIED = 13  # the loop process died (set by its owner)
+    OWNER_DIED = 14  # the process that owns the loop process died mid-run
 
     @property
     def label(self) -> str:
@@ -150,6 +151,12 @@ class SafetyMonitor:
                 f"pendulum limit: θ = {theta_rad:+.4f} rad beyond ±{self.pendulum_limit_rad:g} rad",
             )
         return self.code
+
+    def zero(self) -> float:
+        """0 V at once (an abort, the end of a stop ramp): no slew limit on the way to 0 V."""
+        self.saturated = 0
+        self.prev_volts = 0.0
+        return 0.0
 
     def limit(self, volts_cmd: float, t_s: float) -> float:
         """The command to write: 0 V when faulted, else clamped to ±max_volts and slew-limited.

@@ -8,11 +8,14 @@ the active run (ramp to 0 V, log finished), closes the rig and the process exits
 from __future__ import annotations
 
 import contextlib
+import ipaddress
+import logging
 import signal
 import sys
 import threading
 from collections.abc import Generator
 from types import FrameType
+from typing import Any
 
 import uvicorn
 
@@ -20,6 +23,8 @@ from labd.api import create_app
 from labd.api.auth import read_token
 from labd.api.notify import Notifier
 from labd.config import LabConfig
+
+log = logging.getLogger("labd.service")
 
 #: seconds uvicorn waits for open requests (a live stream, a log download) before closing them
 GRACEFUL_SHUTDOWN_S = 3
@@ -54,17 +59,46 @@ class _Server(uvicorn.Server):
         self.handle_exit(sig, frame)
 
 
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+class _StartupTracebackFilter(logging.Filter):
+    """A rig that will not open is a one-line error (printed by :func:`serve`), not a traceback."""
+
+    def __init__(self, app: Any) -> None:
+        super().__init__()
+        self.app = app
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        failed = getattr(self.app.state, "startup_error", None) is not None
+        return not (failed and str(record.msg).startswith("Traceback"))
+
+
 def serve(config: LabConfig, *, host: str | None = None, port: int | None = None) -> int:
     """Run the daemon until SIGTERM/SIGINT; returns the exit status (0 after a clean stop).
 
     Refuses to start (ConfigError naming the key) when the token file is missing or too open.
     """
     token = read_token(config.api.token_file)
+    # labd's own messages (run stopped for shutdown, loop process died …) beside uvicorn's, on stderr
+    # (the journal under systemd)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s:     %(name)s: %(message)s")
+    bind = host or config.api.host
+    if not _is_loopback(bind):
+        log.warning(
+            "labd binds %s: the API is reachable from the network%s",
+            bind,
+            " and api.public_read lets anyone there read it" if config.api.public_read else "",
+        )
     notifier = Notifier()
     app = create_app(config, token=token, notifier=notifier)
     uv_config = uvicorn.Config(
         app,
-        host=host or config.api.host,
+        host=bind,
         port=port or config.api.port,
         lifespan="on",
         log_level="info",
@@ -72,9 +106,12 @@ def serve(config: LabConfig, *, host: str | None = None, port: int | None = None
         timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         ws="none",
     )
+    logging.getLogger("uvicorn.error").addFilter(_StartupTracebackFilter(app))
     server = _Server(uv_config)
     try:
         server.run()
+    except SystemExit:
+        pass  # uvicorn exits 3 when the lifespan failed; labd reports it below in one line
     finally:
         notifier.close()
     started = getattr(app.state, "started", False)

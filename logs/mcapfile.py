@@ -119,7 +119,7 @@ class TickLogFile:
         *,
         chunk_size_bytes: int = 262144,
         start_unix_ns: int | None = None,
-        zstd_level: int = 3,
+        zstd_level: int = 1,  # measured on sim logs: same ratio as level 3-9 (float noise), 2-6x faster
     ) -> None:
         self.path = Path(path)
         self.chunk_size_bytes = int(chunk_size_bytes)

@@ -31,7 +31,7 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 from labd.errors import LogError
 from logs.mcapfile import EVENTS_TOPIC, MCAP_MAGIC, TICK_TOPIC
 from logs.record import TICK_DTYPE
-from logs.tickcodec import PAYLOAD_DTYPE, TICK_MESSAGE_SIZE, TICK_SCHEMA_NAME, decode_fixed, decode_generic
+from logs.tickcodec import TICK_MESSAGE_SIZE, TICK_SCHEMA_NAME, decode_fixed, decode_generic
 
 _REC_HEAD = struct.Struct("<BQ")
 _MSG_FIXED = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
@@ -227,46 +227,20 @@ class _ChunkDecoder:
             raise LogError(f"chunk at byte {ref.offset} fails its CRC check: the file is damaged")
         return data
 
-    def messages(self, data: bytes) -> tuple[list[np.ndarray], list[LogEvent]]:
-        """Decode one chunk's records: tick blocks (TICK_DTYPE) and events, in file order."""
-        ticks: list[np.ndarray] = []
+    def messages(self, data: bytes, sink: _TickSink) -> list[LogEvent]:
+        """Decode one chunk's records: ticks into ``sink`` (in file order), events returned."""
         events: list[LogEvent] = []
-        run_start = -1  # offset of the first record of a run of fixed-layout tick messages
-        run_n = 0
         generic: list[bytes] = []
         pos = 0
         n = len(data)
         rec_size = 9 + _MSG_FIXED.size + TICK_MESSAGE_SIZE
-
-        def close_run() -> None:
-            nonlocal run_start, run_n
-            if run_n:
-                view = np.ndarray(
-                    (run_n,),
-                    dtype=PAYLOAD_DTYPE,
-                    buffer=data,
-                    offset=run_start + 9 + _MSG_FIXED.size,
-                    strides=(rec_size,),
-                )
-                block = decode_fixed(view)
-                if block is None:
-                    block = decode_generic(
-                        [
-                            data[o : o + TICK_MESSAGE_SIZE]
-                            for o in range(
-                                run_start + 9 + _MSG_FIXED.size, run_start + run_n * rec_size, rec_size
-                            )
-                        ]
-                    )
-                ticks.append(block)
-            run_start, run_n = -1, 0
+        fixed_len = _MSG_FIXED.size + TICK_MESSAGE_SIZE
 
         def close_generic() -> None:
             if generic:
-                ticks.append(decode_generic(generic))
+                sink.put(decode_generic(generic))
                 generic.clear()
 
-        fixed_len = _MSG_FIXED.size + TICK_MESSAGE_SIZE
         while pos < n:
             opcode, length = _REC_HEAD.unpack_from(data, pos)
             if opcode == Opcode.MESSAGE:
@@ -282,8 +256,21 @@ class _ChunkDecoder:
                         ok = (heads["op"] == Opcode.MESSAGE) & (heads["len"] == fixed_len)
                         ok &= heads["chan"] == chan
                         k = m if bool(ok.all()) else int(np.argmin(ok))
-                        run_start, run_n = pos, k
-                        close_run()
+                        first = pos + 9 + _MSG_FIXED.size
+                        wire = np.ndarray(
+                            (k, TICK_MESSAGE_SIZE),
+                            dtype=np.uint8,
+                            buffer=data,
+                            offset=first,
+                            strides=(rec_size, 1),
+                        )
+                        if decode_fixed(wire, out=sink.take(k)) is None:
+                            sink.untake(k)
+                            msgs = [
+                                data[o : o + TICK_MESSAGE_SIZE]
+                                for o in range(first, first + k * rec_size, rec_size)
+                            ]
+                            sink.put(decode_generic(msgs))
                         pos += k * rec_size
                         continue
                     generic.append(data[pos + 9 + _MSG_FIXED.size : pos + 9 + length])
@@ -291,9 +278,34 @@ class _ChunkDecoder:
                     close_generic()
                     events.append(_event(data[pos + 9 + _MSG_FIXED.size : pos + 9 + length]))
             pos += 9 + length
-        close_run()
         close_generic()
-        return ticks, events
+        return events
+
+
+class _TickSink:
+    """A growing TICK_DTYPE array the chunks decode straight into (no per-chunk arrays to concatenate)."""
+
+    def __init__(self, capacity: int) -> None:
+        self._buf = np.empty(max(16, capacity), dtype=TICK_DTYPE)
+        self.n = 0
+
+    def take(self, k: int) -> np.ndarray:
+        if self.n + k > len(self._buf):
+            grown = np.empty(max(2 * len(self._buf), self.n + k), dtype=TICK_DTYPE)
+            grown[: self.n] = self._buf[: self.n]
+            self._buf = grown
+        out = self._buf[self.n : self.n + k]
+        self.n += k
+        return out
+
+    def untake(self, k: int) -> None:
+        self.n -= k
+
+    def put(self, block: np.ndarray) -> None:
+        self.take(len(block))[:] = block
+
+    def result(self) -> np.ndarray:
+        return self._buf[: self.n].copy() if self.n < len(self._buf) // 2 else self._buf[: self.n]
 
 
 def _event(raw: bytes) -> LogEvent:
@@ -321,31 +333,33 @@ class DecodedLog:
 def decode_scan(scan: LogScan, *, validate_crc: bool = True, strict: bool = True) -> DecodedLog:
     """Decode every chunk a scan found. ``strict=False`` skips damaged chunks (for recovery)."""
     dec = _ChunkDecoder(scan.channel_id(TICK_TOPIC), scan.channel_id(EVENTS_TOPIC))
-    blocks: list[np.ndarray] = []
+    rec_size = 9 + _MSG_FIXED.size + TICK_MESSAGE_SIZE
+    sink = _TickSink(sum(ref.uncompressed_size for ref in scan.chunks) // rec_size + 1)
     events: list[LogEvent] = []
     bad: list[str] = []
     ok = 0
     with open(scan.path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
         for ref in scan.chunks:
+            mark = sink.n
             try:
                 data = dec.decompress(
                     mm[ref.data_offset : ref.data_offset + ref.data_length], ref, validate_crc
                 )
-                t, e = dec.messages(data)
+                e = dec.messages(data, sink)
             except (LogError, struct.error, ValueError) as err:
                 if strict:
                     raise LogError(f"{scan.path}: {err}") from err
+                sink.n = mark  # drop whatever the damaged chunk had decoded
                 bad.append(str(err))
                 continue
             ok += 1
-            blocks.extend(t)
             events.extend(e)
     for chan, _, data in scan.loose_messages:
         if chan == dec.tick_channel:
-            blocks.append(decode_generic([data]))
+            sink.put(decode_generic([data]))
         elif chan == dec.events_channel:
             events.append(_event(data))
-    ticks = np.concatenate(blocks) if blocks else np.empty(0, dtype=TICK_DTYPE)
+    ticks = sink.result()
     return DecodedLog(ticks, events, ok, bad)
 
 
@@ -388,9 +402,14 @@ class RunLog:
         """The run summary written when the run ended ({} if the run never ended)."""
         return _json_section(self.metadata, "summary") if "summary" in self.metadata else {}
 
+    @property
+    def complete(self) -> bool:
+        """False for a truncated log opened with ``allow_truncated=True``."""
+        return self._scan.complete
+
     @cached_property
     def _decoded(self) -> DecodedLog:
-        return decode_scan(self._scan)
+        return decode_scan(self._scan, strict=self._scan.complete)
 
     def ticks(self) -> np.ndarray:
         """Every logged tick, as one TICK_DTYPE array in tick order."""
@@ -439,13 +458,16 @@ def _json_section(metadata: dict[str, dict[str, str]], name: str) -> dict[str, A
     return dict(section)
 
 
-def open_log(path: str | Path) -> RunLog:
+def open_log(path: str | Path, *, allow_truncated: bool = False) -> RunLog:
     """Open a labd run log for reading.
 
     Raises :class:`LogError` when the file is missing, not an MCAP file, not a labd log, or truncated
-    (then the message says to run ``labd logs recover``).
+    (then the message says to run ``labd logs recover``). ``allow_truncated=True`` opens a truncated
+    labd log as it is — its complete chunks, damaged ones skipped — with :attr:`RunLog.complete` False.
     """
     scan = scan_file(path)
+    if not scan.complete and allow_truncated and scan.is_labd:
+        return RunLog(scan)
     if not scan.complete:
         if scan.is_labd:
             raise LogError(

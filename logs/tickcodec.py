@@ -119,17 +119,41 @@ def encode_ticks(records: np.ndarray) -> bytes:
 _EXPECTED_TAGS = payload_template(1)
 
 
-def decode_fixed(wire: np.ndarray) -> np.ndarray | None:
-    """Decode messages in the canonical fixed layout (a PAYLOAD_DTYPE array, possibly a strided view).
+def _byte_positions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Byte offsets of the tags, their expected bytes, and the offsets of the 8 value bytes per field."""
+    tag_pos: list[int] = []
+    tag_bytes: list[int] = []
+    value_pos: list[int] = []
+    fields = PAYLOAD_DTYPE.fields
+    assert fields is not None
+    for number, (name, _) in enumerate(TICK_FIELDS, start=1):
+        tag = _TAGS[f"_tag{number}"]
+        at = fields[f"_tag{number}"][1]
+        tag_pos += range(at, at + len(tag))
+        tag_bytes += tag
+        v = fields[name][1]
+        value_pos += range(v, v + 8)
+    return np.array(tag_pos), np.array(tag_bytes, dtype=np.uint8), np.array(value_pos)
 
+
+_TAG_POS, _TAG_BYTES, _VALUE_POS = _byte_positions()
+
+
+def decode_fixed(wire: np.ndarray, out: np.ndarray | None = None) -> np.ndarray | None:
+    """Decode messages in the canonical fixed layout.
+
+    ``wire`` is an (n, TICK_MESSAGE_SIZE) uint8 array (a strided view into a chunk is fine). The value
+    bytes of the 44 fields, gathered in order, *are* a TICK_DTYPE record, so decoding is one gather.
+    ``out``: a contiguous TICK_DTYPE array of ``n`` records to decode into (saves a copy).
     Returns None when any message is not in that layout (then use :func:`decode_generic`).
     """
-    for name in _TAGS:
-        if not np.all(wire[name] == _EXPECTED_TAGS[name][0]):
-            return None
-    out = np.empty(len(wire), dtype=TICK_DTYPE)
-    for name, _ in TICK_FIELDS:
-        out[name] = wire[name]
+    if wire.ndim != 2 or wire.shape[1] != TICK_MESSAGE_SIZE:
+        raise ValueError(f"decode_fixed needs an (n, {TICK_MESSAGE_SIZE}) uint8 array")
+    if not np.array_equal(wire[:, _TAG_POS], np.broadcast_to(_TAG_BYTES, (len(wire), len(_TAG_BYTES)))):
+        return None
+    if out is None:
+        out = np.empty(len(wire), dtype=TICK_DTYPE)
+    np.take(wire, _VALUE_POS, axis=1, out=out.view(np.uint8).reshape(len(wire), TICK_DTYPE.itemsize))
     return out
 
 

@@ -516,8 +516,9 @@ class _WriterProcess:
             else "the process that started the writer went away without finishing the run"
         )
         self.finish({"status": status, "reason": reason, "ticks": self.ring.produced}, status)
-        if producer_dead:
-            self.ring.unlink()  # nobody else is left to remove it
+        # whoever created the ring may be gone too; removing the name is harmless to processes that
+        # still map it (a live producer keeps its mapping) and unlink is idempotent
+        self.ring.unlink()
 
 
 def _meta_str(value: Any) -> str:

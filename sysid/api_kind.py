@@ -1,8 +1,9 @@
 """The ``sysid_step`` and ``friction_ramp`` run kinds of ``POST /runs``, and the fit after such a run.
 
 Registered with :func:`labd.api.run_kinds.register_run_kind` when this module is imported (it is listed
-in ``RUN_KIND_MODULES``). :func:`fit_after_run` is what the daemon calls when a run of either kind has
-ended: it fits the log and writes a parameter set exactly as ``labd sysid step|friction`` does.
+in ``RUN_KIND_MODULES``), with :func:`fit_after_run` as the kind's ``after_run``: when a run of either
+kind has ended ``done`` the daemon fits its log and writes a parameter set exactly as
+``labd sysid step|friction`` does; the summary (or the reason the fit failed) is the run's ``analysis``.
 """
 
 from __future__ import annotations
@@ -115,5 +116,5 @@ def fit_after_run(config: LabConfig, kind: str, log_path: Path) -> dict[str, Any
     return ident.summary
 
 
-register_run_kind(StepRunRequest, step_to_spec)
-register_run_kind(FrictionRunRequest, friction_to_spec)
+register_run_kind(StepRunRequest, step_to_spec, after_run=fit_after_run)
+register_run_kind(FrictionRunRequest, friction_to_spec, after_run=fit_after_run)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,15 @@ class OnBlocksData:
     @property
     def a4_n_per_v(self) -> float:
         return self.config.rig.plant.a4_n_per_v
+
+    @cached_property
+    def noise_counts(self) -> float:
+        """Encoder noise (counts, standard deviation) while the cart rests before the first command."""
+        moving = np.flatnonzero(self.volts != 0.0)
+        end = int(moving[0]) if len(moving) else len(self.volts)
+        if end < 5:
+            return 0.0
+        return float(np.std(self.x_m[:end]) * self.counts_per_m)
 
     @classmethod
     def from_ticks(

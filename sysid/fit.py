@@ -94,16 +94,18 @@ def measure_step(data: OnBlocksData, step: StepWindow, settings: FitSettings) ->
             f"not that of (5.27); use a smaller voltage"
         )
     _check_amplifier(data, step)
+    noise = data.noise_counts  # tolerances widen with encoder noise (0 for a clean quadrature count)
     pre = x[step.i_start : a + 1]
-    if np.ptp(pre) > settings.rest_tolerance_counts * count:
+    drift = abs(float(np.polyfit(t[step.i_start : a + 1], pre, 1)[0])) * (t[a] - t[step.i_start])
+    if drift > (settings.rest_tolerance_counts + 4.0 * noise) * count:
         raise FitError(
             f"{step.name}: the cart was still moving when the step began "
-            f"({np.ptp(pre) / count:.0f} counts in the last {t[a] - t[step.i_start]:.2f} s): "
+            f"({drift / count:.0f} counts in the last {t[a] - t[step.i_start]:.2f} s): "
             f"make the rest longer"
         )
     last = min(b, len(x) - 1)
-    moved = x[last] - x[a]
-    if abs(moved) < settings.min_move_counts * count:
+    moved = float(np.mean(x[max(a + 1, last - 4) : last + 1]) - np.mean(pre))
+    if abs(moved) < (settings.min_move_counts + 6.0 * noise) * count:
         force = data.a4_n_per_v * step.volts
         raise FitError(
             f"{step.name}: the cart never moved ({abs(moved) / count:.0f} counts in {t[last] - t[a]:.2f} s): "

@@ -96,16 +96,19 @@ def find_breakaway(data: OnBlocksData, ramp: RampWindow, *, move_counts: float =
     if n_sat:
         raise FitError(f"{ramp.name}: the amplifier saturated on {n_sat} ticks; use a smaller --peak-volts")
     count = 1.0 / data.counts_per_m
-    if a > 0 and abs(x[a] - x[a - 1]) > 0.5 * count:
+    noise = data.noise_counts
+    pre = x[max(0, a - 20) : a + 1]
+    if len(pre) > 2 and np.ptp(pre) > (2.0 + 6.0 * noise) * count:
         raise FitError(f"{ramp.name}: the cart was still moving when the ramp began: make the rest longer")
-    moved = np.flatnonzero(np.abs(x[a:b] - x[a]) >= move_counts * count)
+    rest = float(np.mean(pre))
+    moved = np.flatnonzero(np.abs(x[a:b] - rest) >= (move_counts + 6.0 * noise) * count)
     if len(moved) == 0:
         force = data.a4_n_per_v * ramp.peak_volts
         raise FitError(
             f"{ramp.name}: the cart never broke away (A4·V reached {force:+.2f} N): raise --peak-volts"
         )
     j = a + int(moved[0])
-    if np.sign(x[j] - x[a]) != np.sign(ramp.peak_volts):
+    if np.sign(x[j] - rest) != np.sign(ramp.peak_volts):
         raise FitError(f"{ramp.name}: the cart moved against the command: check the wiring")
     i_break = j - 1
     t_b = _onset_time(data, ramp, i_break)
@@ -123,7 +126,7 @@ def _onset_time(data: OnBlocksData, ramp: RampWindow, i_break: int, *, fit_count
     """
     t, x = data.t_s, data.x_m
     s = math.copysign(1.0, ramp.peak_volts)
-    dx = s * (x - x[ramp.i_on])
+    dx = s * (x - float(np.mean(x[max(0, ramp.i_on - 20) : ramp.i_on + 1])))
     beyond = np.flatnonzero(dx[i_break : ramp.i_off] >= fit_counts / data.counts_per_m)
     if len(beyond) == 0:
         return float(t[i_break])

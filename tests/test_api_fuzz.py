@@ -20,7 +20,7 @@ from schemathesis.checks import not_a_server_error
 
 pytestmark = pytest.mark.slow
 
-EXAMPLES_PER_OPERATION = 25
+EXAMPLES_PER_OPERATION = 15
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from api_support import LiveServer, lab_config, read_sse, start_server, wait_run_finished
 
+from labd.api.daemon import Daemon
+from labd.api.deps import Access, get_access
 from labd.safety import FaultCode
 from logs.reader import open_log
 
@@ -110,6 +112,22 @@ def test_tokens_guard_every_state_changing_endpoint(server: LiveServer) -> None:
         rig = c.get("/rig").json()
     # none of the refused requests did anything: no e-stop latched, no run started
     assert rig["faults"] == [] and rig["active_run"] is None and rig["armed"] is False
+
+
+def test_public_read_opens_gets_but_never_writes(server: LiveServer) -> None:
+    # the access settings are a dependency: swap them as a config with api.public_read = true would
+    server.app.dependency_overrides[get_access] = lambda: Access(token=server.token, public_read=True)
+    try:
+        with server.client(token=False) as c:
+            assert c.get("/rig").status_code == 200
+            assert c.get("/runs").status_code == 200
+            assert c.get("/metrics").status_code == 200
+            assert c.post("/estop").status_code == 401
+            assert c.post("/runs", json={"kind": "trajectory"}).status_code == 401
+    finally:
+        server.app.dependency_overrides.clear()
+    with server.client(token=False) as c:
+        assert c.get("/rig").status_code == 401
 
 
 def test_complete_run_streamed_live_then_log_downloaded(server: LiveServer, tmp_path: Path) -> None:
@@ -326,3 +344,19 @@ def test_killed_loop_process_is_detected_and_handled(server: LiveServer, tmp_pat
     again = _start(server, duration_s=0.3)
     with server.client() as c:
         assert wait_run_finished(c, again)["state"] == "done"
+
+
+def test_a_restarted_daemon_lists_the_runs_from_their_logs(server: LiveServer) -> None:
+    with server.client() as c:
+        before = {r["run_id"]: r for r in c.get("/runs").json()["runs"] if r["state"] != "running"}
+    fresh = Daemon(server.daemon.config, kinds={})  # what `labd serve` does at start-up, without a rig
+    fresh.load_history()
+    after = {r.run_id: r for r in fresh.runs()}
+    assert set(before) <= set(after)
+    for run_id, old in before.items():
+        new = after[run_id]
+        assert new.state.value == old["state"] and new.kind == old["kind"]
+        assert new.summary.get("ticks") == old["summary"].get("ticks")
+        assert new.log_available
+    created = [r.created_at for r in fresh.runs()]
+    assert created == sorted(created, reverse=True)  # newest first

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -30,6 +29,7 @@ PERIOD_S = 1 / 400
 # a loaded 2-core test machine stalls processes for tens of ms; the tests that are not about the
 # watchdog or the receive timeout give both ends room for that
 TOLERANT = ["can.receive_timeout_min_s=0.25", "can.watchdog_ticks=80"]
+Shared = tuple[list[str], EmulatorProcess]
 
 
 @pytest.fixture
@@ -39,8 +39,17 @@ def link() -> list[str]:
 
 @pytest.fixture
 def emulator(link: list[str]) -> Iterator[EmulatorProcess]:
+    """A fresh emulator, for tests that read its counters."""
     with EmulatorProcess(set_args(link)) as emu:
         yield emu
+
+
+@pytest.fixture(scope="module")
+def shared() -> Iterator[Shared]:
+    """One emulator for the tests of the host's own checks (each configures it afresh)."""
+    link = private_udp_link()
+    with EmulatorProcess(set_args(link)) as emu:
+        yield link, emu
 
 
 def _config(link: list[str], *extra: str) -> LabConfig:
@@ -228,9 +237,8 @@ def _zero_command_follows(spy: can.BusABC) -> None:
     raise AssertionError("no 0 V disarm command after the fault")
 
 
-def test_a_sample_with_a_bad_crc_latches_a_fault_and_commands_0_v(
-    link: list[str], emulator: EmulatorProcess
-) -> None:
+def test_a_sample_with_a_bad_crc_latches_a_fault_and_commands_0_v(shared: Shared) -> None:
+    link, _ = shared
     with _raw_bus(link) as spy, _armed(link, *TOLERANT) as backend:
         bad = proto.pack_sample(IDS.sample, 0, 0, 0, 0)
         bad[3] ^= 0x01
@@ -247,7 +255,8 @@ def test_a_sample_with_a_bad_crc_latches_a_fault_and_commands_0_v(
         assert backend.counters["bad_crc"] == 1
 
 
-def test_a_sample_sequence_gap_latches_a_fault(link: list[str], emulator: EmulatorProcess) -> None:
+def test_a_sample_sequence_gap_latches_a_fault(shared: Shared) -> None:
+    link, _ = shared
     with _raw_bus(link) as spy, _armed(link, *TOLERANT) as backend:
         s = backend.read()
         _send(spy, IDS.sample, proto.pack_sample(IDS.sample, (s.seq + 77) & 0xFF, 1, 0, 0))
@@ -259,7 +268,8 @@ def test_a_sample_sequence_gap_latches_a_fault(link: list[str], emulator: Emulat
         assert backend.counters["seq_gaps"] == 1
 
 
-def test_a_daq_that_stops_sending_faults_within_3_ticks(link: list[str], emulator: EmulatorProcess) -> None:
+def test_a_daq_that_stops_sending_faults_within_3_ticks(shared: Shared) -> None:
+    link, emulator = shared
     # 100 Hz, the default 3-tick timeout (30 ms), the watchdog widened so that only the host faults
     with _raw_bus(link) as spy, _armed(link, "can.watchdog_ticks=80", period_s=0.01) as backend:
         assert backend.cfg.receive_timeout_ticks == 3 and backend.cfg.receive_timeout_min_s == 0
@@ -277,9 +287,8 @@ def test_a_daq_that_stops_sending_faults_within_3_ticks(link: list[str], emulato
         assert backend.counters["timeouts"] == 1
 
 
-def test_garbage_on_the_bus_is_counted_flagged_and_never_acted_on(
-    link: list[str], emulator: EmulatorProcess
-) -> None:
+def test_garbage_on_the_bus_is_counted_flagged_and_never_acted_on(shared: Shared) -> None:
+    link, _ = shared
     with _raw_bus(link) as spy, _armed(link, *TOLERANT) as backend:
         _send(spy, 0x555, b"\x01\x02\x03")  # an id nobody uses
         bad_status = proto.pack_status(IDS.status, proto.DaqStatus(1, 2, 1, 0, 0, 0))
@@ -301,8 +310,9 @@ def test_garbage_on_the_bus_is_counted_flagged_and_never_acted_on(
 
 # --- python-can's logger and the DBC -----------------------------------------------------------------
 def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
-    link: list[str], emulator: EmulatorProcess, tmp_path: Path
+    shared: Shared, tmp_path: Path
 ) -> None:
+    link, _ = shared
     cfg = _config(link).can
     path = tmp_path / "traffic.asc"
     logger = subprocess.Popen(
@@ -313,9 +323,8 @@ def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
     try:
         assert logger.stdout is not None
         started = ""
-        while "Can Logger" not in started:
-            ready, _, _ = select.select([logger.stdout], [], [], 30)
-            line = logger.stdout.readline() if ready else ""
+        while "Can Logger" not in started:  # printed once its bus is open
+            line = logger.stdout.readline()
             assert line, f"can.logger did not start: {started}"
             started += line
         written = []

@@ -164,3 +164,16 @@ def test_packers_refuse_fields_that_do_not_fit() -> None:
         proto.pack_config(IDS.config, 0, 0, 3, False, 10)
     with pytest.raises(ValueError, match="watchdog"):
         proto.pack_config(IDS.config, 0, 2500, 0, False, 10)
+
+
+def test_can_config_errors_name_the_key_and_the_unit() -> None:
+    from labd.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"can.watchdog_ticks: 0 is not >= 1 \(ticks without a valid"):
+        load_config(None, ["can.watchdog_ticks=0"])
+    with pytest.raises(ConfigError, match=r"can.ids.sample: 2048 is not <= 2047 \(11-bit CAN id"):
+        load_config(None, ["can.ids.sample=2048"])
+    with pytest.raises(ConfigError, match="frame ids must be distinct"):
+        load_config(None, ["can.ids.command=256"])
+    with pytest.raises(ConfigError, match=r"can.bogus: unknown key"):
+        load_config(None, ["can.bogus=1"])

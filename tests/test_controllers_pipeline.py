@@ -192,3 +192,13 @@ def test_robust_variant_keeps_kd_in_its_box_where_the_thesis_law_faults() -> Non
                 assert "ran away" in str(err)
                 faulted_at = k
     assert faulted_at is not None
+
+
+@pytest.mark.parametrize("controller", ["dla", "linear", "lqr"])
+def test_non_finite_input_faults_instead_of_commanding_nan(controller: str) -> None:
+    pipe = ControlPipeline.from_config(load_config(), controller=controller)
+    pipe.observe(0, 0, 0.0)
+    pipe.control(0.0)
+    pipe.observe(10, 1, float("nan"))  # a corrupted applied-voltage value reaches the observer
+    with pytest.raises(ControllerFault, match=r"non-finite|not finite"):
+        pipe.control(pipe.period_s)

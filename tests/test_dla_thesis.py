@@ -74,16 +74,19 @@ def test_physical_model_differs_from_the_appendix_only_by_the_extra_coriolis_ent
 
 @pytest.mark.parametrize("integrator", ["euler", "rk4"])
 @pytest.mark.parametrize("coriolis", ["physical", "appendix"])
-def test_cart_specialisation_agrees_with_the_generic_law(integrator: str, coriolis: str) -> None:
+@pytest.mark.parametrize("config", ["lab-cart", "chapter3-cart"])
+def test_cart_specialisation_agrees_with_the_generic_law(integrator: str, coriolis: str, config: str) -> None:
     cfg = load_config(
-        overrides=[f"controller.dla.integrator={integrator}", f"controller.dla.coriolis={coriolis}"]
+        config_dir() / f"{config}.toml",
+        overrides=[f"controller.dla.integrator={integrator}", f"controller.dla.coriolis={coriolis}"],
     )
     dla = cfg.controller.dla
+    params = CartPendulumParams.from_config(cfg.rig.plant)
     rng = np.random.default_rng(11)
     worst = 0.0
     for _ in range(300):
         kd, thd, dthd, st, des = _random_case(rng, np.array(dla.kdf), spread=0.03)
-        fast, gen = CartDla(PARAMS, dla), cart_law_from_config(PARAMS, dla)
+        fast, gen = CartDla(params, dla), cart_law_from_config(params, dla)
         fast.kd11, fast.kd12, fast.kd22 = kd[0, 0], kd[0, 1], kd[1, 1]
         fast.theta_d_rad, fast.dtheta_d_radps = thd, dthd
         gen.kd, gen.q_d_u, gen.dq_d_u = kd.copy(), np.array([thd]), np.array([dthd])
@@ -261,3 +264,34 @@ def test_linear_law_leaves_dla_fields_zero() -> None:
     pipe.observe(100, 3, 0.0)
     pipe.control(0.5)
     assert all(v == 0.0 for v in pipe.record[LAW_FIELDS])
+
+
+def test_rk4_integrates_the_controller_state_more_accurately_than_euler() -> None:
+    """One tick with the plant state held: RK4's (K_D, θ_d, θ̇_d) is far closer to a fine reference."""
+    period = 1 / 400
+    q, dq = np.array([0.05, 0.05]), np.array([0.1, 2.0])
+    spec = (np.array([0.04]), np.array([0.05]), np.array([0.0125]))
+
+    def start(integrator: str) -> DlaLaw:
+        cfg = load_config(
+            overrides=["controller.dla.coriolis=appendix", f"controller.dla.integrator={integrator}"]
+        )
+        law = cart_law_from_config(PARAMS, cfg.controller.dla)
+        law.kd = np.array([[41.0, -51.0], [-51.0, 77.0]])
+        law.q_d_u, law.dq_d_u = np.array([0.02]), np.array([0.3])
+        return law
+
+    ref = start("euler")
+    z = (ref.kd.copy(), ref.q_d_u.copy(), ref.dq_d_u.copy())
+    n = 2000
+    for _ in range(n):
+        r = ref._rates(z, q, dq, spec)
+        z = (z[0] + period / n * r[0], z[1] + period / n * r[1], z[2] + period / n * r[2])
+    errs = {}
+    for integ in ("euler", "rk4"):
+        law = start(integ)
+        law.step(q, dq, *spec, period)
+        errs[integ] = max(
+            np.abs(law.kd - z[0]).max(), abs(law.q_d_u[0] - z[1][0]), abs(law.dq_d_u[0] - z[2][0])
+        )
+    assert errs["rk4"] < 1e-2 * errs["euler"]

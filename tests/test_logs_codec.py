@@ -9,7 +9,6 @@ from google.protobuf import descriptor_pb2
 from labd.errors import LogError
 from logs.record import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 from logs.tickcodec import (
-    PAYLOAD_DTYPE,
     TICK_MESSAGE_SIZE,
     TICK_SCHEMA_DATA,
     decode_fixed,
@@ -59,7 +58,7 @@ def test_encoding_is_byte_identical_to_the_official_protobuf_serializer() -> Non
 
 def test_fixed_decode_round_trips_bit_for_bit() -> None:
     recs = _records(200)
-    wire = np.frombuffer(encode_ticks(recs), dtype=PAYLOAD_DTYPE)
+    wire = np.frombuffer(encode_ticks(recs), dtype=np.uint8).reshape(200, TICK_MESSAGE_SIZE)
     out = decode_fixed(wire)
     assert out is not None and out.tobytes() == recs.tobytes()
 
@@ -68,9 +67,40 @@ def test_messages_in_another_layout_decode_through_the_generic_path() -> None:
     cls = tick_message_class()
     sparse = cls(t_ns=123, volts_applied=-1.5).SerializeToString()  # absent fields are 0
     assert len(sparse) != TICK_MESSAGE_SIZE
-    wire = np.frombuffer(sparse.ljust(TICK_MESSAGE_SIZE, b"\0"), dtype=PAYLOAD_DTYPE)
+    wire = np.frombuffer(sparse.ljust(TICK_MESSAGE_SIZE, b"\0"), dtype=np.uint8).reshape(1, -1)
     assert decode_fixed(wire) is None  # not the canonical layout: refused, not misread
     out = decode_generic([sparse])
     assert out["t_ns"][0] == 123 and out["volts_applied"][0] == -1.5 and out["x_m"][0] == 0.0
     with pytest.raises(LogError, match=r"not a valid labd\.Tick"):
         decode_generic([b"\xff\xff\xff"])
+
+
+def test_a_log_written_by_another_tool_with_the_reference_writer_reads_back(tmp_path) -> None:
+    """Messages the official serializer wrote, full and sparse, through the reference MCAP writer."""
+    from mcap.writer import Writer
+
+    from logs.reader import open_log
+
+    cls = tick_message_class()
+    recs = _records(30)
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=2048)
+        w.start()
+        sid = w.register_schema("labd.Tick", "protobuf", TICK_SCHEMA_DATA)
+        cid = w.register_channel("/tick", "protobuf", sid)
+        for k in range(30):
+            if k % 3 == 0:  # sparse: only some fields present (the rest must read as 0)
+                msg = cls(t_ns=int(recs["t_ns"][k]), x_m=float(recs["x_m"][k]))
+            else:
+                msg = cls(**{name: recs[name][k].item() for name in TICK_FIELD_NAMES})
+            w.add_message(cid, k, msg.SerializeToString(), k)
+        w.finish()
+    ticks = open_log(path).ticks()
+    assert len(ticks) == 30
+    for k in range(30):
+        if k % 3 == 0:
+            assert ticks["t_ns"][k] == recs["t_ns"][k] and ticks["x_m"][k] == recs["x_m"][k]
+            assert ticks["volts_applied"][k] == 0.0 and ticks["seq"][k] == 0
+        else:
+            assert ticks[k].tobytes() == recs[k].tobytes()

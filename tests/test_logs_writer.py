@@ -179,7 +179,7 @@ _PRODUCER = textwrap.dedent(
     path, rate = sys.argv[1], float(sys.argv[2])
     ring = TickRing.create(8192)
     w = start_writer_process(path, ring, metadata={"run_id": "doomed"}, config={"log": {}})
-    print(json.dumps({"writer": w.pid}), flush=True)
+    print(json.dumps({"writer": w.pid, "ring": ring.name}), flush=True)
     ring.push_event("run_start", {})
     row = [0 if t == "i8" else 0.0 for _, t in TICK_FIELDS]
     period = 1.0 / rate
@@ -215,7 +215,8 @@ def test_kill_9_of_the_producer_still_leaves_a_readable_log_of_everything_handed
     rate = 2000.0
     proc = subprocess.Popen([sys.executable, "-c", _PRODUCER, str(path), str(rate)], stdout=subprocess.PIPE)
     assert proc.stdout is not None
-    writer_pid = json.loads(proc.stdout.readline())["writer"]
+    hello = json.loads(proc.stdout.readline())
+    writer_pid = hello["writer"]
     last = {"pushed": 0, "t_ns": 0}
     while last["pushed"] < 2400:  # 1.2 s of ticks
         last = json.loads(proc.stdout.readline())
@@ -223,6 +224,8 @@ def test_kill_9_of_the_producer_still_leaves_a_readable_log_of_everything_handed
     proc.wait()
     proc.stdout.close()
     _wait_gone(writer_pid, 30.0)
+    with pytest.raises(LogError, match="does not exist"):
+        TickRing.attach(hello["ring"])  # the writer removed the ring: nobody else was left to
     log = open_log(path)  # complete: the writer finished the file on its own
     ticks = log.ticks()
     assert log.summary["status"] == "producer_died"
@@ -297,12 +300,16 @@ def test_a_killed_writer_leaves_complete_chunks_that_logs_recover_rebuilds(tmp_p
         ring.unlink()
     with pytest.raises(LogError, match="labd logs recover"):
         open_log(path)
+    assert labd_main(["logs", "info", str(path), "--json"]) == 0  # info still shows what is there
+    info = json.loads(capsys.readouterr().out)
+    assert info["complete"] is False and "recover" not in info["problem"] and info["summary"] == {}
     out = tmp_path / "fixed.mcap"
     assert labd_main(["logs", "recover", str(path), "-o", str(out)]) == 0
     said = capsys.readouterr().out
     log = open_log(out)
     ticks = log.ticks()
     assert f"recovered {len(ticks)} ticks" in said
+    assert info["ticks"] == len(ticks)  # info on the damaged file counted exactly what recover kept
     # complete chunks only: a prefix of what was pushed, short of the open chunk at most
     per_chunk = 65536 // 456
     assert 6000 - 2 * per_chunk <= len(ticks) < 6000
@@ -328,10 +335,13 @@ def test_a_disk_full_during_the_run_is_reported_and_what_was_written_stays_reada
             time.sleep(0.01)
         assert ring.writer_failed  # the flag the loop checks every tick
         assert "failed" in (writer.error or "") and "labd logs recover" in (writer.error or "")
+        while ring.consumed < 8000 and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert ring.consumed == 8000  # the writer keeps draining: the producer never overflows
         with pytest.raises(LogError, match="errno"):
             writer.finish({"status": "fault"})
     finally:
+        writer.kill()  # a no-op when it has finished
         ring.close()
         ring.unlink()
     assert path.stat().st_size <= limit

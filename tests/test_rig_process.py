@@ -107,6 +107,27 @@ def test_bad_requests_are_refused_with_nothing_moving(rig: RigProcess, tmp_path:
     assert st.run_id is None and not st.armed and st.faults == []
 
 
+def test_reset_after_a_travel_fault(rig: RigProcess, tmp_path: Path) -> None:
+    from labd.runs import VoltageProfile
+
+    push = RunSpec(
+        kind="friction_ramp",
+        profile=VoltageProfile(((3.0, 4.0, 4.0),)),
+        realtime=False,
+        overrides=["safety.travel_limit_m=0.1"],
+        out=tmp_path / "push.mcap",
+    )
+    result = rig.wait(rig.submit(push), timeout=20)
+    assert result.state is RunState.FAILED and result.summary["faults"][0]["name"] == "travel_limit"
+    assert [f["name"] for f in rig.status().faults] == ["travel_limit"]
+    with pytest.raises(RigBusyError, match="travel_limit"):
+        rig.submit(RunSpec(duration_s=1.0))
+    rig.reset()  # the cart coasts to rest under friction (simulated time passes while it is checked)
+    assert rig.status().faults == []
+    done = rig.wait(rig.submit(RunSpec(duration_s=0.5, realtime=False, out=tmp_path / "ok.mcap")), 20)
+    assert done.state is RunState.DONE
+
+
 def test_sigterm_mid_run_leaves_zero_volts(tmp_path: Path) -> None:
     with RigProcess(load_config()) as rig:
         run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=400.0, realtime=True, out=tmp_path / "t.mcap"))
@@ -153,3 +174,64 @@ def test_kill_9_of_the_loop_process_leaves_a_readable_log(tmp_path: Path) -> Non
         assert log.summary["faults"][0]["name"] == "loop_died"
     finally:
         rig.close()
+
+
+OWNER_SCRIPT = """
+import sys, time
+from pathlib import Path
+from labd.config import load_config
+from labd.rig import RigProcess
+from labd.runs import RunSpec
+
+if __name__ == "__main__":
+    rig = RigProcess(load_config()).start()
+    rig.submit(RunSpec(duration_s=30.0, rate_hz=400.0, realtime=True, out=Path(sys.argv[1])))
+    print(rig.pid, flush=True)
+    time.sleep(60)
+"""
+
+
+def test_loop_stops_when_its_owner_is_killed(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    script = tmp_path / "owner.py"
+    script.write_text(OWNER_SCRIPT)
+    log_path = tmp_path / "o.mcap"
+    owner = subprocess.Popen([sys.executable, str(script), str(log_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert owner.stdout is not None
+        loop_pid = int(owner.stdout.readline())
+        time.sleep(0.5)
+        owner.kill()
+        owner.wait(10)
+        deadline = time.monotonic() + 5
+        while _pid_alive(loop_pid):
+            assert time.monotonic() < deadline, "the loop process kept running without its owner"
+            time.sleep(0.02)
+    finally:
+        if owner.poll() is None:
+            owner.kill()
+            owner.wait(10)
+        if owner.stdout is not None:
+            owner.stdout.close()
+    # the writer finished the log by itself when its owner died: readable, every tick in sequence
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            ticks = open_log(log_path).ticks()
+            break
+        except Exception:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+    assert len(ticks) > 100
+    np.testing.assert_array_equal(ticks["seq"], np.arange(len(ticks)))
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state not in ("Z", "X")

@@ -253,6 +253,17 @@ def test_repeated_overruns_fault_under_the_fault_policy(tmp_path: Path) -> None:
     assert applied_after == 0.0
 
 
+@pytest.mark.realtime
+def test_repeated_overruns_warn_under_the_warn_policy(tmp_path: Path) -> None:
+    spec = RunSpec(duration_s=0.75, realtime=True)
+    overrides = ["loop.max_consecutive_late=3", "loop.rate_hz=200"]
+    result, ticks, events, _ = _run(tmp_path, spec, overrides, backend=SlowReadSim)
+    assert result.state is RunState.DONE and result.summary["faults"] == []
+    assert len(ticks) == 150 and result.summary["late_ticks"] >= 40
+    warnings = [e for e in events if e.kind == "overrun"]
+    assert len(warnings) == 1 and warnings[0].payload["consecutive_late"] == 3  # once per streak
+
+
 # --- the clamp and the slew limit --------------------------------------------------------------------
 
 
@@ -311,7 +322,7 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
     from labd.rig import _ActiveRun, _close_run_log
     from logs.recover import recover_log
 
-    cfg = load_config(overrides=FAST)
+    cfg = load_config(overrides=[*FAST, "loop.ring_seconds=1.0"])
     run = resolve_run(cfg, RunSpec(duration_s=5.0, rate_hz=2000.0, realtime=True, out=tmp_path / "w.mcap"))
     bk = SimBackend(run.config)
     ring, writer = open_run_log(run, backend_name="sim")
@@ -326,12 +337,14 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
         bk.close()
     assert outcome.state is RunState.FAILED
     assert outcome.faults[0].code is FaultCode.LOG and "overflow" in outcome.faults[0].message
-    assert outcome.ticks == ring.capacity  # the ring held every tick it could; the next push faulted
+    # the ring filled up behind the dead writer; the first push that found no room faulted the run
+    assert ring.produced == ring.consumed + ring.capacity and outcome.ticks == ring.produced + 1
+    written_by_writer = ring.consumed
     assert applied_after == 0.0
     result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
     assert result.summary["ticks_logged"] is None and "log_error" in result.summary
     recovered = recover_log(tmp_path / "w.mcap", tmp_path / "w-recovered.mcap")
     ticks = open_log(tmp_path / "w-recovered.mcap").ticks()
     # what the writer had flushed before it died: a prefix of the run, tick by tick
-    assert 0 < len(ticks) <= 0.5 * 2000 + 200 and recovered.ticks == len(ticks)
+    assert 0 < len(ticks) <= written_by_writer and recovered.ticks == len(ticks)
     np.testing.assert_array_equal(ticks["seq"], np.arange(len(ticks)))

@@ -180,14 +180,16 @@ def test_malformed_config_refuses_to_start_and_names_the_key(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     new_token(tmp_path / "token")
-    # once as systemd would start it: a process that exits 2 with a one-line reason
+    code, err = _refusal(tmp_path, capsys, "--set", "loop.rate_hz=-5")
+    assert code == 2 and "loop.rate_hz" in err
+    # once as systemd would start it: the rig cannot open in the lifespan → exit 2, one line, no traceback
     out = subprocess.run(
-        _serve_cmd(tmp_path, _free_port(), "--set", "loop.rate_hz=-5"),
+        _serve_cmd(tmp_path, _free_port(), "--set", "backend=nope"),
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=90,
     )
-    assert out.returncode == 2 and "loop.rate_hz" in out.stderr and "Traceback" not in out.stderr
+    assert out.returncode == 2 and "unknown backend 'nope'" in out.stderr and "Traceback" not in out.stderr
     code, err = _refusal(tmp_path, capsys, "--set", "api.port=99999")
     assert code == 2 and "api.port" in err
     code, err = _refusal(tmp_path, capsys, "--set", "api.bogus=1")

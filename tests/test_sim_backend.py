@@ -8,6 +8,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hw.base import Clock, Lifecycle, StatusFlags
 from hw.encoders import EncoderScale
@@ -321,4 +323,26 @@ def test_host_clock_transport_delay_is_one_period_of_real_time() -> None:
         np.array([sim.time_s]), sim.applied_volts, t0_s=t_write + 0.1
     )
     assert sim.true_state[2] == pytest.approx(expected[0], rel=1e-6)
+    sim.close()
+
+
+_DEFAULT_CONFIG = load_config()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False))
+def test_signal_chain_properties(volts: float) -> None:
+    """For any command: the DAC's nearest code, clamped; saturation flagged exactly when clipped."""
+    sim = SimBackend(_DEFAULT_CONFIG)
+    sim.arm()
+    sim.write(volts)
+    top = 2047 * LSB
+    clamped = min(max(volts, -10.0), top)
+    assert abs(sim.applied_volts - clamped) <= LSB / 2 + 1e-12
+    assert round(sim.applied_volts / LSB) * LSB == sim.applied_volts  # always a DAC code
+    daq_clipped = volts >= top + LSB / 2 or volts < -10.0 - LSB / 2
+    amp_clipped = abs(3 * sim.applied_volts) > 28.0
+    assert sim.saturated is (daq_clipped or amp_clipped)
+    assert abs(sim.amplifier_output_v) <= 28.0
+    assert sim.motor_force_n == pytest.approx(sim.model.params.a4_n_per_v / 3 * sim.amplifier_output_v)
     sim.close()

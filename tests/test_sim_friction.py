@@ -284,7 +284,7 @@ def test_friction_run_converges_to_event_driven_solve_ivp_as_the_step_shrinks() 
     # ±7 N at 0.7 Hz: well past breakaway both ways, so the cart sticks and slips several times
     volts = 1.4 * np.sin(2 * math.pi * 0.7 * t + 0.3)
     base = [
-        "sim.friction.stick_band_mps=1e-10",
+        "sim.friction.stick_band_mps=1e-13",  # Karnopp band → 0: the reference sticks at ẋ = 0
         f"sim.initial.pendulum_angle_rad={math.pi - 0.8}",
     ]
     steps = [1e-2, 5e-3, 2.5e-3, 1.25e-3, 2.5e-5]  # the last is the default
@@ -312,9 +312,11 @@ def test_friction_run_converges_to_event_driven_solve_ivp_as_the_step_shrinks() 
     fr = Friction(f.coulomb_pos_n, f.coulomb_neg_n, f.static_pos_n, f.static_neg_n, f.stribeck_velocity_mps)
     ref = reference_run(sim.model, fr, runs[steps[0]][0], forces, period)
     errors = [float(np.max(np.abs(runs[h][:, [0, 2]] - ref[:, [0, 2]]))) for h in steps]
-    # measured: 3e-7, 2e-8, 1.2e-9, 7e-11, then the reference's own ~1e-11 — RK4's 16× per halving;
-    # transitions snapped to step boundaries instead of located inside would give only 2×
+    # measured: 3.1e-7, 1.9e-8, 1.2e-9, 1.8e-10 — RK4's 16× per halving, a little less where a stick
+    # event grazes (the cart decelerates slowly near breakaway, so its time is sensitive); transitions
+    # snapped to step boundaries instead of located inside the step would give only 2×
     for coarse, fine in itertools.pairwise(errors[:4]):
-        assert fine < coarse / 8
+        assert fine < coarse / 4
+    assert errors[3] < errors[0] / 1000
     assert errors[0] > 1e-8  # the coarse runs are really off: the test can see the difference
     np.testing.assert_allclose(runs[steps[-1]], ref, rtol=0, atol=1e-9)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -41,16 +42,26 @@ def test_a_step_series_posted_over_http_runs_on_blocks_and_fits(server: LiveServ
         run = wait_run_finished(c, run_id, timeout_s=90.0)
         assert run["state"] == "done", run
         assert run["kind"] == "sysid_step"
+        deadline = time.monotonic() + 60.0
+        while run["analysis_pending"] or run["analysis"] is None:  # the daemon fits after the run
+            assert time.monotonic() < deadline, run
+            time.sleep(0.05)
+            run = c.get(f"/runs/{run_id}").json()
         log = c.get(f"/runs/{run_id}/log")
         assert log.status_code == 200
-    path = tmp_path / f"{run_id}.mcap"
-    path.write_bytes(log.content)
-    summary: dict[str, Any] = fit_after_run(server.daemon.config, "sysid_step", path)
+    summary: dict[str, Any] = run["analysis"]
     assert "fit_error" not in summary, summary
     assert summary["A2"] == pytest.approx(TRUE_A2_KG, rel=0.02)
     assert summary["A3"] == pytest.approx(TRUE_A3_NS_PER_M, rel=0.02)
     assert [s["volts"] for s in summary["steps"]] == [2.0, -2.0, 3.0, -3.0]
     assert Path(summary["parameter_set"]).is_file()
+    # the downloaded log refits to the same numbers
+    path = tmp_path / f"{run_id}.mcap"
+    path.write_bytes(log.content)
+    cfg = server.daemon.config.model_copy(deep=True)
+    cfg.params.dir = str(tmp_path / "params")
+    refit = fit_after_run(cfg, "sysid_step", path)
+    assert refit["A2"] == pytest.approx(summary["A2"], rel=1e-9)
 
 
 @pytest.mark.parametrize(

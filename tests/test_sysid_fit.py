@@ -292,3 +292,15 @@ def test_several_logs_fit_together_and_steps_are_numbered_across_them(work: Path
     forward = fit_steps([acquire_direct(cfg, StepTestDesign((1.5, 3.0), "forward", duration_each_s=3.0))])
     assert forward.joint.coulomb_neg_n is None and "coulomb_neg_n" not in forward.joint.ci95
     assert forward.joint.coulomb_pos_n == pytest.approx(TRUE_COULOMB_POS_N, rel=0.10)
+
+
+def test_encoder_noise_widens_the_checks_but_not_the_answer(work: Path) -> None:
+    cfg = true_config(work, "sim.encoders.noise_counts_std=0.7", "sim.encoders.seed=3")
+    data = acquire_direct(cfg, StepTestDesign((1.0, 2.5), "both", duration_each_s=3.0, rest_s=2.0))
+    assert 0.3 < data.noise_counts < 1.5
+    result = fit_steps([data])
+    assert result.joint.a2_kg == pytest.approx(TRUE_A2_KG, rel=0.02)
+    assert result.joint.a3_ns_per_m == pytest.approx(TRUE_A3_NS_PER_M, rel=0.02)
+    ramps = fit_friction([acquire_direct(cfg, FrictionTestDesign(peak_volts=1.6, ramp_s=6.0))])
+    assert ramps.static_neg_n == pytest.approx(TRUE_STATIC_NEG_N, rel=0.10)
+    assert ramps.coulomb_pos_n == pytest.approx(TRUE_COULOMB_POS_N, rel=0.10)

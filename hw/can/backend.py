@@ -293,7 +293,8 @@ class CanBackend(Backend):
         """Drop what queued up while nobody read (samples of an idle rig); stale by now."""
         for _ in range(100_000):
             if self._recv(0.0) is None:
-                return
+                break
+        self._bad_frame_pending = False  # counted, but not charged to the run about to start
 
     def _send_command(self, volts: float) -> None:
         self._cmd_seq = (self._cmd_seq + 1) & 0xFF

@@ -12,6 +12,7 @@ with fixed stuff bits in the CRC field.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from hw.can.protocol import COMMAND_DLC, SAMPLE_DLC, STATUS_DLC
@@ -117,7 +118,7 @@ TABLE_BUSES = (
 def bus_load_table_markdown(
     rates_hz: tuple[float, ...] = TABLE_RATES_HZ, buses: tuple[BusTiming, ...] = TABLE_BUSES
 ) -> str:
-    """The docs' bus-load table: worst-case (best-case) load per bus and loop rate."""
+    """The docs' bus-load table: worst-case (best-case) load per bus and loop rate, heartbeat included."""
     head = "| loop rate | " + " | ".join(b.label for b in buses) + " |"
     rule = "|---|" + "---|" * len(buses)
     rows = [head, rule]
@@ -127,7 +128,8 @@ def bus_load_table_markdown(
             worst = bus_load(rate, b)
             best = bus_load(rate, b, worst_case=False)
             verdict = "" if worst <= 0.7 else (" (over 70 %)" if worst <= 1.0 else " **impossible**")
-            cells.append(f"{100 * worst:.0f} % ({100 * best:.0f} %){verdict}")
+            # worst case rounded up, so that a load just over 100 % never prints as 100 %
+            cells.append(f"{math.ceil(100 * worst - 1e-9):.0f} % ({100 * best:.0f} %){verdict}")
         rows.append(f"| {rate:.0f} Hz | " + " | ".join(cells) + " |")
     rows.append(
         "| max rate at 70 % / 100 % | "

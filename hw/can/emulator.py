@@ -11,8 +11,8 @@ would:
 - the watchdog: armed and no valid command for more than ``watchdog_ticks`` ticks → output 0 V,
   fault latched (DAQ_FAULT sent once, FAULT|WATCHDOG on every sample) until the host re-arms with an
   arm bit 0 → 1 edge;
-- HOST_CONFIG disarms (0 V), sets the tick period, watchdog window and on-blocks mode and restarts
-  the simulated plant at ``sim.initial``; HOST_PING is answered at once.
+- HOST_CONFIG disarms (0 V) and clears a latched fault, sets the tick period, watchdog window and
+  on-blocks mode and restarts the simulated plant at ``sim.initial``; HOST_PING is answered at once.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ class EmulatorStats:
 
     ticks: int = 0
     commands_applied: int = 0
-    late_commands: int = 0  # armed ticks without a fresh command for the previous sample
+    late_commands: int = 0  # armed ticks without a fresh command though the host had a period
+    rushed_ticks: int = 0  # armed ticks without one after a catch-up gave the host less than that
     bad_crc: int = 0
     rejected_seq: int = 0
     bad_frames: int = 0  # unknown ids or wrong lengths
@@ -102,6 +103,7 @@ class DaqEmulator:
         self._fresh_command = False
         self._bad_frame_pending = False
         self._seq = 0
+        self._last_sample_ns = 0
         self._status_counter = 0
         self._fault_counter = 0
         self._heartbeat_every = 0
@@ -126,19 +128,19 @@ class DaqEmulator:
                 if msg is not None and self._on_frame(msg):
                     period_ns = round(self.period_s * 1e9)
                     deadline = time.perf_counter_ns() + period_ns
-            while (msg := self.bus.recv(timeout=0.0)) is not None:
-                if self._on_frame(msg):
-                    period_ns = round(self.period_s * 1e9)
+            if self.poll():
+                period_ns = round(self.period_s * 1e9)
             now_ns = time.perf_counter_ns()
             lateness_ns = now_ns - deadline
             self.stats.max_lateness_us = max(self.stats.max_lateness_us, lateness_ns / 1e3)
             if lateness_ns > period_ns:
                 self.stats.missed_deadlines += 1
-                if lateness_ns > max(1, self.watchdog_ticks // 2) * period_ns:
-                    # Firmware never runs late; an emulator descheduled by its host does. A short
-                    # stall is caught up; a long one stretches time (the deadlines are re-anchored)
-                    # rather than burst the missed ticks, which would starve the watchdog of commands
-                    # the host had no chance to send. The plant still advances one period per tick.
+                if lateness_ns > 2 * period_ns:
+                    # Firmware never runs late; an emulator descheduled by its host does. A stall of
+                    # up to two periods is caught up; a longer one stretches time (the deadlines are
+                    # re-anchored) rather than burst the missed ticks, which would starve the
+                    # watchdog of commands the host had no chance to send. The plant still advances
+                    # one period per tick.
                     deadline = now_ns
             self.tick()
             if on_tick is not None:
@@ -152,13 +154,25 @@ class DaqEmulator:
         finally:
             self.bus.shutdown()
 
+    def poll(self) -> bool:
+        """Handle every frame already received; True when one of them changed the tick period."""
+        reconfigured = False
+        while (msg := self.bus.recv(timeout=0.0)) is not None:
+            reconfigured |= self._on_frame(msg)
+        return reconfigured
+
     # --- one tick --------------------------------------------------------------------------------
     def tick(self) -> None:
         """Watchdog, apply the held output for one period, send the sample (and the heartbeat)."""
         st = self.stats
+        now_ns = time.perf_counter_ns()
         if self.state is proto.DaqState.ARMED:
             if not self._fresh_command:
-                st.late_commands += 1
+                # late only if the host had (nearly) a whole period since the previous sample
+                if now_ns - self._last_sample_ns >= 0.75 * self.period_s * 1e9:
+                    st.late_commands += 1
+                else:
+                    st.rushed_ticks += 1
             self._ticks_since_command += 1
             if self._ticks_since_command > self.watchdog_ticks:
                 self._latch(proto.FaultCode.WATCHDOG)
@@ -184,6 +198,7 @@ class DaqEmulator:
             ),
         )
         self._seq = (self._seq + 1) & 0xFF
+        self._last_sample_ns = now_ns
         st.ticks += 1
         if self._heartbeat_every and st.ticks % self._heartbeat_every == 0:
             self._send_status()
@@ -263,10 +278,12 @@ class DaqEmulator:
         if result is not proto.ConfigResult.OK:
             self._send(ids.config_ack, ack)
             return False
-        if self.state is proto.DaqState.ARMED:
-            # a (re)starting host: the output goes to 0 V before anything changes
-            self.state = proto.DaqState.IDLE
-            self.output_volts = 0.0
+        # a (re)starting host: the output goes to 0 V and stays there until the host arms; a latched
+        # fault is cleared by this explicit request (the host resets its own latch on arm())
+        self.state = proto.DaqState.IDLE
+        self.fault_code = proto.FaultCode.NONE
+        self._rearm_allowed = False
+        self.output_volts = 0.0
         self.period_s = period_us * 1e-6
         self.watchdog_ticks = watchdog_ticks
         self.on_blocks = on_blocks

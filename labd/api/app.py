@@ -21,6 +21,7 @@ from labd.api.routes import live, rig, safety
 from labd.api.routes.runs import build_runs_router
 from labd.api.run_kinds import load_run_kinds
 from labd.config import LabConfig
+from labd.errors import LabError
 
 log = logging.getLogger("labd.api")
 
@@ -46,8 +47,9 @@ def create_app(
         try:
             await run_in_threadpool(daemon.start)
         except Exception as err:
-            app.state.startup_error = f"{type(err).__name__}: {err}"
-            log.error("labd: the rig did not open: %s", err)
+            app.state.startup_error = (
+                str(err) if isinstance(err, LabError) else f"{type(err).__name__}: {err}"
+            )
             await run_in_threadpool(daemon.close)
             raise
         heartbeat = asyncio.create_task(_heartbeat(daemon))

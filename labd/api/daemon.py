@@ -74,6 +74,8 @@ class RunRecord:
     ended_at: float | None = None
     error: str | None = None
     summary: dict[str, Any] = field(default_factory=dict)
+    analysis: dict[str, Any] | None = None  # the kind's after_run result (None: none, or pending)
+    analysis_pending: bool = False
 
     @property
     def log_available(self) -> bool:
@@ -135,12 +137,51 @@ class Daemon:
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
         """Open the rig (its own process; backend disarmed at 0 V) and start the monitor."""
+        self.load_history()
         rig = self._rig_factory(self.config)
         rig.add_death_callback(self._on_rig_death)
         rig.start()
         self._rig = rig
         self._monitor = threading.Thread(target=self._monitor_loop, name="labd-monitor", daemon=True)
         self._monitor.start()
+
+    def load_history(self) -> None:
+        """Runs logged before this daemon started (newest ``api.max_runs_listed`` logs of ``log.dir``)."""
+        from logs.reader import open_log
+
+        log_dir = Path(self.config.log.dir)
+        try:
+            paths = sorted(log_dir.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+        except OSError:
+            return
+        for path in paths[-self.config.api.max_runs_listed :]:
+            try:
+                run_log = open_log(path)
+                meta, summary = run_log.run_metadata, run_log.summary
+                error = None
+            except (LabError, OSError, ValueError) as err:
+                meta, summary, error = {}, {}, str(err)
+            status = str(summary.get("status", "failed"))
+            state = RunState(status) if status in {s.value for s in RunState} else RunState.FAILED
+            mtime = path.stat().st_mtime
+            start_ns = meta.get("run_start_unix_ns", "")
+            record = RunRecord(
+                run_id=str(meta.get("run_id", path.stem)),
+                kind=str(meta.get("kind", "unknown")),
+                state=state if state.finished else RunState.FAILED,
+                created_at=int(start_ns) / 1e9 if start_ns.isdigit() else mtime,
+                duration_s=_float(summary.get("planned_duration_s", meta.get("duration_s")), 0.0),
+                rate_hz=_float(summary.get("rate_hz", meta.get("rate_hz")), 0.0),
+                request={},
+                log_path=path,
+                ended_at=mtime,
+                error=error,
+                summary=dict(summary),
+            )
+            if state is not RunState.DONE and record.error is None:
+                faults = [f for f in summary.get("faults") or [] if isinstance(f, dict)]
+                record.error = "; ".join(format_fault(f) for f in faults) or summary.get("stop_reason")
+            self._runs[record.run_id] = record
 
     def request_shutdown(self) -> None:
         """From the signal handler: the monitor stops the active run now, before requests drain."""
@@ -427,6 +468,24 @@ class Daemon:
             if result.state is not RunState.DONE:
                 reason = result.summary.get("stop_reason")
                 record.error = "; ".join(format_fault(f) for f in faults) or (str(reason) if reason else None)
+            kind = self.kinds.get(record.kind)
+            if kind is not None and kind.after_run is not None and record.state is RunState.DONE:
+                record.analysis_pending = True
+                threading.Thread(
+                    target=self._after_run, args=(kind, record), name="labd-after-run", daemon=True
+                ).start()
+
+    def _after_run(self, kind: RunKind[Any], record: RunRecord) -> None:
+        """The kind's work on the finished log (a sysid fit); never lets an error escape."""
+        assert kind.after_run is not None and record.log_path is not None
+        try:
+            analysis = kind.after_run(self.config, record.kind, record.log_path)
+        except Exception as err:  # a failed analysis must not take the daemon down
+            log.exception("after-run analysis of %s failed", record.run_id)
+            analysis = {"error": f"{type(err).__name__}: {err}"}
+        with self._lock:
+            record.analysis = dict(analysis)
+            record.analysis_pending = False
 
     def _trim_history(self) -> None:
         while len(self._runs) > self.config.api.max_runs_listed:
@@ -451,6 +510,13 @@ class Daemon:
     def fault_counts(self) -> Counter[str]:
         with self._lock:
             return Counter(self._fault_counts)
+
+
+def _float(value: Any, default: float) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return default
 
 
 def _duration(spec: RunSpec, config: LabConfig) -> float:

@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from labd.api.daemon import RunConflict, RunNotFound
-from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
+from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, LogError, SafetyFault
 
 log = logging.getLogger("labd.api")
 
@@ -94,6 +94,9 @@ def install_error_handlers(app: FastAPI, kind_names: set[str]) -> None:
     async def _lab(request: Request, exc: LabError) -> JSONResponse:
         if isinstance(exc, SafetyFault | LifecycleError):
             return _body(str(exc), None, status.HTTP_409_CONFLICT)
+        if isinstance(exc, LogError):
+            log.error("log error on %s %s: %s", request.method, request.url.path, exc)
+            return _body(f"the run log cannot be written: {exc}", None, status.HTTP_503_SERVICE_UNAVAILABLE)
         if isinstance(exc, HardwareError):
             log.error("rig error on %s %s: %s", request.method, request.url.path, exc)
             return _body(f"the rig is not available: {exc}", None, status.HTTP_503_SERVICE_UNAVAILABLE)

@@ -10,7 +10,9 @@ Adding a kind (the system-identification step test, say) is two things in its ow
 
     register_run_kind(StepRunRequest, step_to_spec)
 
-and the module's name appended to :data:`RUN_KIND_MODULES`. ``POST /runs`` is a union discriminated
+and the module's name appended to :data:`RUN_KIND_MODULES`. ``register_run_kind(..., after_run=fn)``
+adds work on the finished log (``fn(config, kind, log_path) -> dict``, e.g. a fit), shown as the run's
+``analysis``. ``POST /runs`` is a union discriminated
 on ``kind`` over every registered model; ``to_spec`` raises :class:`~labd.errors.ConfigError`
 (or a subclass) naming the field and the limit, which the API answers with 422 before anything moves.
 """
@@ -89,18 +91,30 @@ class RunContext:
 M = TypeVar("M", bound=RunRequestBase)
 
 
+#: ``after_run(config, kind, log_path) -> dict``: work on a finished run's log (a sysid fit); its answer
+#: is shown as the run's ``analysis``
+AfterRun = Callable[[LabConfig, str, Path], dict[str, Any]]
+
+
 @dataclass(frozen=True)
 class RunKind(Generic[M]):
     name: str
     request_model: type[M]
     to_spec: Callable[[M, RunContext], RunSpec]
+    after_run: AfterRun | None = None
 
 
 _KINDS: dict[str, RunKind[Any]] = {}
 
 
-def register_run_kind(model: type[M], to_spec: Callable[[M, RunContext], RunSpec]) -> None:
-    """Make ``POST /runs`` accept ``model`` (its ``kind: Literal["name"]`` field picks it)."""
+def register_run_kind(
+    model: type[M], to_spec: Callable[[M, RunContext], RunSpec], *, after_run: AfterRun | None = None
+) -> None:
+    """Make ``POST /runs`` accept ``model`` (its ``kind: Literal["name"]`` field picks it).
+
+    ``after_run``, if given, is called (in a worker thread of the daemon) once a run of this kind has
+    ended ``done`` with its log closed; what it returns becomes the run's ``analysis``.
+    """
     field = model.model_fields.get("kind")
     names = get_args(field.annotation) if field is not None else ()
     if len(names) != 1 or not isinstance(names[0], str):
@@ -109,7 +123,7 @@ def register_run_kind(model: type[M], to_spec: Callable[[M, RunContext], RunSpec
     existing = _KINDS.get(name)
     if existing is not None and existing.request_model is not model:
         raise ValueError(f"run kind {name!r} is already registered by {existing.request_model.__name__}")
-    _KINDS[name] = RunKind(name, model, to_spec)
+    _KINDS[name] = RunKind(name, model, to_spec, after_run)
 
 
 def load_run_kinds() -> dict[str, RunKind[Any]]:

@@ -27,6 +27,11 @@ class RunInfo(BaseModel):
     error: str | None = Field(None, description="why the run failed or was aborted")
     summary: dict[str, Any] = Field(default_factory=dict, description="the run's summary once it ended")
     request: dict[str, Any] = Field(default_factory=dict, description="the request body as accepted")
+    analysis: dict[str, Any] | None = Field(
+        None,
+        description="what the run kind computed from the finished log (e.g. a system-identification fit)",
+    )
+    analysis_pending: bool = Field(False, description="the analysis is still being computed")
 
 
 class RunList(BaseModel):

@@ -29,7 +29,7 @@ def register(sub: Any) -> None:
 def _info(args: argparse.Namespace) -> int:
     from logs.reader import open_log
 
-    log = open_log(args.file)
+    log = open_log(args.file, allow_truncated=True)
     ticks = log.ticks()
     events = log.events()
     t = ticks["t_ns"]
@@ -55,11 +55,18 @@ def _info(args: argparse.Namespace) -> int:
         "events": [{"t_s": e.t_s, "kind": e.kind, "payload": e.payload} for e in events],
         "attachments": [a.name for a in log.scan.attachments],
         "summary": log.summary,
+        "complete": log.complete,
+        "problem": None if log.complete else log.scan.problem,
     }
     if args.json:
         print(json.dumps(info, default=str))
         return 0
     con = Console()
+    if not log.complete:
+        con.print(
+            f"[yellow]{log.path} is truncated ({log.scan.problem}); shown: its {len(log.scan.chunks)} "
+            f"complete chunk(s). `labd logs recover {log.path}` rebuilds a complete file.[/yellow]"
+        )
     head = Table(title=f"{log.path.name}", show_header=False)
     head.add_column("key", style="bold")
     head.add_column("value")

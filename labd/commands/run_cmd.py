@@ -189,7 +189,6 @@ SUMMARY_ROWS: tuple[tuple[str, str], ...] = (
     ("run_id", "run"),
     ("status", "status"),
     ("stop_reason", "ended by"),
-    ("log", "log"),
     ("ticks", "ticks"),
     ("ticks_logged", "ticks logged"),
     ("rate_hz", "rate (Hz)"),
@@ -205,7 +204,6 @@ SUMMARY_ROWS: tuple[tuple[str, str], ...] = (
     ("lateness_max_us", "lateness max (µs)"),
     ("work_p99_us", "work per tick p99 (µs)"),
     ("faults", "faults"),
-    ("plots", "plots"),
 )
 
 
@@ -218,8 +216,10 @@ def _print_summary(summary: dict[str, Any]) -> None:
     table.add_column("value")
     for key, label in SUMMARY_ROWS:
         if key in summary:
-            value = summary[key]
-            if key == "plots":
-                value = ", ".join(value)
-            table.add_row(label, _fmt(value))
+            table.add_row(label, _fmt(summary[key]))
     Console().print(table)
+    # paths on lines of their own, unwrapped, so they can be copied
+    if summary.get("log"):
+        print(f"log:   {summary['log']}")
+    for path in summary.get("plots", []):
+        print(f"plot:  {path}")

@@ -80,6 +80,7 @@ def _install_service(args: argparse.Namespace) -> int:
     os.chmod(target, 0o644)
     print(f"installed {target}. Next steps:")
     print("  sudo useradd --system --home /var/lib/labd --shell /usr/sbin/nologin labd")
-    print("  sudo -u labd labd token new --set api.token_file=/var/lib/labd/token")
+    print("  sudo install -d -o labd -g labd -m 700 /var/lib/labd")
+    print("  sudo -u labd labd token new --file /var/lib/labd/token")
     print("  sudo systemctl daemon-reload && sudo systemctl enable --now labd")
     return 0

@@ -148,7 +148,7 @@ def _on_blocks_step(config: LabConfig, volts: float, friction: bool, traces: Tra
         coulomb = f.coulomb_pos_n if volts >= 0 else -f.coulomb_neg_n
     traces[f"step_velocity_{'friction' if friction else 'frictionless'}"] = (t, v)
     steady = float(v[-1])
-    rise = 0.632 * steady
+    rise = (1.0 - math.exp(-1.0)) * steady
     k = int(np.argmax(np.abs(v) >= abs(rise)))
     t63 = t[k - 1] + (rise - v[k - 1]) * (t[k] - t[k - 1]) / (v[k] - v[k - 1])
     return StepFigures(

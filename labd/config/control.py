@@ -122,7 +122,7 @@ class AntistictionConfig(Section):
     static_neg_n: float = q(4.5, "newtons", ge=0)
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
     deadband_mps: float = q(
-        0.0005, "m/s: |v̂| at or below this gives no feed-forward (0.5 mm/s: half the limit cycle of 3 mm/s)", ge=0
+        0.0005, "m/s: no feed-forward while |v̂| ≤ this (0.5 mm/s; 3 mm/s hunted twice as far)", ge=0
     )
 
 

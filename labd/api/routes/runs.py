@@ -33,6 +33,8 @@ def run_info(record: RunRecord) -> RunInfo:
         error=record.error,
         summary=_jsonable(record.summary),
         request=record.request,
+        analysis=None if record.analysis is None else _jsonable(record.analysis),
+        analysis_pending=record.analysis_pending,
     )
 
 
