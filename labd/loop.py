@@ -438,9 +438,11 @@ class _RunLoop:
         overrun_fault = cfg.loop.overrun_policy == "fault"
         max_late = cfg.loop.max_consecutive_late
         ramp_ticks = max(1, round(cfg.safety.stop_ramp_s * run.rate_hz))
-        capacity_margin = ring.capacity - 2
-        ATT, ESTOP, STOP, ABORT, LOGF = Ctl.ATTENTION, Ctl.ESTOP, Ctl.STOP, Ctl.ABORT, Ctl.LOG_FAULT
-        LIVE_SEQ = Ctl.LIVE_SEQ
+        capacity_margin = ring.capacity - 128
+        ATT, ESTOP, STOP, ABORT, LOGF = (
+            int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.STOP), int(Ctl.ABORT), int(Ctl.LOG_FAULT)
+        )
+        LIVE_SEQ = int(Ctl.LIVE_SEQ)
         HIST = int(Ctl.HIST)
         # record layout (TICK_FIELDS order)
         nf = len(TICK_FIELD_NAMES)
@@ -463,6 +465,17 @@ class _RunLoop:
         t0_sample: int | None = None
         late_run = 0
         late_ticks = 0
+        sum_sq_err = 0.0
+        max_abs_err = 0.0
+        max_abs_theta = 0.0
+        max_abs_volts = 0.0
+        W_T_S, W_X_M, W_X_D, W_TH, W_TH_D, W_VOLTS = (
+            int(Ctl.T_S), int(Ctl.X_M), int(Ctl.X_D_M), int(Ctl.THETA_RAD), int(Ctl.THETA_D_RAD),
+            int(Ctl.VOLTS_APPLIED),
+        )
+        W_TICKS, W_LATE, W_LAT_LAST, W_WORK_LAST = (
+            int(Ctl.TICKS), int(Ctl.LATE_TICKS), int(Ctl.LATENESS_LAST_NS), int(Ctl.WORK_LAST_NS)
+        )
         stopping = False
         ramp_left = 0
         ramp_volts = 0.0
@@ -512,7 +525,8 @@ class _RunLoop:
                 lateness = offset - min_offset
             else:
                 lateness = 0
-            code = check_sample(sample.seq, sample.t_ns, int(sample.status), t_s)
+            status = int(sample.status)
+            code = check_sample(sample.seq, sample.t_ns, status, t_s)
             if lateness > half_period_ns:
                 late_ticks += 1
                 late_run += 1
@@ -563,10 +577,11 @@ class _RunLoop:
                     ramp_volts = abs(applied)
                     self.stop_reason = "stop requested"
                     self.state = RunState.ABORTED
-            if ring.writer_failed and not code:
-                code = safety.latch(FaultCode.LOG, t_s, "the log writer failed (full disk?)")
-            if owner_pid is not None and not k & 31 and getppid() != owner_pid and not code:
-                code = safety.latch(FaultCode.OWNER_DIED, t_s, f"the owning process (pid {owner_pid}) died")
+            if not k & 31 and not code:  # a few times per 32 ticks is plenty for these
+                if ring.writer_failed:
+                    code = safety.latch(FaultCode.LOG, t_s, "the log writer failed (full disk?)")
+                elif owner_pid is not None and getppid() != owner_pid:
+                    code = safety.latch(FaultCode.OWNER_DIED, t_s, f"the owner (pid {owner_pid}) died")
             if stopping and not code:
                 if not isfinite(volts_cmd):
                     applied = limit(volts_cmd, t_s)  # latches NON_FINITE, 0 V
@@ -596,7 +611,7 @@ class _RunLoop:
             row[I_SEQ] = sample.seq
             row[I_CART] = sample.cart_counts
             row[I_PEND] = sample.pendulum_counts
-            row[I_STATUS] = int(sample.status)
+            row[I_STATUS] = status
             row[cs] = record
             if open_loop:
                 row[I_LAW] = volts_cmd
@@ -613,7 +628,7 @@ class _RunLoop:
             row[I_CTRL] = t_ctrl - t_obs
             row[I_WRITE] = t_write - t_ctrl
             row[I_LOG] = log_ns
-            if fast and ring.backlog >= capacity_margin:
+            if fast and not k & 63 and ring.backlog >= capacity_margin:
                 self._wait_for_writer(t_s)
             try:
                 push(row)
@@ -627,33 +642,35 @@ class _RunLoop:
             log_ns = t_end - t_write
             # --- statistics and live words ------------------------------------------------------
             lateness_arr[k] = lateness
-            work_arr[k] = t_end - t_wake
+            work_ns = t_end - (t_read if daq else t_wake)  # a DAQ read is mostly waiting: not work
+            work_arr[k] = work_ns
             if lateness > max_lateness:
                 max_lateness = lateness
             bucket = HIST + hist_index(buckets, lateness)
             words[bucket] += 1.0
             if not open_loop:
                 err_m = x_m - record[R_XD]
-                self.sum_sq_err += err_m * err_m
-                if abs(err_m) > self.max_abs_err:
-                    self.max_abs_err = abs(err_m)
-            if abs(theta) > self.max_abs_theta:
-                self.max_abs_theta = abs(theta)
-            if abs(applied) > self.max_abs_volts:
-                self.max_abs_volts = abs(applied)
-            words[LIVE_SEQ] += 1.0
-            words[Ctl.T_S] = t_s
-            words[Ctl.X_M] = x_m
-            words[Ctl.X_D_M] = record[R_XD]
-            words[Ctl.THETA_RAD] = theta
-            words[Ctl.THETA_D_RAD] = record[R_THD]
-            words[Ctl.VOLTS_APPLIED] = applied
-            words[LIVE_SEQ] += 1.0
-            words[Ctl.TICKS] = k + 1
-            words[Ctl.LATE_TICKS] = late_ticks
-            words[Ctl.LATENESS_LAST_NS] = lateness
-            words[Ctl.WORK_LAST_NS] = t_end - t_wake
+                sum_sq_err += err_m * err_m
+                if abs(err_m) > max_abs_err:
+                    max_abs_err = abs(err_m)
+            if abs(theta) > max_abs_theta:
+                max_abs_theta = abs(theta)
+            if abs(applied) > max_abs_volts:
+                max_abs_volts = abs(applied)
             k += 1
+            if not (fast and k & 15):  # fast runs outpace any viewer: publish every 16th tick
+                words[LIVE_SEQ] += 1.0
+                words[W_T_S] = t_s
+                words[W_X_M] = x_m
+                words[W_X_D] = record[R_XD]
+                words[W_TH] = theta
+                words[W_TH_D] = record[R_THD]
+                words[W_VOLTS] = applied
+                words[LIVE_SEQ] += 1.0
+                words[W_TICKS] = k
+                words[W_LATE] = late_ticks
+                words[W_LAT_LAST] = lateness
+                words[W_WORK_LAST] = work_ns
             if code:
                 self.state = RunState.ABORTED if code == FaultCode.ESTOP else RunState.FAILED
                 self.stop_reason = FaultCode(code).label
@@ -663,6 +680,12 @@ class _RunLoop:
             deadline += period_ns
         self.ticks = k
         self.late_ticks = late_ticks
+        self.sum_sq_err = sum_sq_err
+        self.max_abs_err = max_abs_err
+        self.max_abs_theta = max_abs_theta
+        self.max_abs_volts = max_abs_volts
+        words[Ctl.TICKS] = k
+        words[Ctl.LATE_TICKS] = late_ticks
         words[Ctl.LATENESS_MAX_NS] = max_lateness
         words[Ctl.DX_HAT_MPS] = record[R_DXH]
 

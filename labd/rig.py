@@ -471,6 +471,7 @@ class RigProcess:
             active = self._runs.get(run_id)
         if active is None:
             return
+        active.state = RunState.STOPPING  # the loop has stopped at 0 V; the log is being finished
         summary = dict(outcome["summary"])
         faults = [Fault(FaultCode(f["code"]), f["t_s"], f["message"]) for f in summary.get("faults", [])]
         state = RunState(outcome["state"])
@@ -672,7 +673,7 @@ def finish_writer(writer: WriterHandle, ring: TickRing, summary: dict[str, Any])
                 raise
     # the writer has exited: it finished the log itself (its producer died first) or it died
     try:
-        collected: WriterResult = writer._collect(10.0, raise_on_error=False)
+        collected: WriterResult = writer.collect(10.0, raise_on_error=False)
     except (ValueError, OSError) as err:
         raise LogError(
             f"the log writer died before finishing {writer.path}: run `labd logs recover` on it ({err})"
@@ -799,13 +800,11 @@ def _serve_run(
     owner_pid: int,
 ) -> None:
     try:
-        ring = TickRing.attach(ring_name)
+        # the owner stays the registered producer, so the writer waits for its summary if we die
+        ring = TickRing.attach(ring_name, push_for_registered_producer=True)
     except LabError as err:
         conn.send(("refused", resolved.run_id, _portable(err)))
         return
-    # The owner stays the ring's registered producer: if this process dies, the writer waits for
-    # the owner to finish the log (with the run's summary) instead of finishing it on its own.
-    ring._is_producer = True
     accepted = {"sent": False}
 
     def on_armed(info: dict[str, Any]) -> None:

@@ -145,10 +145,11 @@ class SafetyMonitor:
                     f"{stop_m:+.4f} m, beyond ±{self.travel_limit_m:g} m",
                 )
         if abs(theta_rad) > self.pendulum_limit_rad:
+            hint = " at the start of the run: raise the pendulum upright before starting" if t_s == 0 else ""
             return self.latch(
                 FaultCode.PENDULUM_LIMIT,
                 t_s,
-                f"pendulum limit: θ = {theta_rad:+.4f} rad beyond ±{self.pendulum_limit_rad:g} rad",
+                f"pendulum limit: θ = {theta_rad:+.4f} rad beyond ±{self.pendulum_limit_rad:g} rad{hint}",
             )
         return self.code
 

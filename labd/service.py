@@ -11,6 +11,7 @@ import contextlib
 import ipaddress
 import logging
 import signal
+import socket
 import sys
 import threading
 from collections.abc import Generator
@@ -33,9 +34,20 @@ GRACEFUL_SHUTDOWN_S = 3
 class _Server(uvicorn.Server):
     """uvicorn's server without its habit of re-raising the captured signal after a graceful exit.
 
+    It also sends READY=1 once the lifespan has opened the rig *and* the socket listens.
     uvicorn re-raises SIGTERM once it has shut down so the process dies "by" the signal (exit 143);
     a systemd service that stopped cleanly should exit 0, so labd swallows it once the rig is at 0 V.
     """
+
+    def __init__(self, config: uvicorn.Config, notifier: Notifier, backend: str) -> None:
+        super().__init__(config)
+        self.notifier = notifier
+        self.backend = backend
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets=sockets)
+        if self.started:  # the rig is open (lifespan) and the socket listens: now systemd may go on
+            self.notifier.ready(f"rig {self.backend!r} open at 0 V; API listening")
 
     @contextlib.contextmanager
     def capture_signals(self) -> Generator[None, None, None]:
@@ -107,7 +119,7 @@ def serve(config: LabConfig, *, host: str | None = None, port: int | None = None
         ws="none",
     )
     logging.getLogger("uvicorn.error").addFilter(_StartupTracebackFilter(app))
-    server = _Server(uv_config)
+    server = _Server(uv_config, notifier, config.backend)
     try:
         server.run()
     except SystemExit:

@@ -152,8 +152,14 @@ class TickRing:
             raise
 
     @classmethod
-    def attach(cls, name: str) -> TickRing:
-        """Map an existing ring by its :attr:`name` (in the consumer, or a producer process)."""
+    def attach(cls, name: str, *, push_for_registered_producer: bool = False) -> TickRing:
+        """Map an existing ring by its :attr:`name` (in the consumer, or a producer process).
+
+        A process that pushes normally registers itself as the producer whose liveness the writer
+        watches. With ``push_for_registered_producer`` it pushes on behalf of the process already
+        registered (the run's owner), so if this process dies the writer waits for the owner to
+        finish the log with the run's summary instead of finishing it alone.
+        """
         path = _shm_path(name)
         try:
             fd = os.open(path, os.O_RDWR)
@@ -165,7 +171,9 @@ class TickRing:
         if size < _HEADER_BYTES:
             os.close(fd)
             raise LogError(f"shared memory {name!r} is not a labd tick ring")
-        return cls(name, fd, size, owner=False)
+        ring = cls(name, fd, size, owner=False)
+        ring._is_producer = ring._is_producer or push_for_registered_producer
+        return ring
 
     def _prefault(self) -> TickRing:
         step = mmap.PAGESIZE

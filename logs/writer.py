@@ -215,7 +215,7 @@ class WriterHandle:
         if self._result is not None:
             return self._result
         self._send({"cmd": "finish", "summary": summary})
-        return self._collect(timeout)
+        return self.collect(timeout)
 
     def abort(self, timeout: float = 30.0) -> WriterResult | None:
         """Stop now: write what was handed off so far, close the file with status ``aborted``."""
@@ -223,12 +223,13 @@ class WriterHandle:
             return self._result
         try:
             self._send({"cmd": "abort"})
-            return self._collect(timeout, raise_on_error=False)
+            return self.collect(timeout, raise_on_error=False)
         except LogError:
             self.kill()
             return None
 
-    def _collect(self, timeout: float, *, raise_on_error: bool = True) -> WriterResult:
+    def collect(self, timeout: float, *, raise_on_error: bool = True) -> WriterResult:
+        """Wait for the writer's final answer: after finish/abort, or when it finished by itself."""
         done = self._wait_for("done", timeout)
         self.join(timeout=10.0)
         res = WriterResult(

@@ -56,6 +56,16 @@ def test_start_wait_list_show_and_fetch_the_log(env: LiveServer, capsys: pytest.
     assert len(ticks) == 200 and float(ticks["x_d_m"].max()) <= 0.2 + 1e-12  # a(1 - cos ωt) ≤ 2a
 
 
+def test_start_and_follow_live_then_watch_with_nothing_active(
+    env: LiveServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, _ = _run(capsys, "runs", "start", "--duration", "0.6", "--wait")
+    assert code == 0, out
+    assert "started run" in out and "done" in out and "rms_tracking_error_m" in out
+    code, _, err = _run(capsys, "runs", "watch")
+    assert code == 2 and "no run is active" in err
+
+
 def test_estop_status_reset(env: LiveServer, capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = _run(capsys, "estop")
     assert code == 0 and "e-stop latched" in out

@@ -58,7 +58,7 @@ def _config(link: list[str], *extra: str) -> LabConfig:
 
 def _raw_bus(link: list[str]) -> can.BusABC:
     cfg = _config(link).can
-    return can.Bus(interface="udp_multicast", channel=cfg.channel, port=cfg.options["port"], fd=False)
+    return can.Bus(interface="udp_multicast", channel=cfg.channel, port=cfg.options["port"], fd=cfg.fd)
 
 
 def _next_frame(bus: can.BusABC, frame_id: int, timeout_s: float = 2.0) -> can.Message:
@@ -190,7 +190,7 @@ def test_bad_crc_and_out_of_sequence_commands_never_move_the_cart(
     assert stats["bad_crc"] >= 290
     assert stats["rejected_seq"] >= 2 * 290
     assert stats["bad_frames"] >= 290
-    assert stats["commands_applied"] >= 300
+    assert stats["commands_applied"] >= 295  # the last ones may meet the SIGTERM
 
 
 def test_close_disarms_the_daq(link: list[str], emulator: EmulatorProcess) -> None:
@@ -358,3 +358,20 @@ def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
     assert start >= 0
     seqs = [int(d["Seq"]) for d in decoded["DAQ_SAMPLE"]]
     assert all((b - a) & 0xFF == 1 for a, b in itertools.pairwise(seqs))
+
+
+def test_can_fd_carries_the_same_frames_with_bit_rate_switch() -> None:
+    link = [*private_udp_link(), "can.fd=true", "can.data_bitrate=5000000"]
+    with EmulatorProcess(set_args(link)) as emulator, _raw_bus(link) as spy:
+        with CanBackend(_config(link, *TOLERANT)) as backend:
+            assert backend.max_rate_hz > 5000
+            backend.configure(period_s=PERIOD_S)
+            backend.arm()
+            for _ in range(200):
+                s = backend.read()
+                backend.write(1.0)
+            assert s.status & StatusFlags.ARMED and s.cart_counts > 0
+            frames = [_next_frame(spy, IDS.command) for _ in range(20)]
+        frames += [_next_frame(spy, IDS.sample) for _ in range(20)]
+        assert frames and all(m.is_fd and m.bitrate_switch for m in frames)
+        assert emulator.stop()["commands_applied"] >= 190  # the last ones may meet the SIGTERM

@@ -19,7 +19,7 @@ DURATION_S = 10.0
 RATE_HZ = 400.0
 # Both ends share a loaded 2-core machine in the tests: widen the watchdog and the receive timeout
 # so that a descheduled process does not end the run (their defaults are tested in test_can_link).
-TOLERANT = ["can.watchdog_ticks=80", "can.receive_timeout_min_s=0.25"]
+TOLERANT = ["can.watchdog_ticks=255", "can.receive_timeout_min_s=1.0"]
 
 
 def _run_trajectory(tmp: Path, name: str, *args: str) -> dict[str, Any]:
@@ -46,10 +46,10 @@ def in_process_rms_m(tmp_path_factory: pytest.TempPathFactory) -> float:
     return rms
 
 
-def _check_against_reference(summary: dict[str, Any], reference_rms_m: float) -> None:
+def _check_against_reference(summary: dict[str, Any], reference_rms_m: float, stats: dict[str, Any]) -> None:
     assert summary["pacing"] == "daq"
     rms = float(summary["rms_tracking_error_m"])
-    assert abs(rms - reference_rms_m) <= 0.2 * reference_rms_m, (rms, reference_rms_m)
+    assert abs(rms - reference_rms_m) <= 0.2 * reference_rms_m, (rms, reference_rms_m, summary, stats)
     log = open_log(summary["log"])
     ticks = log.ticks()
     assert len(ticks) == summary["ticks"]
@@ -64,7 +64,7 @@ def test_trajectory_over_udp_multicast_tracks_like_the_in_process_simulator(
     with EmulatorProcess(set_args(link)) as emulator:
         summary = _run_trajectory(tmp_path, "udp", "--backend", "can", *set_args([*link, *TOLERANT]))
         stats = emulator.stop()
-    _check_against_reference(summary, in_process_rms_m)
+    _check_against_reference(summary, in_process_rms_m, stats)
     assert stats["watchdog_trips"] == 0 and stats["bad_crc"] == 0
     assert stats["commands_applied"] >= summary["ticks"]
 
@@ -78,5 +78,5 @@ def test_trajectory_over_slcan_on_a_pty_tracks_like_the_in_process_simulator(
         link = ["can.interface=slcan", f'can.channel="{emulator.channel}"', "can.options.sleep_after_open=0"]
         summary = _run_trajectory(tmp_path, "slcan", "--backend", "can", *set_args([*link, *TOLERANT]))
         stats = emulator.stop()
-    _check_against_reference(summary, in_process_rms_m)
+    _check_against_reference(summary, in_process_rms_m, stats)
     assert stats["watchdog_trips"] == 0 and stats["bad_crc"] == 0 and stats["bad_frames"] == 0

@@ -235,3 +235,13 @@ def _pid_alive(pid: int) -> bool:
     except FileNotFoundError:
         return False
     return state not in ("Z", "X")
+
+
+def test_a_backend_that_cannot_open_is_a_clear_error_at_start() -> None:
+    from labd.errors import BackendNotFoundError
+
+    rig = RigProcess(load_config(), "warp-drive")
+    with pytest.raises(BackendNotFoundError, match="unknown backend 'warp-drive'"):
+        rig.start()
+    assert not rig.alive
+    rig.close()

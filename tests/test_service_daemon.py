@@ -138,14 +138,18 @@ def test_watchdog_pauses_while_the_loop_process_is_dead(daemon: Daemon) -> None:
         daemon.notify.poll(0.6)
         assert any("loop_died" in f for f in rig["faults"])
         assert c.post("/reset").status_code == 200
+    # the daemon says when the loop died and when the fresh one is up; no ping in between
+    died = next(
+        t for t, m in daemon.notify.messages if m.startswith("STATUS=loop process died") and t > t_kill - 1
+    )
+    back = next(
+        t for t, m in daemon.notify.messages if m.startswith("STATUS=loop process restarted") and t > died
+    )
     pings = daemon.notify.times("WATCHDOG=1")
-    before = [t for t in pings if t < t_kill]
-    during = [t for t in pings if before[-1] + 0.05 < t < t_back - 0.05] if before else []
-    after = [t for t in pings if t > t_back]
-    # no ping from just after the death until the fresh loop process runs (allow one in flight)
-    assert len(during) <= 1, (during, t_kill, t_back)
-    assert t_back - t_kill > 2 * WATCHDOG_USEC / 1e6  # the restart took longer than two intervals
-    assert len(after) >= 2
+    assert not [t for t in pings if died < t < back], (died, back, pings)
+    assert back - died > WATCHDOG_USEC / 2e6  # at least one ping interval went without a ping …
+    assert len([t for t in pings if t > back]) >= 2  # … and sees them again once the loop is back
+    assert t_back >= back
 
 
 def test_sigterm_mid_run_ends_at_zero_volts_with_a_readable_log_and_exit_0(daemon: Daemon) -> None:

@@ -54,7 +54,7 @@ def create_app(
             raise
         heartbeat = asyncio.create_task(_heartbeat(daemon))
         app.state.started = True
-        notifier.ready(f"rig {config.backend!r} open at 0 V; API ready")
+        notifier.status(f"rig {config.backend!r} open at 0 V")  # READY=1 once the socket listens
         try:
             yield
         finally:

@@ -367,29 +367,35 @@ class Daemon:
 
     # --- monitor ---------------------------------------------------------------------------------
     def _monitor_loop(self) -> None:
-        interval = self.notifier.watchdog_interval_s
         was_alive = True
         while not self._stop.wait(MONITOR_PERIOD_S):
-            rig = self._rig
-            if rig is None:
-                continue
+            try:
+                was_alive = self._monitor_tick(was_alive)
+            except Exception:  # the monitor must outlive any surprise: it guards the loop process
+                log.exception("monitor: unexpected error (continuing)")
+
+    def _monitor_tick(self, was_alive: bool) -> bool:
+        rig = self._rig
+        if rig is None:
+            return was_alive
+        alive = rig.alive
+        if was_alive and not alive and not self._stop.is_set():
+            self._on_loop_death(rig)
+        if self._restart_needed.is_set() and not self.shutting_down:
+            self._restart_rig(rig)
             alive = rig.alive
-            if was_alive and not alive and not self._stop.is_set():
-                self._on_loop_death(rig)
-            if self._restart_needed.is_set() and not self.shutting_down:
-                self._restart_rig(rig)
-                alive = rig.alive
-            was_alive = alive
-            if self._shutdown_requested.is_set() and not self._shutdown_done.is_set():
-                self._stop_active_run_for_shutdown()
-            with contextlib.suppress(LabError, OSError):
-                self._refresh(rig)
-                self._count_faults(rig)
-            if interval is not None and self.config.api.watchdog:
-                now = time.monotonic()
-                if now - self._last_watchdog >= interval and self.healthy():
-                    self.notifier.watchdog()
-                    self._last_watchdog = now
+        if self._shutdown_requested.is_set() and not self._shutdown_done.is_set():
+            self._stop_active_run_for_shutdown()
+        with contextlib.suppress(LabError, OSError):
+            self._refresh(rig)
+            self._count_faults(rig)
+        interval = self.notifier.watchdog_interval_s
+        if interval is not None and self.config.api.watchdog:
+            now = time.monotonic()
+            if now - self._last_watchdog >= interval and self.healthy():
+                self.notifier.watchdog()
+                self._last_watchdog = now
+        return alive
 
     def _count_faults(self, rig: RigProcess) -> None:
         names = {str(f.get("name", "fault")) for f in self.fault_dicts()}
@@ -435,6 +441,7 @@ class Daemon:
             self._stop.wait(RESTART_RETRY_S)
             return
         log.info("loop process restarted (pid %s); POST /reset clears the latched fault", rig.pid)
+        self.notifier.status(f"loop process restarted (pid {rig.pid}); fault latched until POST /reset")
 
     def _stop_active_run_for_shutdown(self) -> None:
         rig = self._rig

@@ -6,10 +6,12 @@ or from the config (``api.host``, ``api.port``, ``api.token_file``).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import time
 import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +53,15 @@ class Client:
         if response.status_code >= 400:
             raise DaemonError(f"{method} {path}: {response.status_code} {_error_message(response)}")
         return response
+
+    @contextlib.contextmanager
+    def stream(self, path: str) -> Iterator[httpx.Response]:
+        """A streamed GET (the live stream); a 4xx is returned, not raised, so callers can fall back."""
+        try:
+            with self._http.stream("GET", path, timeout=httpx.Timeout(10.0, read=None)) as response:
+                yield response
+        except httpx.TransportError as err:
+            raise DaemonError(f"cannot reach the daemon at {self.url} ({err})") from err
 
     def json(self, method: str, path: str, **kwargs: Any) -> Any:
         return self.request(method, path, **kwargs).json()
@@ -109,8 +120,14 @@ def register(sub: Any) -> None:
     )
     start.add_argument("--body", help="the whole request body as JSON (other options are merged into it)")
     start.add_argument("--fast", action="store_true", help="simulated rig only: not paced by the host clock")
-    start.add_argument("--wait", action="store_true", help="wait for the run to end and print its summary")
+    start.add_argument(
+        "--wait", action="store_true", help="follow the run live until it ends, then print its summary"
+    )
     start.set_defaults(func=_runs_start)
+
+    watch = runs_sub.add_parser("watch", help="follow the active run live (x, x_d, θ, volts) until it ends")
+    _client_args(watch)
+    watch.set_defaults(func=_runs_watch)
 
     lst = runs_sub.add_parser("list", help="list runs, newest first")
     _client_args(lst)
@@ -200,7 +217,10 @@ def _runs_start(args: argparse.Namespace) -> int:
         console.print(f"started run [bold]{created['run_id']}[/bold] ({created['state']})")
         if not args.wait:
             return 0
-        run = _wait(client, created["run_id"], console)
+        if args.as_json:
+            run = _wait(client, created["run_id"], console)
+        else:
+            run = _watch(client, created["run_id"], console)
         if args.as_json:
             print(json.dumps(run, indent=2))
         else:
@@ -218,6 +238,67 @@ def _wait(client: Client, run_id: str, console: Console) -> dict[str, Any]:
             time.sleep(0.2)
 
 
+def _watch(client: Client, run_id: str | None, console: Console) -> dict[str, Any]:
+    """Follow the active run on ``GET /live`` with a progress bar and its live values; its final record."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    streamed_id: str | None = None
+    with client.stream("/live") as response:
+        if response.status_code == 200:
+            with Progress(
+                TextColumn("[bold]{task.fields[run]}"),
+                BarColumn(),
+                TextColumn("{task.completed:5.1f}/{task.total:g} s"),
+                TextColumn("{task.fields[values]}"),
+                TimeRemainingColumn(),
+                console=console,
+                transient=False,
+            ) as progress:
+                task = None
+                event = ""
+                for line in response.iter_lines():
+                    if line.startswith("event:"):
+                        event = line.split(":", 1)[1].strip()
+                        continue
+                    if not line.startswith("data:"):
+                        continue
+                    data = json.loads(line.split(":", 1)[1])
+                    if event == "run":
+                        streamed_id = data["run_id"]
+                        if run_id is not None and streamed_id != run_id:
+                            break  # another run is active: fall back to polling ours
+                        duration = client.json("GET", f"/runs/{streamed_id}")["duration_s"]
+                        task = progress.add_task("run", total=duration, run=streamed_id, values="")
+                    elif event == "sample" and task is not None:
+                        progress.update(task, completed=data["t_s"] or 0.0, values=_live_values(data))
+                    elif event == "end":
+                        break
+    target = run_id or streamed_id
+    if target is None:
+        raise DaemonError("no run is active")
+    return _wait(client, target, console)
+
+
+def _live_values(d: dict[str, Any]) -> str:
+    def mm(v: float | None) -> str:
+        return "  –  " if v is None else f"{v * 1e3:+6.1f}"
+
+    theta = d.get("theta_rad")
+    volts = d.get("volts_applied")
+    return (
+        f"x {mm(d.get('x_m'))} mm (x_d {mm(d.get('x_d_m'))})  "
+        f"θ {'–' if theta is None else f'{theta:+.4f}'} rad  "
+        f"{'–' if volts is None else f'{volts:+5.2f}'} V"
+    )
+
+
+def _runs_watch(args: argparse.Namespace) -> int:
+    with client_from_args(args) as client:
+        run = _watch(client, None, _console())
+    _print_run(run, _console())
+    return 0 if run["state"] == "done" else 1
+
+
 def _runs_list(args: argparse.Namespace) -> int:
     with client_from_args(args) as client:
         runs = client.json("GET", "/runs")["runs"]
@@ -226,7 +307,11 @@ def _runs_list(args: argparse.Namespace) -> int:
         return 0
     table = Table(title=f"runs ({len(runs)}, newest first)")
     for col in ("run id", "kind", "state", "started (UTC)", "duration s", "rate Hz", "rms err mm", "log"):
-        table.add_column(col, justify="right" if col.endswith(("s", "Hz", "mm")) else "left")
+        table.add_column(
+            col,
+            justify="right" if col.endswith((" s", "Hz", "mm")) else "left",
+            no_wrap=col in ("run id", "started (UTC)"),
+        )
     for run in runs:
         rms = run["summary"].get("rms_tracking_error_m")
         table.add_row(

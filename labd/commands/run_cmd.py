@@ -141,6 +141,7 @@ def _progress(control: LoopControl, n_ticks: int, enabled: bool) -> Iterator[Non
     if not enabled:
         yield
         return
+    from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     stop = threading.Event()
@@ -150,6 +151,7 @@ def _progress(control: LoopControl, n_ticks: int, enabled: bool) -> Iterator[Non
         TextColumn("{task.completed:.0f}/{task.total:.0f} ticks"),
         TimeElapsedColumn(),
         TimeRemainingColumn(),
+        console=Console(stderr=True),
         transient=True,
     ) as bar:
         task = bar.add_task("run", total=n_ticks)
