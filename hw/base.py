@@ -13,7 +13,7 @@ import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from types import TracebackType
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from labd.config import LabConfig
 from labd.errors import ConfigError, LifecycleError
@@ -138,6 +138,13 @@ class Backend(ABC):
         if self._state is not Lifecycle.ARMED:
             raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
         self._write(volts)
+
+    def pop_events(self) -> list[tuple[str, dict[str, Any]]]:
+        """Events seen since the last call (bad frames, DAQ status changes) for the run's ``/events``.
+
+        The loop drains them about ten times a second and at the end of a run. Default: none.
+        """
+        return []
 
     def close(self) -> None:
         """Leave 0 V behind and release the rig. Safe to call any number of times."""

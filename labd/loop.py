@@ -476,6 +476,8 @@ class _RunLoop:
         W_TICKS, W_LATE, W_LAT_LAST, W_WORK_LAST = (
             int(Ctl.TICKS), int(Ctl.LATE_TICKS), int(Ctl.LATENESS_LAST_NS), int(Ctl.WORK_LAST_NS)
         )
+        housekeeping_ticks = max(1, round(0.1 * run.rate_hz))
+        next_housekeeping = housekeeping_ticks
         stopping = False
         ramp_left = 0
         ramp_volts = 0.0
@@ -582,6 +584,14 @@ class _RunLoop:
                     code = safety.latch(FaultCode.LOG, t_s, "the log writer failed (full disk?)")
                 elif owner_pid is not None and getppid() != owner_pid:
                     code = safety.latch(FaultCode.OWNER_DIED, t_s, f"the owner (pid {owner_pid}) died")
+            if k >= next_housekeeping and not code:
+                # ~10 Hz: a writer killed outright never sets writer_failed (the ring would take
+                # seconds to overflow), and bus garbage the backend counted belongs on /events
+                next_housekeeping = k + housekeeping_ticks
+                if not ring.writer_alive():
+                    code = safety.latch(FaultCode.LOG, t_s, "the log writer process is gone")
+                for kind, payload in backend.pop_events():
+                    ring.push_event(kind, payload)
             if stopping and not code:
                 if not isfinite(volts_cmd):
                     applied = limit(volts_cmd, t_s)  # latches NON_FINITE, 0 V
@@ -846,6 +856,9 @@ def execute_run(
                 gc.enable()
             gc.unfreeze()
             untune_process(tuning)
+    with suppress(LabError):
+        for kind, payload in backend.pop_events():
+            ring.push_event(kind, payload)
     fault = loop.safety.fault
     if fault is not None:
         words[Ctl.FAULT] = float(int(fault.code))

@@ -12,6 +12,8 @@ from api_support import LiveServer, lab_config, start_server, wait_run_finished
 from labd.cli import main as cli_main
 from logs.reader import open_log
 
+pytestmark = pytest.mark.realtime  # runs paced by the host clock
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]:

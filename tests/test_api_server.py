@@ -21,6 +21,8 @@ from labd.api.deps import Access, get_access
 from labd.safety import FaultCode
 from logs.reader import open_log
 
+pytestmark = pytest.mark.realtime  # runs paced by the host clock
+
 RATE_HZ = 400.0
 AMPLITUDE_M = 0.2  # configs/lab-cart.toml: x_d = a(1 - cos ωt), Table 5.2
 OMEGA_RADPS = 0.25

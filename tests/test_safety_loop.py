@@ -336,9 +336,11 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
     finally:
         bk.close()
     assert outcome.state is RunState.FAILED
-    assert outcome.faults[0].code is FaultCode.LOG and "overflow" in outcome.faults[0].message
-    # the ring filled up behind the dead writer; the first push that found no room faulted the run
-    assert ring.produced == ring.consumed + ring.capacity and outcome.ticks == ring.produced + 1
+    fault = outcome.faults[0]
+    assert fault.code is FaultCode.LOG and "writer process is gone" in fault.message
+    # noticed by the loop's ~10 Hz housekeeping, long before the 1 s ring would have overflowed
+    assert 0.5 <= fault.t_s < 0.5 + 0.25
+    assert ring.produced < ring.consumed + ring.capacity and outcome.ticks == ring.produced
     written_by_writer = ring.consumed
     assert applied_after == 0.0
     result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)

@@ -22,6 +22,8 @@ from labd.api.auth import new_token
 from labd.cli import main as cli_main
 from logs.reader import open_log
 
+pytestmark = pytest.mark.realtime  # runs paced by the host clock
+
 WATCHDOG_USEC = 300_000  # pings every 150 ms
 
 
@@ -213,3 +215,38 @@ def test_missing_or_open_token_file_refuses_to_start(
     (tmp_path / "token").chmod(0o644)
     code, err = _refusal(tmp_path, capsys)
     assert code == 2 and "api.token_file" in err and "chmod 600" in err
+
+
+def test_sigint_mid_run_is_a_clean_stop_too(tmp_path: Path) -> None:
+    new_token(tmp_path / "token")
+    port = _free_port()
+    proc = subprocess.Popen(
+        _serve_cmd(tmp_path, port), text=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        token = (tmp_path / "token").read_text().strip()
+        with httpx.Client(
+            base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}
+        ) as c:
+            deadline = time.monotonic() + 90
+            while True:  # without systemd there is no READY: wait until it answers
+                try:
+                    if c.get("/health").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.1)
+            r = c.post("/runs", json={"kind": "trajectory", "duration_s": 30.0})
+            assert r.status_code == 201, r.text
+            run_id = r.json()["run_id"]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    ticks = open_log(tmp_path / "runs" / f"{run_id}.mcap").ticks()
+    assert ticks["volts_applied"][-1] == 0.0 and len(ticks) < 10 * 400

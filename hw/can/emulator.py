@@ -42,6 +42,7 @@ from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError, LabError, LabTimeoutError
 
 MAX_RATE_HZ = 20000.0
+NOTES_PER_S = 20
 _PASS_THROUGH = StatusFlags.SATURATED | StatusFlags.STUCK | StatusFlags.ON_BLOCKS
 
 
@@ -108,6 +109,9 @@ class DaqEmulator:
         self._fault_counter = 0
         self._heartbeat_every = 0
         self._stop = threading.Event()
+        self._note_window_start = 0.0
+        self._notes_in_window = 0
+        self._notes_suppressed = 0
         self._restart_plant()
 
     # --- lifecycle -------------------------------------------------------------------------------
@@ -347,8 +351,19 @@ class DaqEmulator:
         self._note(f"{what} ignored")
 
     def _note(self, text: str) -> None:
-        if self.log is not None:
-            print(f"daq-emulator: {text}", file=self.log, flush=True)
+        """A line on the log, at most NOTES_PER_S a second (a flood of garbage must not stall the tick)."""
+        if self.log is None:
+            return
+        now = time.monotonic()
+        if now - self._note_window_start >= 1.0:
+            if self._notes_suppressed:
+                print(f"daq-emulator: … {self._notes_suppressed} more notes", file=self.log, flush=True)
+            self._note_window_start, self._notes_in_window, self._notes_suppressed = now, 0, 0
+        if self._notes_in_window >= NOTES_PER_S:
+            self._notes_suppressed += 1
+            return
+        self._notes_in_window += 1
+        print(f"daq-emulator: {text}", file=self.log, flush=True)
 
 
 def open_emulator_bus(config: LabConfig) -> tuple[can.BusABC, str]:

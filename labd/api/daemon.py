@@ -14,6 +14,7 @@ import threading
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -133,6 +134,8 @@ class Daemon:
         self.loop_deaths = 0
         self.death_noticed_at: float | None = None  # time.monotonic() the monitor saw the death
         self.api_alive_at = time.monotonic()  # bumped by the event loop's heartbeat task
+        # e-stops get their own threads: they never queue behind slow requests in the shared pool
+        self.estop_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="labd-estop")
 
     # --- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -203,6 +206,7 @@ class Daemon:
         if rig is not None:
             rig.close()
             self._refresh(rig)
+        self.estop_executor.shutdown(wait=True)
 
     @property
     def rig(self) -> RigProcess:
@@ -344,6 +348,8 @@ class Daemon:
             active = self.active_run
             if active is not None:
                 raise RunConflict(f"run {active.run_id} is still {active.state.value}")
+            if self._restart_needed.is_set() or rig.status().lifecycle == "starting":
+                raise RunConflict("the loop process is restarting; reset again in a moment")
             if not rig.alive:
                 log.warning("reset: restarting the loop process")
                 rig.start()

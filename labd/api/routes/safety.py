@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 from fastapi import APIRouter
@@ -20,9 +21,10 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 @router.post(
     "/estop", response_model=EstopAck, dependencies=[WriteAccess], responses=_ERRORS, summary="E-stop"
 )
-def estop(daemon: DaemonDep) -> EstopAck:
+async def estop(daemon: DaemonDep) -> EstopAck:
     """0 V on the next tick in any state; the fault latches until ``POST /reset``."""
-    out = daemon.estop()
+    # on the daemon's own e-stop threads, not the shared pool that slow requests may have filled
+    out = await asyncio.get_running_loop().run_in_executor(daemon.estop_executor, daemon.estop)
     return EstopAck(
         ok=True,
         message="e-stop latched: 0 V; POST /reset when the rig is at rest",
