@@ -476,6 +476,7 @@ class _RunLoop:
         W_TICKS, W_LATE, W_LAT_LAST, W_WORK_LAST = (
             int(Ctl.TICKS), int(Ctl.LATE_TICKS), int(Ctl.LATENESS_LAST_NS), int(Ctl.WORK_LAST_NS)
         )
+        last_tick = n_ticks - 1
         housekeeping_ticks = max(1, round(0.1 * run.rate_hz))
         next_housekeeping = housekeeping_ticks
         stopping = False
@@ -605,6 +606,8 @@ class _RunLoop:
                 ramp_left -= 1
             else:
                 applied = limit(volts_cmd, t_s)
+                if k == last_tick:
+                    applied = safety.zero()  # the run's last command is 0 V, and the log shows it
             code = safety.code
             t_ctrl = perf()
             # --- write -------------------------------------------------------------------------

@@ -42,6 +42,16 @@ def _threads() -> set[threading.Thread]:
     return {t for t in threading.enumerate() if t.is_alive()}
 
 
+@pytest.fixture(autouse=True, scope="session")
+def scratch_working_directory(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
+    """Relative defaults (log.dir = "runs", params.dir = "params") must neither read the parameter
+    sets a lab made current in the checkout nor write logs into it."""
+    before = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    yield
+    os.chdir(before)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def no_leaked_threads_or_processes() -> Iterator[None]:
     """Fail a module that leaks a thread or a child process (buses, servers, loop processes …)."""

@@ -32,7 +32,9 @@ def test_fast_run_logs_every_tick_and_matches_the_closed_loop_simulation(tmp_pat
     assert np.all(ticks["fault"] == 0)
     # the controllers' own closed-loop simulation (sim + pipeline + clamp) gives the same run
     ref = simulate(cfg, duration_s=4.0)
-    np.testing.assert_allclose(ticks["volts_applied"], ref.volts_applied, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ticks["volts_applied"][:-1], ref.volts_applied[:-1], rtol=0, atol=1e-9)
+    # a run that ends normally commands 0 V on its last tick, so the log shows the rig left safe
+    assert ticks["volts_applied"][-1] == 0.0 and ref.volts_applied[-1] != 0.0
     np.testing.assert_allclose(ticks["x_m"], ref.field("x_m"), rtol=0, atol=1e-12)
     np.testing.assert_allclose(ticks["x_d_m"], ref.field("x_d_m"), rtol=0, atol=1e-12)
     # and the summary figures are the log's

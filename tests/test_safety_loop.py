@@ -274,7 +274,8 @@ def test_clamp_and_slew_limit_in_a_run(tmp_path: Path) -> None:
     v = ticks["volts_applied"]
     np.testing.assert_allclose(v[:24], 0.25 * np.arange(1, 25))
     assert np.all(ticks["saturated"][:23] == 1) and np.all(ticks["saturated"][23:] == 0)
-    np.testing.assert_allclose(v[24:], 6.0)
+    np.testing.assert_allclose(v[24:-1], 6.0)
+    assert v[-1] == 0.0  # the run's last command: 0 V (no slew limit on the way to 0 V)
     assert result.state is RunState.DONE
 
 
