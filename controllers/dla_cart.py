@@ -351,53 +351,27 @@ class CartDla(Controller):
         T: float,
     ) -> tuple[float, float, float, float, float]:
         """Classic RK4 of (K_D, θ_d, θ̇_d) over one tick with the plant state and x_d held."""
-        h = 0.5 * T
         a = r0[:5]
-        b = self._rates(
-            k1 + h * a[0],
-            k2 + h * a[1],
-            k3 + h * a[2],
-            thd + h * a[3],
-            dthd + h * a[4],
-            th,
-            dth,
-            e1,
-            de1,
-            ddxd,
-            dxd,
-            c,
-            sn,
-        )[:5]
-        cc = self._rates(
-            k1 + h * b[0],
-            k2 + h * b[1],
-            k3 + h * b[2],
-            thd + h * b[3],
-            dthd + h * b[4],
-            th,
-            dth,
-            e1,
-            de1,
-            ddxd,
-            dxd,
-            c,
-            sn,
-        )[:5]
-        d = self._rates(
-            k1 + T * cc[0],
-            k2 + T * cc[1],
-            k3 + T * cc[2],
-            thd + T * cc[3],
-            dthd + T * cc[4],
-            th,
-            dth,
-            e1,
-            de1,
-            ddxd,
-            dxd,
-            c,
-            sn,
-        )[:5]
+        slopes = []
+        slope = a
+        for scale in (0.5 * T, 0.5 * T, T):  # the classic RK4 stages b, c, d
+            slope = self._rates(
+                k1 + scale * slope[0],
+                k2 + scale * slope[1],
+                k3 + scale * slope[2],
+                thd + scale * slope[3],
+                dthd + scale * slope[4],
+                th,
+                dth,
+                e1,
+                de1,
+                ddxd,
+                dxd,
+                c,
+                sn,
+            )[:5]
+            slopes.append(slope)
+        b, cc, d = slopes
         w = T / 6.0
         z = (k1, k2, k3, thd, dthd)
         out = [z[i] + w * (a[i] + 2.0 * b[i] + 2.0 * cc[i] + d[i]) for i in range(5)]

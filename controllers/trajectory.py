@@ -61,15 +61,24 @@ class CosineTrajectory:
         return TrajectoryPeaks(2.0 * a, a * w, a * w * w)
 
 
-class SmoothStepTrajectory:
-    """A cycloidal step from start to target over move_s after delay_s.
+class _PointToPoint:
+    """A move from start_m to target_m over move_s after delay_s, x = x0 + Δ·s(τ), τ = (t − delay)/move_s.
 
-    x = x0 + Δ(τ − sin(2πτ)/2π): velocity and acceleration start and end at 0 (C², jerk-limited).
+    Subclasses give the normalised shape s(τ) with its derivatives, and the peaks of |s′| and |s″|.
     """
 
+    kind = "move"
+    peak_ds = 1.0
+    peak_dds = 1.0
+
     def __init__(self, start_m: float, target_m: float, move_s: float, delay_s: float = 0.0) -> None:
         self.start_m, self.target_m, self.move_s, self.delay_s = start_m, target_m, move_s, delay_s
-        self.description = f"smooth step {start_m:g} → {target_m:g} m in {move_s:g} s after {delay_s:g} s"
+        self.description = f"{self.kind} {start_m:g} → {target_m:g} m in {move_s:g} s after {delay_s:g} s"
+
+    @staticmethod
+    def shape(tau: float) -> tuple[float, float, float]:
+        """(s, ds/dτ, d²s/dτ²) for 0 < τ < 1."""
+        return tau, 1.0, 0.0
 
     def sample(self, t_s: float) -> tuple[float, float, float]:
         tau = (t_s - self.delay_s) / self.move_s
@@ -78,46 +87,43 @@ class SmoothStepTrajectory:
         if tau >= 1.0:
             return self.target_m, 0.0, 0.0
         d, T = self.target_m - self.start_m, self.move_s
-        w = 2.0 * math.pi * tau
-        return (
-            self.start_m + d * (tau - math.sin(w) / (2.0 * math.pi)),
-            d / T * (1.0 - math.cos(w)),
-            d / (T * T) * 2.0 * math.pi * math.sin(w),
-        )
+        s, ds, dds = self.shape(tau)
+        return self.start_m + d * s, d / T * ds, d / (T * T) * dds
 
     def peaks(self) -> TrajectoryPeaks:
         d, T = abs(self.target_m - self.start_m), self.move_s
         return TrajectoryPeaks(
-            max(abs(self.start_m), abs(self.target_m)), 2.0 * d / T, 2.0 * math.pi * d / (T * T)
+            max(abs(self.start_m), abs(self.target_m)), self.peak_ds * d / T, self.peak_dds * d / (T * T)
         )
 
 
-class MinimumJerkTrajectory:
-    """Minimum-jerk point-to-point move: x = x0 + Δ(10τ³ − 15τ⁴ + 6τ⁵), τ = (t − delay)/move_s."""
+class SmoothStepTrajectory(_PointToPoint):
+    """A cycloidal step: s = τ − sin(2πτ)/2π, so velocity and acceleration start and end at 0 (C²)."""
 
-    def __init__(self, start_m: float, target_m: float, move_s: float, delay_s: float = 0.0) -> None:
-        self.start_m, self.target_m, self.move_s, self.delay_s = start_m, target_m, move_s, delay_s
-        self.description = f"minimum jerk {start_m:g} → {target_m:g} m in {move_s:g} s after {delay_s:g} s"
+    kind = "smooth step"
+    peak_ds = 2.0
+    peak_dds = 2.0 * math.pi
 
-    def sample(self, t_s: float) -> tuple[float, float, float]:
-        tau = (t_s - self.delay_s) / self.move_s
-        if tau <= 0.0:
-            return self.start_m, 0.0, 0.0
-        if tau >= 1.0:
-            return self.target_m, 0.0, 0.0
-        d, T = self.target_m - self.start_m, self.move_s
+    @staticmethod
+    def shape(tau: float) -> tuple[float, float, float]:
+        w = 2.0 * math.pi * tau
+        return tau - math.sin(w) / (2.0 * math.pi), 1.0 - math.cos(w), 2.0 * math.pi * math.sin(w)
+
+
+class MinimumJerkTrajectory(_PointToPoint):
+    """Minimum-jerk point-to-point move: s = 10τ³ − 15τ⁴ + 6τ⁵."""
+
+    kind = "minimum jerk"
+    peak_ds = 1.875  # at τ = 1/2
+    peak_dds = 10.0 / math.sqrt(3.0)  # at τ = 1/2 ∓ √3/6
+
+    @staticmethod
+    def shape(tau: float) -> tuple[float, float, float]:
         t2 = tau * tau
         return (
-            self.start_m + d * t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2),
-            d / T * 30.0 * t2 * (1.0 - tau) ** 2,
-            d / (T * T) * 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau),
-        )
-
-    def peaks(self) -> TrajectoryPeaks:
-        d, T = abs(self.target_m - self.start_m), self.move_s
-        # peak velocity at τ = 1/2, peak acceleration at τ = 1/2 ∓ √3/6
-        return TrajectoryPeaks(
-            max(abs(self.start_m), abs(self.target_m)), 1.875 * d / T, 10.0 / math.sqrt(3.0) * d / (T * T)
+            t2 * tau * (10.0 - 15.0 * tau + 6.0 * t2),
+            30.0 * t2 * (1.0 - tau) ** 2,
+            60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau),
         )
 
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from labd.config import LabConfig, apply_override, validate_config
 from labd.errors import ControllerFault, LogError
+from labd.runs import SUMMARY_KEYS
 from logs.reader import RunLog
 from logs.record import CONTROL_FIELDS, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 
@@ -254,25 +255,7 @@ def write_csv(ticks: np.ndarray, path: str | Path) -> Path:
 def run_summary_rows(log: RunLog) -> list[tuple[str, str]]:
     """The run summary as (key, value) text rows, most useful first."""
     s = log.summary
-    order = [
-        "run_id",
-        "status",
-        "log_status",
-        "ticks",
-        "ticks_logged",
-        "rate_hz",
-        "duration_s",
-        "rms_tracking_error_m",
-        "max_abs_tracking_error_m",
-        "max_abs_pendulum_rad",
-        "max_abs_volts",
-        "late_ticks",
-        "lateness_p50_us",
-        "lateness_p99_us",
-        "lateness_max_us",
-        "work_p99_us",
-        "faults",
-    ]
+    order = [*SUMMARY_KEYS[:3], "log_status", *SUMMARY_KEYS[3:]]
     keys = [k for k in order if k in s] + sorted(k for k in s if k not in order)
     return [(k, _fmt(s[k])) for k in keys]
 

@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 
 from labd.errors import FitError
 from sysid.data import FloatArray, OnBlocksData, StepWindow, find_steps
-from sysid.onblocks import DriveParams, simulate_on_blocks
+from sysid.onblocks import DriveParams, drive_from_vector, simulate_on_blocks
 
 #: two-sided 95 % normal quantile (thousands of samples: Student's t is the same to 3 digits)
 Z95 = 1.959963984540054
@@ -338,14 +338,7 @@ def fit_joint(
         return float(p[n_phys + k]) if fit_offsets else 0.0
 
     def unpack(p: FloatArray) -> DriveParams:
-        fc = iter(p[2:n_phys])
-        return DriveParams(
-            float(p[0]),
-            float(p[1]),
-            a4,
-            float(next(fc)) if has_pos else 0.0,
-            float(next(fc)) if has_neg else 0.0,
-        )
+        return drive_from_vector(p[:n_phys], a4, has_pos=has_pos, has_neg=has_neg)
 
     def models(p: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
         drive = unpack(p)

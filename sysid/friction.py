@@ -18,7 +18,7 @@ from scipy.optimize import least_squares
 from labd.errors import FitError
 from sysid.data import FloatArray, OnBlocksData, RampWindow, find_ramps
 from sysid.fit import Z95, autocorrelation_inflation
-from sysid.onblocks import DriveParams, simulate_on_blocks
+from sysid.onblocks import DriveParams, drive_from_vector, simulate_on_blocks
 
 
 @dataclass(frozen=True)
@@ -192,14 +192,7 @@ def fit_friction(runs: Sequence[OnBlocksData]) -> FrictionFit:
         upper.append(static_neg or np.inf)
 
     def unpack(p: FloatArray) -> DriveParams:
-        fc = iter(p[2:n_phys])
-        return DriveParams(
-            float(p[0]),
-            float(p[1]),
-            a4,
-            float(next(fc)) if has_pos else 0.0,
-            float(next(fc)) if has_neg else 0.0,
-        )
+        return drive_from_vector(p[:n_phys], a4, has_pos=has_pos, has_neg=has_neg)
 
     def models(p: FloatArray) -> list[tuple[FloatArray, FloatArray]]:
         drive = unpack(p)

@@ -132,3 +132,15 @@ def simulate_on_blocks(
         fs_pos,
         fs_neg,
     )
+
+
+def drive_from_vector(p: FloatArray, a4: float, *, has_pos: bool, has_neg: bool) -> DriveParams:
+    """The fitted parameter vector (A2, A3, [F_c+], [F_c−], …) as DriveParams; A4 is not fitted."""
+    fc = iter(p[2:])
+    return DriveParams(
+        float(p[0]),
+        float(p[1]),
+        a4,
+        float(next(fc)) if has_pos else 0.0,
+        float(next(fc)) if has_neg else 0.0,
+    )
