@@ -107,9 +107,50 @@ def _fast_rows(out_dir: Path) -> list[Row]:
     return rows
 
 
+_SPIN_PROBE = """
+import time
+perf = time.perf_counter_ns
+end = perf() + int({seconds} * 1e9)
+last = perf()
+over_20 = over_100 = 0
+worst = 0
+while last < end:
+    now = perf()
+    gap = now - last
+    if gap > 20_000:
+        over_20 += 1
+        if gap > 100_000:
+            over_100 += 1
+        worst = max(worst, gap)
+    last = now
+print(over_20, over_100, worst)
+"""
+
+
+def _machine_floor_rows(seconds: float = 3.0) -> list[Row]:
+    """What a bare Python spin loop in its own process loses to the machine (interrupts, the host).
+
+    The floor under every real-time figure: at 5 kHz a stall > 100 µs near a deadline is a late tick.
+    """
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _SPIN_PROBE.format(seconds=seconds)],
+        capture_output=True, text=True, check=True, timeout=seconds + 30,
+    ).stdout.split()
+    over_20, over_100, worst = (int(v) for v in out)
+    return [
+        Row("loop", "machine floor: stalls of a bare spin loop",
+            f"{over_100 / seconds:.0f} /s > 100 µs", "",
+            f"{over_20 / seconds:.0f} /s > 20 µs, worst {worst / 1000:.0f} µs in {seconds:g} s "
+            "(no labd code: what the VM takes)"),
+    ]
+
+
 def run() -> list[Row]:
     seconds = _seconds()
-    rows: list[Row] = []
+    rows: list[Row] = _machine_floor_rows()
     with tempfile.TemporaryDirectory(prefix="labd-bench-loop-") as tmp:
         out_dir = Path(tmp)
         rows.extend(_fast_rows(out_dir))

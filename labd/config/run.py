@@ -17,7 +17,9 @@ class LoopConfig(Section):
     )
     overrun_policy: Literal["warn", "fault"] = q("warn", "what repeated late ticks do")
     max_consecutive_late: int = q(10, "ticks (fault policy)", ge=1)
-    spin_us: float = q(60.0, "µs spun before each deadline instead of sleeping", ge=0)
+    # Measured on a 2-core VM: waking from a sleep costs 100 µs-scale stalls, spinning the last
+    # millisecond gave 0 late ticks at 400 Hz and 1 kHz (docs/loop.md). It costs up to one core, in runs only.
+    spin_us: float = q(1000.0, "µs spun before each deadline instead of sleeping", ge=0)
     cpu: int | None = q(None, "CPU to pin the loop process to", ge=0)
     sched_fifo: bool = q(False, "bool: SCHED_FIFO for the loop process when permitted")
     sched_priority: int = q(50, "SCHED_FIFO priority (1..99) when sched_fifo is on", ge=1, le=99)
