@@ -23,7 +23,7 @@ import numpy as np
 
 from labd.config import LabConfig, apply_override, validate_config
 from labd.errors import ControllerFault, LogError
-from labd.runs import SUMMARY_KEYS
+from labd.runs import RUN_KINDS, SUMMARY_KEYS
 from logs.reader import RunLog
 from logs.record import CONTROL_FIELDS, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 
@@ -205,14 +205,8 @@ def _compare(
 
 
 def _is_open_loop(kind: str) -> bool:
-    try:
-        from labd.runs import RUN_KINDS
-
-        if kind in RUN_KINDS:
-            return bool(RUN_KINDS[kind].open_loop)
-    except ImportError:
-        pass
-    return kind in ("sysid_step", "friction_ramp")
+    run_kind = RUN_KINDS.get(kind)
+    return run_kind is not None and run_kind.open_loop
 
 
 def _bool_or_none(text: str | None) -> bool | None:
