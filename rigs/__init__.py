@@ -1,0 +1,1 @@
+"""Rig models: one package per underactuated system (see rigs.base and docs/rigs.md)."""

@@ -1,0 +1,411 @@
+"""A rig model: one underactuated mechanical system, described once, in the form (2.1).
+
+    M(q) q̈ + C(q, q̇) q̇ + C_D q̇ + G(q) = B u            (2.1)
+
+A rig says what the rest of labd must know about the system and nothing about runs, processes or the
+API: its axes (names, linear or angular, actuated or not), its inputs and the input map B, the matrices
+of (2.1), which axes a trajectory specifies and how the others get their desired history, the u₂
+stabiliser of the lower rows of (2.2), the trajectories it accepts, its sensors (counts → q), its
+limits, its tick-record fields and plots, and the energy that physics tests check.
+
+Conventions every rig keeps (checked by :func:`check_rig`):
+
+- the actuated axes come first, so B = [b·I; 0] with b > 0 the input gain (A4 for a DAQ-volt input,
+  1 for a force or torque input): the DLA law is formulated on (2.1) divided by b, as the appendix code
+  does, and its commands come out in input units;
+- C is *any* factorisation whose product C q̇ is the velocity term: nothing here assumes Ṁ − 2C is
+  skew-symmetric (the rolling wheel's is not);
+- units are SI; angular axes are in radians.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from labd.config._base import Section
+from labd.errors import ConfigError
+
+FloatArray = NDArray[np.float64]
+
+
+class AxisKind(enum.Enum):
+    """Linear axes are in metres, angular ones in radians; the field-name units follow."""
+
+    LINEAR = "linear"
+    ANGULAR = "angular"
+
+    @property
+    def units(self) -> tuple[str, str, str]:
+        """(position, velocity, acceleration) unit suffixes used in tick-record field names."""
+        return ("m", "mps", "mps2") if self is AxisKind.LINEAR else ("rad", "radps", "radps2")
+
+    @property
+    def unit_text(self) -> tuple[str, str, str]:
+        return ("m", "m/s", "m/s²") if self is AxisKind.LINEAR else ("rad", "rad/s", "rad/s²")
+
+    @property
+    def force_unit(self) -> str:
+        """The unit of a generalised force on this axis."""
+        return "N" if self is AxisKind.LINEAR else "N·m"
+
+
+@dataclass(frozen=True, slots=True)
+class Axis:
+    """One generalised coordinate q_i."""
+
+    name: str  # short, lower case, a valid identifier: "x", "theta", "r", "psi"
+    kind: AxisKind
+    actuated: bool
+    label: str  # in the lab's words: "cart position", "pendulum angle from upright"
+
+    @property
+    def unit(self) -> str:
+        return self.kind.units[0]
+
+    # the tick record's names (the cart's are today's: x_m, dx_hat_mps, ddtheta_d_radps2 …)
+    @property
+    def position_field(self) -> str:
+        return f"{self.name}_{self.kind.units[0]}"
+
+    @property
+    def estimate_fields(self) -> tuple[str, str]:
+        u = self.kind.units
+        return f"{self.name}_hat_{u[0]}", f"d{self.name}_hat_{u[1]}"
+
+    @property
+    def desired_fields(self) -> tuple[str, str, str]:
+        u = self.kind.units
+        return f"{self.name}_d_{u[0]}", f"d{self.name}_d_{u[1]}", f"dd{self.name}_d_{u[2]}"
+
+
+@dataclass(frozen=True, slots=True)
+class Input:
+    """One actuator input u_j, in the units the backend writes (DAQ volts, newtons, newton-metres)."""
+
+    name: str  # the field stem, unit included: "volts" → volts_cmd, volts_applied; "torque_nm" …
+    unit: str  # "V", "N", "N·m"
+    axis: str  # the actuated axis it drives
+    label: str
+
+
+@dataclass(frozen=True, slots=True)
+class Sensor:
+    """One raw channel the backend reads as an integer count."""
+
+    name: str  # the field stem: "cart" → cart_counts
+    axis: str  # the axis it measures
+    kind: Literal["encoder", "analog"]
+    label: str
+
+    @property
+    def field(self) -> str:
+        return f"{self.name}_counts"
+
+
+@dataclass(frozen=True, slots=True)
+class Parameter:
+    """A named constant with its unit and where it comes from (for ``labd rigs show``)."""
+
+    name: str
+    value: Any
+    unit: str
+    source: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class PlotSpec:
+    """One panel of a run's overview plot: tick fields drawn against time on one axis."""
+
+    title: str
+    fields: tuple[str, ...]
+    unit: str
+    scale: float = 1.0  # multiply before drawing (e.g. 1000 for mm)
+
+
+@dataclass(frozen=True, slots=True)
+class AxisLimit:
+    """What a run may ask of one axis (None: unbounded)."""
+
+    position: float | None = None  # |q| bound, axis units
+    velocity: float | None = None
+    acceleration: float | None = None
+
+
+@dataclass(frozen=True)
+class RigLimits:
+    """The limits a trajectory and the safety monitor check, per axis and per input."""
+
+    axes: dict[str, AxisLimit] = field(default_factory=dict)
+    inputs: dict[str, float] = field(default_factory=dict)  # |u| bound per input name, input units
+
+
+class RigModel(ABC):
+    """An n-DOF, m-input underactuated mechanical system (2.1) with everything labd needs to run it.
+
+    Subclasses set the class attributes and implement the matrices; one instance holds one parameter
+    set (``plant``, a validated :attr:`plant_model`).
+    """
+
+    #: registry name, e.g. "lab-cart"
+    name: ClassVar[str]
+    #: one line for ``labd rigs``
+    title: ClassVar[str]
+    #: where the model comes from in the thesis, e.g. "Chapter 5, (5.26)"
+    source: ClassVar[str]
+    axes: ClassVar[tuple[Axis, ...]]
+    inputs: ClassVar[tuple[Input, ...]]
+    sensors: ClassVar[tuple[Sensor, ...]]
+    #: the axes a trajectory specifies (actuated ones for a cart, unactuated for the ball and beam,
+    #: all of them for the rolling wheel); the law generates the others' desired history
+    specified: ClassVar[tuple[str, ...]]
+    #: how the unspecified axes get their desired history: integrating the lower rows of (2.2) at
+    #: acceleration level, at velocity level with a backward difference (Chapter 4's second scheme),
+    #: or not at all (every axis specified)
+    desired_mode: ClassVar[Literal["acceleration", "velocity", "none"]] = "acceleration"
+    #: trajectory kinds (``trajectory.kind``) this rig accepts
+    trajectories: ClassVar[tuple[str, ...]]
+    #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``), ``[rig.sensors]``
+    plant_model: ClassVar[type[Section]]
+
+    def __init__(self, plant: Section) -> None:
+        self.plant = plant
+
+    # --- dimensions and names ----------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return len(self.axes)
+
+    @property
+    def m(self) -> int:
+        return len(self.inputs)
+
+    def axis_index(self, name: str) -> int:
+        for i, ax in enumerate(self.axes):
+            if ax.name == name:
+                return i
+        raise ConfigError(
+            f"rig {self.name}: no axis {name!r}; its axes are {', '.join(a.name for a in self.axes)}"
+        )
+
+    @property
+    def specified_indices(self) -> tuple[int, ...]:
+        return tuple(self.axis_index(a) for a in self.specified)
+
+    @property
+    def unspecified_indices(self) -> tuple[int, ...]:
+        spec = set(self.specified_indices)
+        return tuple(i for i in range(self.n) if i not in spec)
+
+    # --- (2.1) -------------------------------------------------------------------------------------
+    @abstractmethod
+    def mass_matrix(self, q: FloatArray) -> FloatArray:
+        """M(q), n × n, symmetric positive definite."""
+
+    @abstractmethod
+    def coriolis_matrix(self, q: FloatArray, dq: FloatArray) -> FloatArray:
+        """C(q, q̇), n × n: any factorisation whose C q̇ is the velocity term."""
+
+    @abstractmethod
+    def damping_matrix(self) -> FloatArray:
+        """C_D, n × n (viscous damping, e.g. A3 on the cart, C_d on the ball)."""
+
+    @abstractmethod
+    def gravity_vector(self, q: FloatArray) -> FloatArray:
+        """G(q), n entries."""
+
+    @property
+    @abstractmethod
+    def input_gain(self) -> float:
+        """b of B = [b·I; 0]: generalised force per input unit (A4 N/V, or 1)."""
+
+    def input_matrix(self) -> FloatArray:
+        """B of (2.1), n × m: [b·I; 0]."""
+        b = np.zeros((self.n, self.m))
+        b[: self.m, : self.m] = self.input_gain * np.eye(self.m)
+        return b
+
+    def accelerations(self, q: FloatArray, dq: FloatArray, force: FloatArray) -> FloatArray:
+        """q̈ of (2.1) for generalised forces ``force`` (n entries: B u plus any disturbance)."""
+        rhs = force - (self.coriolis_matrix(q, dq) + self.damping_matrix()) @ dq - self.gravity_vector(q)
+        return np.asarray(np.linalg.solve(self.mass_matrix(q), rhs), dtype=np.float64)
+
+    def dynamics(self, t: float, x: FloatArray, u: FloatArray) -> FloatArray:
+        """dx/dt of the state x = (q, q̇) under inputs u (input units), no friction; for solve_ivp."""
+        n = self.n
+        ddq = self.accelerations(x[:n], x[n:], self.input_matrix() @ np.atleast_1d(u))
+        return np.concatenate([x[n:], ddq])
+
+    @abstractmethod
+    def energy_j(self, q: FloatArray, dq: FloatArray) -> float:
+        """Kinetic plus potential energy (J); conserved without damping, inputs and friction."""
+
+    # --- operating point and linearisation ---------------------------------------------------------
+    def operating_point(self) -> tuple[FloatArray, FloatArray]:
+        """(q₀, u₀) the observer is linearised about (default: q = 0, u = 0)."""
+        return np.zeros(self.n), np.zeros(self.m)
+
+    def linearized(
+        self, q0: FloatArray | None = None, u0: FloatArray | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """(A, B) of ẋ = A x + B u about (q₀, q̇ = 0, u₀), by central differences of :meth:`dynamics`."""
+        if q0 is None or u0 is None:
+            q_op, u_op = self.operating_point()
+            q0 = q_op if q0 is None else q0
+            u0 = u_op if u0 is None else u0
+        n, m = self.n, self.m
+        x0 = np.concatenate([np.asarray(q0, float), np.zeros(n)])
+        u0 = np.asarray(u0, float)
+        a = np.zeros((2 * n, 2 * n))
+        b = np.zeros((2 * n, m))
+        for j in range(2 * n):
+            h = 1e-6 * max(1.0, abs(x0[j]))
+            dx = np.zeros(2 * n)
+            dx[j] = h
+            a[:, j] = (self.dynamics(0.0, x0 + dx, u0) - self.dynamics(0.0, x0 - dx, u0)) / (2 * h)
+        for j in range(m):
+            h = 1e-6 * max(1.0, abs(u0[j]))
+            du = np.zeros(m)
+            du[j] = h
+            b[:, j] = (self.dynamics(0.0, x0, u0 + du) - self.dynamics(0.0, x0, u0 - du)) / (2 * h)
+        return a, b
+
+    # --- the law's rig-specific part ---------------------------------------------------------------
+    @abstractmethod
+    def u2(
+        self,
+        q: FloatArray,
+        dq: FloatArray,
+        q_d: FloatArray,
+        dq_d: FloatArray,
+        ddq_d: FloatArray,
+        lam: FloatArray,
+        gamma: float,
+    ) -> FloatArray:
+        """u₂ that stabilises the lower n − m rows of (2.2), generalised-force units (before 1/b).
+
+        ``lam`` is the diagonal of Λ; ``ddq_d`` holds the specified axes' desired accelerations (the
+        others' entries are whatever the law has so far: do not rely on them).
+        """
+
+    # --- description -------------------------------------------------------------------------------
+    @abstractmethod
+    def parameters(self) -> list[Parameter]:
+        """The plant constants with units and sources, for ``labd rigs show``."""
+
+    def plots(self) -> list[PlotSpec]:
+        """The overview plot's panels (default: each axis against its desired history, and the inputs)."""
+        out = [PlotSpec(ax.label, (ax.position_field, ax.desired_fields[0]), ax.unit) for ax in self.axes]
+        out.append(
+            PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit)
+        )
+        return out
+
+    @property
+    def tracking_axes(self) -> tuple[str, ...]:
+        """The axes whose error is the run summary's tracking error (default: the specified ones)."""
+        return self.specified
+
+    def describe(self) -> dict[str, Any]:
+        """Plain data for the API and ``labd rigs show``."""
+        return {
+            "name": self.name,
+            "title": self.title,
+            "source": self.source,
+            "n": self.n,
+            "m": self.m,
+            "axes": [
+                {
+                    "name": a.name,
+                    "kind": a.kind.value,
+                    "unit": a.kind.unit_text[0],
+                    "actuated": a.actuated,
+                    "label": a.label,
+                }
+                for a in self.axes
+            ],
+            "inputs": [
+                {"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in self.inputs
+            ],
+            "sensors": [
+                {"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in self.sensors
+            ],
+            "specified": list(self.specified),
+            "desired_mode": self.desired_mode,
+            "trajectories": list(self.trajectories),
+            "parameters": [
+                {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source}
+                for p in self.parameters()
+            ],
+        }
+
+
+def check_rig(rig: RigModel) -> None:
+    """Refuse a rig whose description is inconsistent, with one line naming the rig and what is wrong."""
+    where = f"rig {getattr(rig, 'name', type(rig).__name__)}"
+    names = [a.name for a in rig.axes]
+    if len(set(names)) != len(names) or not names:
+        raise ConfigError(f"{where}: axis names {names} must be distinct and non-empty")
+    for a in names:
+        if not a.isidentifier() or a.lower() != a:
+            raise ConfigError(f"{where}: axis name {a!r} must be a lower-case identifier")
+    n, m = rig.n, rig.m
+    if not 1 <= m <= n:
+        raise ConfigError(f"{where}: needs 1 ≤ m ≤ n inputs, has m = {m} for n = {n} axes")
+    actuated = [a.actuated for a in rig.axes]
+    if actuated != [True] * m + [False] * (n - m):
+        raise ConfigError(
+            f"{where}: the {m} actuated axes must come first (B = [b·I; 0]); actuated flags are {actuated}"
+        )
+    for j, u in enumerate(rig.inputs):
+        if u.axis != names[j]:
+            raise ConfigError(f"{where}: input {u.name!r} must drive axis {names[j]!r}, not {u.axis!r}")
+    for s in rig.sensors:
+        if s.axis not in names:
+            raise ConfigError(
+                f"{where}: sensor {s.name!r} measures axis {s.axis!r}, which the rig does not have"
+            )
+    for a in rig.specified:
+        if a not in names:
+            raise ConfigError(
+                f"{where}: trajectory specifies axis {a!r}, which the rig does not have ({names})"
+            )
+    if not rig.specified:
+        raise ConfigError(f"{where}: a trajectory must specify at least one axis")
+    if rig.desired_mode == "none" and len(rig.specified) != n:
+        raise ConfigError(
+            f"{where}: desired_mode 'none' needs every axis specified, not {list(rig.specified)}"
+        )
+    if not (rig.input_gain > 0 and math.isfinite(rig.input_gain)):
+        raise ConfigError(f"{where}: input gain b = {rig.input_gain!r} must be finite and > 0")
+    q0, u0 = rig.operating_point()
+    shapes = {
+        "M(q)": (np.shape(rig.mass_matrix(q0)), (n, n)),
+        "C(q, q̇)": (np.shape(rig.coriolis_matrix(q0, np.zeros(n))), (n, n)),
+        "C_D": (np.shape(rig.damping_matrix()), (n, n)),
+        "G(q)": (np.shape(rig.gravity_vector(q0)), (n,)),
+        "B": (np.shape(rig.input_matrix()), (n, m)),
+        "u₀": (np.shape(u0), (m,)),
+    }
+    for what, (got, want) in shapes.items():
+        if tuple(got) != want:
+            raise ConfigError(f"{where}: {what} has shape {tuple(got)}, expected {want} (n = {n}, m = {m})")
+    mass = rig.mass_matrix(q0)
+    if not np.allclose(mass, mass.T) or np.min(np.linalg.eigvalsh(0.5 * (mass + mass.T))) <= 0:
+        raise ConfigError(f"{where}: M(q₀) = {mass.tolist()} is not symmetric positive definite")
+
+
+def vector_fields(stem: str, k: int) -> tuple[str, ...]:
+    """Names of a k-vector's fields: ``u1`` for one entry, ``u1_1, u1_2 …`` for more."""
+    return (stem,) if k == 1 else tuple(f"{stem}_{i}" for i in range(1, k + 1))
+
+
+def as_array(values: Sequence[float]) -> FloatArray:
+    return np.asarray(values, dtype=np.float64)
