@@ -45,10 +45,10 @@ def _wait_status(backend: CanBackend, seconds: float) -> None:
 
 def _run_rate(backend: CanBackend, rate_hz: float) -> tuple[int, int]:
     """(ticks, late ticks) of a DAQ-paced closed loop at ``rate_hz``."""
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
     config = backend.config
-    pipeline = ControlPipeline.from_config(config)
+    pipeline = build_pipeline(config)
     max_v = config.safety.max_volts
     backend.configure(period_s=1.0 / rate_hz)
     _wait_status(backend, 0.25)

@@ -19,6 +19,7 @@ from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumModel, CartPendulumParams
 from controllers.observer import LuenbergerObserver
 from controllers.pipeline import ControlPipeline
+from labd.assembly import build_pipeline
 from labd.config import LabConfig, load_config
 from logs.record import CONTROL_FIELDS
 
@@ -163,7 +164,7 @@ def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
     def observe() -> None:
         obs.update(0.01, 0.002, 0.05)
 
-    pipe = ControlPipeline.from_config(cfg)
+    pipe = build_pipeline(cfg)
     k = [0]
 
     def tick() -> None:

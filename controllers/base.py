@@ -1,9 +1,9 @@
-"""The one interface every control law implements, and the record layout it writes into.
+"""The one interface every control law implements, and the layout of the control record it writes into.
 
-A law is pure computation: given the state the loop believes (measured positions, observer
-velocities), the desired trajectory sample and the tick period, it returns the command in input
-units (DAQ volts, or newtons for the Chapter 3 ideal-force cart) and writes its internals into the
-per-tick record (``logs.record.CONTROL_FIELDS`` order). Its own state is explicit and reset by
+A law is pure computation: given the state the loop believes (measured positions, observer velocities),
+the specified axes' desired trajectory sample and the tick period, :meth:`Controller.update` returns one
+command per input in input units (DAQ volts, newtons, N·m) and writes its internals into the per-tick
+control record (:class:`ControlLayout` order). Its own state is explicit and reset by
 :meth:`Controller.reset`; there are no clocks, no I/O and no globals, so the same inputs always give
 bit-identical outputs.
 """
@@ -11,55 +11,131 @@ bit-identical outputs.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
 
-from logs.record import CONTROL_FIELDS
+#: (positions, velocities, accelerations) of the specified axes, one entry per specified axis
+Desired = tuple[Sequence[float], Sequence[float], Sequence[float]]
 
-#: index of each control field inside ``ControlPipeline.record``
-FIELD_INDEX: dict[str, int] = {name: i for i, name in enumerate(CONTROL_FIELDS)}
 
-I_X = FIELD_INDEX["x_m"]
-I_THETA = FIELD_INDEX["theta_rad"]
-I_X_HAT = FIELD_INDEX["x_hat_m"]
-I_DX_HAT = FIELD_INDEX["dx_hat_mps"]
-I_THETA_HAT = FIELD_INDEX["theta_hat_rad"]
-I_DTHETA_HAT = FIELD_INDEX["dtheta_hat_radps"]
-I_X_D = FIELD_INDEX["x_d_m"]
-I_DX_D = FIELD_INDEX["dx_d_mps"]
-I_DDX_D = FIELD_INDEX["ddx_d_mps2"]
-I_THETA_D = FIELD_INDEX["theta_d_rad"]
-I_DTHETA_D = FIELD_INDEX["dtheta_d_radps"]
-I_DDTHETA_D = FIELD_INDEX["ddtheta_d_radps2"]
-I_KD11 = FIELD_INDEX["kd11"]
-I_KD12 = FIELD_INDEX["kd12"]
-I_KD22 = FIELD_INDEX["kd22"]
-I_S1 = FIELD_INDEX["s1"]
-I_S2 = FIELD_INDEX["s2"]
-I_U1 = FIELD_INDEX["u1"]
-I_U2 = FIELD_INDEX["u2"]
-I_F1 = FIELD_INDEX["f1"]
-I_F2 = FIELD_INDEX["f2"]
-I_S_NORM = FIELD_INDEX["s_norm"]
-I_C1 = FIELD_INDEX["bound_c1"]
-I_C2 = FIELD_INDEX["bound_c2"]
-I_C3 = FIELD_INDEX["bound_c3"]
-I_DELTA = FIELD_INDEX["bound_delta"]
-I_BOUND = FIELD_INDEX["bound_b"]
-I_VOLTS_LAW = FIELD_INDEX["volts_law"]
-I_VOLTS_FF = FIELD_INDEX["volts_antistiction"]
-I_VOLTS_CMD = FIELD_INDEX["volts_cmd"]
+@dataclass(frozen=True)
+class ControlLayout:
+    """Where each quantity sits in the control record of an n-axis, m-input rig (``rigs.schema`` order).
 
-#: the slice of the record a law owns (θ_d … bound_b); a law without these quantities leaves them 0
-LAW_FIELDS = slice(I_THETA_D, I_BOUND + 1)
+    positions (n) · per axis (estimate, its rate) · per axis (desired, rate, acceleration) · K_D upper
+    triangle · s (n) · u1 (m) · u2 (n − m) · f1 (m) · f2 (m) · ‖s‖ and the Lemma 2.1 bound (6) · per
+    input law, anti-stiction, command · ``n_extra`` fields the observer and controller add.
+    """
+
+    n: int
+    m: int
+    n_extra: int = 0
+
+    def _at(self, start: int, k: int) -> tuple[int, ...]:
+        return tuple(range(start, start + k))
+
+    @cached_property
+    def position(self) -> tuple[int, ...]:
+        return self._at(0, self.n)
+
+    @cached_property
+    def estimate(self) -> tuple[int, ...]:
+        return tuple(self.n + 2 * i for i in range(self.n))
+
+    @cached_property
+    def rate_estimate(self) -> tuple[int, ...]:
+        return tuple(self.n + 2 * i + 1 for i in range(self.n))
+
+    @cached_property
+    def desired(self) -> tuple[int, ...]:
+        return tuple(3 * self.n + 3 * i for i in range(self.n))
+
+    @cached_property
+    def desired_rate(self) -> tuple[int, ...]:
+        return tuple(3 * self.n + 3 * i + 1 for i in range(self.n))
+
+    @cached_property
+    def desired_acceleration(self) -> tuple[int, ...]:
+        return tuple(3 * self.n + 3 * i + 2 for i in range(self.n))
+
+    @cached_property
+    def kd(self) -> tuple[int, ...]:
+        """K_D's upper triangle, row by row (kd11, kd12, …, kd22, …)."""
+        return self._at(6 * self.n, self.n * (self.n + 1) // 2)
+
+    @cached_property
+    def s(self) -> tuple[int, ...]:
+        return self._at(self.kd[-1] + 1, self.n)
+
+    @cached_property
+    def u1(self) -> tuple[int, ...]:
+        return self._at(self.s[-1] + 1, self.m)
+
+    @cached_property
+    def u2(self) -> tuple[int, ...]:
+        return self._at(self.u1[-1] + 1, self.n - self.m)
+
+    @cached_property
+    def f1(self) -> tuple[int, ...]:
+        return self._at(self.u1[-1] + 1 + self.n - self.m, self.m)
+
+    @cached_property
+    def f2(self) -> tuple[int, ...]:
+        return self._at(self.f1[-1] + 1, self.m)
+
+    @cached_property
+    def bound(self) -> tuple[int, ...]:
+        """‖s‖, c1, c2, c3, δ, B."""
+        return self._at(self.f2[-1] + 1, 6)
+
+    @cached_property
+    def law(self) -> tuple[int, ...]:
+        return self._at(self.bound[-1] + 1, self.m)
+
+    @cached_property
+    def feedforward(self) -> tuple[int, ...]:
+        return self._at(self.law[-1] + 1, self.m)
+
+    @cached_property
+    def command(self) -> tuple[int, ...]:
+        return self._at(self.feedforward[-1] + 1, self.m)
+
+    @cached_property
+    def extra(self) -> tuple[int, ...]:
+        return self._at(self.command[-1] + 1, self.n_extra)
+
+    @property
+    def size(self) -> int:
+        return self.command[-1] + 1 + self.n_extra
 
 
 class Controller(ABC):
-    """A cart control law behind one interface (DLA, the appendix's linear feedback, LQR)."""
+    """A control law behind one interface (DLA, linear state feedback, LQR, feed-forward)."""
 
     name: str
 
     @abstractmethod
     def reset(self) -> None:
-        """Controller state back to its initial value (K_D = K_Df, θ_d = θ̇_d = 0 for DLA)."""
+        """Controller state back to its initial value (K_D = K_Df, desired history at its start)."""
+
+    @abstractmethod
+    def update(
+        self,
+        q: Sequence[float],
+        dq: Sequence[float],
+        desired: Desired,
+        period_s: float,
+        record: list[float],
+    ) -> list[float]:
+        """The commands (input units) for this tick; fills its part of ``record``; advances own state.
+
+        Raises :class:`labd.errors.ControllerFault` on a singularity, a non-finite value or a runaway.
+        """
+
+
+class CartController(Controller):
+    """A law written for the cart in plain floats (the fast path); :meth:`update` unpacks to it."""
 
     @abstractmethod
     def command(
@@ -74,7 +150,37 @@ class Controller(ABC):
         period_s: float,
         record: list[float],
     ) -> float:
-        """The command (input units) for this tick; fills ``record[LAW_FIELDS]``; advances own state.
+        """The command for this tick (input units)."""
 
-        Raises :class:`labd.errors.ControllerFault` on a singularity, a non-finite value or a runaway.
-        """
+    def update(
+        self,
+        q: Sequence[float],
+        dq: Sequence[float],
+        desired: Desired,
+        period_s: float,
+        record: list[float],
+    ) -> list[float]:
+        pos, vel, acc = desired
+        return [self.command(q[0], q[1], dq[0], dq[1], pos[0], vel[0], acc[0], period_s, record)]
+
+
+#: the cart's layout (n = 2, m = 1): its indices are the ones logs have always had
+CART = ControlLayout(2, 1)
+I_X, I_THETA = CART.position
+I_X_HAT, I_THETA_HAT = CART.estimate
+I_DX_HAT, I_DTHETA_HAT = CART.rate_estimate
+I_X_D, I_THETA_D = CART.desired
+I_DX_D, I_DTHETA_D = CART.desired_rate
+I_DDX_D, I_DDTHETA_D = CART.desired_acceleration
+I_KD11, I_KD12, I_KD22 = CART.kd
+I_S1, I_S2 = CART.s
+(I_U1,) = CART.u1
+(I_U2,) = CART.u2
+(I_F1,) = CART.f1
+(I_F2,) = CART.f2
+I_S_NORM, I_C1, I_C2, I_C3, I_DELTA, I_BOUND = CART.bound
+(I_VOLTS_LAW,) = CART.law
+(I_VOLTS_FF,) = CART.feedforward
+(I_VOLTS_CMD,) = CART.command
+#: the slice of the cart's record a law owns (θ_d … bound_b); a law without these quantities leaves them 0
+LAW_FIELDS = slice(I_THETA_D, I_BOUND + 1)

@@ -43,7 +43,7 @@ from controllers.base import (
     I_THETA_D,
     I_U1,
     I_U2,
-    Controller,
+    CartController,
 )
 from controllers.model import CartPendulumParams
 from labd.config.control import DlaParams
@@ -86,7 +86,7 @@ def radial_kd_scale(
     return max(0.0, min(sigma, root))
 
 
-class CartDla(Controller):
+class CartDla(CartController):
     """Fast DLA law for the cart (the one the loop uses)."""
 
     name = "dla"

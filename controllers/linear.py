@@ -11,13 +11,13 @@ from collections.abc import Sequence
 import numpy as np
 import scipy.linalg
 
-from controllers.base import Controller
+from controllers.base import CartController, Controller, Desired
 from controllers.model import CartPendulumModel
 from controllers.observer import discretize
 from labd.errors import ConfigError
 
 
-class LinearFeedback(Controller):
+class LinearFeedback(CartController):
     """V = g·(x − x_d, ẋ − ẋ_d, θ, θ̇); the appendix's gains are (10.5502, 15.7776, −100.3822, −31.3320)."""
 
     name = "linear"
@@ -76,3 +76,55 @@ class LqrFeedback(LinearFeedback):
         k = lqr_gain(model, q_diag, r, period_s)[0]
         self.k_x_th_dx_dth = tuple(float(v) for v in k)
         super().__init__((-k[0], -k[2], -k[1], -k[3]))
+
+
+class StateFeedback(Controller):
+    """u = K·(q − q_d, q̇ − q̇_d) for any rig (m × 2n gains); unspecified axes are held at 0.
+
+    The generic form of the appendix's linear feedback; :class:`LqrStateFeedback` designs K.
+    """
+
+    name = "linear"
+
+    def __init__(self, gains: np.ndarray, specified: Sequence[int]) -> None:
+        self.gains = np.atleast_2d(np.asarray(gains, dtype=float))
+        self.specified = tuple(specified)
+        self.n = self.gains.shape[1] // 2
+
+    def reset(self) -> None:
+        """No internal state."""
+
+    def update(
+        self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
+    ) -> list[float]:
+        e = np.concatenate([np.asarray(q, dtype=float), np.asarray(dq, dtype=float)])
+        pos, vel, _ = desired
+        for j, i in enumerate(self.specified):
+            e[i] -= pos[j]
+            e[self.n + i] -= vel[j]
+        return [float(v) for v in self.gains @ e]
+
+
+class LqrStateFeedback(StateFeedback):
+    """u = −K e with K the discrete LQR gain on the rig linearised about its operating point."""
+
+    name = "lqr"
+
+    def __init__(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        q_diag: Sequence[float],
+        r: float,
+        period_s: float,
+        specified: Sequence[int],
+    ) -> None:
+        a_d, b_d = discretize(a, b, period_s)
+        qm = np.diag(np.asarray(q_diag, dtype=float))
+        rm = float(r) * np.eye(b.shape[1])
+        try:
+            p = scipy.linalg.solve_discrete_are(a_d, b_d, qm, rm)
+        except (np.linalg.LinAlgError, ValueError) as err:
+            raise ConfigError(f"controller.lqr: the design failed for q_diag {list(q_diag)}, r {r}: {err}") from err
+        k = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
+        super().__init__(-k, specified)

@@ -1,14 +1,15 @@
-"""Discrete Luenberger observer on the cart model linearised about upright (thesis Chapter 5).
+"""Discrete Luenberger observers: any rig's, on its model linearised about its operating point, and the
+cart's unrolled one (thesis Chapter 5; the fast path, tested equal to the generic one).
 
-The continuous model ẋ = A x + B u (``CartPendulumModel.linearized``) is discretised exactly at the
-tick period (zero-order hold), and a *current* estimator is built on it: with measured y = (x, θ),
+The continuous model ẋ = A x + B u (the rig's ``linearized()``) is discretised exactly at the tick
+period (zero-order hold), and a *current* estimator is built on it: with measured y = C x,
 
     x̂⁻ = A_d x̂ + B_d u,    x̂ = x̂⁻ + L (y − C x̂⁻),
 
 so the estimation error evolves as e ← (A_d − L C A_d) e, whose eigenvalues are placed at
 z = exp(p T) for the configured continuous poles p. u is the voltage the *frictionless* model should
-see: the applied voltage minus the friction feed-forward (DESIGN §4; fed the full voltage, every
-variant studied diverged). The update runs on plain floats.
+see: the applied voltage minus the friction feed-forward (docs/controllers.md; fed the full voltage,
+every variant studied diverged). The state is (q, q̇); the cart's update runs on plain floats.
 """
 
 from __future__ import annotations
@@ -44,44 +45,90 @@ def observer_gain(a_d: FloatArray, c: FloatArray, poles_z: Sequence[complex]) ->
     return gain
 
 
-class LuenbergerObserver:
-    """State estimate (x̂, θ̂, ẋ̂, θ̇̂) from encoder positions and the model's input."""
+class LinearObserver:
+    """State estimate (q̂, q̂̇) of any linearised rig from its measured coordinates and inputs."""
 
-    def __init__(self, model: CartPendulumModel, poles: Sequence[float], period_s: float) -> None:
+    def __init__(
+        self, a: FloatArray, b: FloatArray, c: FloatArray, poles: Sequence[float], period_s: float
+    ) -> None:
+        n2 = a.shape[0]
         if period_s <= 0:
             raise ConfigError(f"observer period {period_s} s must be > 0")
-        if any(not p < 0 for p in poles):
-            raise ConfigError(f"observer poles {list(poles)} must all be < 0 (1/s)")
+        if len(poles) != n2 or any(not (p < 0 and math.isfinite(p)) for p in poles):
+            raise ConfigError(f"observer.poles {list(poles)} must be {n2} finite numbers < 0 (1/s)")
+        self.c = np.asarray(c, dtype=float)
         self.period_s = period_s
         self.poles_s = tuple(float(p) for p in poles)
         self.poles_z = tuple(math.exp(p * period_s) for p in self.poles_s)
-        a, b = model.linearized()
         self.a_d, self.b_d = discretize(a, b, period_s)
-        self.gain = observer_gain(self.a_d, MEASUREMENT_MATRIX, self.poles_z)
+        try:
+            self.gain = observer_gain(self.a_d, self.c, self.poles_z)
+        except ValueError as err:
+            raise ConfigError(f"observer.poles {list(poles)}: the gain design failed: {err}") from err
         self.set_gain(self.gain)
         self.reset()
 
     def set_gain(self, gain: FloatArray) -> None:
-        """Use another gain L (4 × 2), e.g. from an independent design; rebuilds the update matrices."""
-        gain = np.asarray(gain, dtype=float).reshape(4, 2)
+        """Use another gain L (2n × p); rebuilds the update matrices."""
+        n2, p = self.a_d.shape[0], self.c.shape[0]
+        gain = np.asarray(gain, dtype=float).reshape(n2, p)
         self.gain = gain
-        i_lc = np.eye(4) - gain @ MEASUREMENT_MATRIX
-        self._f = [[float(v) for v in row] for row in i_lc @ self.a_d]
-        self._g = [float(v) for v in (i_lc @ self.b_d)[:, 0]]
-        self._l = [[float(v) for v in row] for row in gain]
+        i_lc = np.eye(n2) - gain @ self.c
+        self._fm = i_lc @ self.a_d
+        self._gm = i_lc @ self.b_d
+        self._lm = gain
 
     def error_matrix(self) -> FloatArray:
         """A_d − L C A_d: the estimation error's one-tick transition matrix."""
-        return np.asarray(self.a_d - self.gain @ MEASUREMENT_MATRIX @ self.a_d)
+        return np.asarray(self.a_d - self.gain @ self.c @ self.a_d)
 
     def reset(self) -> None:
-        self.estimate = [0.0, 0.0, 0.0, 0.0]
+        self.estimate = [0.0] * self.a_d.shape[0]
         self._started = False
 
     def initialize(self, state: Sequence[float]) -> None:
         """Start from a known estimate (the next update is a normal step from it)."""
         self.estimate = [float(v) for v in state]
         self._started = True
+
+    def _start(self, measured: Sequence[float]) -> list[float]:
+        """The first step after :meth:`reset`: measured coordinates where sensed, the rest at rest."""
+        n2 = self.a_d.shape[0]
+        est = [0.0] * n2
+        for row, y in zip(self.c, measured, strict=True):
+            est[int(np.argmax(row))] = float(y)
+        self.estimate = est
+        self._started = True
+        return est
+
+    def step(self, measured: Sequence[float], model_input: Sequence[float]) -> list[float]:
+        """One tick: predict with the previous tick's model input, correct with this tick's measurement."""
+        if not self._started:
+            return self._start(measured)
+        x = np.asarray(self.estimate)
+        est = self._fm @ x + self._gm @ np.asarray(model_input, dtype=float) + self._lm @ np.asarray(
+            measured, dtype=float
+        )
+        self.estimate = est.tolist()
+        return self.estimate
+
+
+class LuenbergerObserver(LinearObserver):
+    """The cart's observer: (x̂, θ̂, ẋ̂, θ̇̂) from both encoders, unrolled on plain floats."""
+
+    def __init__(self, model: CartPendulumModel, poles: Sequence[float], period_s: float) -> None:
+        a, b = model.linearized()
+        super().__init__(a, b, MEASUREMENT_MATRIX, poles, period_s)
+
+    def step(self, measured: Sequence[float], model_input: Sequence[float]) -> list[float]:
+        return self.update(measured[0], measured[1], model_input[0])
+
+    def set_gain(self, gain: FloatArray) -> None:
+        """Use another gain L (4 × 2), e.g. from an independent design; rebuilds the update matrices."""
+        super().set_gain(gain)
+        self._f = [[float(v) for v in row] for row in self._fm]
+        self._g = [float(v) for v in self._gm[:, 0]]
+        self._l = [[float(v) for v in row] for row in self.gain]
 
     def update(self, cart_position_m: float, pendulum_angle_rad: float, model_input: float) -> list[float]:
         """One tick: predict with the previous tick's model input, correct with this tick's y.

@@ -1,112 +1,89 @@
-"""ControlPipeline: encoders → observer → trajectory → law → anti-stiction, one tick at a time.
+"""ControlPipeline: sensors → observer → trajectory → law → anti-stiction, one tick at a time, any rig.
 
-The loop (``labd.loop``), the closed-loop simulation (``controllers.closed_loop``) and replay all
-drive the control chain through this one class. It is pure and deterministic: no clocks, no I/O, no
-globals; ``record`` is a preallocated list in ``logs.record.CONTROL_FIELDS`` order, overwritten each
-tick, so the same inputs give bit-identical records (``labd replay --rerun`` relies on it).
+The loop (``labd.loop``), replay and the studies all drive the control chain through this one class.
+It is pure and deterministic: no clocks, no I/O, no globals; ``record`` is a preallocated list in the
+rig's control-block order (:class:`controllers.base.ControlLayout`), overwritten each tick, so the same
+inputs give bit-identical records (``labd replay --rerun`` relies on it).
 
-Per tick the loop calls ``observe(cart_counts, pendulum_counts, prev_applied_volts)`` and then
-``control(t_s) -> volts_cmd``. The observer is driven by the previous tick's applied voltage minus
-the previous tick's feed-forward (DESIGN §4); the command is the law plus the feed-forward, unclamped
-(the loop clamps). Any singularity, non-finite value or runaway raises ControllerFault.
+Per tick the loop calls ``observe(counts, prev_applied)`` and then ``control(t_s) -> commands``. The
+observer is driven by the previous tick's applied commands minus the previous tick's feed-forward (the
+frictionless model must not see the friction compensation: docs/controllers.md); the commands are the
+law plus the feed-forward, unclamped (the loop clamps). Any singularity, non-finite value or runaway
+raises ControllerFault. Parts are built by the application from the config (``labd.assembly``).
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
+from collections.abc import Callable, Sequence
+from typing import Protocol
 
 from controllers.antistiction import FrictionFeedForward
-from controllers.base import (
-    I_DDX_D,
-    I_DTHETA_HAT,
-    I_DX_D,
-    I_DX_HAT,
-    I_THETA,
-    I_THETA_HAT,
-    I_VOLTS_CMD,
-    I_VOLTS_FF,
-    I_VOLTS_LAW,
-    I_X,
-    I_X_D,
-    I_X_HAT,
-    Controller,
-)
-from controllers.dla_cart import CartDla
-from controllers.linear import LinearFeedback, LqrFeedback
-from controllers.model import CartPendulumModel, CartPendulumParams
-from controllers.observer import LuenbergerObserver
-from controllers.trajectory import Trajectory, trajectory_from_config, validate_trajectory
-from hw.encoders import EncoderScale
-from labd.config import LabConfig
-from labd.errors import ConfigError, ControllerFault
-from logs.record import CONTROL_FIELDS
-
-CONTROLLER_KINDS = ("dla", "linear", "lqr")
+from controllers.base import ControlLayout, Controller, Desired
+from labd.errors import ControllerFault
 
 
-def build_controller(config: LabConfig, kind: str, period_s: float) -> Controller:
-    """The configured law ``kind`` ("dla", "linear", "lqr") for the rig model of ``config``."""
-    plant = config.rig.plant
-    params = CartPendulumParams.from_config(plant)
-    if kind == "dla":
-        dla = config.controller.dla
-        if dla.beta >= 0:
-            raise ConfigError(f"controller.dla.beta = {dla.beta} must be < 0 (1/s)")
-        return CartDla(params, dla)
-    if kind == "linear":
-        return LinearFeedback(config.controller.linear.gains)
-    if kind == "lqr":
-        lq = config.controller.lqr
-        return LqrFeedback(CartPendulumModel(params), lq.q_diag, lq.r, period_s)
-    raise ConfigError(f"unknown controller {kind!r}: choose one of {', '.join(CONTROLLER_KINDS)}")
+class Observer(Protocol):
+    """A state estimator: measured positions and the model's inputs in, (q̂, q̂̇) out (2n entries)."""
+
+    def reset(self) -> None: ...
+
+    def initialize(self, state: Sequence[float]) -> None: ...
+
+    def step(self, measured: Sequence[float], model_input: Sequence[float]) -> list[float]: ...
+
+
+class AxesTrajectory(Protocol):
+    """The specified axes' desired history: (positions, velocities, accelerations) at time t."""
+
+    description: str
+
+    def sample(self, t_s: float) -> Desired: ...
 
 
 class ControlPipeline:
-    """Observer + trajectory + control law + anti-stiction for one run."""
+    """Observer + trajectory + control law + anti-stiction for one run of one rig."""
 
     def __init__(
         self,
-        config: LabConfig,
+        *,
+        layout: ControlLayout,
         law: Controller,
-        observer: LuenbergerObserver,
-        trajectory: Trajectory,
-        feedforward: FrictionFeedForward | None,
+        observer: Observer,
+        trajectory: AxesTrajectory,
+        specified: Sequence[int],
+        positions: Callable[[Sequence[int]], list[float]],
+        n_sensors: int,
+        period_s: float,
+        feedforward: FrictionFeedForward | None = None,
+        use_estimated_positions: bool = False,
+        runaway_limit: float = math.inf,
+        runaway_ticks: int = 0,
     ) -> None:
-        self.config = config
-        self.period_s = 1.0 / config.loop.rate_hz
+        self.layout = layout
+        self.n, self.m = layout.n, layout.m
         self.law = law
         self.observer = observer
         self.trajectory = trajectory
+        self.specified = tuple(specified)
+        self.positions = positions
+        self.n_sensors = n_sensors
+        self.period_s = period_s
         self.feedforward = feedforward
-        self.encoders = EncoderScale.from_config(config.rig.encoders)
-        self.use_estimated_positions = config.observer.use_estimated_positions
-        self.runaway_volts = config.controller.runaway_factor * config.safety.max_volts
+        self.use_estimated_positions = use_estimated_positions
+        self.runaway_limit = runaway_limit
         # a command beyond the limit for more than this many consecutive ticks is a runaway
-        self.runaway_ticks = int(config.controller.runaway_s * config.loop.rate_hz)
-        self.record: list[float] = [0.0] * len(CONTROL_FIELDS)
+        self.runaway_ticks = runaway_ticks
+        self.record: list[float] = [0.0] * layout.size
+        # per-tick index tuples, resolved once
+        self._pos = layout.position
+        self._est = layout.estimate
+        self._rate = layout.rate_estimate
+        lay = layout
+        self._spec_d = tuple(lay.desired[i] for i in self.specified)
+        self._spec_dd = tuple(lay.desired_rate[i] for i in self.specified)
+        self._spec_ddd = tuple(lay.desired_acceleration[i] for i in self.specified)
         self.reset()
-
-    @classmethod
-    def from_config(
-        cls,
-        config: LabConfig,
-        *,
-        controller: str | None = None,
-        antistiction: bool | None = None,
-        base_dir: Path | None = None,
-    ) -> ControlPipeline:
-        """Build and validate everything before anything runs (ConfigError / TrajectoryError)."""
-        period_s = 1.0 / config.loop.rate_hz
-        kind = controller if controller is not None else config.controller.kind
-        law = build_controller(config, kind, period_s)
-        model = CartPendulumModel.from_config(config.rig.plant)
-        observer = LuenbergerObserver(model, config.observer.poles, period_s)
-        trajectory = trajectory_from_config(config.trajectory, base_dir)
-        validate_trajectory(trajectory, config.rig.limits)
-        use_ff = config.antistiction.enabled if antistiction is None else antistiction
-        ff = FrictionFeedForward(config.antistiction, config.rig.plant.a4_n_per_v) if use_ff else None
-        return cls(config, law, observer, trajectory, ff)
 
     @property
     def controller_name(self) -> str:
@@ -120,71 +97,75 @@ class ControlPipeline:
         """Controller and observer state back to initial; the record to zeros."""
         self.law.reset()
         self.observer.reset()
-        self._prev_ff = 0.0
+        self._prev_ff = [0.0] * self.m
         self._beyond = 0
         rec = self.record
         for i in range(len(rec)):
             rec[i] = 0.0
 
-    def observe(self, cart_counts: int, pendulum_counts: int, prev_applied_volts: float) -> None:
-        """Counts → SI, then the observer step driven by the previous applied volts minus its V_ff."""
-        enc = self.encoders
-        x = enc.cart_position_m(cart_counts)
-        th = enc.pendulum_angle_rad(pendulum_counts)
-        est = self.observer.update(x, th, prev_applied_volts - self._prev_ff)
+    def observe(self, counts: Sequence[int], prev_applied: Sequence[float]) -> None:
+        """Counts → q, then the observer step driven by the previous applied commands minus their V_ff."""
+        q = self.positions(counts)
+        ff = self._prev_ff
+        if self.m == 1:
+            u = [prev_applied[0] - ff[0]]
+        else:
+            u = [a - f for a, f in zip(prev_applied, ff, strict=True)]
+        est = self.observer.step(q, u)
         rec = self.record
-        rec[I_X] = x
-        rec[I_THETA] = th
-        rec[I_X_HAT] = est[0]
-        rec[I_THETA_HAT] = est[1]
-        rec[I_DX_HAT] = est[2]
-        rec[I_DTHETA_HAT] = est[3]
+        n = self.n
+        for i in range(n):
+            rec[self._pos[i]] = q[i]
+            rec[self._est[i]] = est[i]
+            rec[self._rate[i]] = est[n + i]
 
-    def observe_state(
-        self,
-        cart_position_m: float,
-        pendulum_angle_rad: float,
-        cart_velocity_mps: float,
-        pendulum_rate_radps: float,
-    ) -> None:
+    def observe_state(self, q: Sequence[float], dq: Sequence[float]) -> None:
         """Exact-state mode (studies of the law alone): the state is taken as measured and estimated."""
         rec = self.record
-        rec[I_X] = rec[I_X_HAT] = cart_position_m
-        rec[I_THETA] = rec[I_THETA_HAT] = pendulum_angle_rad
-        rec[I_DX_HAT] = cart_velocity_mps
-        rec[I_DTHETA_HAT] = pendulum_rate_radps
-        self.observer.initialize(
-            (cart_position_m, pendulum_angle_rad, cart_velocity_mps, pendulum_rate_radps)
-        )
+        for i in range(self.n):
+            rec[self._pos[i]] = rec[self._est[i]] = float(q[i])
+            rec[self._rate[i]] = float(dq[i])
+        self.observer.initialize([*map(float, q), *map(float, dq)])
 
-    def control(self, t_s: float) -> float:
-        """volts_cmd = law + anti-stiction at time t_s (unclamped). Raises ControllerFault."""
+    def control(self, t_s: float) -> list[float]:
+        """commands = law + anti-stiction at time t_s (unclamped). Raises ControllerFault."""
         rec = self.record
-        xd, dxd, ddxd = self.trajectory.sample(t_s)
-        rec[I_X_D] = xd
-        rec[I_DX_D] = dxd
-        rec[I_DDX_D] = ddxd
-        if self.use_estimated_positions:
-            x, th = rec[I_X_HAT], rec[I_THETA_HAT]
-        else:
-            x, th = rec[I_X], rec[I_THETA]
-        v_hat = rec[I_DX_HAT]
-        volts_law = self.law.command(x, th, v_hat, rec[I_DTHETA_HAT], xd, dxd, ddxd, self.period_s, rec)
-        if not math.isfinite(volts_law):
-            raise ControllerFault(f"{self.law.name}: the command is not finite ({volts_law!r})")
-        if abs(volts_law) > self.runaway_volts:
+        desired = self.trajectory.sample(t_s)
+        pos, vel, acc = desired
+        for j, (a, b, c) in enumerate(zip(self._spec_d, self._spec_dd, self._spec_ddd, strict=True)):
+            rec[a] = pos[j]
+            rec[b] = vel[j]
+            rec[c] = acc[j]
+        src = self._est if self.use_estimated_positions else self._pos
+        q = [rec[i] for i in src]
+        dq = [rec[i] for i in self._rate]
+        law = self.law.update(q, dq, desired, self.period_s, rec)
+        lay = self.layout
+        beyond = False
+        for j, v in enumerate(law):
+            if not math.isfinite(v):
+                raise ControllerFault(f"{self.law.name}: command {j + 1} is not finite ({v!r})")
+            if abs(v) > self.runaway_limit:
+                beyond = True
+        if beyond:
             self._beyond += 1
             if self._beyond > self.runaway_ticks:
                 raise ControllerFault(
-                    f"{self.law.name}: command {volts_law:.4g} V ran away: beyond ±{self.runaway_volts:g} V "
-                    f"(runaway_factor × safety.max_volts) for {self._beyond} ticks, t = {t_s:.4f} s"
+                    f"{self.law.name}: command {[round(v, 4) for v in law]} ran away: beyond "
+                    f"±{self.runaway_limit:g} (runaway_factor × the input limit) for {self._beyond} ticks, "
+                    f"t = {t_s:.4f} s"
                 )
         else:
             self._beyond = 0
-        ff = self.feedforward.volts(v_hat) if self.feedforward is not None else 0.0
-        self._prev_ff = ff
-        cmd = volts_law + ff
-        rec[I_VOLTS_LAW] = volts_law
-        rec[I_VOLTS_FF] = ff
-        rec[I_VOLTS_CMD] = cmd
-        return cmd
+        ff = self.feedforward
+        if ff is not None:
+            v_ff = ff.volts(dq[0])  # the friction of the first actuated axis (the cart's drive)
+            self._prev_ff[0] = v_ff
+            rec[lay.feedforward[0]] = v_ff
+        out: list[float] = []
+        for j, v in enumerate(law):
+            cmd = v + self._prev_ff[j]
+            rec[lay.law[j]] = v
+            rec[lay.command[j]] = cmd
+            out.append(cmd)
+        return out

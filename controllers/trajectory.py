@@ -218,6 +218,22 @@ def _spline_peaks(knots: list[float], coef: list[tuple[float, float, float, floa
     return TrajectoryPeaks(px, pv, pa)
 
 
+class SingleAxis:
+    """A one-axis trajectory as the pipeline's (positions, velocities, accelerations) of the specified axes."""
+
+    def __init__(self, trajectory: Trajectory) -> None:
+        self.trajectory = trajectory
+        self.description = trajectory.description
+        self._sample = trajectory.sample
+
+    def sample(self, t_s: float) -> tuple[tuple[float], tuple[float], tuple[float]]:
+        p, v, a = self._sample(t_s)
+        return (p,), (v,), (a,)
+
+    def peaks(self) -> TrajectoryPeaks:
+        return self.trajectory.peaks()
+
+
 def trajectory_from_config(cfg: TrajectoryConfig, base_dir: Path | None = None) -> Trajectory:
     """Build the configured trajectory (a relative CSV path is taken relative to ``base_dir``)."""
     if cfg.kind == "cosine":

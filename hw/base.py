@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import enum
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, ClassVar
@@ -50,13 +51,14 @@ class StatusFlags(enum.IntFlag):
 
 @dataclass(frozen=True, slots=True)
 class Sample:
-    """One acquisition: raw encoder counts, timestamped on the backend's clock."""
+    """One acquisition: a raw integer count per sensor of the rig, timestamped on the backend's clock."""
 
     t_ns: int  # acquisition time, ns on the backend's clock (simulated time for the sim clock)
     seq: int  # sequence number, +1 per sample
-    cart_counts: int  # raw cart encoder count (integer)
-    pendulum_counts: int  # raw pendulum encoder count (integer)
+    counts: tuple[int, ...]  # raw counts in the rig's sensor order (encoders, ADC codes)
     status: StatusFlags
+    #: the plant's exact state (q, q̇) — only a simulator in exact-state mode (studies of the law alone)
+    state: tuple[float, ...] | None = None
 
 
 class Backend(ABC):
@@ -70,6 +72,7 @@ class Backend(ABC):
         self._state = Lifecycle.CONFIGURED
         self.period_s = 1.0 / config.loop.rate_hz
         self.on_blocks = False
+        self.n_inputs = 1  # backends for rigs with more inputs set this
 
     # --- what the loop and the daemon call -------------------------------------------------------
     @property
@@ -122,7 +125,7 @@ class Backend(ABC):
         if self._state is not Lifecycle.ARMED:
             return
         try:
-            self._write(0.0)
+            self._write(self.zero_command)
         finally:
             self._disarm()
             self._state = Lifecycle.DISARMED
@@ -133,11 +136,19 @@ class Backend(ABC):
             raise LifecycleError(f"{self.name}: cannot read from a closed backend")
         return self._read()
 
-    def write(self, volts: float) -> None:
-        """Command the amplifier (DAQ volts; newtons for an ideal-force plant). Refused unless armed."""
+    @property
+    def zero_command(self) -> tuple[float, ...]:
+        """The safe command: 0 on every input."""
+        return (0.0,) * self.n_inputs
+
+    def write(self, command: Sequence[float]) -> None:
+        """Command every input, in the rig's input order and units (DAQ volts, newtons, N·m).
+
+        Refused unless armed.
+        """
         if self._state is not Lifecycle.ARMED:
             raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
-        self._write(volts)
+        self._write(command)
 
     def pop_events(self) -> list[tuple[str, dict[str, Any]]]:
         """Events seen since the last call (bad frames, DAQ status changes) for the run's ``/events``.
@@ -178,7 +189,7 @@ class Backend(ABC):
     def _read(self) -> Sample: ...
 
     @abstractmethod
-    def _write(self, volts: float) -> None: ...
+    def _write(self, command: Sequence[float]) -> None: ...
 
     @abstractmethod
     def _close(self) -> None: ...

@@ -24,6 +24,7 @@ from __future__ import annotations
 import collections
 import math
 import time
+from collections.abc import Sequence
 from typing import ClassVar
 
 import numpy as np
@@ -81,6 +82,7 @@ class SimBackend(Backend):
         self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
         self._internal_step_s = sim.internal_step_s
         self._delay_ticks = sim.transport_delay_ticks
+        self._exact = sim.exact_states
 
         # signal chain constants
         self._daq_lsb_v = 2.0 * sim.daq.range_v / 2**sim.daq.dac_bits
@@ -212,12 +214,12 @@ class SimBackend(Backend):
             self._advance_to(t_ns)
         return self._sample(t_ns)
 
-    def _write(self, volts: float) -> None:
+    def _write(self, command: Sequence[float]) -> None:
         try:
-            v = float(volts)
-        except (TypeError, ValueError) as err:
+            v = float(command[0])
+        except (TypeError, ValueError, IndexError) as err:
             self._zero_output()
-            raise HardwareError(f"sim: write({volts!r}) is not a number of volts; output set to 0 V") from err
+            raise HardwareError(f"sim: write({command!r}) is not a number of volts; output set to 0 V") from err
         if not math.isfinite(v):
             self._zero_output()
             raise HardwareError(f"sim: write({v!r}) is not a finite voltage; output set to 0 V")
@@ -308,9 +310,10 @@ class SimBackend(Backend):
             bits |= _STUCK
         seq = self._seq
         self._seq = seq + 1
-        return Sample(
-            t_ns, seq, self._cart_zero + math.floor(cart), self._pend_zero + math.floor(pend), _FLAGS[bits]
-        )
+        counts = (self._cart_zero + math.floor(cart), self._pend_zero + math.floor(pend))
+        if self._exact:
+            return Sample(t_ns, seq, counts, _FLAGS[bits], tuple(self._y.tolist()))
+        return Sample(t_ns, seq, counts, _FLAGS[bits])
 
     # --- inspection for tests and tools (the loop never uses these) ----------------------------------
     @property

@@ -36,8 +36,8 @@ import numpy as np
 from hw.base import Backend, Clock
 from labd.errors import ConfigError, ControllerFault, LabError, LogError
 from labd.runs import ResolvedRun, RunState
-from labd.safety import Fault, FaultCode, SafetyMonitor
-from logs.record import CONTROL_FIELDS, CONTROL_SLICE, TICK_FIELD_NAMES
+from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
+from logs.record import TickSchema
 from logs.ring import TickRing
 
 # --- the shared control block ------------------------------------------------------------------
@@ -74,17 +74,8 @@ class Ctl(enum.IntEnum):
     FAULT = 9  # latched FaultCode (0 = none)
     RUN_SERIAL = 10  # +1 per run started
     TICKS = 11  # ticks done in the current run
-    LIVE_SEQ = 12  # seqlock over the LIVE_* words: odd while they are being written
+    LIVE_SEQ = 12  # seqlock over T_S and the live words: odd while they are being written
     T_S = 13
-    X_M = 14
-    X_D_M = 15
-    THETA_RAD = 16
-    THETA_D_RAD = 17
-    VOLTS_APPLIED = 18
-    DX_HAT_MPS = 19
-    SEQ = 20
-    CART_COUNTS = 21
-    PENDULUM_COUNTS = 22
     LATE_TICKS = 23
     LATENESS_LAST_NS = 24
     LATENESS_MAX_NS = 25
@@ -93,16 +84,22 @@ class Ctl(enum.IntEnum):
     HIST = 32  # LATENESS_BUCKETS_NS + 1 counts from here (current run)
 
 
-_CTL_WORDS = int(Ctl.HIST) + len(LATENESS_BUCKETS_NS) + 1
+#: the first live word (one per live field of the rig, up to LIVE_CAPACITY)
+LIVE_BASE = int(Ctl.HIST) + len(LATENESS_BUCKETS_NS) + 1
+LIVE_CAPACITY = 64
+_CTL_WORDS = LIVE_BASE + LIVE_CAPACITY
 RUN_STATES: tuple[RunState, ...] = tuple(RunState)
-LIVE_WORDS: tuple[tuple[str, Ctl], ...] = (
-    ("t_s", Ctl.T_S),
-    ("x_m", Ctl.X_M),
-    ("x_d_m", Ctl.X_D_M),
-    ("theta_rad", Ctl.THETA_RAD),
-    ("theta_d_rad", Ctl.THETA_D_RAD),
-    ("volts_applied", Ctl.VOLTS_APPLIED),
-)
+
+
+def live_fields(schema: TickSchema, layout: Any) -> tuple[str, ...]:
+    """The tick fields the live stream carries: each axis's position, desired position and rate
+    estimate, then each input's applied command (the cart: x_m, x_d_m, dx_hat_mps, theta_rad …)."""
+    names = schema.control_fields
+    out: list[str] = []
+    for i in range(layout.n):
+        out += [names[layout.position[i]], names[layout.desired[i]], names[layout.rate_estimate[i]]]
+    out += schema.applied
+    return tuple(out[:LIVE_CAPACITY])
 
 
 class LoopControl:
@@ -112,14 +109,23 @@ class LoopControl:
     as an argument; single aligned 8-byte stores, no locks (the live words use a seqlock).
     """
 
-    def __init__(self, words: Any | None = None) -> None:
+    def __init__(self, words: Any | None = None, live_fields: tuple[str, ...] = ()) -> None:
         self.words: Any = words if words is not None else RawArray(ctypes.c_double, _CTL_WORDS)
+        self.live_fields = tuple(live_fields)[:LIVE_CAPACITY]
+        self._live = tuple(
+            [("t_s", int(Ctl.T_S))] + [(name, LIVE_BASE + j) for j, name in enumerate(self.live_fields)]
+        )
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"words": self.words}
+        return {"words": self.words, "live_fields": self.live_fields}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.words = state["words"]
+        self.__init__(state["words"], state.get("live_fields", ()))  # type: ignore[misc]
+
+    def live_slots(self, schema: TickSchema) -> list[tuple[int, int]]:
+        """(live word, tick-record index) for each live field this schema has."""
+        names = schema.names
+        return [(LIVE_BASE + j, names.index(f)) for j, f in enumerate(self.live_fields) if f in names]
 
     def __getitem__(self, i: int) -> float:
         return float(self.words[i])
@@ -138,10 +144,10 @@ class LoopControl:
             s0 = w[Ctl.LIVE_SEQ]
             if int(s0) % 2:
                 continue
-            out = {name: float(w[i]) for name, i in LIVE_WORDS}
+            out = {name: float(w[i]) for name, i in self._live}
             if w[Ctl.LIVE_SEQ] == s0:
                 return out
-        return {name: float(w[i]) for name, i in LIVE_WORDS}
+        return {name: float(w[i]) for name, i in self._live}
 
     def run_state(self) -> RunState:
         return RUN_STATES[int(self.words[Ctl.RUN_STATE])]
@@ -332,14 +338,14 @@ def measure_work_ns(pipeline: Any, backend: Backend, *, open_loop: bool, n: int 
     re-configured afterwards to start from t = 0.
     """
     perf = time.perf_counter_ns
-    cart = backend.config.rig.encoders.cart_zero_counts
-    pend = backend.config.rig.encoders.pendulum_zero_counts
+    zero_in = [0.0] * pipeline.m
     ctrl: list[int] = []
     t_s = 0.0
     dt = backend.period_s
     for i in range(n):
+        counts = [i % 3] + [0] * (pipeline.n_sensors - 1)
         t0 = perf()
-        pipeline.observe(cart + (i % 3), pend, 0.0)
+        pipeline.observe(counts, zero_in)
         if not open_loop:
             with suppress(ControllerFault):
                 pipeline.control(t_s)
@@ -378,11 +384,17 @@ class _RunLoop:
         self.signals = signals
         self.pacing = pacing
         cfg = run.config
+        rig = run.rig
+        self.rig = rig
         self.safety = SafetyMonitor(
             cfg.safety,
             period_s=run.period_s,
-            balancing=run.kind.balancing and not run.spec.on_blocks,
-            travel_checked=not run.spec.on_blocks,
+            guards=guards_for(
+                rig, cfg.safety, balancing=run.kind.balancing and not run.spec.on_blocks,
+                travel_checked=not run.spec.on_blocks,
+            ),
+            n_axes=rig.n,
+            n_inputs=rig.m,
         )
         n = run.n_ticks
         self.lateness = array.array("q", bytes(8 * n))
@@ -393,13 +405,15 @@ class _RunLoop:
         self.late_ticks = 0
         self.sum_sq_err = 0.0
         self.max_abs_err = 0.0
-        self.max_abs_theta = 0.0
-        self.max_abs_volts = 0.0
+        self.max_abs_q = [0.0] * rig.n
+        self.max_abs_cmd = [0.0] * rig.m
         self.overrun_events = 0
 
     # the hot loop: locals for everything touched per tick
     def run(self) -> None:
         run = self.run_
+        rig = self.rig
+        schema = self.ring.schema
         owner_pid = self.owner_pid
         getppid = os.getppid
         backend = self.backend
@@ -407,6 +421,7 @@ class _RunLoop:
         write = backend.write
         pipeline = self.pipeline
         observe = pipeline.observe
+        observe_state = pipeline.observe_state
         control_law = pipeline.control
         record = pipeline.record
         profile = run.spec.profile
@@ -444,35 +459,45 @@ class _RunLoop:
         )
         LIVE_SEQ = int(Ctl.LIVE_SEQ)
         HIST = int(Ctl.HIST)
-        # record layout (TICK_FIELDS order)
-        nf = len(TICK_FIELD_NAMES)
-        row: list[float | int] = [0] * nf
-        idx = TICK_FIELD_NAMES.index
-        I_T, I_SEQ, I_CART, I_PEND, I_STATUS = (idx(k) for k in ("t_ns", "seq", "cart_counts",
-                                                                   "pendulum_counts", "status"))
-        I_LAW, I_AS, I_CMD = idx("volts_law"), idx("volts_antistiction"), idx("volts_cmd")
-        I_APPLIED, I_SAT, I_FAULT = idx("volts_applied"), idx("saturated"), idx("fault")
+        # record layout (the rig's schema)
+        n_axes, n_in = rig.n, rig.m
+        layout = pipeline.layout
+        row: list[float | int] = [0] * len(schema.fields)
+        idx = schema.index
+        I_T, I_SEQ, I_STATUS = idx("t_ns"), idx("seq"), idx("status")
+        n_counts = len(schema.counts)
+        c0 = idx(schema.counts[0])
+        counts_slice = slice(c0, c0 + n_counts)
+        cs = schema.control_slice
+        base = cs.start
+        I_LAW = [base + i for i in layout.law]
+        I_AS = [base + i for i in layout.feedforward]
+        I_CMD = [base + i for i in layout.command]
+        I_APPLIED = [idx(a) for a in schema.applied]
+        a0 = I_APPLIED[0]
+        applied_slice = slice(a0, a0 + n_in)
+        I_SAT, I_FAULT = idx("saturated"), idx("fault")
         I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = (idx(k) for k in ("lateness_ns", "read_ns",
                                                                            "observe_ns", "control_ns",
                                                                            "write_ns", "log_ns"))
-        cf = CONTROL_FIELDS.index
-        R_X, R_TH, R_DXH, R_XD, R_THD = cf("x_m"), cf("theta_rad"), cf("dx_hat_mps"), cf("x_d_m"), cf(
-            "theta_d_rad")
-        cs = CONTROL_SLICE
+        R_Q, R_DQ, R_QD = layout.position, layout.rate_estimate, layout.desired
+        R_ERR = [(R_Q[i], R_QD[i]) for i in (rig.axis_index(a) for a in rig.tracking_axes)]
+        # live words: (word, record index) for the owner's live field names this rig has
+        live = self.control.live_slots(schema)
 
-        applied = 0.0
+        zero_cmd = [0.0] * n_in
+        applied = zero_cmd
+        volts_cmd = zero_cmd
         log_ns = 0
         t0_sample: int | None = None
+        last_sample = None
         late_run = 0
         late_ticks = 0
         sum_sq_err = 0.0
         max_abs_err = 0.0
-        max_abs_theta = 0.0
-        max_abs_volts = 0.0
-        W_T_S, W_X_M, W_X_D, W_TH, W_TH_D, W_VOLTS = (
-            int(Ctl.T_S), int(Ctl.X_M), int(Ctl.X_D_M), int(Ctl.THETA_RAD), int(Ctl.THETA_D_RAD),
-            int(Ctl.VOLTS_APPLIED),
-        )
+        max_q = self.max_abs_q
+        max_cmd = self.max_abs_cmd
+        W_T_S = int(Ctl.T_S)
         W_TICKS, W_LATE, W_LAT_LAST, W_WORK_LAST = (
             int(Ctl.TICKS), int(Ctl.LATE_TICKS), int(Ctl.LATENESS_LAST_NS), int(Ctl.WORK_LAST_NS)
         )
@@ -481,7 +506,7 @@ class _RunLoop:
         next_housekeeping = housekeeping_ticks
         stopping = False
         ramp_left = 0
-        ramp_volts = 0.0
+        ramp_volts = [0.0] * n_in
         min_offset = 1 << 62
         max_lateness = 0
         t0 = perf() + 2 * period_ns if host else perf()
@@ -507,12 +532,27 @@ class _RunLoop:
             try:
                 sample = read()
             except LabError as err:
-                safety.latch(FaultCode.HARDWARE, k / run.rate_hz, f"read failed: {err}")
+                # the fault goes on a tick of its own, with 0 on every input, like any other fault
+                t_s = (last_sample.t_ns - (t0_sample or 0)) * 1e-9 + run.period_s if last_sample else 0.0
+                code = safety.latch(FaultCode.HARDWARE, t_s, f"read failed: {err}")
                 _zero(backend)
+                if last_sample is not None:
+                    row[I_T] = round(t_s * 1e9)
+                row[I_STATUS] = 0
+                for j in range(n_in):
+                    row[I_CMD[j]] = 0.0
+                row[applied_slice] = zero_cmd
+                row[I_SAT] = 0
+                row[I_FAULT] = code
+                row[I_LATE] = row[I_READ] = row[I_OBS] = row[I_CTRL] = row[I_WRITE] = 0
+                with suppress(LogError):
+                    push(row)
+                k += 1
                 self.state = RunState.FAILED
                 self.stop_reason = FaultCode.HARDWARE.label
                 break
             t_read = perf()
+            last_sample = sample
             if t0_sample is None:
                 t0_sample = sample.t_ns
             t_ns = sample.t_ns - t0_sample
@@ -522,6 +562,8 @@ class _RunLoop:
                 if lateness > period_ns:
                     deadline = t_wake  # behind by more than a period: re-anchor rather than burst
             elif daq:
+                # lateness against the DAQ's own sample grid: the host's offset from the sample time,
+                # above the smallest offset seen (the transport's fixed latency)
                 offset = t_read - sample.t_ns
                 if offset < min_offset:
                     min_offset = offset
@@ -546,23 +588,25 @@ class _RunLoop:
             else:
                 late_run = 0
             # --- observe -----------------------------------------------------------------------
-            observe(sample.cart_counts, sample.pendulum_counts, applied)
-            x_m = record[R_X]
-            theta = record[R_TH]
+            counts = sample.counts
+            if sample.state is None:
+                observe(counts, applied)
+            else:  # a simulator in exact-state mode: the law sees the plant's true state
+                observe_state(sample.state[:n_axes], sample.state[n_axes:])
             if not code:
-                code = check_state(x_m, record[R_DXH], theta, t_s)
+                code = check_state([record[i] for i in R_Q], [record[i] for i in R_DQ], t_s)
             t_obs = perf()
             # --- control -----------------------------------------------------------------------
             if open_loop:
-                volts_cmd = profile.volts_at(t_s) if profile is not None else 0.0
+                volts_cmd = [profile.volts_at(t_s) if profile is not None else 0.0] + zero_cmd[1:]
             elif not code:
                 try:
                     volts_cmd = control_law(t_s)
                 except ControllerFault as err:
-                    volts_cmd = 0.0
+                    volts_cmd = zero_cmd
                     code = safety.latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}")
             else:
-                volts_cmd = 0.0
+                volts_cmd = zero_cmd
             # requests from the owner (one load when there are none)
             if words[ATT]:
                 if words[ESTOP]:
@@ -577,7 +621,7 @@ class _RunLoop:
                 if words[STOP] and not stopping:
                     stopping = True
                     ramp_left = ramp_ticks
-                    ramp_volts = abs(applied)
+                    ramp_volts = [abs(a) for a in applied]
                     self.stop_reason = "stop requested"
                     self.state = RunState.ABORTED
             if not k & 31 and not code:  # a few times per 32 ticks is plenty for these
@@ -594,15 +638,17 @@ class _RunLoop:
                 for kind, payload in backend.pop_events():
                     ring.push_event(kind, payload)
             if stopping and not code:
-                if not isfinite(volts_cmd):
+                if not all(isfinite(v) for v in volts_cmd):
                     applied = limit(volts_cmd, t_s)  # latches NON_FINITE, 0 V
                 elif ramp_left <= 1:
                     applied = safety.zero()  # the end of the ramp, or an abort: 0 V now, no slew
                 else:
-                    env = ramp_volts * (ramp_left - 1) / ramp_ticks
-                    applied = limit(
-                        volts_cmd if -env <= volts_cmd <= env else math.copysign(env, volts_cmd), t_s
-                    )
+                    frac = (ramp_left - 1) / ramp_ticks
+                    ramped = []
+                    for v, r in zip(volts_cmd, ramp_volts, strict=True):
+                        env = r * frac
+                        ramped.append(v if -env <= v <= env else math.copysign(env, v))
+                    applied = limit(ramped, t_s)
                 ramp_left -= 1
             else:
                 applied = limit(volts_cmd, t_s)
@@ -615,24 +661,25 @@ class _RunLoop:
                 write(applied)
             except LabError as err:
                 code = safety.latch(FaultCode.HARDWARE, t_s, f"write failed: {err}")
-                applied = 0.0
+                applied = zero_cmd
             t_write = perf()
             if code and words[ESTOP] and not words[Ctl.ESTOP_DONE_NS]:
                 words[Ctl.ESTOP_DONE_NS] = float(mono())
             # --- the tick record ---------------------------------------------------------------
             row[I_T] = t_ns
             row[I_SEQ] = sample.seq
-            row[I_CART] = sample.cart_counts
-            row[I_PEND] = sample.pendulum_counts
+            row[counts_slice] = counts
             row[I_STATUS] = status
             row[cs] = record
             if open_loop:
-                row[I_LAW] = volts_cmd
-                row[I_AS] = 0.0
-                row[I_CMD] = volts_cmd
+                for j in range(n_in):
+                    row[I_LAW[j]] = volts_cmd[j]
+                    row[I_AS[j]] = 0.0
+                    row[I_CMD[j]] = volts_cmd[j]
             else:
-                row[I_CMD] = volts_cmd  # what the loop got (NaN included), also when the law was skipped
-            row[I_APPLIED] = applied
+                for j in range(n_in):
+                    row[I_CMD[j]] = volts_cmd[j]  # what the loop got (NaN included), also when skipped
+            row[applied_slice] = applied
             row[I_SAT] = safety.saturated
             row[I_FAULT] = code
             row[I_LATE] = lateness
@@ -647,10 +694,10 @@ class _RunLoop:
                 push(row)
             except LogError as err:
                 code = safety.latch(FaultCode.LOG, t_s, f"log hand-off failed: {err}")
-                if applied:
+                if any(applied):
                     with suppress(LabError):
-                        write(0.0)
-                    applied = 0.0
+                        write(zero_cmd)
+                    applied = zero_cmd
             t_end = perf()
             log_ns = t_end - t_write
             # --- statistics and live words ------------------------------------------------------
@@ -662,23 +709,25 @@ class _RunLoop:
             bucket = HIST + hist_index(buckets, lateness)
             words[bucket] += 1.0
             if not open_loop:
-                err_m = x_m - record[R_XD]
-                sum_sq_err += err_m * err_m
-                if abs(err_m) > max_abs_err:
-                    max_abs_err = abs(err_m)
-            if abs(theta) > max_abs_theta:
-                max_abs_theta = abs(theta)
-            if abs(applied) > max_abs_volts:
-                max_abs_volts = abs(applied)
+                for iq, iqd in R_ERR:
+                    err_q = record[iq] - record[iqd]
+                    sum_sq_err += err_q * err_q
+                    if abs(err_q) > max_abs_err:
+                        max_abs_err = abs(err_q)
+            for i in range(n_axes):
+                v = abs(record[R_Q[i]])
+                if v > max_q[i]:
+                    max_q[i] = v
+            for j in range(n_in):
+                v = abs(applied[j])
+                if v > max_cmd[j]:
+                    max_cmd[j] = v
             k += 1
             if not (fast and k & 15):  # fast runs outpace any viewer: publish every 16th tick
                 words[LIVE_SEQ] += 1.0
                 words[W_T_S] = t_s
-                words[W_X_M] = x_m
-                words[W_X_D] = record[R_XD]
-                words[W_TH] = theta
-                words[W_TH_D] = record[R_THD]
-                words[W_VOLTS] = applied
+                for w, i in live:
+                    words[w] = row[i]
                 words[LIVE_SEQ] += 1.0
                 words[W_TICKS] = k
                 words[W_LATE] = late_ticks
@@ -695,12 +744,11 @@ class _RunLoop:
         self.late_ticks = late_ticks
         self.sum_sq_err = sum_sq_err
         self.max_abs_err = max_abs_err
-        self.max_abs_theta = max_abs_theta
-        self.max_abs_volts = max_abs_volts
         words[Ctl.TICKS] = k
         words[Ctl.LATE_TICKS] = late_ticks
         words[Ctl.LATENESS_MAX_NS] = max_lateness
-        words[Ctl.DX_HAT_MPS] = record[R_DXH]
+        for w, i in live:  # the last tick's values, whatever the publishing rate
+            words[w] = row[i]
 
     def _wait_for_writer(self, t_s: float) -> None:
         """Fast mode only: the loop outruns the writer, so let it catch up (nothing is real-time)."""
@@ -720,14 +768,17 @@ class _RunLoop:
     def summary(self) -> dict[str, Any]:
         n = self.ticks
         run = self.run_
+        rig = self.rig
         lat = np.frombuffer(self.lateness, dtype=np.int64)[:n]
         work = np.frombuffer(self.work, dtype=np.int64)[:n]
         def pct(a: np.ndarray, p: float) -> float | None:
             return round(float(np.percentile(a, p)) / 1000.0, 3) if a.size else None
         closed = not run.kind.open_loop
-        return {
+        n_err = n * len(rig.tracking_axes)
+        out: dict[str, Any] = {
             "run_id": run.run_id,
             "kind": run.kind.name,
+            "rig": rig.name,
             "status": self.state.value,
             "stop_reason": self.stop_reason,
             "ticks": n,
@@ -735,10 +786,12 @@ class _RunLoop:
             "duration_s": n / run.rate_hz,
             "planned_duration_s": run.duration_s,
             "pacing": self.pacing.value,
-            "rms_tracking_error_m": math.sqrt(self.sum_sq_err / n) if closed and n else None,
+            "tracking_axes": list(rig.tracking_axes),
+            "rms_tracking_error_m": math.sqrt(self.sum_sq_err / n_err) if closed and n_err else None,
             "max_abs_tracking_error_m": self.max_abs_err if closed and n else None,
-            "max_abs_pendulum_rad": self.max_abs_theta if n else None,
-            "max_abs_volts": self.max_abs_volts,
+        }
+        out.update(rig.summary_maxima(self.max_abs_q if n else None, self.max_abs_cmd))
+        out.update({
             "late_ticks": self.late_ticks,
             "overrun_warnings": self.overrun_events,
             "lateness_p50_us": pct(lat, 50),
@@ -749,7 +802,8 @@ class _RunLoop:
             "work_p99_us": pct(work, 99),
             "work_max_us": round(float(work.max()) / 1000.0, 3) if n else None,
             "faults": [self.safety.fault.as_dict()] if self.safety.fault else [],
-        }
+        })
+        return out
 
 
 def execute_run(
@@ -778,13 +832,12 @@ def execute_run(
         )
     pacing = choose_pacing(cfg.loop.pacing, backend.clock, run.spec.realtime, backend.name)
     if pipeline is None:
-        from controllers.pipeline import ControlPipeline
+        from labd.assembly import build_pipeline
 
-        pipeline = ControlPipeline.from_config(cfg)
-    if tuple(getattr(pipeline, "record", ())) and len(pipeline.record) != len(CONTROL_FIELDS):
-        raise ConfigError(
-            f"pipeline record has {len(pipeline.record)} fields, expected {len(CONTROL_FIELDS)}"
-        )
+        pipeline = build_pipeline(cfg)
+    want = ring.schema.control_slice.stop - ring.schema.control_slice.start
+    if len(pipeline.record) != want:
+        raise ConfigError(f"pipeline record has {len(pipeline.record)} fields, the {run.rig.name} schema {want}")
     backend.configure(period_s=run.period_s, on_blocks=run.spec.on_blocks)
     measured_us: float | None = None
     if pacing is not Pacing.SIMULATED:
@@ -892,6 +945,6 @@ def _zero(backend: Backend) -> None:
     """Write 0 V if the backend is armed; never raise (this runs on the way out of every path)."""
     try:
         if backend.armed:
-            backend.write(0.0)
+            backend.write(backend.zero_command)
     except Exception:
         pass

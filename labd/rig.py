@@ -24,6 +24,7 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
+from labd.assembly import live_fields_for
 from labd.config import LabConfig
 from labd.errors import (
     HardwareError,
@@ -103,7 +104,7 @@ class RigProcess:
         self.config = config
         self.backend_name = backend_name or config.backend
         self._ctx = mp.get_context("spawn")
-        self._control = LoopControl()
+        self._control = LoopControl(live_fields=live_fields_for(config))
         self._proc: Any = None
         self._conn: Connection | None = None
         self._lock = threading.RLock()
@@ -129,7 +130,7 @@ class RigProcess:
                 return self
             self._closing = False
             parent, child = self._ctx.Pipe(duplex=True)
-            self._control = LoopControl()
+            self._control = LoopControl(live_fields=self._control.live_fields)
             self._proc = self._ctx.Process(
                 target=rig_process_main,
                 args=(child, self._control, self.config, self.backend_name),
@@ -378,7 +379,7 @@ class RigProcess:
         live = c.live()
         ticks = int(c[Ctl.TICKS])
         sample = (
-            {**live, "dx_hat_mps": c[Ctl.DX_HAT_MPS]} if ticks or self._results else None
+            live if ticks or self._results else None
         )
         hist = c.lateness_histogram()
         return RigStatus(
@@ -574,9 +575,9 @@ def validate_controllers(resolved: ResolvedRun) -> None:
     """Build the run's pipeline once in the owner: a bad controller config fails before anything starts."""
     if resolved.kind.open_loop:
         return
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
-    ControlPipeline.from_config(resolved.config)
+    build_pipeline(resolved.config)
 
 
 def check_log_path(path: Path) -> None:
@@ -615,7 +616,7 @@ def run_metadata(resolved: ResolvedRun, backend_name: str) -> dict[str, Any]:
 def open_run_log(resolved: ResolvedRun, *, backend_name: str) -> tuple[TickRing, Any]:
     """The run's hand-off ring and its MCAP writer process (started before anything moves)."""
     check_log_path(resolved.log_path)
-    ring = TickRing.create(capacity_for(resolved.rate_hz, resolved.config.loop.ring_seconds))
+    ring = TickRing.create(capacity_for(resolved.rate_hz, resolved.config.loop.ring_seconds), resolved.schema)
     try:
         writer = start_writer_process(
             resolved.log_path,
@@ -693,7 +694,7 @@ def zero_through_fresh_handle(config: LabConfig, backend_name: str) -> bool:
     try:
         backend.configure(period_s=1.0 / config.loop.rate_hz)
         backend.arm()
-        backend.write(0.0)
+        backend.write(backend.zero_command)
         return True
     except LabError:
         return False
@@ -787,7 +788,7 @@ def _recv_interruptible(conn: Connection, signals: LoopSignals, owner_pid: int) 
 
 
 def _backend_relevant(config: LabConfig) -> Any:
-    return (config.backend, config.sim.model_dump(), config.rig.encoders.model_dump())
+    return (config.backend, config.rig.model, config.sim.model_dump(), config.rig.model_dump())
 
 
 def _serve_run(
@@ -835,11 +836,14 @@ def _serve_run(
 def check_at_rest(backend: Any, config: LabConfig, window_s: float = 0.1) -> None:
     """Raise SafetyFault unless the backend is disarmed and the cart is not moving."""
     from hw.base import Clock
-    from hw.encoders import EncoderScale
+    from labd.assembly import rig_model, sensors_section
 
     if backend.armed:
         raise SafetyFault("reset: the rig is still armed")
-    enc = EncoderScale.from_config(config.rig.encoders)
+    measure = rig_model(config).measurement(sensors_section(config))
+
+    def drive_position(s: Any) -> float:  # the first actuated axis: the cart, the beam, the wheel
+        return measure(s.counts)[0]
     limit = config.safety.rest_velocity_mps
     if backend.clock is Clock.SIMULATED:
         # simulated time only passes when read: let the cart settle for up to 5 s of simulated time
@@ -848,7 +852,7 @@ def check_at_rest(backend: Any, config: LabConfig, window_s: float = 0.1) -> Non
         max_reads = round(5.0 / backend.period_s)
         for _ in range(max_reads):
             s = backend.read()
-            xs.append((s.t_ns, enc.cart_position_m(s.cart_counts)))
+            xs.append((s.t_ns, drive_position(s)))
             if len(xs) > n_window:
                 xs.pop(0)
                 v = (xs[-1][1] - xs[0][1]) / ((xs[-1][0] - xs[0][0]) * 1e-9)
@@ -865,7 +869,7 @@ def check_at_rest(backend: Any, config: LabConfig, window_s: float = 0.1) -> Non
     dt = (last.t_ns - first.t_ns) * 1e-9
     if dt <= 0:
         raise SafetyFault("reset refused: no fresh samples from the rig (stale data)")
-    v = (enc.cart_position_m(last.cart_counts) - enc.cart_position_m(first.cart_counts)) / dt
+    v = (drive_position(last) - drive_position(first)) / dt
     if abs(v) >= limit:
         raise SafetyFault(
             f"reset refused: the cart is moving ({v:+.3f} m/s ≥ {limit:g} m/s); wait until it rests"
@@ -922,7 +926,7 @@ def run_in_process(
     try:
         ring, writer = open_run_log(resolved, backend_name=getattr(bk, "name", name))
         active = _ActiveRun(resolved, ring, writer)
-        ctl = control if control is not None else LoopControl()
+        ctl = control if control is not None else LoopControl(live_fields=live_fields_for(resolved.config))
         try:
             outcome = execute_run(resolved, bk, ring, ctl, on_armed=on_armed)
         except BaseException:

@@ -15,11 +15,15 @@ import secrets
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 from labd.config import LabConfig, load_config
 from labd.errors import ConfigError
+from logs.record import TickSchema
+from rigs.base import RigModel
+from rigs.schema import tick_schema
 
 
 class RunState(enum.Enum):
@@ -200,6 +204,18 @@ class ResolvedRun:
     @property
     def period_s(self) -> float:
         return 1.0 / self.rate_hz
+
+    @cached_property
+    def rig(self) -> RigModel:
+        """The rig model the run's controllers believe (from the run's own config)."""
+        from labd.assembly import rig_model
+
+        return rig_model(self.config)
+
+    @cached_property
+    def schema(self) -> TickSchema:
+        """The run's tick layout (the rig's)."""
+        return tick_schema(self.rig)
 
     @property
     def period_ns(self) -> int:

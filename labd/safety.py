@@ -1,21 +1,24 @@
-"""In-loop safety (DESIGN §5): checks that latch a fault and put 0 V on the amplifier in the same tick.
+"""In-loop safety (docs/loop.md): checks that latch a fault and put 0 on every input in the same tick.
 
 The loop calls, every tick: :meth:`SafetyMonitor.check_sample` on the raw sample (stale, out of
 sequence, backend fault flags), :meth:`SafetyMonitor.check_state` on the measured/estimated state
-(soft travel limit including the braking distance v²/2a, pendulum angle limit in balancing runs,
-non-finite values), then :meth:`SafetyMonitor.limit` on the command (non-finite, clamp to ±max_volts,
-slew limit). The first fault latches; from then on the command is 0 V until a reset. Fault codes are
-the ``fault`` field of the tick record.
+(one :class:`AxisGuard` per limited axis — for the cart the soft travel limit including the braking
+distance v²/2a and the pendulum angle limit in balancing runs — and non-finite values), then
+:meth:`SafetyMonitor.limit` on the commands (non-finite, clamp to ±max, slew limit, per input). The
+first fault latches; from then on every command is 0 until a reset. Fault codes are the ``fault`` field
+of the tick record.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from hw.base import StatusFlags
 from labd.config.run import SafetyConfig
+from rigs.base import RigModel
 
 
 class FaultCode(enum.IntEnum):
@@ -36,6 +39,7 @@ class FaultCode(enum.IntEnum):
     INTERNAL = 12  # an unexpected exception inside the loop
     LOOP_DIED = 13  # the loop process died (set by its owner)
     OWNER_DIED = 14  # the process that owns the loop process died mid-run
+    AXIS_LIMIT = 15  # an axis beyond its configured limit (rigs other than the carts)
 
     @property
     def label(self) -> str:
@@ -54,6 +58,36 @@ class Fault:
         return {"code": int(self.code), "name": self.code.label, "t_s": self.t_s, "message": self.message}
 
 
+@dataclass(frozen=True)
+class AxisGuard:
+    """A limit on one axis: |q| (plus the braking distance v|v|/2a when ``braking_decel`` is set)."""
+
+    index: int  # the axis's position in q
+    limit: float  # axis units
+    code: FaultCode
+    describe: Callable[[float, float, float, float, float], str]  # (q, q̇, stop, limit, t_s) → message
+    braking_decel: float | None = None
+
+
+def travel_message(x_m: float, dx_mps: float, stop_m: float, limit_m: float, t_s: float) -> str:
+    return (
+        f"travel limit: cart at {x_m:+.4f} m moving {dx_mps:+.3f} m/s would stop at "
+        f"{stop_m:+.4f} m, beyond ±{limit_m:g} m"
+    )
+
+
+def pendulum_message(theta: float, dtheta: float, stop: float, limit: float, t_s: float) -> str:
+    hint = " at the start of the run: raise the pendulum upright before starting" if t_s == 0 else ""
+    return f"pendulum limit: θ = {theta:+.4f} rad beyond ±{limit:g} rad{hint}"
+
+
+def axis_message(name: str, unit: str) -> Callable[[float, float, float, float, float], str]:
+    def describe(q: float, dq: float, stop: float, limit: float, t_s: float) -> str:
+        return f"{name} limit: {name} = {q:+.4f} {unit} beyond ±{limit:g} {unit}"
+
+    return describe
+
+
 _BAD_STATUS = int(StatusFlags.FAULT | StatusFlags.WATCHDOG)
 _STALE = int(StatusFlags.STALE)
 
@@ -66,20 +100,20 @@ class SafetyMonitor:
         cfg: SafetyConfig,
         *,
         period_s: float,
-        balancing: bool,
-        travel_checked: bool = True,
+        guards: Sequence[AxisGuard],
+        n_axes: int,
+        n_inputs: int = 1,
     ) -> None:
         self.max_volts = cfg.max_volts
         self.max_step_volts = cfg.slew_v_per_s * period_s
-        self.travel_limit_m = cfg.travel_limit_m
-        self.two_decel = 2.0 * cfg.braking_decel_mps2
-        self.pendulum_limit_rad = cfg.pendulum_limit_rad if balancing else math.inf
-        self.travel_checked = travel_checked
+        self.guards = tuple(guards)
+        self.n_axes = n_axes
+        self.n_inputs = n_inputs
+        self.prev = [0.0] * n_inputs
         self.stale_allowed = cfg.stale_samples_allowed
         self.max_gap = cfg.max_sample_gap
         self.fault: Fault | None = None
         self.code = 0  # int copy of fault.code for the hot path
-        self.prev_volts = 0.0
         self.saturated = 0
         self._last_seq: int | None = None
         self._last_t_ns: int | None = None
@@ -126,64 +160,77 @@ class SafetyMonitor:
             return self.latch(FaultCode.BACKEND_STATUS, t_s, f"backend reported {flags!r}")
         return self.code
 
-    def check_state(self, x_m: float, dx_mps: float, theta_rad: float, t_s: float) -> int:
-        """Soft travel limit with braking distance, pendulum angle limit, non-finite state."""
-        if not (math.isfinite(x_m) and math.isfinite(dx_mps) and math.isfinite(theta_rad)):
-            return self.latch(
-                FaultCode.NON_FINITE,
-                t_s,
-                f"non-finite state x={x_m!r} m, ẋ={dx_mps!r} m/s, θ={theta_rad!r} rad",
-            )
-        if self.travel_checked:
-            # where the cart stops if it brakes now at braking_decel: x + v|v| / 2a
-            stop_m = x_m + dx_mps * abs(dx_mps) / self.two_decel
-            if abs(stop_m) > self.travel_limit_m:
+    def check_state(self, q: Sequence[float], dq: Sequence[float], t_s: float) -> int:
+        """Each axis guard, and non-finite positions or rates."""
+        for i in range(self.n_axes):
+            if not (math.isfinite(q[i]) and math.isfinite(dq[i])):
                 return self.latch(
-                    FaultCode.TRAVEL_LIMIT,
-                    t_s,
-                    f"travel limit: cart at {x_m:+.4f} m moving {dx_mps:+.3f} m/s would stop at "
-                    f"{stop_m:+.4f} m, beyond ±{self.travel_limit_m:g} m",
+                    FaultCode.NON_FINITE, t_s, f"non-finite state q = {list(q)!r}, q̇ = {list(dq)!r}"
                 )
-        if abs(theta_rad) > self.pendulum_limit_rad:
-            hint = " at the start of the run: raise the pendulum upright before starting" if t_s == 0 else ""
-            return self.latch(
-                FaultCode.PENDULUM_LIMIT,
-                t_s,
-                f"pendulum limit: θ = {theta_rad:+.4f} rad beyond ±{self.pendulum_limit_rad:g} rad{hint}",
-            )
+        for g in self.guards:
+            pos = q[g.index]
+            stop = pos
+            if g.braking_decel is not None:
+                # where the axis stops if it brakes now at braking_decel: q + v|v| / 2a
+                v = dq[g.index]
+                stop = pos + v * abs(v) / (2.0 * g.braking_decel)
+            if abs(stop) > g.limit:
+                return self.latch(g.code, t_s, g.describe(pos, dq[g.index], stop, g.limit, t_s))
         return self.code
 
-    def zero(self) -> float:
-        """0 V at once (an abort, the end of a stop ramp): no slew limit on the way to 0 V."""
+    def zero(self) -> list[float]:
+        """0 on every input at once (an abort, the end of a stop ramp): no slew limit on the way to 0."""
         self.saturated = 0
-        self.prev_volts = 0.0
-        return 0.0
+        prev = self.prev
+        for j in range(self.n_inputs):
+            prev[j] = 0.0
+        return [0.0] * self.n_inputs
 
-    def limit(self, volts_cmd: float, t_s: float) -> float:
-        """The command to write: 0 V when faulted, else clamped to ±max_volts and slew-limited.
+    def limit(self, commands: Sequence[float], t_s: float) -> list[float]:
+        """The commands to write: 0 when faulted, else each clamped to ±max and slew-limited.
 
-        Sets :attr:`saturated` to 1 when the clamp or the slew limit changed the command.
+        Sets :attr:`saturated` to 1 when the clamp or the slew limit changed a command.
         """
         if self.code:
-            self.saturated = 0
-            self.prev_volts = 0.0
-            return 0.0
-        if not math.isfinite(volts_cmd):
-            self.latch(FaultCode.NON_FINITE, t_s, f"non-finite command {volts_cmd!r} V")
-            self.saturated = 0
-            self.prev_volts = 0.0
-            return 0.0
-        v = volts_cmd
-        if v > self.max_volts:
-            v = self.max_volts
-        elif v < -self.max_volts:
-            v = -self.max_volts
-        prev = self.prev_volts
-        step = self.max_step_volts
-        if v > prev + step:
-            v = prev + step
-        elif v < prev - step:
-            v = prev - step
-        self.saturated = 1 if v != volts_cmd else 0
-        self.prev_volts = v
-        return v
+            return self.zero()
+        out = [0.0] * self.n_inputs
+        saturated = 0
+        prev = self.prev
+        vmax, step = self.max_volts, self.max_step_volts
+        for j in range(self.n_inputs):
+            cmd = commands[j]
+            if not math.isfinite(cmd):
+                self.latch(FaultCode.NON_FINITE, t_s, f"non-finite command {cmd!r} on input {j + 1}")
+                return self.zero()
+            v = cmd
+            if v > vmax:
+                v = vmax
+            elif v < -vmax:
+                v = -vmax
+            p = prev[j]
+            if v > p + step:
+                v = p + step
+            elif v < p - step:
+                v = p - step
+            if v != cmd:
+                saturated = 1
+            prev[j] = v
+            out[j] = v
+        self.saturated = saturated
+        return out
+
+
+def guards_for(rig: RigModel, cfg: SafetyConfig, *, balancing: bool, travel_checked: bool = True) -> list[AxisGuard]:
+    """The rig's axis limits as guards (``travel_checked`` False drops travel limits: on-blocks runs)."""
+    out: list[AxisGuard] = []
+    for lim in rig.safety_limits(cfg, balancing):
+        i = rig.axis_index(lim.axis)
+        if lim.kind == "travel":
+            if travel_checked:
+                out.append(AxisGuard(i, lim.limit, FaultCode.TRAVEL_LIMIT, travel_message, lim.braking_decel))
+        elif lim.kind == "pendulum":
+            out.append(AxisGuard(i, lim.limit, FaultCode.PENDULUM_LIMIT, pendulum_message))
+        else:
+            ax = rig.axes[i]
+            out.append(AxisGuard(i, lim.limit, FaultCode.AXIS_LIMIT, axis_message(ax.name, ax.unit)))
+    return out

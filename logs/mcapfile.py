@@ -25,6 +25,7 @@ import time
 import zlib
 from collections import defaultdict
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -48,8 +49,8 @@ from mcap.records import (
 )
 
 from labd import __version__
-from logs.record import TICK_FIELDS
-from logs.tickcodec import _TAGS, PAYLOAD_DTYPE, TICK_SCHEMA_DATA, TICK_SCHEMA_NAME
+from logs.record import TickSchema
+from logs.tickcodec import TICK_SCHEMA_NAME, Fields, payload_layout, schema_data
 
 MCAP_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 TICK_TOPIC = "/tick"
@@ -76,14 +77,16 @@ _MSG_HEADER = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, seq
 _MSG_HEADER_SIZE = _MSG_HEADER.size  # 31
 
 
-def _record_dtype() -> np.dtype:
+@cache
+def record_dtype(tick_fields: Fields) -> np.dtype:
     """One MCAP message record holding one /tick message: the bytes of a chunk's tick stretch."""
+    payload, _ = payload_layout(tick_fields)
     names = ["_op", "_len", "_chan", "_seq", "_log_time", "_pub_time"]
     formats: list[Any] = ["u1", "<u8", "<u2", "<u4", "<u8", "<u8"]
     offsets = [0, 1, 9, 11, 15, 23]
-    fields = PAYLOAD_DTYPE.fields
+    fields = payload.fields
     assert fields is not None
-    for name in PAYLOAD_DTYPE.names or ():
+    for name in payload.names or ():
         sub, off = fields[name][0], fields[name][1]
         names.append(name)
         formats.append(sub)
@@ -93,13 +96,9 @@ def _record_dtype() -> np.dtype:
             "names": names,
             "formats": formats,
             "offsets": offsets,
-            "itemsize": _MSG_HEADER_SIZE + PAYLOAD_DTYPE.itemsize,
+            "itemsize": _MSG_HEADER_SIZE + payload.itemsize,
         }
     )
-
-
-TICK_RECORD_DTYPE = _record_dtype()
-TICK_RECORD_SIZE: int = TICK_RECORD_DTYPE.itemsize
 
 
 @dataclass(frozen=True)
@@ -116,14 +115,18 @@ class TickLogFile:
     def __init__(
         self,
         path: str | Path,
+        schema: TickSchema,
         *,
         chunk_size_bytes: int = 262144,
         start_unix_ns: int | None = None,
         zstd_level: int = 1,  # measured on sim logs: same ratio as level 3-9 (float noise), 2-6x faster
     ) -> None:
         self.path = Path(path)
+        self.schema = schema
+        self._record_dtype = record_dtype(schema.fields)
+        self._record_size = int(self._record_dtype.itemsize)
         self.chunk_size_bytes = int(chunk_size_bytes)
-        if self.chunk_size_bytes < 2 * TICK_RECORD_SIZE:
+        if self.chunk_size_bytes < 2 * self._record_size:
             raise ValueError(f"chunk_size_bytes {chunk_size_bytes} is too small for a tick record")
         self.start_unix_ns = time.time_ns() if start_unix_ns is None else int(start_unix_ns)
         self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in finish()/close()
@@ -146,7 +149,7 @@ class TickLogFile:
         self._chunk_start = 0
         self._chunk_end = 0
         self._chunk_opened_s = 0.0
-        self._template = _record_template(max(1, self.chunk_size_bytes // TICK_RECORD_SIZE))
+        self._template = _record_template(schema.fields, max(1, self.chunk_size_bytes // self._record_size))
         self.ticks_written = 0
         self.events_written = 0
         self._finished = False
@@ -154,7 +157,7 @@ class TickLogFile:
         self._write(MCAP_MAGIC)
         self._write_record(Header(profile=PROFILE, library=LIBRARY))
         self.tick_channel = self._add_channel(
-            TICK_TOPIC, "protobuf", TICK_SCHEMA_NAME, "protobuf", TICK_SCHEMA_DATA
+            TICK_TOPIC, "protobuf", TICK_SCHEMA_NAME, "protobuf", schema_data(schema.fields)
         )
         self.events_channel = self._add_channel(
             EVENTS_TOPIC, "json", EVENT_SCHEMA_NAME, "jsonschema", json.dumps(EVENT_JSON_SCHEMA).encode()
@@ -229,11 +232,11 @@ class TickLogFile:
 
     # --- messages -----------------------------------------------------------------------------------
     def add_ticks(self, records: np.ndarray) -> None:
-        """Append a TICK_DTYPE block; chunks are finalised whenever the next record would not fit."""
+        """Append a block of the schema's records; chunks are finalised whenever the next would not fit."""
         per_chunk = len(self._template)
         i = 0
         while i < len(records):
-            room = (self.chunk_size_bytes - self._chunk_bytes) // TICK_RECORD_SIZE
+            room = (self.chunk_size_bytes - self._chunk_bytes) // self._record_size
             if room <= 0:
                 self.flush_chunk()
                 continue
@@ -248,14 +251,14 @@ class TickLogFile:
         out["_seq"] = (np.arange(self.ticks_written, self.ticks_written + n) & 0xFFFFFFFF).astype("<u4")
         out["_log_time"] = log_times
         out["_pub_time"] = log_times
-        for name, _ in TICK_FIELDS:
+        for name in self.schema.names:
             out[name] = block[name]
         first = not self._pieces
         if first:
             self._chunk_opened_s = time.monotonic()
         self._chunk_ticks.append((self._chunk_bytes, log_times))
         self._pieces.append(out.tobytes())
-        self._chunk_bytes += n * TICK_RECORD_SIZE
+        self._chunk_bytes += n * self._record_size
         self._note_times(int(log_times.min()), int(log_times.max()), first)
         self._counts[self.tick_channel] += n
         self.ticks_written += n
@@ -318,7 +321,7 @@ class TickLogFile:
         index_start = self._pos
         if self._chunk_ticks:
             index_offsets[self.tick_channel] = self._pos
-            self._write(_tick_message_index(self.tick_channel, self._chunk_ticks))
+            self._write(_tick_message_index(self.tick_channel, self._chunk_ticks, self._record_size))
         if self._chunk_events:
             index_offsets[self.events_channel] = self._pos
             entries = b"".join(struct.pack("<QQ", t, o) for t, o in self._chunk_events)
@@ -429,24 +432,23 @@ class TickLogFile:
         return self._finished
 
 
-def _record_template(n: int) -> np.ndarray:
-    out = np.zeros(n, dtype=TICK_RECORD_DTYPE)
+def _record_template(fields: Fields, n: int) -> np.ndarray:
+    dtype = record_dtype(fields)
+    out = np.zeros(n, dtype=dtype)
     out["_op"] = Opcode.MESSAGE
-    out["_len"] = TICK_RECORD_SIZE - 9
+    out["_len"] = dtype.itemsize - 9
     out["_chan"] = 1
-    for name, tag in _TAGS.items():
+    for name, tag in payload_layout(fields)[1].items():
         out[name] = np.frombuffer(tag, dtype=f"V{len(tag)}")[0]
     return out
 
 
-def _tick_message_index(channel_id: int, stretches: list[tuple[int, np.ndarray]]) -> bytes:
+def _tick_message_index(channel_id: int, stretches: list[tuple[int, np.ndarray]], record_size: int) -> bytes:
     parts = []
     for first_offset, log_times in stretches:
         entries = np.empty((len(log_times), 2), dtype="<u8")
         entries[:, 0] = log_times
-        entries[:, 1] = first_offset + np.arange(len(log_times), dtype=np.uint64) * np.uint64(
-            TICK_RECORD_SIZE
-        )
+        entries[:, 1] = first_offset + np.arange(len(log_times), dtype=np.uint64) * np.uint64(record_size)
         parts.append(entries.tobytes())
     body = b"".join(parts)
     return struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 2 + 4 + len(body), channel_id, len(body)) + body
@@ -471,10 +473,9 @@ def json_metadata(data: dict[str, Any]) -> dict[str, str]:
 __all__ = [
     "EVENTS_TOPIC",
     "EVENT_JSON_SCHEMA",
-    "TICK_RECORD_DTYPE",
-    "TICK_RECORD_SIZE",
     "TICK_TOPIC",
     "FileStats",
     "TickLogFile",
     "json_metadata",
+    "record_dtype",
 ]

@@ -30,8 +30,15 @@ from mcap.records import Attachment, Channel, Metadata, Schema
 
 from labd.errors import LogError
 from logs.mcapfile import EVENTS_TOPIC, MCAP_MAGIC, TICK_TOPIC
-from logs.record import TICK_DTYPE
-from logs.tickcodec import TICK_MESSAGE_SIZE, TICK_SCHEMA_NAME, decode_fixed, decode_generic
+from logs.record import TickSchema, schema_from_fields
+from logs.tickcodec import (
+    TICK_SCHEMA_NAME,
+    Fields,
+    decode_fixed,
+    decode_generic,
+    fields_from_schema_data,
+    message_size,
+)
 
 _REC_HEAD = struct.Struct("<BQ")
 _MSG_FIXED = struct.Struct("<HIQQ")  # channel, sequence, log time, publish time
@@ -97,6 +104,15 @@ class LogScan:
         ch = self.channels[cid]
         schema = self.schemas.get(ch.schema_id)
         return ch.message_encoding == "protobuf" and schema is not None and schema.name == TICK_SCHEMA_NAME
+
+    @property
+    def tick_fields(self) -> Fields:
+        """The /tick field list as the writer declared it in the file's schema record."""
+        cid = self.channel_id(TICK_TOPIC)
+        schema = self.schemas.get(self.channels[cid].schema_id) if cid is not None else None
+        if schema is None:
+            raise LogError(f"{self.path}: no /tick schema")
+        return fields_from_schema_data(bytes(schema.data))
 
 
 def _stream(body: bytes | memoryview) -> ReadDataStream:
@@ -202,7 +218,9 @@ def _opname(opcode: int) -> str:
 
 
 class _ChunkDecoder:
-    def __init__(self, tick_channel: int | None, events_channel: int | None) -> None:
+    def __init__(self, tick_channel: int | None, events_channel: int | None, fields: Fields) -> None:
+        self.fields = fields
+        self.msg_size = message_size(fields)
         self.tick_channel = tick_channel
         self.events_channel = events_channel
         self._zstd = zstandard.ZstdDecompressor()
@@ -233,12 +251,13 @@ class _ChunkDecoder:
         generic: list[bytes] = []
         pos = 0
         n = len(data)
-        rec_size = 9 + _MSG_FIXED.size + TICK_MESSAGE_SIZE
-        fixed_len = _MSG_FIXED.size + TICK_MESSAGE_SIZE
+        fields, msg_size = self.fields, self.msg_size
+        rec_size = 9 + _MSG_FIXED.size + msg_size
+        fixed_len = _MSG_FIXED.size + msg_size
 
         def close_generic() -> None:
             if generic:
-                sink.put(decode_generic(generic))
+                sink.put(decode_generic(generic, fields))
                 generic.clear()
 
         while pos < n:
@@ -258,19 +277,16 @@ class _ChunkDecoder:
                         k = m if bool(ok.all()) else int(np.argmin(ok))
                         first = pos + 9 + _MSG_FIXED.size
                         wire = np.ndarray(
-                            (k, TICK_MESSAGE_SIZE),
+                            (k, msg_size),
                             dtype=np.uint8,
                             buffer=data,
                             offset=first,
                             strides=(rec_size, 1),
                         )
-                        if decode_fixed(wire, out=sink.take(k)) is None:
+                        if decode_fixed(wire, fields, out=sink.take(k)) is None:
                             sink.untake(k)
-                            msgs = [
-                                data[o : o + TICK_MESSAGE_SIZE]
-                                for o in range(first, first + k * rec_size, rec_size)
-                            ]
-                            sink.put(decode_generic(msgs))
+                            msgs = [data[o : o + msg_size] for o in range(first, first + k * rec_size, rec_size)]
+                            sink.put(decode_generic(msgs, fields))
                         pos += k * rec_size
                         continue
                     generic.append(data[pos + 9 + _MSG_FIXED.size : pos + 9 + length])
@@ -283,15 +299,16 @@ class _ChunkDecoder:
 
 
 class _TickSink:
-    """A growing TICK_DTYPE array the chunks decode straight into (no per-chunk arrays to concatenate)."""
+    """A growing tick array the chunks decode straight into (no per-chunk arrays to concatenate)."""
 
-    def __init__(self, capacity: int) -> None:
-        self._buf = np.empty(max(16, capacity), dtype=TICK_DTYPE)
+    def __init__(self, capacity: int, dtype: np.dtype) -> None:
+        self.dtype = dtype
+        self._buf = np.empty(max(16, capacity), dtype=dtype)
         self.n = 0
 
     def take(self, k: int) -> np.ndarray:
         if self.n + k > len(self._buf):
-            grown = np.empty(max(2 * len(self._buf), self.n + k), dtype=TICK_DTYPE)
+            grown = np.empty(max(2 * len(self._buf), self.n + k), dtype=self.dtype)
             grown[: self.n] = self._buf[: self.n]
             self._buf = grown
         out = self._buf[self.n : self.n + k]
@@ -332,9 +349,10 @@ class DecodedLog:
 
 def decode_scan(scan: LogScan, *, validate_crc: bool = True, strict: bool = True) -> DecodedLog:
     """Decode every chunk a scan found. ``strict=False`` skips damaged chunks (for recovery)."""
-    dec = _ChunkDecoder(scan.channel_id(TICK_TOPIC), scan.channel_id(EVENTS_TOPIC))
-    rec_size = 9 + _MSG_FIXED.size + TICK_MESSAGE_SIZE
-    sink = _TickSink(sum(ref.uncompressed_size for ref in scan.chunks) // rec_size + 1)
+    fields = scan.tick_fields
+    dec = _ChunkDecoder(scan.channel_id(TICK_TOPIC), scan.channel_id(EVENTS_TOPIC), fields)
+    rec_size = 9 + _MSG_FIXED.size + dec.msg_size
+    sink = _TickSink(sum(ref.uncompressed_size for ref in scan.chunks) // rec_size + 1, np.dtype(list(fields)))
     events: list[LogEvent] = []
     bad: list[str] = []
     ok = 0
@@ -356,7 +374,7 @@ def decode_scan(scan: LogScan, *, validate_crc: bool = True, strict: bool = True
             events.extend(e)
     for chan, _, data in scan.loose_messages:
         if chan == dec.tick_channel:
-            sink.put(decode_generic([data]))
+            sink.put(decode_generic([data], fields))
         elif chan == dec.events_channel:
             events.append(_event(data))
     ticks = sink.result()
@@ -407,12 +425,30 @@ class RunLog:
         """False for a truncated log opened with ``allow_truncated=True``."""
         return self._scan.complete
 
+    @property
+    def rig(self) -> str:
+        """The rig model that wrote the log; logs from before rig models are the lab cart's or, with a
+        force-input plant, the Chapter 3 cart's."""
+        name = self.metadata.get("labd", {}).get("rig")
+        if name:
+            return name
+        plant = self.config.get("rig", {}).get("plant", {}) if self.config else {}
+        return "ideal-cart" if plant.get("input") == "force" else "lab-cart"
+
+    @cached_property
+    def schema(self) -> TickSchema:
+        """The tick layout the log was written with (from its own /tick schema record)."""
+        try:
+            return schema_from_fields(self._scan.tick_fields, rig=self.rig)
+        except ValueError as err:
+            raise LogError(f"{self.path}: {err}") from err
+
     @cached_property
     def _decoded(self) -> DecodedLog:
         return decode_scan(self._scan, strict=self._scan.complete)
 
     def ticks(self) -> np.ndarray:
-        """Every logged tick, as one TICK_DTYPE array in tick order."""
+        """Every logged tick, as one array of the log's own schema, in tick order."""
         return self._decoded.ticks
 
     def events(self) -> list[LogEvent]:

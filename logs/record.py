@@ -1,57 +1,36 @@
 """The tick record: one row per loop tick, the contract between the loop, the controllers and the log.
 
-Field order is fixed; :data:`TICK_DTYPE` is the numpy layout of the shared-memory hand-off ring and
-of bulk reads. Fields a controller does not have are 0. Units are in the names (``_m``, ``_rad``,
-``_mps``, ``_ns`` …); ``kd*``, ``s*``, ``u*``, ``f*`` and ``bound_*`` are the DLA quantities of thesis
-Chapter 2 ((2.4), (2.20), (2.22), (2.35), Lemma 2.1) in SI units.
+A rig's record layout is a :class:`TickSchema`: an ordered tuple of (name, numpy type) fields in three
+parts — the sample the loop read (``t_ns``, ``seq``, one ``<sensor>_counts`` per sensor, ``status``),
+the contiguous *control* block a :class:`~controllers.pipeline.ControlPipeline` fills (positions,
+estimates, desired history, the DLA quantities, the commands), and the loop's safety and timing fields.
+The schema comes from the rig that wrote the log (as in MCAP, a channel's schema is the writer's): its
+field names follow the rig's axes and inputs, with units in the names (``_m``, ``_rad``, ``_mps``,
+``_ns`` …). ``kd*``, ``s*``, ``u*``, ``f*`` and ``bound_*`` are the DLA quantities of thesis Chapter 2
+((2.4), (2.20), (2.22), (2.35), Lemma 2.1) in SI units. Fields a controller does not have are 0.
+
+:func:`schema_from_fields` rebuilds a schema from a field list (a log's protobuf descriptor), so a log
+written by any version opens with the layout it was written with.
 """
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
 import numpy as np
 
-#: (name, numpy type) in record order
-TICK_FIELDS: tuple[tuple[str, str], ...] = (
-    # --- filled by the loop: the sample -----------------------------------------------------------
+#: the first and last fields of a record (fixed for every rig)
+SAMPLE_HEAD: tuple[tuple[str, str], ...] = (
     ("t_ns", "i8"),  # tick time on the backend's clock, ns since the run started
     ("seq", "i8"),  # sample sequence number
-    ("cart_counts", "i8"),
-    ("pendulum_counts", "i8"),
-    ("status", "i8"),  # hw.base.StatusFlags of the sample
-    # --- filled by controllers.pipeline.ControlPipeline (CONTROL_FIELDS) --------------------------
-    ("x_m", "f8"),  # measured cart position
-    ("theta_rad", "f8"),  # measured pendulum angle from upright
-    ("x_hat_m", "f8"),  # observer estimates
-    ("dx_hat_mps", "f8"),
-    ("theta_hat_rad", "f8"),
-    ("dtheta_hat_radps", "f8"),
-    ("x_d_m", "f8"),  # desired trajectory
-    ("dx_d_mps", "f8"),
-    ("ddx_d_mps2", "f8"),
-    ("theta_d_rad", "f8"),  # the law's desired pendulum trajectory (integrated from (2.2))
-    ("dtheta_d_radps", "f8"),
-    ("ddtheta_d_radps2", "f8"),
-    ("kd11", "f8"),  # K_D (2.20)
-    ("kd12", "f8"),
-    ("kd22", "f8"),
-    ("s1", "f8"),  # sliding vector s (2.4)
-    ("s2", "f8"),
-    ("u1", "f8"),  # (2.35)
-    ("u2", "f8"),  # (5.32)
-    ("f1", "f8"),  # F_1 = F_1m s (2.17)
-    ("f2", "f8"),  # F_2 = F_2m s (2.22)
-    ("s_norm", "f8"),  # ‖s‖
-    ("bound_c1", "f8"),  # Lemma 2.1: λ_min(K_D)
-    ("bound_c2", "f8"),  # ‖K_D‖ (= c4)
-    ("bound_c3", "f8"),  # λ_min(K_v)
-    ("bound_delta", "f8"),  # δ = ‖M⁻¹[u1; u2]‖
-    ("bound_b", "f8"),  # ultimate bound B (2.53)
-    ("volts_law", "f8"),  # the control law's command
-    ("volts_antistiction", "f8"),  # friction feed-forward
-    ("volts_cmd", "f8"),  # law + feed-forward, before the safety clamp
-    # --- filled by the loop: safety and timing ---------------------------------------------------
-    ("volts_applied", "f8"),  # after clamp and slew limit: what was written
-    ("saturated", "i8"),  # 1 when the clamp or slew limit changed the command
+)
+SAMPLE_TAIL: tuple[tuple[str, str], ...] = (("status", "i8"),)  # hw.base.StatusFlags of the sample
+TIMING_FIELDS: tuple[tuple[str, str], ...] = (
+    ("saturated", "i8"),  # 1 when the clamp or slew limit changed a command
     ("fault", "i8"),  # labd fault code, 0 = none
     ("lateness_ns", "i8"),  # wake-up time minus deadline
     ("read_ns", "i8"),
@@ -61,11 +40,133 @@ TICK_FIELDS: tuple[tuple[str, str], ...] = (
     ("log_ns", "i8"),  # hand-off of the previous tick's record
 )
 
-TICK_FIELD_NAMES: tuple[str, ...] = tuple(name for name, _ in TICK_FIELDS)
-TICK_DTYPE = np.dtype(list(TICK_FIELDS))
+#: the schema version a log's metadata carries; version 1 is the layout of every labd log so far
+SCHEMA_VERSION = 1
 
-#: the contiguous slice of fields a ControlPipeline fills, in order
-CONTROL_FIELDS: tuple[str, ...] = TICK_FIELD_NAMES[
-    TICK_FIELD_NAMES.index("x_m") : TICK_FIELD_NAMES.index("volts_cmd") + 1
-]
-CONTROL_SLICE = slice(TICK_FIELD_NAMES.index("x_m"), TICK_FIELD_NAMES.index("volts_cmd") + 1)
+
+@dataclass(frozen=True)
+class TickSchema:
+    """One rig's tick layout. Hashable, so derived layouts (protobuf, MCAP records) are cached per schema."""
+
+    fields: tuple[tuple[str, str], ...]
+    #: names of the first and last field of the contiguous control block
+    control_first: str
+    control_last: str
+    #: one ``<input>_applied`` field per actuator input (what the loop wrote)
+    applied: tuple[str, ...]
+    #: one ``<sensor>_counts`` field per sensor
+    counts: tuple[str, ...]
+    rig: str = ""
+    version: int = SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        names = [n for n, _ in self.fields]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"tick schema {self.rig!r}: duplicate field names {dup}")
+        for n, kind in self.fields:
+            if kind not in ("i8", "f8") or not n.isidentifier():
+                raise ValueError(f"tick schema {self.rig!r}: field {n!r} of type {kind!r} is not allowed")
+        for n in (self.control_first, self.control_last, *self.applied, *self.counts):
+            if n not in names:
+                raise ValueError(f"tick schema {self.rig!r}: no field {n!r}")
+
+    @cached_property
+    def names(self) -> tuple[str, ...]:
+        return tuple(n for n, _ in self.fields)
+
+    @cached_property
+    def dtype(self) -> np.dtype:
+        """The numpy layout of the shared-memory hand-off ring and of bulk reads."""
+        return np.dtype(list(self.fields))
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    @cached_property
+    def control_slice(self) -> slice:
+        return slice(self.index(self.control_first), self.index(self.control_last) + 1)
+
+    @cached_property
+    def control_fields(self) -> tuple[str, ...]:
+        return self.names[self.control_slice]
+
+    def control_index(self, name: str) -> int:
+        """Index of a control field inside the pipeline's control record."""
+        return self.control_fields.index(name)
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "rig": self.rig,
+                "version": self.version,
+                "fields": [list(f) for f in self.fields],
+                "control": [self.control_first, self.control_last],
+                "applied": list(self.applied),
+                "counts": list(self.counts),
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> TickSchema:
+        d: dict[str, Any] = json.loads(text)
+        return cls(
+            fields=tuple((str(n), str(k)) for n, k in d["fields"]),
+            control_first=d["control"][0],
+            control_last=d["control"][1],
+            applied=tuple(d["applied"]),
+            counts=tuple(d["counts"]),
+            rig=d.get("rig", ""),
+            version=int(d.get("version", SCHEMA_VERSION)),
+        )
+
+
+def build_schema(
+    *,
+    rig: str,
+    counts: Sequence[str],
+    control: Sequence[tuple[str, str]],
+    applied: Sequence[str],
+    version: int = SCHEMA_VERSION,
+) -> TickSchema:
+    """sample (t_ns, seq, counts…, status) + control block + applied commands + safety and timing."""
+    fields = (
+        SAMPLE_HEAD
+        + tuple((c, "i8") for c in counts)
+        + SAMPLE_TAIL
+        + tuple(control)
+        + tuple((a, "f8") for a in applied)
+        + TIMING_FIELDS
+    )
+    return TickSchema(
+        fields=fields,
+        control_first=control[0][0],
+        control_last=control[-1][0],
+        applied=tuple(applied),
+        counts=tuple(counts),
+        rig=rig,
+        version=version,
+    )
+
+
+def schema_from_fields(fields: Sequence[tuple[str, str]], rig: str = "") -> TickSchema:
+    """Rebuild a schema from a log's field list: counts sit between ``seq`` and ``status``, the control
+    block runs from ``status`` to the first ``*_applied`` field, which precede ``saturated``."""
+    names = [n for n, _ in fields]
+    try:
+        i_status, i_sat = names.index("status"), names.index("saturated")
+    except ValueError as err:
+        raise ValueError(f"not a labd tick layout (no {err.args[0].split()[0]} field)") from err
+    counts = tuple(names[2:i_status])
+    applied = tuple(n for n in names[i_status + 1 : i_sat] if n.endswith("_applied"))
+    if not applied:
+        raise ValueError("not a labd tick layout (no *_applied field before 'saturated')")
+    first_applied = names.index(applied[0])
+    return TickSchema(
+        fields=tuple((str(n), str(k)) for n, k in fields),
+        control_first=names[i_status + 1],
+        control_last=names[first_applied - 1],
+        applied=applied,
+        counts=counts,
+        rig=rig,
+    )

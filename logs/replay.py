@@ -25,17 +25,6 @@ from labd.config import LabConfig, apply_override, validate_config
 from labd.errors import ControllerFault, LogError
 from labd.runs import RUN_KINDS, SUMMARY_KEYS
 from logs.reader import RunLog
-from logs.record import CONTROL_FIELDS, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
-
-#: CONTROL_FIELDS the observer step fills (compared on every tick, even where the law did not run)
-OBSERVER_FIELDS: tuple[str, ...] = (
-    "x_m",
-    "theta_rad",
-    "x_hat_m",
-    "dx_hat_mps",
-    "theta_hat_rad",
-    "dtheta_hat_radps",
-)
 
 
 @dataclass
@@ -53,7 +42,7 @@ class RerunResult:
     controller: str
     seconds: float  # wall time of the rerun
     stopped_early: str | None = None  # a ControllerFault the rerun hit (with overrides)
-    records: np.ndarray = field(repr=False, default_factory=lambda: np.empty(0, dtype=TICK_DTYPE))
+    records: np.ndarray = field(repr=False, default_factory=lambda: np.empty(0))
 
     @property
     def ticks_per_s(self) -> float:
@@ -107,7 +96,7 @@ def rerun(
     progress: Callable[[int, int], None] | None = None,
 ) -> RerunResult:
     """Feed the logged counts and applied volts through a fresh pipeline; compare with the log."""
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline, schema_for
 
     config = logged_config(log, overrides)
     md = log.run_metadata
@@ -116,31 +105,40 @@ def rerun(
     controller = md.get("controller")
     controller = None if controller in (None, "", "null", "None") else controller.strip('"')
     antistiction = _bool_or_none(md.get("antistiction"))
-    pipeline = ControlPipeline.from_config(
+    pipeline = build_pipeline(
         config,
         controller=None if open_loop else controller,
         antistiction=antistiction,
     )
     ticks = log.ticks()
+    schema = log.schema
+    names = schema_for(config).control_fields  # the new pipeline's record layout
     n = len(ticks)
     law = _law_mask(ticks, open_loop)
     out = ticks.copy()
-    control_out = np.empty((n, len(CONTROL_FIELDS)), dtype=np.float64)
-    cart = ticks["cart_counts"].tolist()
-    pend = ticks["pendulum_counts"].tolist()
-    applied = ticks["volts_applied"].tolist()
+    control_out = np.empty((n, len(names)), dtype=np.float64)
+    counts = np.stack([ticks[c] for c in schema.counts], axis=1).tolist()
+    applied = np.stack([ticks[a] for a in schema.applied], axis=1).tolist()
     t_ns = ticks["t_ns"].tolist()
     law_list = law.tolist()
     record = pipeline.record
     observe = pipeline.observe
     control = pipeline.control
+    lay = pipeline.layout
+    exact_states = bool(config.sim.exact_states) and config.backend == "sim"
+    if exact_states:  # the law saw the plant's true state: it is logged as the measured q and q̇ estimate
+        q_log = np.stack([ticks[names[i]] for i in lay.position], axis=1).tolist()
+        dq_log = np.stack([ticks[names[i]] for i in lay.rate_estimate], axis=1).tolist()
     stopped: str | None = None
     t0 = time.perf_counter()
-    prev = 0.0
+    prev = [0.0] * pipeline.m
     done = 0
     step = max(1, n // 100)
     for k in range(n):
-        observe(cart[k], pend[k], prev)
+        if exact_states:
+            pipeline.observe_state(q_log[k], dq_log[k])
+        else:
+            observe(counts[k], prev)
         if law_list[k]:
             try:
                 control(t_ns[k] * 1e-9)  # the loop's t_s = t_ns * 1e-9 with t_ns an int
@@ -158,9 +156,13 @@ def rerun(
     if progress is not None:
         progress(done, n)
     out = out[:done]
-    for j, name in enumerate(CONTROL_FIELDS):
-        out[name] = control_out[:done, j]
-    field_diff, exact, first = _compare(ticks[:done], out, law[:done])
+    logged_names = set(schema.names)
+    for j, name in enumerate(names):
+        if name in logged_names:
+            out[name] = control_out[:done, j]
+    observer_fields = {names[i] for i in range(lay.rate_estimate[-1] + 1)}
+    compared = [nm for nm in names if nm in logged_names]
+    field_diff, exact, first = _compare(ticks[:done], out, law[:done], compared, observer_fields)
     return RerunResult(
         ticks=done,
         law_ticks=int(law[:done].sum()),
@@ -178,15 +180,20 @@ def rerun(
 
 
 def _compare(
-    logged: np.ndarray, new: np.ndarray, law: np.ndarray
+    logged: np.ndarray,
+    new: np.ndarray,
+    law: np.ndarray,
+    fields: Sequence[str],
+    observer_fields: set[str],
 ) -> tuple[dict[str, float], bool, int | None]:
+    """Field by field; the observer's fields on every tick, the law's where the law ran."""
     diffs: dict[str, float] = {}
     exact = True
     first: int | None = None
-    for name in CONTROL_FIELDS:
+    for name in fields:
         a = logged[name]
         b = new[name]
-        rows = np.ones(len(a), dtype=bool) if name in OBSERVER_FIELDS else law
+        rows = np.ones(len(a), dtype=bool) if name in observer_fields else law
         if not rows.any():
             continue
         a, b = a[rows], b[rows]
@@ -235,11 +242,12 @@ def write_csv(ticks: np.ndarray, path: str | Path) -> Path:
         p.parent.mkdir(parents=True, exist_ok=True)
         with open(p, "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
-            w.writerow(TICK_FIELD_NAMES)
+            names = ticks.dtype.names or ()
+            w.writerow(names)
             cols = []
-            for name, kind in TICK_FIELDS:
+            for name in names:
                 col = ticks[name]
-                cols.append(col.tolist() if kind == "i8" else [repr(v) for v in col.tolist()])
+                cols.append(col.tolist() if col.dtype.kind == "i" else [repr(v) for v in col.tolist()])
             w.writerows(zip(*cols, strict=True))
     except OSError as err:
         raise LogError(f"cannot write {p}: {err.strerror or err}") from err

@@ -1,6 +1,6 @@
 """The hand-off between the loop and the log writer: a preallocated shared-memory ring of tick records.
 
-One producer (the loop process) pushes one :data:`~logs.record.TICK_DTYPE` record per tick; one
+One producer (the loop process) pushes one record of the rig's :class:`~logs.record.TickSchema` per tick; one
 consumer (the writer process) pops blocks of them. The producer never blocks and never waits for the
 consumer: a push is one ``struct.pack_into`` into shared memory plus two counter stores (≈1 µs). Rare
 events (run start/stop, faults, e-stop, overrun warnings) go into a small separate slot area.
@@ -34,14 +34,14 @@ from typing import Any
 import numpy as np
 
 from labd.errors import LogError
-from logs.record import TICK_DTYPE, TICK_FIELDS
+from logs.record import TickSchema
 
 _SHM_DIR = Path("/dev/shm") if Path("/dev/shm").is_dir() else None
 _MAGIC = 0x4C41424452494E47  # "LABDRING"
-_LAYOUT_VERSION = 1
+_LAYOUT_VERSION = 2  # 2: the tick schema (JSON) travels in the ring, after the header
 
 # header word indices (int64 words; the hot counters each sit on their own 64-byte cache line)
-_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE = range(6)
+_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE, _W_SCHEMA_LEN = range(7)
 _W_PRODUCED = 8
 _W_CONSUMED = 16
 _W_PRODUCER_PID, _W_HEARTBEAT_NS, _W_PRODUCER_DONE = 24, 25, 26
@@ -50,6 +50,7 @@ _W_EVENTS_CONSUMED = 40
 _W_WRITER_PID, _W_WRITER_STATE, _W_WRITER_TICKS = 48, 49, 50
 _HEADER_WORDS = 64
 _HEADER_BYTES = _HEADER_WORDS * 8
+_SCHEMA_BYTES = 32768  # room for the schema's JSON (a cart's is ~2 KiB)
 
 #: writer states published in the ring header (readable by the loop every tick at no cost)
 WRITER_STARTING, WRITER_RUNNING, WRITER_DONE, WRITER_FAILED = 0, 1, 2, 3
@@ -59,8 +60,9 @@ _EVENT_SLOT_SIZE = 4096
 _EVENT_HEAD = struct.Struct("<Iiqqq")  # json length, reserved, tick index, t_ns, wall-clock ns
 _EVENT_MAX_JSON = _EVENT_SLOT_SIZE - _EVENT_HEAD.size
 
-_RECORD_STRUCT = struct.Struct("<" + "".join("q" if t == "i8" else "d" for _, t in TICK_FIELDS))
-assert _RECORD_STRUCT.size == TICK_DTYPE.itemsize
+def record_struct(schema: TickSchema) -> struct.Struct:
+    """The packed layout of one record (the schema's dtype, field by field)."""
+    return struct.Struct("<" + "".join("q" if t == "i8" else "d" for _, t in schema.fields))
 
 #: seconds of ticks the default ring holds; the writer drains every few ms, so this is a wide margin
 DEFAULT_RING_SECONDS = 4.0
@@ -99,19 +101,27 @@ class TickRing:
             raise LogError(f"shared memory {name!r} is not a labd tick ring")
         self._capacity = int(self._hdr[_W_CAPACITY])
         self._rec_size = int(self._hdr[_W_RECORD_SIZE])
-        if self._rec_size != TICK_DTYPE.itemsize:
+        schema_len = int(self._hdr[_W_SCHEMA_LEN])
+        try:
+            raw = bytes(self._mmap[_HEADER_BYTES : _HEADER_BYTES + schema_len])
+            self.schema = TickSchema.from_json(raw.decode())
+        except (ValueError, KeyError, UnicodeDecodeError) as err:
+            self._release()
+            raise LogError(f"tick ring {name!r} carries no readable tick schema: {err}") from err
+        self.dtype = self.schema.dtype
+        if self._rec_size != self.dtype.itemsize:
             self._release()
             raise LogError(
-                f"tick ring {name!r} holds {self._rec_size}-byte records, this labd expects "
-                f"{TICK_DTYPE.itemsize} (different labd versions?)"
+                f"tick ring {name!r} holds {self._rec_size}-byte records, its schema says "
+                f"{self.dtype.itemsize} (different labd versions?)"
             )
-        self._records_off = _HEADER_BYTES
-        events_off = _HEADER_BYTES + self._capacity * self._rec_size
+        self._records_off = _HEADER_BYTES + _SCHEMA_BYTES
+        events_off = self._records_off + self._capacity * self._rec_size
         self._records = np.ndarray(
-            (self._capacity,), dtype=TICK_DTYPE, buffer=self._mmap, offset=self._records_off
+            (self._capacity,), dtype=self.dtype, buffer=self._mmap, offset=self._records_off
         )
         self._events_off = events_off
-        self._pack_into = _RECORD_STRUCT.pack_into
+        self._pack_into = record_struct(self.schema).pack_into
         # producer-side caches (valid in the producing process only)
         self._produced = int(self._hdr[_W_PRODUCED])
         self._room_until = 0  # the first push takes the slow path: claims the ring, reads the room
@@ -120,11 +130,15 @@ class TickRing:
 
     # --- construction -------------------------------------------------------------------------
     @classmethod
-    def create(cls, capacity_ticks: int) -> TickRing:
-        """Allocate a ring for ``capacity_ticks`` records; the creating process is the producer."""
+    def create(cls, capacity_ticks: int, schema: TickSchema) -> TickRing:
+        """Allocate a ring for ``capacity_ticks`` records of ``schema``; the creating process is the producer."""
         if not isinstance(capacity_ticks, int) or capacity_ticks < 16:
             raise LogError(f"tick ring capacity {capacity_ticks!r} must be an integer >= 16 ticks")
-        size = _HEADER_BYTES + capacity_ticks * TICK_DTYPE.itemsize + _EVENT_SLOTS * _EVENT_SLOT_SIZE
+        schema_json = schema.to_json().encode()
+        if len(schema_json) > _SCHEMA_BYTES:
+            raise LogError(f"tick schema of rig {schema.rig!r} is too large for the ring ({len(schema_json)} B)")
+        rec_size = schema.dtype.itemsize
+        size = _HEADER_BYTES + _SCHEMA_BYTES + capacity_ticks * rec_size + _EVENT_SLOTS * _EVENT_SLOT_SIZE
         name = f"labd-ring-{os.getpid()}-{secrets.token_hex(4)}"
         path = _shm_path(name)
         try:
@@ -133,17 +147,13 @@ class TickRing:
         except OSError as err:
             raise LogError(f"cannot allocate the log hand-off ring ({size} bytes at {path}): {err}") from err
         header = np.zeros(_HEADER_WORDS, dtype="<i8")
-        header[[_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE]] = (
-            _MAGIC,
-            _LAYOUT_VERSION,
-            capacity_ticks,
-            TICK_DTYPE.itemsize,
-            _EVENT_SLOTS,
-            _EVENT_SLOT_SIZE,
-        )
+        header[
+            [_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE, _W_SCHEMA_LEN]
+        ] = (_MAGIC, _LAYOUT_VERSION, capacity_ticks, rec_size, _EVENT_SLOTS, _EVENT_SLOT_SIZE, len(schema_json))
         header[_W_PRODUCER_PID] = os.getpid()
         header[_W_HEARTBEAT_NS] = time.monotonic_ns()
         os.pwrite(fd, header.tobytes(), 0)
+        os.pwrite(fd, schema_json, _HEADER_BYTES)
         # touch every page now, so no tick ever pays for a page fault
         try:
             return cls(name, fd, size, owner=True)._prefault()
@@ -178,7 +188,7 @@ class TickRing:
     def _prefault(self) -> TickRing:
         step = mmap.PAGESIZE
         view = np.ndarray((len(self._mmap),), dtype=np.uint8, buffer=self._mmap)
-        view[_HEADER_BYTES::step] = 0
+        view[self._records_off :: step] = 0  # the records and events (the schema is already written)
         return self
 
     # --- identity and counters (readable from any process) -------------------------------------
@@ -227,7 +237,7 @@ class TickRing:
 
     # --- producer side ---------------------------------------------------------------------------
     def push(self, values: Sequence[float | int]) -> None:
-        """Hand over one tick record, values in TICK_FIELDS order. Never blocks.
+        """Hand over one tick record, values in schema order. Never blocks.
 
         Raises :class:`LogError` when the ring is full (the writer has fallen ``capacity`` ticks
         behind or died).
@@ -247,7 +257,8 @@ class TickRing:
             self._pack_into(self._mmap, self._records_off + (n % self._capacity) * self._rec_size, *values)
         except struct.error as err:
             raise LogError(
-                f"tick record does not match TICK_FIELDS ({len(TICK_FIELDS)} values): {err}"
+                f"tick record does not match the {self.schema.rig} schema "
+                f"({len(self.schema.fields)} values): {err}"
             ) from err
         n += 1
         self._produced = n
@@ -297,12 +308,12 @@ class TickRing:
 
     # --- consumer side ---------------------------------------------------------------------------
     def pop(self, max_n: int) -> np.ndarray:
-        """Up to ``max_n`` of the oldest unconsumed records, as a TICK_DTYPE array (a copy)."""
+        """Up to ``max_n`` of the oldest unconsumed records, as an array of the schema's dtype (a copy)."""
         hdr = self._hdr
         consumed = int(hdr[_W_CONSUMED])
         n = min(int(hdr[_W_PRODUCED]) - consumed, max_n)
         if n <= 0:
-            return np.empty(0, dtype=TICK_DTYPE)
+            return np.empty(0, dtype=self.dtype)
         start = consumed % self._capacity
         if start + n <= self._capacity:
             out = self._records[start : start + n].copy()
@@ -375,7 +386,7 @@ class TickRing:
 
     def _release(self) -> None:
         # the numpy view and the cast memoryview hold exports of the mmap; drop them before closing
-        self._records = np.empty(0, dtype=TICK_DTYPE)
+        self._records = np.empty(0, dtype=np.uint8)
         self._hdr.release()
         # BufferError: a caller still holds a view; the mapping goes when that view does
         with contextlib.suppress(BufferError):

@@ -40,8 +40,7 @@ import numpy as np
 from labd import __version__
 from labd.config import LabConfig
 from labd.errors import LogError
-from logs.mcapfile import TICK_RECORD_SIZE, TickLogFile, json_metadata
-from logs.record import TICK_FIELD_NAMES
+from logs.mcapfile import TickLogFile, json_metadata
 from logs.ring import WRITER_DONE, WRITER_FAILED, WRITER_RUNNING, RingEvent, TickRing
 
 #: the writer sleeps this long when the ring is empty (the ring holds seconds of ticks)
@@ -349,17 +348,20 @@ class _WriterProcess:
         self.ring = TickRing.attach(start["ring"])
         self.file = TickLogFile(
             self.path,
+            self.ring.schema,
             chunk_size_bytes=int(start["chunk_size_bytes"]),
             start_unix_ns=int(start["start_unix_ns"]),
         )
         self.failed: str | None = None
         self.pending_events: list[RingEvent] = []
         self.ticks_seen = 0  # ticks popped from the ring (written, or discarded after a failure)
-        self.block = max(64, self.file.chunk_size_bytes // TICK_RECORD_SIZE)  # a chunk's worth
+        self.block = max(64, self.file.chunk_size_bytes // self.ring.dtype.itemsize)  # a chunk's worth
         labd_meta = {
             "labd_version": __version__,
             "tick_schema": "labd.Tick",
-            "tick_fields": ",".join(TICK_FIELD_NAMES),
+            "tick_fields": ",".join(self.ring.schema.names),
+            "rig": self.ring.schema.rig,
+            "tick_schema_version": str(self.ring.schema.version),
             "run_start_unix_ns": str(start["start_unix_ns"]),
             **start["metadata"],
         }

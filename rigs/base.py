@@ -23,13 +23,14 @@ from __future__ import annotations
 import enum
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from hw.encoders import SensorScale
 from labd.config._base import Section
 from labd.errors import ConfigError
 
@@ -139,6 +140,16 @@ class AxisLimit:
     acceleration: float | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class AxisSafety:
+    """A limit the loop's safety monitor checks on one axis every tick."""
+
+    axis: str
+    limit: float  # |q| bound, axis units
+    kind: Literal["travel", "pendulum", "axis"] = "axis"  # travel: plus the braking distance
+    braking_decel: float | None = None
+
+
 @dataclass(frozen=True)
 class RigLimits:
     """The limits a trajectory and the safety monitor check, per axis and per input."""
@@ -172,8 +183,27 @@ class RigModel(ABC):
     desired_mode: ClassVar[Literal["acceleration", "velocity", "none"]] = "acceleration"
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
-    #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``), ``[rig.sensors]``
+    #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``, the true plant),
+    #: the sensors block ``[rig.<sensors_key>]``, ``[rig.limits]``; ``[sim.initial]`` and ``[sim.encoders]``
+    #: (grid offsets, noise) are generated from the axes and sensors unless the rig gives its own
     plant_model: ClassVar[type[Section]]
+    sensors_model: ClassVar[type[Section]]
+    limits_model: ClassVar[type[Section]]
+    sensors_key: ClassVar[str] = "sensors"
+    initial_model: ClassVar[type[Section] | None] = None
+    sim_sensors_model: ClassVar[type[Section] | None] = None
+
+    @classmethod
+    def config_sections(cls) -> dict[str, type[Section]]:
+        """Config path → the model that validates it, for every block this rig owns."""
+        return {
+            "rig.plant": cls.plant_model,
+            f"rig.{cls.sensors_key}": cls.sensors_model,
+            "rig.limits": cls.limits_model,
+            "sim.plant": cls.plant_model,
+            "sim.encoders": cls.sim_sensors_model or _generated_sim_sensors(cls),
+            "sim.initial": cls.initial_model or _generated_initial(cls),
+        }
 
     def __init__(self, plant: Section) -> None:
         self.plant = plant
@@ -295,6 +325,67 @@ class RigModel(ABC):
         others' entries are whatever the law has so far: do not rely on them).
         """
 
+    # --- sensors, limits and the parts of a run (the cart overrides these with its fast path) ----------
+    @abstractmethod
+    def sensor_scales(self, sensors: Section) -> list[SensorScale]:
+        """One linear scale per sensor, in :attr:`sensors` order, from the sensors block."""
+
+    def measurement(self, sensors: Section) -> Callable[[Sequence[int]], list[float]]:
+        """counts → the measured coordinates (one per sensor, in sensor order)."""
+        scales = self.sensor_scales(sensors)
+
+        def positions(counts: Sequence[int]) -> list[float]:
+            return [s.value(c) for s, c in zip(scales, counts, strict=True)]
+
+        return positions
+
+    @property
+    def measured_axes(self) -> tuple[int, ...]:
+        """The axis each sensor measures."""
+        return tuple(self.axis_index(s.axis) for s in self.sensors)
+
+    def measurement_matrix(self) -> FloatArray:
+        """C of y = C (q, q̇): the sensors measure positions."""
+        c = np.zeros((len(self.sensors), 2 * self.n))
+        for row, i in enumerate(self.measured_axes):
+            c[row, i] = 1.0
+        return c
+
+    def safety_limits(self, safety: Any, balancing: bool) -> list[AxisSafety]:
+        """The per-tick axis limits: ``safety.limits`` (axis name → |q| bound) by default."""
+        for name in safety.limits:
+            self.axis_index(name)  # a limit on an axis the rig does not have is an error
+        return [AxisSafety(name, float(lim)) for name, lim in safety.limits.items()]
+
+    @abstractmethod
+    def limits(self, limits: Section, max_input: float) -> RigLimits:
+        """The per-axis and per-input limits from the rig's ``[rig.limits]`` and the input clamp."""
+
+    @abstractmethod
+    def trajectory(self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None) -> Any:
+        """The configured desired history of the specified axes (a ``controllers.pipeline.AxesTrajectory``),
+        refused with a TrajectoryError naming the limit when the rig cannot follow it."""
+
+    def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
+        """The state observer (a ``controllers.pipeline.Observer``): Luenberger on :meth:`linearized`."""
+        from controllers.observer import LinearObserver
+
+        a, b = self.linearized()
+        return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
+
+    def build_law(self, kind: str, controller: Any, period_s: float) -> Any:
+        """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block."""
+        from controllers.linear import LqrStateFeedback, StateFeedback
+        from labd.errors import ConfigError
+
+        if kind == "linear":
+            return StateFeedback(np.asarray([controller.linear.gains]), self.specified_indices)
+        if kind == "lqr":
+            a, b = self.linearized()
+            lq = controller.lqr
+            return LqrStateFeedback(a, b, lq.q_diag, lq.r, period_s, self.specified_indices)
+        raise ConfigError(f"controller.kind: rig {self.name} has no {kind!r} law")
+
     # --- description -------------------------------------------------------------------------------
     @abstractmethod
     def parameters(self) -> list[Parameter]:
@@ -312,6 +403,15 @@ class RigModel(ABC):
     def tracking_axes(self) -> tuple[str, ...]:
         """The axes whose error is the run summary's tracking error (default: the specified ones)."""
         return self.specified
+
+    def summary_maxima(self, max_abs_q: Sequence[float] | None, max_abs_u: Sequence[float]) -> dict[str, Any]:
+        """The run summary's largest |q| per axis and |u| per input, named after their fields."""
+        out: dict[str, Any] = {}
+        for i, a in enumerate(self.axes):
+            out[f"max_abs_{a.position_field}"] = max_abs_q[i] if max_abs_q is not None else None
+        for j, u in enumerate(self.inputs):
+            out[f"max_abs_{u.name}"] = max_abs_u[j]
+        return out
 
     def describe(self) -> dict[str, Any]:
         """Plain data for the API and ``labd rigs show``."""
@@ -409,3 +509,41 @@ def vector_fields(stem: str, k: int) -> tuple[str, ...]:
 
 def as_array(values: Sequence[float]) -> FloatArray:
     return np.asarray(values, dtype=np.float64)
+
+
+_GENERATED: dict[tuple[type[RigModel], str], type[Section]] = {}
+
+
+def _generated_initial(cls: type[RigModel]) -> type[Section]:
+    """``[sim.initial]`` for a rig: each axis's position and velocity, named like its tick fields."""
+    from pydantic import create_model
+
+    from labd.config._base import q
+
+    key = (cls, "initial")
+    if key not in _GENERATED:
+        fields: dict[str, Any] = {}
+        for a in cls.axes:
+            u, ut = a.kind.units, a.kind.unit_text
+            fields[a.position_field] = (float, q(0.0, ut[0], allow_inf_nan=False))
+            fields[f"d{a.name}_{u[1]}"] = (float, q(0.0, ut[1], allow_inf_nan=False))
+        _GENERATED[key] = create_model(f"{cls.__name__}Initial", __base__=Section, **fields)
+    return _GENERATED[key]
+
+
+def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
+    """``[sim.encoders]`` for a rig: each sensor's quantisation-grid offset, plus noise and its seed."""
+    from pydantic import create_model
+
+    from labd.config._base import q
+
+    key = (cls, "sensors")
+    if key not in _GENERATED:
+        fields: dict[str, Any] = {
+            f"{s.name}_offset_counts": (float, q(0.0, "counts (fractional offset of the grid)", allow_inf_nan=False))
+            for s in cls.sensors
+        }
+        fields["noise_counts_std"] = (float, q(0.0, "counts, standard deviation of added sensor noise", ge=0))
+        fields["seed"] = (int, q(0, "integer seed for the noise", ge=0))
+        _GENERATED[key] = create_model(f"{cls.__name__}SimSensors", __base__=Section, **fields)
+    return _GENERATED[key]

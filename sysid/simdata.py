@@ -11,7 +11,6 @@ import numpy as np
 from hw.base import StatusFlags
 from labd.config import LabConfig
 from labd.runs import VoltageProfile
-from logs.record import TICK_DTYPE
 from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData
 from sysid.design import FrictionTestDesign, StepTestDesign
 
@@ -24,7 +23,7 @@ def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesig
     period = 1.0 / rate
     profile = VoltageProfile.from_segments(design.segments())
     n = round(profile.duration_s * rate)
-    ticks = np.zeros(n, dtype=TICK_DTYPE)
+    ticks = np.zeros(n, dtype=[("t_ns", "i8"), ("seq", "i8"), ("cart_counts", "i8"), ("status", "i8"), ("volts_applied", "f8")])
     saturated = int(StatusFlags.SATURATED)
     backend = SimBackend(config)
     with backend:
@@ -33,11 +32,11 @@ def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesig
         for k in range(n):
             sample = backend.read()
             volts = profile.volts_at(k * period)
-            backend.write(volts)
+            backend.write((volts,))
             row = ticks[k]
             row["t_ns"] = sample.t_ns
             row["seq"] = sample.seq
-            row["cart_counts"] = sample.cart_counts
+            row["cart_counts"] = sample.counts[0]
             row["status"] = int(sample.status) | (saturated if backend.saturated else 0)
             row["volts_applied"] = volts
     kind = STEP_KIND if isinstance(design, StepTestDesign) else FRICTION_KIND

@@ -12,6 +12,7 @@ from controllers.linear import LinearFeedback, LqrFeedback, lqr_gain
 from controllers.model import CartPendulumModel
 from controllers.observer import discretize
 from controllers.pipeline import ControlPipeline
+from labd.assembly import build_pipeline
 from labd.config import load_config
 from logs.record import CONTROL_FIELDS
 
@@ -60,4 +61,4 @@ def test_baselines_track_with_antistiction_under_friction(controller: str) -> No
 
 def test_pipeline_builds_every_law() -> None:
     for kind in ("dla", "linear", "lqr"):
-        assert ControlPipeline.from_config(LAB, controller=kind).controller_name == kind
+        assert build_pipeline(LAB, controller=kind).controller_name == kind

@@ -11,6 +11,7 @@ from controllers.base import FIELD_INDEX
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumParams
 from controllers.pipeline import ControlPipeline
+from labd.assembly import build_pipeline
 from hw.sim import SimBackend
 from labd.config import load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
@@ -40,7 +41,7 @@ def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> 
 
 def test_record_layout_and_period() -> None:
     cfg = load_config()
-    pipe = ControlPipeline.from_config(cfg)
+    pipe = build_pipeline(cfg)
     assert pipe.period_s == 1.0 / cfg.loop.rate_hz
     assert isinstance(pipe.record, list) and len(pipe.record) == len(CONTROL_FIELDS)
     assert all(v == 0.0 for v in pipe.record)
@@ -49,12 +50,12 @@ def test_record_layout_and_period() -> None:
 @pytest.mark.parametrize("controller", ["dla", "linear", "lqr"])
 def test_same_inputs_give_bit_identical_records(controller: str) -> None:
     cfg = load_config()
-    a = ControlPipeline.from_config(cfg, controller=controller)
+    a = build_pipeline(cfg, controller=controller)
     kick = ("sim.initial.pendulum_angle_rad=0.02",)
     first = _run(a, 800, kick)
     a.reset()
     again = _run(a, 800, kick)
-    fresh = _run(ControlPipeline.from_config(cfg, controller=controller), 800, kick)
+    fresh = _run(build_pipeline(cfg, controller=controller), 800, kick)
     assert first == again == fresh  # exact equality of every float
     # and the run did something: the cart moved and the law commanded voltage
     x = [r[FIELD_INDEX["x_m"]] for r in first]
@@ -65,7 +66,7 @@ def test_same_inputs_give_bit_identical_records(controller: str) -> None:
 def test_replay_from_logged_inputs_reproduces_the_records() -> None:
     """What replay --rerun does: feed the logged counts and applied volts back in."""
     cfg = load_config()
-    live = ControlPipeline.from_config(cfg)
+    live = build_pipeline(cfg)
     backend = SimBackend(cfg)
     backend.configure(period_s=live.period_s)
     backend.arm()
@@ -82,7 +83,7 @@ def test_replay_from_logged_inputs_reproduces_the_records() -> None:
             prev = applied
     finally:
         backend.close()
-    replay = ControlPipeline.from_config(cfg)
+    replay = build_pipeline(cfg)
     for cart, pend, prev_v, t, rec in log:
         replay.observe(cart, pend, prev_v)
         replay.control(t)
@@ -93,7 +94,7 @@ def test_counts_are_converted_with_the_rig_encoders() -> None:
     cfg = load_config(
         overrides=["rig.encoders.cart_zero_counts=1000", "rig.encoders.pendulum_zero_counts=-20"]
     )
-    pipe = ControlPipeline.from_config(cfg)
+    pipe = build_pipeline(cfg)
     pipe.observe(1000 + 2000, -20 + 1024, 0.0)
     assert pipe.record[FIELD_INDEX["x_m"]] == pytest.approx(0.1)
     assert pipe.record[FIELD_INDEX["theta_rad"]] == pytest.approx(math.pi / 2)
@@ -102,7 +103,7 @@ def test_counts_are_converted_with_the_rig_encoders() -> None:
 def test_antistiction_feedforward_and_observer_input() -> None:
     """The command is law + V_ff; the observer sees the previous applied volts minus the previous V_ff."""
     cfg = load_config()
-    pipe = ControlPipeline.from_config(cfg, controller="linear", antistiction=True)
+    pipe = build_pipeline(cfg, controller="linear", antistiction=True)
     pipe.observe(0, 0, 0.0)
     pipe.observer.initialize([0.0, 0.0, 0.02, 0.0])  # moving forward at 2 cm/s
     pipe.record[FIELD_INDEX["dx_hat_mps"]] = 0.02
@@ -118,7 +119,7 @@ def test_antistiction_feedforward_and_observer_input() -> None:
     ref = pipe.observer
     expect = [sum(ref._f[i][j] * est_before[j] for j in range(4)) + ref._g[i] * (cmd - ff) for i in range(4)]
     assert pipe.observer.estimate == pytest.approx(expect, rel=1e-12, abs=1e-15)
-    off = ControlPipeline.from_config(cfg, antistiction=False)
+    off = build_pipeline(cfg, antistiction=False)
     off.observe(0, 0, 0.0)
     off.control(0.0)
     assert off.record[FIELD_INDEX["volts_antistiction"]] == 0.0 and not off.antistiction
@@ -140,16 +141,16 @@ def test_bad_configuration_is_refused_before_anything_runs(override: str, error:
     if override == "lambda":
         override = "controller.dla.lambda=[0.85, -1.7]"
     with pytest.raises(error, match=match):
-        ControlPipeline.from_config(load_config(overrides=[override]))
+        build_pipeline(load_config(overrides=[override]))
 
 
 def test_unknown_controller_is_refused() -> None:
     with pytest.raises(ConfigError, match="unknown controller"):
-        ControlPipeline.from_config(load_config(), controller="pid")
+        build_pipeline(load_config(), controller="pid")
 
 
 def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
-    pipe = ControlPipeline.from_config(load_config())
+    pipe = build_pipeline(load_config())
     pipe.observe_state(0.0, 1.1, 0.0, 0.0)  # θ ≈ 63°: the (2.19) singularity of the lab constants
     with pytest.raises(ControllerFault, match="singularity"):
         pipe.control(0.0)
@@ -158,7 +159,7 @@ def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
 
 def test_reset_restores_the_initial_controller_state() -> None:
     cfg = load_config(overrides=["controller.dla.coriolis=appendix"])
-    pipe = ControlPipeline.from_config(cfg)
+    pipe = build_pipeline(cfg)
     for k in range(5):
         pipe.observe_state(0.0, 0.002, 0.0, 0.3)
         pipe.control(k * pipe.period_s)
@@ -196,7 +197,7 @@ def test_robust_variant_keeps_kd_in_its_box_where_the_thesis_law_faults() -> Non
 
 @pytest.mark.parametrize("controller", ["dla", "linear", "lqr"])
 def test_non_finite_input_faults_instead_of_commanding_nan(controller: str) -> None:
-    pipe = ControlPipeline.from_config(load_config(), controller=controller)
+    pipe = build_pipeline(load_config(), controller=controller)
     pipe.observe(0, 0, 0.0)
     pipe.control(0.0)
     pipe.observe(10, 1, float("nan"))  # a corrupted applied-voltage value reaches the observer

@@ -258,9 +258,9 @@ def test_chapter3_robust_to_50_percent_pendulum_mass_error(mass_factor: float) -
 
 
 def test_linear_law_leaves_dla_fields_zero() -> None:
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
-    pipe = ControlPipeline.from_config(LAB, controller="linear")
+    pipe = build_pipeline(LAB, controller="linear")
     pipe.observe(100, 3, 0.0)
     pipe.control(0.5)
     assert all(v == 0.0 for v in pipe.record[LAW_FIELDS])

@@ -135,7 +135,7 @@ class ArmCountingSim(SimBackend):
 
 
 def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
     from labd.loop import LoopControl, execute_run
     from logs.ring import TickRing
 
@@ -146,7 +146,7 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
     try:
         with pytest.raises(RunRefused, match=r"5000 Hz is impossible here: the period \(200 µs\) is shorter"):
             execute_run(run, bk, ring, LoopControl(), pipeline=SlowControlPipeline(
-                ControlPipeline.from_config(run.config)))
+                build_pipeline(run.config)))
         assert ArmCountingSim.arms == 0 and ring.produced == 0
     finally:
         bk.close()

@@ -109,7 +109,7 @@ class _NanAt:
 
 
 def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list[Any], float]:
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
     cfg = load_config(overrides=FAST)
     run = resolve_run(cfg, RunSpec(duration_s=2.0, realtime=False, out=tmp_path / "run.mcap"))
@@ -119,7 +119,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
 
     try:
         outcome = execute_run(
-            run, bk, ring, LoopControl(), pipeline=_NanAt(ControlPipeline.from_config(run.config), 100, mode)
+            run, bk, ring, LoopControl(), pipeline=_NanAt(build_pipeline(run.config), 100, mode)
         )
         applied_after = bk.applied_volts
     finally:

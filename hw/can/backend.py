@@ -10,6 +10,8 @@ garbage: counted, flagged BAD_FRAME on the next sample and kept as events, never
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import itertools
 import math
 import time
@@ -175,7 +177,8 @@ class CanBackend(Backend):
         self._tx_armed = False
         self._send_command(0.0)
 
-    def _write(self, volts: float) -> None:
+    def _write(self, command: Sequence[float]) -> None:
+        volts = command[0]
         if self.fault or not self._tx_armed:
             self._send_command(0.0)
             return
@@ -287,7 +290,7 @@ class CanBackend(Backend):
         if self.fault:
             status |= StatusFlags.FAULT
         t_ns = round((self._ext_seq - self._first_ext_seq) * self.period_s * 1e9)
-        return Sample(t_ns, self._ext_seq, cart_counts, self._pend_counts, status)
+        return Sample(t_ns, self._ext_seq, (cart_counts, self._pend_counts), status)
 
     def _drain(self) -> None:
         """Drop what queued up while nobody read (samples of an idle rig); stale by now."""

@@ -183,7 +183,7 @@ class DaqEmulator:
                 st.watchdog_trips += 1
         self._fresh_command = False
         volts = self.output_volts if self.state is proto.DaqState.ARMED else 0.0
-        self.plant.write(volts)
+        self.plant.write((volts,))
         sample = self.plant.read()
         status = StatusFlags(sample.status) & _PASS_THROUGH
         if self.state is proto.DaqState.ARMED:
@@ -198,7 +198,7 @@ class DaqEmulator:
         self._send(
             self.ids.sample,
             proto.pack_sample(
-                self.ids.sample, self._seq, int(status), sample.cart_counts, sample.pendulum_counts
+                self.ids.sample, self._seq, int(status), sample.counts[0], sample.counts[1]
             ),
         )
         self._seq = (self._seq + 1) & 0xFF

@@ -81,10 +81,10 @@ def trajectory_to_spec(request: TrajectoryRunRequest, ctx: RunContext) -> RunSpe
 
 def _check_controllers(config: Any) -> None:
     """Ask the controllers to validate the whole pipeline (trajectory within travel, gains …)."""
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
     try:
-        ControlPipeline.from_config(config)
+        build_pipeline(config)
     except ConfigError:
         raise
     except (ValueError, ArithmeticError) as err:  # a LabError subclass is expected; keep it a 422

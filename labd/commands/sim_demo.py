@@ -131,7 +131,7 @@ def _on_blocks_step(config: LabConfig, volts: float, friction: bool, traces: Tra
     sim.configure(period_s=1.0 / rate, on_blocks=True)
     sim.arm()
     sim.read()
-    sim.write(volts)
+    sim.write((volts,))
     t = np.empty(n)
     v = np.empty(n)
     stuck_until = 0.0

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ValidationError, model_validator
 
 from labd.config._base import Section, q
 from labd.config.control import (
@@ -73,9 +73,77 @@ class LabConfig(Section):
     params: ParamsConfig = ParamsConfig()
     api: ApiConfig = ApiConfig()
 
+    @model_validator(mode="after")
+    def _rig_sections(self) -> LabConfig:
+        """Validate the blocks the rig model owns with the rig's own models (defaults where absent)."""
+        from rigs.registry import rig_class
+
+        if self.rig.model == "lab-cart" and _legacy_force_plant(self.rig.plant):
+            self.rig.__dict__["model"] = "ideal-cart"  # a config from before rig models: the Chapter 3 cart
+        try:
+            cls = rig_class(self.rig.model)
+        except ConfigError as err:
+            raise SectionErrors([str(err)]) from err
+        problems: list[str] = []
+        owned = cls.config_sections()
+        for path, model in owned.items():
+            section, key = path.split(".")
+            holder = getattr(self, section)
+            value = getattr(holder, key)
+            if isinstance(value, model):
+                continue
+            try:
+                holder.__dict__[key] = model.model_validate(value if value is not None else {})
+            except ValidationError as err:
+                problems += [f"{path}.{m}" for m in format_errors(err, model)]
+        for key in ("encoders", "sensors"):
+            if f"rig.{key}" not in owned and getattr(self.rig, key) is not None:
+                problems.append(f"rig.{key}: rig {cls.name} has no such block (its sensors are rig.{cls.sensors_key})")
+        problems += _dimension_problems(self, cls)
+        if problems:
+            raise SectionErrors(problems)
+        return self
+
     def to_toml_dict(self) -> dict[str, Any]:
         """The config as plain data (aliases, no None values), e.g. for logging or TOML output."""
         return _drop_none(self.model_dump(by_alias=True, mode="json"))
+
+
+class SectionErrors(ValueError):
+    """Errors found in a rig-owned block, each already one located line (``rig.plant.a4_n_per_v: …``)."""
+
+    def __init__(self, lines: list[str]) -> None:
+        super().__init__("; ".join(lines))
+        self.lines = lines
+
+
+def _dimension_problems(cfg: LabConfig, cls: Any) -> list[str]:
+    """Blocks whose size follows the rig's axes: one line each, naming the rig, the key and the size."""
+    n = len(cls.axes)
+    axes = ", ".join(a.name for a in cls.axes)
+    out: list[str] = []
+    states = f"2n = {2 * n} values, one per state (positions then rates of {axes})"
+    checks = (
+        ("controller.dla.kdf", len(cfg.controller.dla.kdf), n, f"an {n}×{n} matrix over ({axes})"),
+        ("controller.dla.lambda", len(cfg.controller.dla.lambda_), n, f"{n} values, one per axis ({axes})"),
+        ("observer.poles", len(cfg.observer.poles), 2 * n, states),
+        ("controller.lqr.q_diag", len(cfg.controller.lqr.q_diag), 2 * n, states),
+        ("controller.linear.gains", len(cfg.controller.linear.gains), 2 * n, states),
+    )
+    for key, got, want, what in checks:
+        if got != want:
+            out.append(f"{key}: has {got} values; rig {cls.name} needs {what}")
+    kind = cfg.trajectory.kind
+    if kind not in cls.trajectories:
+        out.append(
+            f"trajectory.kind: {kind!r} is not a trajectory of rig {cls.name} (it takes {', '.join(cls.trajectories)})"
+        )
+    return out
+
+
+def _legacy_force_plant(plant: Any) -> bool:
+    value = plant.get("input") if isinstance(plant, dict) else getattr(plant, "input", None)
+    return value == "force"
 
 
 def config_dir() -> Path:
@@ -162,6 +230,9 @@ def format_errors(err: ValidationError, model: type[BaseModel]) -> list[str]:
         }.get(kind)
         if bound is not None:
             text = f"{value!r} is not {bound.format(**{k: _num(v) for k, v in ctx.items()})}"
+        elif kind == "value_error" and isinstance(ctx.get("error"), SectionErrors):
+            out += ctx["error"].lines
+            continue
         elif kind in {"value_error", "assertion_error"}:
             text = str(ctx.get("error", e["msg"]))
         else:

@@ -48,16 +48,25 @@ class DlaParams(Section):
 
     @model_validator(mode="after")
     def _matrices_positive_definite(self) -> DlaParams:
+        import numpy as np  # the check needs eigenvalues for any n
+
         k = self.kdf
-        if len(k) != 2 or any(len(row) != 2 for row in k):
-            raise ValueError(f"kdf must be a 2×2 matrix, got {k}")
-        if k[0][1] != k[1][0]:
-            raise ValueError(f"kdf must be symmetric: kdf[0][1] = {k[0][1]} ≠ kdf[1][0] = {k[1][0]}")
-        det = k[0][0] * k[1][1] - k[0][1] * k[1][0]
-        if k[0][0] <= 0 or det <= 0:
-            raise ValueError(f"kdf {k} is not positive definite (kdf[0][0] = {k[0][0]}, det = {det:g})")
-        if len(self.lambda_) != 2 or min(self.lambda_) <= 0:
-            raise ValueError(f"lambda {self.lambda_} must be two positive numbers (Λ positive definite, 1/s)")
+        n = len(k)
+        if n == 0 or any(len(row) != n for row in k):
+            raise ValueError(f"kdf must be a square matrix, got {k}")
+        for i in range(n):
+            for j in range(i + 1, n):
+                if k[i][j] != k[j][i]:
+                    raise ValueError(
+                        f"kdf must be symmetric: kdf[{i}][{j}] = {k[i][j]} ≠ kdf[{j}][{i}] = {k[j][i]}"
+                    )
+        eig = np.linalg.eigvalsh(np.asarray(k, dtype=float)) if np.all(np.isfinite(k)) else [np.nan]
+        if not float(np.min(eig)) > 0:
+            raise ValueError(f"kdf {k} is not positive definite (smallest eigenvalue {float(np.min(eig)):g})")
+        if len(self.lambda_) != n or not min(self.lambda_) > 0:
+            raise ValueError(
+                f"lambda {self.lambda_} must be {n} positive numbers, one per axis (Λ positive definite, 1/s)"
+            )
         return self
 
 
@@ -79,7 +88,9 @@ class LqrParams(Section):
 class ControllerConfig(Section):
     """Which law runs, and the constants of each."""
 
-    kind: Literal["dla", "linear", "lqr"] = q("dla", "control law")
+    kind: Literal["dla", "linear", "lqr", "feedforward"] = q(
+        "dla", "control law (feedforward: inverse-dynamics torques without feedback, where the rig has it)"
+    )
     runaway_factor: float = q(
         2.0,
         "fault when |law command| exceeds this × safety.max_volts for runaway_s (runaway detection)",
@@ -101,8 +112,6 @@ class ObserverConfig(Section):
 
     @model_validator(mode="after")
     def _poles_stable(self) -> ObserverConfig:
-        if len(self.poles) != 4:
-            raise ValueError(f"poles needs 4 values (one per state x, θ, ẋ, θ̇), got {len(self.poles)}")
         bad = [p for p in self.poles if not p < 0]
         if bad:
             raise ValueError(f"observer poles {bad} are not stable: every pole must be < 0 (1/s)")
@@ -129,9 +138,11 @@ class AntistictionConfig(Section):
 class TrajectoryConfig(Section):
     """The desired cart trajectory."""
 
-    kind: Literal["cosine", "smooth_step", "min_jerk", "csv"] = q("cosine", "trajectory shape")
+    kind: str = q("cosine", "trajectory shape: one the rig takes (`labd rigs show NAME`)")
     amplitude_m: float = q(0.2, "m: a of x_d = a(1 - cos ωt)")
     omega_radps: float = q(0.25, "rad/s: ω of x_d = a(1 - cos ωt)", gt=0)
+    offset_m: float = q(0.0, "m added to a cosine path (the ball's r_d = a(1 - cos ωt) + offset, (3.4))")
+    radius_m: float = q(10.0, "m: r of a figure-eight path x_d = r sin ωt, y_d = r sin ωt cos ωt (4.6)–(4.7)", gt=0)
     start_m: float = q(0.0, "m (smooth_step, min_jerk)")
     target_m: float = q(0.1, "m (smooth_step, min_jerk)")
     move_s: float = q(2.0, "s (smooth_step, min_jerk)", gt=0)

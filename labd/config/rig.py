@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import model_validator
 
@@ -52,8 +52,15 @@ class LimitParams(Section):
 
 
 class RigConfig(Section):
-    """What the controllers and the loop believe about the rig."""
+    """What the controllers and the loop believe about the rig: which rig model, and its own blocks.
 
-    plant: PlantParams = PlantParams()
-    encoders: EncoderParams = EncoderParams()
-    limits: LimitParams = LimitParams()
+    ``plant``, the sensors block (``encoders`` for the carts, ``sensors`` for other rigs) and ``limits``
+    are validated by the models the rig declares (see ``rigs.base.RigModel``); a block the rig does
+    not have is an error.
+    """
+
+    model: str = q("lab-cart", "rig model name (see `labd rigs`)")
+    plant: Any = None
+    encoders: Any = None
+    sensors: Any = None
+    limits: Any = None

@@ -39,6 +39,9 @@ class SafetyConfig(Section):
     max_sample_gap: int = q(0, "samples a sequence number may skip before a fault", ge=0)
     stop_ramp_s: float = q(0.2, "s: a stop request ramps the command to 0 V over this time", ge=0)
     rest_velocity_mps: float = q(0.005, "m/s: the cart counts as at rest below this (reset)", gt=0)
+    limits: dict[str, float] = q(
+        {}, "axis name → |q| limit in the axis's units, for rigs other than the carts (e.g. {r = 0.35})"
+    )
 
 
 class LogConfig(Section):

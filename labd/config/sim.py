@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import model_validator
 
 from labd.config._base import Section, q
-from labd.config.rig import PlantParams
 
 
 class FrictionParams(Section):
@@ -81,12 +80,15 @@ class InitialState(Section):
 class SimConfig(Section):
     """The embedded default rig: a simulated motor-chain cart with static friction."""
 
-    plant: PlantParams = PlantParams(source="thesis appendix (true plant = rig model by default)")
+    plant: Any = None  # the true plant: the rig's plant model (PlantParams for the carts)
     friction: FrictionParams = FrictionParams()
     amplifier: AmplifierParams = AmplifierParams()
     daq: DaqParams = DaqParams()
-    encoders: SimEncoderParams = SimEncoderParams()
-    initial: InitialState = InitialState()
+    encoders: Any = None  # the sensors' grid offsets and noise (SimEncoderParams for the carts)
+    initial: Any = None  # the plant's state at configure (InitialState for the carts)
+    exact_states: bool = q(
+        False, "bool: the backend reports the plant's exact state (studies of the law alone; sim only)"
+    )
     clock: Literal["simulated", "host"] = q("simulated", "'simulated' (as fast as possible) or 'host'")
     internal_step_s: float = q(
         2.5e-5,

@@ -1,0 +1,50 @@
+"""A rig's tick-record layout, from its axes, inputs and sensors (the rule every rig's names follow).
+
+For each axis ``a`` with position unit ``u`` (``m`` or ``rad``): ``a_u`` (measured), ``a_hat_u`` and
+``da_hat_<vel>`` (observer), ``a_d_u``, ``da_d_<vel>``, ``dda_d_<acc>`` (desired history); then the DLA
+quantities ``kd<ij>`` (upper triangle of K_D, (2.20)), ``s<i>`` (2.4), ``u1`` (2.35), ``u2``, ``f1``
+(F₁ = F_1m s), ``f2`` (2.22), ``s_norm`` and the Lemma 2.1 bound; then per input ``<input>_law``,
+``<input>_antistiction``, ``<input>_cmd``; then what the observer and controller add (their
+``extra_fields``); the loop adds ``<input>_applied``. The cart's names are therefore the ones users'
+scripts have read since the first log (x_m, theta_rad, kd11, volts_applied …).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from logs.record import TickSchema, build_schema
+from rigs.base import RigModel, vector_fields
+
+BOUND_FIELDS = ("s_norm", "bound_c1", "bound_c2", "bound_c3", "bound_delta", "bound_b")
+
+
+def control_fields(rig: RigModel, extra: Sequence[str] = ()) -> tuple[str, ...]:
+    """The control block's names in order (every one a float)."""
+    n, m = rig.n, rig.m
+    out: list[str] = [a.position_field for a in rig.axes]
+    for a in rig.axes:
+        out += a.estimate_fields
+    for a in rig.axes:
+        out += a.desired_fields
+    out += [f"kd{i + 1}{j + 1}" for i in range(n) for j in range(i, n)]
+    out += [f"s{i + 1}" for i in range(n)]
+    out += vector_fields("u1", m)
+    if n > m:
+        out += vector_fields("u2", n - m)
+    out += vector_fields("f1", m) + vector_fields("f2", m)
+    out += BOUND_FIELDS
+    for role in ("law", "antistiction", "cmd"):
+        out += [f"{u.name}_{role}" for u in rig.inputs]
+    out += extra
+    return tuple(out)
+
+
+def tick_schema(rig: RigModel, extra: Sequence[str] = ()) -> TickSchema:
+    """The rig's tick layout, with ``extra`` float fields appended to the control block."""
+    return build_schema(
+        rig=rig.name,
+        counts=[s.field for s in rig.sensors],
+        control=[(name, "f8") for name in control_fields(rig, extra)],
+        applied=[f"{u.name}_applied" for u in rig.inputs],
+    )
