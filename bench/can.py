@@ -59,8 +59,8 @@ def _run_rate(backend: CanBackend, rate_hz: float) -> tuple[int, int]:
     try:
         for k in range(n):
             s = backend.read()
-            pipeline.observe(s.cart_counts, s.pendulum_counts, applied)
-            volts = pipeline.control(k / rate_hz)
+            pipeline.observe((s.counts[0], s.counts[1]), (applied,))
+            (volts,) = pipeline.control(k / rate_hz)
             applied = min(max(volts, -max_v), max_v)
             backend.write(applied)
     finally:

@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from bench.common import Row
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from controllers.dla import cart_law_from_config
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumModel, CartPendulumParams
@@ -168,7 +168,7 @@ def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
     k = [0]
 
     def tick() -> None:
-        pipe.observe(200 + (k[0] & 1), 3, 0.05)
+        pipe.observe((200 + (k[0] & 1), 3), (0.05,))
         pipe.control(k[0] * period)
         k[0] += 1
 

@@ -141,14 +141,13 @@ class Backend(ABC):
         """The safe command: 0 on every input."""
         return (0.0,) * self.n_inputs
 
-    def write(self, command: Sequence[float]) -> None:
-        """Command every input, in the rig's input order and units (DAQ volts, newtons, N·m).
-
-        Refused unless armed.
+    def write(self, command: Sequence[float] | float) -> None:
+        """Command every input, in the rig's input order and units (DAQ volts, newtons, N·m); a rig
+        with one input may be given a plain number. Refused unless armed.
         """
         if self._state is not Lifecycle.ARMED:
             raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
-        self._write(command)
+        self._write(command if isinstance(command, (list, tuple)) else (command,))  # type: ignore[arg-type]
 
     def pop_events(self) -> list[tuple[str, dict[str, Any]]]:
         """Events seen since the last call (bad frames, DAQ status changes) for the run's ``/events``.

@@ -25,7 +25,7 @@ import collections
 import math
 import time
 from collections.abc import Sequence
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -58,19 +58,44 @@ def warm_up_kernel() -> float:
     return _kernel_load_s
 
 
+def _true_plant(config: LabConfig, plant: Any | None) -> Any:
+    """The simulated rig: the given model, else the configured rig with ``sim.plant``'s numbers."""
+    if plant is not None:
+        return plant
+    from rigs.registry import rig_class
+
+    return rig_class(config.rig.model)(config.sim.plant)
+
+
 class SimBackend(Backend):
     """The simulated rig behind the :class:`hw.base.Backend` interface (registered as ``"sim"``)."""
 
     name: ClassVar[str] = "sim"
     supports_on_blocks: ClassVar[bool] = True
 
-    def __init__(self, config: LabConfig) -> None:
+    def __new__(cls, config: LabConfig, plant: Any | None = None, *args: Any) -> SimBackend:
+        """The carts run on their numba kernel; every other rig on :class:`hw.sim_rig.RigSimBackend`."""
+        if cls is SimBackend and getattr(_true_plant(config, plant), "sim_kernel", "") != "cart":
+            from hw.sim_rig import RigSimBackend
+
+            return super().__new__(RigSimBackend)
+        return super().__new__(cls)
+
+    def __init__(self, config: LabConfig, plant: Any | None = None) -> None:
         super().__init__(config)
         sim = config.sim
+        plant = _true_plant(config, plant)
+        self.plant = plant
+        self.n_inputs = plant.m
+        self._n = plant.n
+        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
+        self._internal_step_s = sim.internal_step_s
+        self._delay_ticks = sim.transport_delay_ticks
+        self._exact = sim.exact_states
         self._params = CartPendulumParams.from_config(sim.plant)
         self.model = CartPendulumModel(self._params)
         self.encoder_scale = EncoderScale.from_config(config.rig.encoders)
-        self._force_input = sim.plant.input == "force"
+        self._force_input = plant.inputs[0].unit != "V"
         coupling = self._params.half_ml**2
         inertia_product = self._params.cart_mass_kg * self._params.pendulum_inertia_kgm2
         if inertia_product <= coupling:
@@ -79,11 +104,6 @@ class SimBackend(Backend):
                 f"sim.plant: (a1_kg + a2_kg)·J = {inertia_product:.6g} must exceed (m_p·l/2)² = "
                 f"{coupling:.6g} (kg²·m²): the mass matrix is not positive definite"
             )
-        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
-        self._internal_step_s = sim.internal_step_s
-        self._delay_ticks = sim.transport_delay_ticks
-        self._exact = sim.exact_states
-
         # signal chain constants
         self._daq_lsb_v = 2.0 * sim.daq.range_v / 2**sim.daq.dac_bits
         self._daq_code_max = 2 ** (sim.daq.dac_bits - 1) - 1

@@ -13,6 +13,7 @@ from labd.errors import LabError
 #: modules that add sub-commands; each defines register(subparsers) and sets ``func`` on its parser
 COMMAND_MODULES: list[str] = [
     "labd.commands.config_cmd",
+    "labd.commands.rigs_cmd",
     "labd.commands.daq_cmd",
     "labd.commands.run_cmd",
     "labd.commands.serve_cmd",
@@ -26,7 +27,7 @@ COMMAND_MODULES: list[str] = [
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="labd", description="Hardware-in-the-loop lab service for the inverted pendulum cart."
+        prog="labd", description="Hardware-in-the-loop lab service for underactuated rigs."
     )
     parser.add_argument("--version", action="version", version=f"labd {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

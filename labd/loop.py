@@ -830,6 +830,11 @@ def execute_run(
             f"rate_hz: {run.rate_hz:g} Hz is above what backend {backend.name!r} can pace "
             f"({backend.max_rate_hz:g} Hz)"
         )
+    if cfg.sim.exact_states and backend.name != "sim":
+        raise RunRefused(
+            f"sim.exact_states: only the simulator knows the plant's exact state; backend {backend.name!r} "
+            "measures it (set sim.exact_states = false)"
+        )
     pacing = choose_pacing(cfg.loop.pacing, backend.clock, run.spec.realtime, backend.name)
     if pipeline is None:
         from labd.assembly import build_pipeline

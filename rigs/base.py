@@ -183,6 +183,8 @@ class RigModel(ABC):
     desired_mode: ClassVar[Literal["acceleration", "velocity", "none"]] = "acceleration"
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
+    #: control laws (``controller.kind``) this rig runs
+    controllers: ClassVar[tuple[str, ...]] = ("dla", "linear", "lqr")
     #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``, the true plant),
     #: the sensors block ``[rig.<sensors_key>]``, ``[rig.limits]``; ``[sim.initial]`` and ``[sim.encoders]``
     #: (grid offsets, noise) are generated from the axes and sensors unless the rig gives its own
@@ -384,7 +386,10 @@ class RigModel(ABC):
             a, b = self.linearized()
             lq = controller.lqr
             return LqrStateFeedback(a, b, lq.q_diag, lq.r, period_s, self.specified_indices)
-        raise ConfigError(f"controller.kind: rig {self.name} has no {kind!r} law")
+        raise ConfigError(
+            f"controller.kind: unknown controller {kind!r} for rig {self.name}: choose one of "
+            f"{', '.join(self.controllers)}"
+        )
 
     # --- description -------------------------------------------------------------------------------
     @abstractmethod
@@ -514,6 +519,23 @@ def as_array(values: Sequence[float]) -> FloatArray:
 _GENERATED: dict[tuple[type[RigModel], str], type[Section]] = {}
 
 
+def _publish(cls: type[RigModel], kind: str, model: type[Section]) -> type[Section]:
+    """Name a generated model ``rigs.generated.<rig>__<kind>`` so that configs pickle (spawned processes)."""
+    model.__module__ = "rigs.generated"
+    model.__qualname__ = model.__name__ = f"{cls.name.replace('-', '_')}__{kind}"
+    _GENERATED[(cls, kind)] = model
+    return model
+
+
+def generated_model(attr: str) -> type[Section]:
+    """The generated model ``attr`` names (``<rig>__initial`` or ``<rig>__sensors``), made if needed."""
+    from rigs.registry import rig_class
+
+    rig, _, kind = attr.rpartition("__")
+    cls = rig_class(rig.replace("_", "-"))
+    return _generated_initial(cls) if kind == "initial" else _generated_sim_sensors(cls)
+
+
 def _generated_initial(cls: type[RigModel]) -> type[Section]:
     """``[sim.initial]`` for a rig: each axis's position and velocity, named like its tick fields."""
     from pydantic import create_model
@@ -523,11 +545,12 @@ def _generated_initial(cls: type[RigModel]) -> type[Section]:
     key = (cls, "initial")
     if key not in _GENERATED:
         fields: dict[str, Any] = {}
+        for a in cls.axes:  # positions first, then rates: the order of the state (q, q̇)
+            fields[a.position_field] = (float, q(0.0, a.kind.unit_text[0], allow_inf_nan=False))
         for a in cls.axes:
             u, ut = a.kind.units, a.kind.unit_text
-            fields[a.position_field] = (float, q(0.0, ut[0], allow_inf_nan=False))
             fields[f"d{a.name}_{u[1]}"] = (float, q(0.0, ut[1], allow_inf_nan=False))
-        _GENERATED[key] = create_model(f"{cls.__name__}Initial", __base__=Section, **fields)
+        _publish(cls, "initial", create_model(f"{cls.__name__}Initial", __base__=Section, **fields))
     return _GENERATED[key]
 
 
@@ -545,5 +568,5 @@ def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
         }
         fields["noise_counts_std"] = (float, q(0.0, "counts, standard deviation of added sensor noise", ge=0))
         fields["seed"] = (int, q(0, "integer seed for the noise", ge=0))
-        _GENERATED[key] = create_model(f"{cls.__name__}SimSensors", __base__=Section, **fields)
+        _publish(cls, "sensors", create_model(f"{cls.__name__}SimSensors", __base__=Section, **fields))
     return _GENERATED[key]

@@ -208,6 +208,6 @@ def test_the_emulated_cart_moves_under_a_command_as_the_simulator_does(rig: tupl
     reference.close()
     got = node.samples()
     assert [(c, p & 0xFFFF) for _, _, c, p in got] == [
-        (s.cart_counts, s.pendulum_counts & 0xFFFF) for s in expected
+        (s.counts[0], s.counts[1] & 0xFFFF) for s in expected
     ]
     assert got[-1][2] > 0

@@ -132,7 +132,7 @@ def test_the_watchdog_zeroes_and_latches_when_the_host_stops_sending(
         for _ in range(5):
             s = backend.read()
             backend.write(3.0)
-        assert s.status & StatusFlags.ARMED and s.cart_counts > 0  # 3 V moved the cart
+        assert s.status & StatusFlags.ARMED and s.counts[0] > 0  # 3 V moved the cart
         reads_before_fault = 0
         with pytest.raises(HardwareError, match="the DAQ latched a fault: watchdog"):
             while reads_before_fault < 50:
@@ -143,7 +143,7 @@ def test_the_watchdog_zeroes_and_latches_when_the_host_stops_sending(
         assert all(s.status & StatusFlags.WATCHDOG and s.status & StatusFlags.FAULT for s in after)
         assert not any(s.status & StatusFlags.ARMED for s in after)
         # 0 V: friction has stopped the cart well within the first half second
-        assert len({s.cart_counts for s in after[50:]}) == 1
+        assert len({s.counts[0] for s in after[50:]}) == 1
         # latched: commands with the arm bit do not drive it until re-armed (0 → 1 edge)
         backend.disarm()
         backend.arm()
@@ -184,7 +184,7 @@ def test_bad_crc_and_out_of_sequence_commands_never_move_the_cart(
             forged += 4
         assert all(s.status & StatusFlags.ARMED for s in samples[20:])  # armed by the first write
     # 10 V is 50 N against 4 N of breakaway friction: one accepted frame would have moved the cart
-    assert {(s.cart_counts, s.pendulum_counts) for s in samples} == {(0, 0)}
+    assert {(s.counts[0], s.counts[1]) for s in samples} == {(0, 0)}
     assert seen_bad_frame > 100  # the emulator reported what it ignored
     stats = emulator.stop()
     assert stats["bad_crc"] >= 290
@@ -353,7 +353,7 @@ def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
     assert volts_on_wire[: len(written)] == pytest.approx(written, abs=1e-9)
     assert volts_on_wire[len(written) :] == [0.0]  # disarm: 0 V, then the arm bit clears
     cart_on_wire = [d["CartCounts"] for d in decoded["DAQ_SAMPLE"]]
-    got = [s.cart_counts for s in received]
+    got = [s.counts[0] for s in received]
     start = next(i for i in range(len(cart_on_wire)) if cart_on_wire[i : i + len(got)] == got)
     assert start >= 0
     seqs = [int(d["Seq"]) for d in decoded["DAQ_SAMPLE"]]
@@ -370,7 +370,7 @@ def test_can_fd_carries_the_same_frames_with_bit_rate_switch() -> None:
             for _ in range(200):
                 s = backend.read()
                 backend.write(1.0)
-            assert s.status & StatusFlags.ARMED and s.cart_counts > 0
+            assert s.status & StatusFlags.ARMED and s.counts[0] > 0
             frames = [_next_frame(spy, IDS.command) for _ in range(20)]
         frames += [_next_frame(spy, IDS.sample) for _ in range(20)]
         assert frames and all(m.is_fd and m.bitrate_switch for m in frames)

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from controllers.base import LAW_FIELDS
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from controllers.linear import LinearFeedback, LqrFeedback, lqr_gain
 from controllers.model import CartPendulumModel
 from controllers.observer import discretize
 from controllers.pipeline import ControlPipeline
 from labd.assembly import build_pipeline
 from labd.config import load_config
-from logs.record import CONTROL_FIELDS
+from cart_schema import CONTROL_FIELDS
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

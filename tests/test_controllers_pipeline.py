@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from controllers.base import FIELD_INDEX
+from cart_schema import FIELD_INDEX
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumParams
 from controllers.pipeline import ControlPipeline
@@ -15,7 +15,7 @@ from labd.assembly import build_pipeline
 from hw.sim import SimBackend
 from labd.config import load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
-from logs.record import CONTROL_FIELDS
+from cart_schema import CONTROL_FIELDS
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:
@@ -29,8 +29,8 @@ def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> 
     try:
         for k in range(n):
             s = backend.read()
-            pipe.observe(s.cart_counts, s.pendulum_counts, prev)
-            v = max(-10.0, min(10.0, pipe.control(k * pipe.period_s)))
+            pipe.observe((s.counts[0], s.counts[1]), (prev,))
+            v = max(-10.0, min(10.0, pipe.control(k * pipe.period_s)[0]))
             backend.write(v)
             prev = v
             out.append(list(pipe.record))
@@ -75,17 +75,17 @@ def test_replay_from_logged_inputs_reproduces_the_records() -> None:
     try:
         for k in range(400):
             s = backend.read()
-            live.observe(s.cart_counts, s.pendulum_counts, prev)
-            cmd = live.control(k * live.period_s)
+            live.observe((s.counts[0], s.counts[1]), (prev,))
+            (cmd,) = live.control(k * live.period_s)
             applied = max(-10.0, min(10.0, cmd))
             backend.write(applied)
-            log.append((s.cart_counts, s.pendulum_counts, prev, k * live.period_s, list(live.record)))
+            log.append((s.counts[0], s.counts[1], prev, k * live.period_s, list(live.record)))
             prev = applied
     finally:
         backend.close()
     replay = build_pipeline(cfg)
     for cart, pend, prev_v, t, rec in log:
-        replay.observe(cart, pend, prev_v)
+        replay.observe((cart, pend), (prev_v,))
         replay.control(t)
         assert replay.record == rec
 
@@ -95,7 +95,7 @@ def test_counts_are_converted_with_the_rig_encoders() -> None:
         overrides=["rig.encoders.cart_zero_counts=1000", "rig.encoders.pendulum_zero_counts=-20"]
     )
     pipe = build_pipeline(cfg)
-    pipe.observe(1000 + 2000, -20 + 1024, 0.0)
+    pipe.observe((1000 + 2000, -20 + 1024), (0.0,))
     assert pipe.record[FIELD_INDEX["x_m"]] == pytest.approx(0.1)
     assert pipe.record[FIELD_INDEX["theta_rad"]] == pytest.approx(math.pi / 2)
 
@@ -104,10 +104,10 @@ def test_antistiction_feedforward_and_observer_input() -> None:
     """The command is law + V_ff; the observer sees the previous applied volts minus the previous V_ff."""
     cfg = load_config()
     pipe = build_pipeline(cfg, controller="linear", antistiction=True)
-    pipe.observe(0, 0, 0.0)
+    pipe.observe((0, 0), (0.0,))
     pipe.observer.initialize([0.0, 0.0, 0.02, 0.0])  # moving forward at 2 cm/s
     pipe.record[FIELD_INDEX["dx_hat_mps"]] = 0.02
-    cmd = pipe.control(0.0)
+    (cmd,) = pipe.control(0.0)
     ff = pipe.record[FIELD_INDEX["volts_antistiction"]]
     a = cfg.antistiction
     want = (a.coulomb_pos_n + (a.static_pos_n - a.coulomb_pos_n) * math.exp(-4.0)) / cfg.rig.plant.a4_n_per_v
@@ -115,12 +115,12 @@ def test_antistiction_feedforward_and_observer_input() -> None:
     assert cmd == pipe.record[FIELD_INDEX["volts_law"]] + ff
     # next observe: the model input is applied − V_ff
     est_before = list(pipe.observer.estimate)
-    pipe.observe(0, 0, cmd)
+    pipe.observe((0, 0), (cmd,))
     ref = pipe.observer
     expect = [sum(ref._f[i][j] * est_before[j] for j in range(4)) + ref._g[i] * (cmd - ff) for i in range(4)]
     assert pipe.observer.estimate == pytest.approx(expect, rel=1e-12, abs=1e-15)
     off = build_pipeline(cfg, antistiction=False)
-    off.observe(0, 0, 0.0)
+    off.observe((0, 0), (0.0,))
     off.control(0.0)
     assert off.record[FIELD_INDEX["volts_antistiction"]] == 0.0 and not off.antistiction
 
@@ -151,7 +151,7 @@ def test_unknown_controller_is_refused() -> None:
 
 def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
     pipe = build_pipeline(load_config())
-    pipe.observe_state(0.0, 1.1, 0.0, 0.0)  # θ ≈ 63°: the (2.19) singularity of the lab constants
+    pipe.observe_state((0.0, 1.1), (0.0, 0.0))  # θ ≈ 63°: the (2.19) singularity of the lab constants
     with pytest.raises(ControllerFault, match="singularity"):
         pipe.control(0.0)
     assert all(math.isfinite(v) for v in pipe.record)
@@ -161,7 +161,7 @@ def test_reset_restores_the_initial_controller_state() -> None:
     cfg = load_config(overrides=["controller.dla.coriolis=appendix"])
     pipe = build_pipeline(cfg)
     for k in range(5):
-        pipe.observe_state(0.0, 0.002, 0.0, 0.3)
+        pipe.observe_state((0.0, 0.002), (0.0, 0.3))
         pipe.control(k * pipe.period_s)
     law = pipe.law
     assert (law.kd11, law.kd12, law.kd22) != (40.0, -50.0, 75.0)  # type: ignore[attr-defined]
@@ -198,8 +198,8 @@ def test_robust_variant_keeps_kd_in_its_box_where_the_thesis_law_faults() -> Non
 @pytest.mark.parametrize("controller", ["dla", "linear", "lqr"])
 def test_non_finite_input_faults_instead_of_commanding_nan(controller: str) -> None:
     pipe = build_pipeline(load_config(), controller=controller)
-    pipe.observe(0, 0, 0.0)
+    pipe.observe((0, 0), (0.0,))
     pipe.control(0.0)
-    pipe.observe(10, 1, float("nan"))  # a corrupted applied-voltage value reaches the observer
+    pipe.observe((10, 1), (float("nan"),))  # a corrupted applied-voltage value reaches the observer
     with pytest.raises(ControllerFault, match=r"non-finite|not finite"):
         pipe.control(pipe.period_s)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from labd.config import load_config
 
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # DESIGN §4: what the robust variant needs under friction

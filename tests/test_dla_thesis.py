@@ -9,13 +9,13 @@ import pytest
 from dla_appendix_code import appendix_dla
 
 from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from controllers.dla import DlaLaw, cart_law_from_config
 from controllers.dla_cart import CartDla, radial_kd_scale
 from controllers.model import CartPendulumModel, CartPendulumParams
 from labd.config import config_dir, load_config
 from labd.errors import ControllerFault
-from logs.record import CONTROL_FIELDS
+from cart_schema import CONTROL_FIELDS
 
 LAB = load_config()
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)
@@ -261,7 +261,7 @@ def test_linear_law_leaves_dla_fields_zero() -> None:
     from labd.assembly import build_pipeline
 
     pipe = build_pipeline(LAB, controller="linear")
-    pipe.observe(100, 3, 0.0)
+    pipe.observe((100, 3), (0.0,))
     pipe.control(0.5)
     assert all(v == 0.0 for v in pipe.record[LAW_FIELDS])
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import math
 import sys
 import textwrap
@@ -38,10 +40,10 @@ class RecordingBackend(Backend):
 
     def _read(self) -> Sample:
         self._seq += 1
-        return Sample(self._seq, self._seq, 0, 0, StatusFlags.OK)
+        return Sample(self._seq, self._seq, (0, 0), StatusFlags.OK)
 
-    def _write(self, volts: float) -> None:
-        self.outputs.append(volts)
+    def _write(self, command: Sequence[float]) -> None:
+        self.outputs.append(command[0])
 
     def _close(self) -> None:
         self.closed_count += 1
@@ -129,10 +131,10 @@ def test_third_party_backend_through_the_entry_point_group(
                     return Clock.HOST
 
                 def _read(self):
-                    return Sample(0, 0, 0, 0, StatusFlags.OK)
+                    return Sample(0, 0, (0, 0), StatusFlags.OK)
 
-                def _write(self, volts):
-                    self.last_volts = volts
+                def _write(self, command):
+                    self.last_volts = command[0]
 
                 def _close(self):
                     pass

@@ -7,16 +7,9 @@ import pytest
 from google.protobuf import descriptor_pb2
 
 from labd.errors import LogError
-from logs.record import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
-from logs.tickcodec import (
-    TICK_MESSAGE_SIZE,
-    TICK_SCHEMA_DATA,
-    decode_fixed,
-    decode_generic,
-    encode_ticks,
-    tick_message_class,
-    tick_proto_source,
-)
+from cart_schema import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
+from cart_schema import TICK_MESSAGE_SIZE, TICK_SCHEMA_DATA
+from logs.tickcodec import decode_fixed, decode_generic, encode_ticks, tick_message_class, tick_proto_source
 
 
 def _records(n: int) -> np.ndarray:
@@ -41,14 +34,14 @@ def test_the_schema_is_a_descriptor_set_with_every_tick_field_in_order() -> None
         descriptor_pb2.FieldDescriptorProto.TYPE_SFIXED64: "i8",
     }
     assert [types[fld.type] for fld in msg.field] == [kind for _, kind in TICK_FIELDS]
-    assert "optional sfixed64 t_ns = 1;" in tick_proto_source()
+    assert "optional sfixed64 t_ns = 1;" in tick_proto_source(TICK_FIELDS)
 
 
 def test_encoding_is_byte_identical_to_the_official_protobuf_serializer() -> None:
     recs = _records(50)
     data = encode_ticks(recs)
     assert len(data) == 50 * TICK_MESSAGE_SIZE
-    cls = tick_message_class()
+    cls = tick_message_class(TICK_FIELDS)
     for k in range(50):
         msg = cls(**{name: recs[name][k].item() for name in TICK_FIELD_NAMES})
         assert msg.SerializeToString() == data[k * TICK_MESSAGE_SIZE : (k + 1) * TICK_MESSAGE_SIZE]
@@ -59,20 +52,20 @@ def test_encoding_is_byte_identical_to_the_official_protobuf_serializer() -> Non
 def test_fixed_decode_round_trips_bit_for_bit() -> None:
     recs = _records(200)
     wire = np.frombuffer(encode_ticks(recs), dtype=np.uint8).reshape(200, TICK_MESSAGE_SIZE)
-    out = decode_fixed(wire)
+    out = decode_fixed(wire, TICK_FIELDS)
     assert out is not None and out.tobytes() == recs.tobytes()
 
 
 def test_messages_in_another_layout_decode_through_the_generic_path() -> None:
-    cls = tick_message_class()
+    cls = tick_message_class(TICK_FIELDS)
     sparse = cls(t_ns=123, volts_applied=-1.5).SerializeToString()  # absent fields are 0
     assert len(sparse) != TICK_MESSAGE_SIZE
     wire = np.frombuffer(sparse.ljust(TICK_MESSAGE_SIZE, b"\0"), dtype=np.uint8).reshape(1, -1)
-    assert decode_fixed(wire) is None  # not the canonical layout: refused, not misread
-    out = decode_generic([sparse])
+    assert decode_fixed(wire, TICK_FIELDS) is None  # not the canonical layout: refused, not misread
+    out = decode_generic([sparse], TICK_FIELDS)
     assert out["t_ns"][0] == 123 and out["volts_applied"][0] == -1.5 and out["x_m"][0] == 0.0
     with pytest.raises(LogError, match=r"not a valid labd\.Tick"):
-        decode_generic([b"\xff\xff\xff"])
+        decode_generic([b"\xff\xff\xff"], TICK_FIELDS)
 
 
 def test_a_log_written_by_another_tool_with_the_reference_writer_reads_back(tmp_path) -> None:
@@ -81,7 +74,7 @@ def test_a_log_written_by_another_tool_with_the_reference_writer_reads_back(tmp_
 
     from logs.reader import open_log
 
-    cls = tick_message_class()
+    cls = tick_message_class(TICK_FIELDS)
     recs = _records(30)
     path = tmp_path / "foreign.mcap"
     with open(path, "wb") as f:

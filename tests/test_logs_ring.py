@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from labd.errors import LogError
-from logs.record import TICK_DTYPE, TICK_FIELDS
+from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELDS
 from logs.ring import TickRing, capacity_for
 
 
@@ -28,7 +28,7 @@ def _expected(ks: range) -> np.ndarray:
 
 @pytest.fixture
 def ring() -> TickRing:
-    r = TickRing.create(64)
+    r = TickRing.create(64, CART_SCHEMA)
     yield r
     r.close()
     r.unlink()
@@ -100,7 +100,7 @@ def test_capacity_for_holds_seconds_of_ticks() -> None:
     assert capacity_for(5000.0, 4.0) == 20001
     assert capacity_for(10.0) == 4096
     with pytest.raises(LogError):
-        TickRing.create(3)
+        TickRing.create(3, CART_SCHEMA)
 
 
 def test_attach_to_a_missing_ring_is_a_log_error() -> None:
@@ -109,12 +109,12 @@ def test_attach_to_a_missing_ring_is_a_log_error() -> None:
 
 
 def test_a_producer_in_another_process_hands_over_every_tick_and_is_seen_to_exit() -> None:
-    ring = TickRing.create(256)
+    ring = TickRing.create(256, CART_SCHEMA)
     try:
         code = textwrap.dedent(
             f"""
             from logs.ring import TickRing
-            from logs.record import TICK_FIELDS
+            from cart_schema import TICK_FIELDS
             r = TickRing.attach({ring.name!r})
             for k in range(1000):
                 while r.backlog >= r.capacity:

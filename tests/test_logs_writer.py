@@ -27,7 +27,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from labd.cli import main as labd_main
 from labd.errors import LogError
 from logs.reader import open_log
-from logs.record import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
+from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 from logs.ring import TickRing
 from logs.writer import check_log_path, start_writer_process
 
@@ -65,7 +65,7 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
 def test_round_trip_through_the_reference_mcap_reader_and_protobuf_decoder(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     recs = _records(3000)
-    ring = TickRing.create(1024)
+    ring = TickRing.create(1024, CART_SCHEMA)
     try:
         writer = start_writer_process(
             path, ring, metadata={"run_id": "r-1", "rate_hz": 1000.0}, config=CONFIG, params=PARAMS
@@ -161,7 +161,7 @@ def test_an_unwritable_path_is_refused_before_any_process_starts(tmp_path: Path)
         check_log_path(tmp_path)
     with pytest.raises(LogError, match="not enough disk space"):
         check_log_path(tmp_path / "huge.mcap", expected_ticks=10**15)
-    ring = TickRing.create(64)
+    ring = TickRing.create(64, CART_SCHEMA)
     try:
         with pytest.raises(LogError):
             start_writer_process(blocker / "run.mcap", ring, metadata={}, config=CONFIG)
@@ -175,9 +175,9 @@ _PRODUCER = textwrap.dedent(
     import json, sys, time
     from logs.ring import TickRing
     from logs.writer import start_writer_process
-    from logs.record import TICK_FIELDS
+    from cart_schema import TICK_FIELDS
     path, rate = sys.argv[1], float(sys.argv[2])
-    ring = TickRing.create(8192)
+    ring = TickRing.create(8192, CART_SCHEMA)
     w = start_writer_process(path, ring, metadata={"run_id": "doomed"}, config={"log": {}})
     print(json.dumps({"writer": w.pid, "ring": ring.name}), flush=True)
     ring.push_event("run_start", {})
@@ -241,7 +241,7 @@ _ATTACHED_PRODUCER = textwrap.dedent(
     """
     import sys, time
     from logs.ring import TickRing
-    from logs.record import TICK_FIELDS
+    from cart_schema import TICK_FIELDS
     ring = TickRing.attach(sys.argv[1])
     row = [0 if t == "i8" else 0.0 for _, t in TICK_FIELDS]
     k = 0
@@ -258,7 +258,7 @@ _ATTACHED_PRODUCER = textwrap.dedent(
 
 def test_when_the_loop_dies_under_a_live_run_manager_its_summary_is_the_one_written(tmp_path: Path) -> None:
     path = tmp_path / "loop-died.mcap"
-    ring = TickRing.create(8192)
+    ring = TickRing.create(8192, CART_SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={}, config=CONFIG)
         proc = subprocess.Popen([sys.executable, "-c", _ATTACHED_PRODUCER, ring.name], stdout=subprocess.PIPE)
@@ -283,7 +283,7 @@ def test_when_the_loop_dies_under_a_live_run_manager_its_summary_is_the_one_writ
 def test_a_killed_writer_leaves_complete_chunks_that_logs_recover_rebuilds(tmp_path: Path, capsys) -> None:
     path = tmp_path / "writer-killed.mcap"
     recs = _records(6000, seed=2)
-    ring = TickRing.create(8192)
+    ring = TickRing.create(8192, CART_SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={"run_id": "w"}, config=CONFIG, params=PARAMS)
         ring.push_event("run_start", {})
@@ -322,7 +322,7 @@ def test_a_killed_writer_leaves_complete_chunks_that_logs_recover_rebuilds(tmp_p
 def test_a_disk_full_during_the_run_is_reported_and_what_was_written_stays_readable(tmp_path: Path) -> None:
     path = tmp_path / "full.mcap"
     recs = _records(8000, seed=3)
-    ring = TickRing.create(8192)
+    ring = TickRing.create(8192, CART_SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={}, config=CONFIG)
         # the writer process may grow the file by ~300 kB more, then every write fails (EFBIG),
@@ -357,7 +357,7 @@ def test_a_disk_full_during_the_run_is_reported_and_what_was_written_stays_reada
 def test_info_prints_channels_counts_duration_and_summary(tmp_path: Path, capsys) -> None:
     path = tmp_path / "info.mcap"
     recs = _records(500)
-    ring = TickRing.create(1024)
+    ring = TickRing.create(1024, CART_SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={"run_id": "info-1"}, config=CONFIG)
         _push_all(ring, recs)
@@ -403,7 +403,7 @@ def test_files_that_are_not_labd_logs_say_so(tmp_path: Path, capsys) -> None:
 
 def test_the_writer_process_ignores_ctrl_c_and_finishes_on_sigterm(tmp_path: Path) -> None:
     path = tmp_path / "term.mcap"
-    ring = TickRing.create(1024)
+    ring = TickRing.create(1024, CART_SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={}, config=CONFIG)
         _push_all(ring, _records(300))

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+from cart_schema import CART_SCHEMA
 import pickle
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from hw.sim import SimBackend
 from labd.config import load_config
 from labd.errors import ConfigError, LogError
@@ -18,7 +21,7 @@ from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_r
 from logs.reader import open_log
 
 
-def test_fast_run_logs_every_tick_and_matches_the_closed_loop_simulation(tmp_path: Path) -> None:
+def test_fast_run_logs_every_tick_and_matches_the_study_simulation(tmp_path: Path) -> None:
     cfg = load_config()
     result = run_in_process(cfg, RunSpec(duration_s=4.0, realtime=False, out=tmp_path / "fast.mcap"))
     assert result.state is RunState.DONE
@@ -30,13 +33,15 @@ def test_fast_run_logs_every_tick_and_matches_the_closed_loop_simulation(tmp_pat
     np.testing.assert_array_equal(ticks["seq"], np.arange(1600))
     np.testing.assert_array_equal(ticks["t_ns"], np.round(np.arange(1600) * 2.5e6).astype(np.int64))
     assert np.all(ticks["fault"] == 0)
-    # the controllers' own closed-loop simulation (sim + pipeline + clamp) gives the same run
+    # the studies' simulation drives the same tick (labd.simulate runs execute_run): the same run, bit
+    # for bit, with the plant's true state beside it (within one encoder count of the measured x)
     ref = simulate(cfg, duration_s=4.0)
-    np.testing.assert_allclose(ticks["volts_applied"][:-1], ref.volts_applied[:-1], rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(ticks["volts_applied"], ref.volts_applied)
+    np.testing.assert_array_equal(ticks["x_m"], ref.field("x_m"))
+    np.testing.assert_array_equal(ticks["x_d_m"], ref.field("x_d_m"))
+    assert np.max(np.abs(ref.x_m - ticks["x_m"])) <= 1 / cfg.rig.encoders.cart_counts_per_m
     # a run that ends normally commands 0 V on its last tick, so the log shows the rig left safe
-    assert ticks["volts_applied"][-1] == 0.0 and ref.volts_applied[-1] != 0.0
-    np.testing.assert_allclose(ticks["x_m"], ref.field("x_m"), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(ticks["x_d_m"], ref.field("x_d_m"), rtol=0, atol=1e-12)
+    assert ticks["volts_applied"][-1] == 0.0 and np.any(ticks["volts_applied"][:-1] != 0.0)
     # and the summary figures are the log's
     err = ticks["x_m"] - ticks["x_d_m"]
     assert s["rms_tracking_error_m"] == pytest.approx(float(np.sqrt(np.mean(err**2))), rel=1e-12)
@@ -111,19 +116,22 @@ class SlowControlPipeline:
         self.inner = inner
         self.record = inner.record  # type: ignore[attr-defined]
 
+    def __getattr__(self, name: str) -> Any:  # layout, m, observe_state …: the real pipeline's
+        return getattr(self.inner, name)
+
     def reset(self) -> None:
         self.inner.reset()  # type: ignore[attr-defined]
 
-    def observe(self, c: int, p: int, v: float) -> None:
-        self.inner.observe(c, p, v)  # type: ignore[attr-defined]
+    def observe(self, counts: Any, applied: Any) -> None:
+        self.inner.observe(counts, applied)  # type: ignore[attr-defined]
 
-    def control(self, t_s: float) -> float:
+    def control(self, t_s: float) -> list[float]:
         import time
 
         t_end = time.perf_counter() + 400e-6
         while time.perf_counter() < t_end:
             pass
-        v: float = self.inner.control(t_s)  # type: ignore[attr-defined]
+        v: list[float] = self.inner.control(t_s)  # type: ignore[attr-defined]
         return v
 
 
@@ -142,7 +150,7 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
     cfg = load_config()
     run = resolve_run(cfg, RunSpec(duration_s=1.0, rate_hz=5000.0, realtime=True, out=tmp_path / "r.mcap"))
     bk = ArmCountingSim(run.config)
-    ring = TickRing.create(4096)
+    ring = TickRing.create(4096, CART_SCHEMA)
     try:
         with pytest.raises(RunRefused, match=r"5000 Hz is impossible here: the period \(200 µs\) is shorter"):
             execute_run(run, bk, ring, LoopControl(), pipeline=SlowControlPipeline(

@@ -8,7 +8,7 @@ import control
 import numpy as np
 import pytest
 
-from controllers.closed_loop import simulate
+from labd.simulate import simulate
 from controllers.model import CartPendulumModel
 from controllers.observer import MEASUREMENT_MATRIX, LuenbergerObserver, discretize
 from labd.config import load_config

@@ -17,7 +17,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from labd.cli import main as labd_main
 from logs.reader import open_log
-from logs.record import CONTROL_FIELDS, TICK_FIELD_NAMES
+from cart_schema import CONTROL_FIELDS, TICK_FIELD_NAMES
 from logs.replay import rerun
 
 DURATION_S = 3.0

@@ -91,19 +91,22 @@ class _NanAt:
         self.inner, self.k, self.mode, self.n = inner, k, mode, 0
         self.record = inner.record
 
+    def __getattr__(self, name: str) -> Any:  # layout, m, observe_state …: the real pipeline's
+        return getattr(self.inner, name)
+
     def reset(self) -> None:
         self.inner.reset()
         self.n = 0
 
-    def observe(self, c: int, p: int, v: float) -> None:
-        self.inner.observe(c, p, v)
+    def observe(self, counts: Any, applied: Any) -> None:
+        self.inner.observe(counts, applied)
 
-    def control(self, t_s: float) -> float:
+    def control(self, t_s: float) -> list[float]:
         self.n += 1
-        v: float = self.inner.control(t_s)
+        v: list[float] = self.inner.control(t_s)
         if self.n > self.k:
             if self.mode == "nan":
-                return math.nan
+                return [math.nan]
             raise ControllerFault("singular K_D")
         return v
 
@@ -162,7 +165,7 @@ class GapSim(SimBackend):
     def _read(self) -> Sample:
         s = super()._read()
         if s.seq >= 150:
-            return Sample(s.t_ns, s.seq + 1, s.cart_counts, s.pendulum_counts, s.status)
+            return Sample(s.t_ns, s.seq + 1, (s.counts[0], s.counts[1]), s.status)
         return s
 
 
@@ -172,7 +175,7 @@ class WatchdogSim(SimBackend):
     def _read(self) -> Sample:
         s = super()._read()
         if s.seq >= 120:
-            return Sample(s.t_ns, s.seq, s.cart_counts, s.pendulum_counts, s.status | StatusFlags.WATCHDOG)
+            return Sample(s.t_ns, s.seq, (s.counts[0], s.counts[1]), s.status | StatusFlags.WATCHDOG)
         return s
 
 
@@ -297,25 +300,34 @@ def test_safety_monitor_clamp_slew_and_latch() -> None:
     cfg = LabConfig()
     cfg.safety.max_volts = 10.0
     cfg.safety.slew_v_per_s = 4000.0
-    mon = SafetyMonitor(cfg.safety, period_s=1e-3, balancing=True)
-    assert mon.limit(3.0, 0.0) == 3.0 and mon.saturated == 0
-    assert mon.limit(12.0, 0.0) == 7.0 and mon.saturated == 1  # slew: +4 V per ms
-    assert mon.limit(12.0, 0.0) == 10.0 and mon.saturated == 1  # clamp
-    assert mon.limit(-12.0, 0.0) == 6.0  # slew going down too
-    assert mon.check_state(0.2, 1.0, 0.0, 0.0) == 0  # stops at 0.2 + 1/6 = 0.367 m
-    assert mon.check_state(0.3, 1.0, 0.0, 0.1) == FaultCode.TRAVEL_LIMIT  # would stop at 0.467 m
-    assert mon.limit(5.0, 0.1) == 0.0  # latched: 0 V whatever the command
-    assert mon.check_state(0.0, 0.0, 0.7, 0.2) == FaultCode.TRAVEL_LIMIT  # first fault stays
+    mon = _cart_monitor(cfg, balancing=True)
+    assert mon.limit([3.0], 0.0) == [3.0] and mon.saturated == 0
+    assert mon.limit([12.0], 0.0) == [7.0] and mon.saturated == 1  # slew: +4 V per ms
+    assert mon.limit([12.0], 0.0) == [10.0] and mon.saturated == 1  # clamp
+    assert mon.limit([-12.0], 0.0) == [6.0]  # slew going down too
+    assert mon.check_state((0.2, 0.0), (1.0, 0.0), 0.0) == 0  # stops at 0.2 + 1/6 = 0.367 m
+    assert mon.check_state((0.3, 0.0), (1.0, 0.0), 0.1) == FaultCode.TRAVEL_LIMIT  # would stop at 0.467 m
+    assert mon.limit([5.0], 0.1) == [0.0]  # latched: 0 V whatever the command
+    assert mon.check_state((0.0, 0.7), (0.0, 0.0), 0.2) == FaultCode.TRAVEL_LIMIT  # first fault stays
     assert mon.fault is not None and mon.fault.t_s == 0.1
 
 
 def test_pendulum_limit_only_in_balancing_runs() -> None:
     cfg = LabConfig()
-    assert SafetyMonitor(cfg.safety, period_s=1e-3, balancing=False).check_state(0.0, 0.0, 3.0, 0.0) == 0
+    assert _cart_monitor(cfg, balancing=False).check_state((0.0, 3.0), (0.0, 0.0), 0.0) == 0
     assert (
-        SafetyMonitor(cfg.safety, period_s=1e-3, balancing=True).check_state(0.0, 0.0, -0.61, 0.0)
+        _cart_monitor(cfg, balancing=True).check_state((0.0, -0.61), (0.0, 0.0), 0.0)
         == FaultCode.PENDULUM_LIMIT
     )
+
+
+def _cart_monitor(cfg: LabConfig, *, balancing: bool) -> SafetyMonitor:
+    from labd.safety import guards_for
+    from rigs.cart import LabCartRig
+
+    rig = LabCartRig(cfg.rig.plant)
+    guards = guards_for(rig, cfg.safety, balancing=balancing)
+    return SafetyMonitor(cfg.safety, period_s=1e-3, guards=guards, n_axes=2, n_inputs=1)
 
 
 @pytest.mark.realtime

@@ -127,8 +127,8 @@ def test_encoder_counts_are_floored_with_zero_and_grid_offset() -> None:
     for x, th, cart, pend in cases:
         sim.set_state([x, th, 0.0, 0.0])
         s = sim.read()
-        assert (s.cart_counts, s.pendulum_counts) == (cart, pend)
-        assert isinstance(s.cart_counts, int) and isinstance(s.pendulum_counts, int)
+        assert (s.counts[0], s.counts[1]) == (cart, pend)
+        assert isinstance(s.counts[0], int) and isinstance(s.counts[1], int)
 
 
 def test_encoder_quantisation_is_exact_against_integer_arithmetic() -> None:
@@ -143,10 +143,10 @@ def test_encoder_quantisation_is_exact_against_integer_arithmetic() -> None:
         th = (int(n_pend) + frac - 0.5) * 2 * math.pi / 4096  # after +0.5: n + frac
         sim.set_state([x, th, 0.0, 0.0])
         s = sim.read()
-        assert s.cart_counts == n_cart
-        assert s.pendulum_counts == n_pend
-        assert abs(scale.cart_position_m(s.cart_counts) - x) < 1 / 20000
-        assert abs(scale.pendulum_angle_rad(s.pendulum_counts) - th) <= 0.5 * 2 * math.pi / 4096
+        assert s.counts[0] == n_cart
+        assert s.counts[1] == n_pend
+        assert abs(scale.cart_position_m(s.counts[0]) - x) < 1 / 20000
+        assert abs(scale.pendulum_angle_rad(s.counts[1]) - th) <= 0.5 * 2 * math.pi / 4096
 
 
 def test_encoder_noise_is_seeded() -> None:
@@ -154,7 +154,7 @@ def test_encoder_noise_is_seeded() -> None:
         sim = make_sim(["sim.encoders.noise_counts_std=3.0", f"sim.encoders.seed={seed}"])
         sim.configure(period_s=0.001)
         sim.set_state([0.01, 0.0, 0.0, 0.0])  # 200 counts
-        return np.array([sim.read().cart_counts for _ in range(2000)])
+        return np.array([sim.read().counts[0] for _ in range(2000)])
 
     a, b, c = counts(1), counts(1), counts(2)
     np.testing.assert_array_equal(a, b)

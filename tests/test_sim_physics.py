@@ -169,7 +169,7 @@ def test_on_blocks_from_the_config_locks_the_pendulum() -> None:
     _, x = run_ticks(sim, 400)
     last = sim.read()
     assert last.status & StatusFlags.ON_BLOCKS
-    assert last.pendulum_counts == first.pendulum_counts  # locked
+    assert last.counts[1] == first.counts[1]  # locked
     assert np.all(x[:, 1] == 0.2) and np.all(x[:, 3] == 0.0)
     assert x[-1, 0] > 0.1  # the drive turned
     sim.close()

@@ -35,7 +35,7 @@ class NoBlocksBackend(Backend):
         return Clock.HOST
 
     def _read(self) -> Sample:  # pragma: no cover
-        return Sample(0, 0, 0, 0, StatusFlags.OK)
+        return Sample(0, 0, (0, 0), StatusFlags.OK)
 
     def _write(self, volts: float) -> None:  # pragma: no cover
         raise AssertionError("nothing may move")

@@ -62,6 +62,20 @@ def open_bus(cfg: CanConfig, *, who: str = "can") -> can.BusABC:
         ) from err
 
 
+def check_rig_fits(rig_name: str) -> None:
+    """The DAQ's frames carry two quadrature encoders and one DAQ voltage (docs/can.md): refuse other rigs."""
+    from rigs.registry import rig_class
+
+    cls = rig_class(rig_name)
+    kinds = [s.kind for s in cls.sensors]
+    units = [u.unit for u in cls.inputs]
+    if kinds != ["encoder", "encoder"] or units != ["V"]:
+        raise ConfigError(
+            f"backend 'can': rig {rig_name} has sensors {kinds} and inputs {units}; the DAQ protocol "
+            "(hw/can/daq.dbc) carries two encoders and one DAQ voltage (docs/can.md): use backend 'sim'"
+        )
+
+
 class CanBackend(Backend):
     """The lab's DAQ board over CAN (or python-can's serial framings), paced by the DAQ's clock."""
 
@@ -71,6 +85,7 @@ class CanBackend(Backend):
     def __init__(self, config: LabConfig) -> None:
         super().__init__(config)
         self.cfg = config.can
+        check_rig_fits(config.rig.model)
         if config.safety.max_volts > proto.VOLTS_MAX:
             raise ConfigError(
                 f"safety.max_volts: {config.safety.max_volts} is beyond what the command frame carries "

@@ -34,6 +34,24 @@ class PlantParams(Section):
         return self
 
 
+class IdealCartPlant(PlantParams):
+    """(3.1) of Chapter 3 with Table 3.1's constants: an ideal force input, no drive, no damping."""
+
+    source: str = q(
+        "thesis Chapter 3, Table 3.1 (J = m l²/3 = 0.245 kg m², not the table's 0.4: docs/controllers.md)",
+        "text: where these numbers come from",
+    )
+    pendulum_mass_kg: float = q(1.5, "kg", gt=0)
+    pendulum_length_m: float = q(0.7, "m", gt=0)
+    gravity_mps2: float = q(9.81, "m/s^2", gt=0)
+    a1_kg: float = q(5.0, "kg: total mass of pendulum and cart (m̄)", ge=0)
+    a2_kg: float = q(0.0, "kg", ge=0)
+    a3_ns_per_m: float = q(0.0, "N*s/m: no damping in (3.1)", ge=0)
+    a4_n_per_v: float = q(1.0, "N per unit of input: 1 for an ideal force", gt=0)
+    pendulum_inertia_kgm2: float | None = q(0.245, "kg*m^2 about the pivot", gt=0)
+    input: Literal["voltage", "force"] = q("force", "'force': u is newtons (Chapter 3)")
+
+
 class EncoderParams(Section):
     """Quadrature encoders: resolution and the count that means zero (upright, centre of travel)."""
 

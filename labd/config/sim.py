@@ -77,6 +77,21 @@ class InitialState(Section):
     pendulum_rate_radps: float = q(0.0, "rad/s")
 
 
+class Disturbance(Section):
+    """A generalised force on one axis over a time window (a push): N on a linear axis, N·m on an angle."""
+
+    axis: str = q("x", "axis name (see `labd rigs show`)")
+    start_s: float = q(0.0, "s since the run started", ge=0, allow_inf_nan=False)
+    end_s: float = q(0.0, "s since the run started", ge=0, allow_inf_nan=False)
+    value: float = q(0.0, "N or N·m (the axis's generalised-force unit)", allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _window(self) -> Disturbance:
+        if self.end_s < self.start_s:
+            raise ValueError(f"end_s {self.end_s} is before start_s {self.start_s} (s)")
+        return self
+
+
 class SimConfig(Section):
     """The embedded default rig: a simulated motor-chain cart with static friction."""
 
@@ -86,6 +101,7 @@ class SimConfig(Section):
     daq: DaqParams = DaqParams()
     encoders: Any = None  # the sensors' grid offsets and noise (SimEncoderParams for the carts)
     initial: Any = None  # the plant's state at configure (InitialState for the carts)
+    disturbances: list[Disturbance] = q([], "generalised forces per axis over time windows")
     exact_states: bool = q(
         False, "bool: the backend reports the plant's exact state (studies of the law alone; sim only)"
     )

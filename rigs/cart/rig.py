@@ -20,8 +20,8 @@ from controllers.observer import LuenbergerObserver
 from controllers.trajectory import SingleAxis, trajectory_from_config, validate_trajectory
 from hw.encoders import EncoderScale, SensorScale
 from labd.config._base import Section
-from labd.config.rig import EncoderParams, LimitParams, PlantParams
-from labd.config.sim import InitialState
+from labd.config.rig import EncoderParams, IdealCartPlant, LimitParams, PlantParams
+from labd.config.sim import InitialState, SimEncoderParams
 from rigs.base import (
     Axis,
     AxisKind,
@@ -62,8 +62,11 @@ class LabCartRig(RigModel):
     sensors_model: ClassVar[type[Section]] = EncoderParams
     limits_model: ClassVar[type[Section]] = LimitParams
     initial_model: ClassVar[type[Section]] = InitialState
+    sim_sensors_model: ClassVar[type[Section]] = SimEncoderParams
     #: the config key of the sensors block (the cart's has always been [rig.encoders])
     sensors_key = "encoders"
+    #: the simulator runs the cart on its own numba kernel (hw._plant), not the generic RK4
+    sim_kernel = "cart"
 
     def __init__(self, plant: Section, coriolis: str = "physical") -> None:
         assert isinstance(plant, PlantParams)
@@ -220,3 +223,4 @@ class IdealCartRig(LabCartRig):
     title = "ideal-force inverted pendulum cart (Chapter 3; newtons)"
     source = "thesis Chapter 3, (3.1), Tables 3.1–3.2"
     inputs = (Input("force_n", "N", "x", "force on the cart"),)
+    plant_model = IdealCartPlant

@@ -1,25 +1,27 @@
-"""A plain closed-loop simulation: SimBackend on the simulated clock + ControlPipeline + voltage clamp.
+"""Closed-loop simulation for studies: a whole run through the loop on the simulated clock, in memory.
 
-The seed of the loop's fast mode, and what the controller tests and ``make bench`` run. Each tick:
-read the encoders, ``observe`` (driven by the previous applied voltage), ``control``, clamp to
-±``safety.max_volts``, write. A ControllerFault ends the run at 0 V and is reported in the result
-(``fault``), not raised, so that studies can count failures.
+What the controller tests and ``make bench`` run, with the plant's true state beside every tick. It is
+:func:`labd.loop.execute_run` itself (the same tick, safety, clamp and slew as any run), so a study and
+a run cannot disagree. A fault ends the run at 0 V and is reported in the result (``fault``), not
+raised, so that studies can count failures.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from controllers.base import FIELD_INDEX
-from controllers.pipeline import ControlPipeline
+from hw.base import Sample
+from hw.sim import SimBackend
+from labd.assembly import build_pipeline, true_plant
 from labd.config import LabConfig
-from labd.errors import ControllerFault
-from logs.record import CONTROL_FIELDS
+from labd.errors import ConfigError
+from rigs.base import RigModel
+from rigs.registry import rig_class
 
 FloatArray = np.ndarray
 
@@ -33,15 +35,16 @@ class ClosedLoopResult:
     rate_hz: float
     t_s: FloatArray  # tick times
     true_state: FloatArray  # (N, 4): x, θ, ẋ, θ̇ of the simulated plant at each sample
-    records: FloatArray  # (N, len(CONTROL_FIELDS)) the pipeline's record per tick
-    volts_applied: FloatArray  # after the clamp
+    records: FloatArray  # (N, number of control fields) the pipeline's record per tick
+    volts_applied: FloatArray  # the first input's command after the clamp
+    control_fields: tuple[str, ...] = ()
     fault: str | None = None  # the ControllerFault message if the run ended in one
     fault_t_s: float | None = None
     summary: dict[str, float] = field(default_factory=dict)
 
     def field(self, name: str) -> FloatArray:
-        """One CONTROL_FIELDS column (e.g. ``"kd11"``)."""
-        return self.records[:, FIELD_INDEX[name]]
+        """One control-record column (e.g. ``"kd11"``)."""
+        return self.records[:, self.control_fields.index(name)]
 
     @property
     def x_m(self) -> FloatArray:
@@ -88,8 +91,9 @@ class ClosedLoopResult:
         ax[1].plot(t, self.field("theta_d_rad") * 1e3, "--", label="θ_d")
         ax[1].set_ylabel("pendulum (mrad)")
         ax[2].plot(t, self.volts_applied, label="applied")
-        ax[2].plot(t, self.field("volts_law"), lw=0.8, label="law")
-        ax[2].plot(t, self.field("volts_antistiction"), lw=0.8, label="anti-stiction")
+        stem = self.control_fields[-1].removesuffix("_cmd")
+        ax[2].plot(t, self.field(f"{stem}_law"), lw=0.8, label="law")
+        ax[2].plot(t, self.field(f"{stem}_antistiction"), lw=0.8, label="anti-stiction")
         ax[2].set_ylabel("command (V)")
         for name in ("kd11", "kd12", "kd22"):
             ax[3].plot(t, self.field(name), label=name)
@@ -144,81 +148,80 @@ def simulate(
     exact_states: bool = False,
     initial_state: Sequence[float] | None = None,
     overrides: Sequence[str] = (),
-    on_tick: Callable[[int, int], None] | None = None,
 ) -> ClosedLoopResult:
-    """Run the configured rig in closed loop on the simulated clock and return its arrays.
+    """Run the configured rig in closed loop through the loop itself, on the simulated clock.
 
-    ``exact_states`` feeds the law the plant's true state (no observer, no quantisation): the law
-    alone. ``initial_state`` (x, θ, ẋ, θ̇) overrides ``sim.initial``; ``on_tick(k, n)`` reports progress.
+    The ticks are :func:`labd.loop.execute_run`'s — the same safety, clamp and slew as any run — kept in
+    memory instead of a log. ``exact_states`` feeds the law the plant's true state (no observer, no
+    quantisation): the law alone. ``initial_state`` (q, q̇) overrides ``sim.initial``.
     """
-    from hw.sim import SimBackend  # the simulator pulls in numba; import only when simulating
+    from hw.sim import SimBackend
+    from labd.loop import LoopControl, execute_run
+    from labd.runs import RunSpec, resolve_run
+    from logs.ring import WRITER_RUNNING, TickRing
 
-    cfg = config.model_copy(deep=True)
-    if rate_hz is not None:
-        cfg.loop.rate_hz = rate_hz
-    if overrides:
-        from labd.config import apply_override, validate_config
-
-        raw = cfg.to_toml_dict()
-        for item in overrides:
-            apply_override(raw, item)
-        cfg = validate_config(raw)
-    cfg.sim.clock = "simulated"
-    duration = cfg.loop.duration_s if duration_s is None else duration_s
-    pipe = ControlPipeline.from_config(cfg, controller=controller, antistiction=antistiction)
-    period = pipe.period_s
-    n = max(1, round(duration / period))
-    vmax = cfg.safety.max_volts
-    backend = SimBackend(cfg)
-    t_s = np.arange(n) * period
-    states = np.zeros((n, 4))
-    records = np.zeros((n, len(CONTROL_FIELDS)))
-    applied = np.zeros(n)
-    fault: str | None = None
-    fault_t: float | None = None
-    done = n
+    items = list(overrides) + ["sim.clock=\"simulated\""]
+    if exact_states:
+        items.append("sim.exact_states=true")
+    if initial_state is not None:
+        names = list(rig_class(config.rig.model).config_sections()["sim.initial"].model_fields)
+        if len(initial_state) != len(names):
+            raise ConfigError(f"initial_state needs {len(names)} values ({', '.join(names)})")
+        items += [f"sim.initial.{k}={float(v)!r}" for k, v in zip(names, initial_state, strict=True)]
+    spec = RunSpec(
+        duration_s=duration_s,
+        rate_hz=rate_hz,
+        controller=controller,
+        antistiction=antistiction,
+        overrides=items,
+        realtime=False,
+    )
+    run = resolve_run(config, spec, run_id="simulate")
+    pipe = build_pipeline(run.config)
+    n = run.n_ticks
+    backend = _RecordingSim(run.config, true_plant(run.config), n)
+    ring = TickRing.create(n + 256, run.schema)
     try:
-        backend.configure(period_s=period)
-        if initial_state is not None:
-            backend.set_state(initial_state)
-        backend.arm()
-        prev = 0.0
-        rec = pipe.record
-        report_every = max(1, n // 100)
-        for k in range(n):
-            sample = backend.read()
-            y = backend.true_state
-            states[k] = y
-            try:
-                if exact_states:
-                    pipe.observe_state(float(y[0]), float(y[1]), float(y[2]), float(y[3]))
-                else:
-                    pipe.observe(sample.cart_counts, sample.pendulum_counts, prev)
-                cmd = pipe.control(k * period)
-            except ControllerFault as err:
-                backend.write(0.0)
-                records[k] = rec
-                fault, fault_t, done = str(err), k * period, k + 1
-                break
-            v = vmax if cmd > vmax else (-vmax if cmd < -vmax else cmd)
-            backend.write(v)
-            prev = v
-            applied[k] = v
-            records[k] = rec
-            if on_tick is not None and k % report_every == 0:
-                on_tick(k, n)
+        ring.set_writer_state(WRITER_RUNNING, 0)  # this process holds every tick: nothing to write
+        with backend:
+            outcome = execute_run(run, backend, ring, LoopControl(), pipeline=pipe)
+        ticks = ring.pop(n + 256)
     finally:
-        backend.close()
+        ring.close()
+        ring.unlink()
+    done = len(ticks)
+    schema = run.schema
+    fault = next((f for f in outcome.faults), None)
+    records = np.stack([ticks[name] for name in schema.control_fields], axis=1) if done else np.zeros(
+        (0, len(schema.control_fields))
+    )
     res = ClosedLoopResult(
         controller=pipe.controller_name,
         antistiction=pipe.antistiction,
-        rate_hz=cfg.loop.rate_hz,
-        t_s=t_s[:done],
-        true_state=states[:done],
-        records=records[:done],
-        volts_applied=applied[:done],
-        fault=fault,
-        fault_t_s=fault_t,
+        rate_hz=run.rate_hz,
+        t_s=ticks["t_ns"] * 1e-9,
+        true_state=backend.states[:done],
+        records=records,
+        volts_applied=ticks[schema.applied[0]],
+        control_fields=schema.control_fields,
+        fault=fault.message if fault is not None else None,
+        fault_t_s=fault.t_s if fault is not None else None,
     )
-    _summarise(res, cfg.rig.limits.travel_m)
+    _summarise(res, run.config.rig.limits.travel_m if hasattr(run.config.rig.limits, "travel_m") else math.inf)
     return res
+
+
+class _RecordingSim(SimBackend):
+    """The simulator, keeping the plant's true state at each sample (what a study compares against)."""
+
+    def __init__(self, config: LabConfig, plant: RigModel, n: int) -> None:
+        super().__init__(config, plant)
+        self.states = np.zeros((n, 2 * plant.n))
+        self._i = 0
+
+    def _read(self) -> Sample:
+        sample = super()._read()
+        if self._i < len(self.states):
+            self.states[self._i] = self.true_state
+            self._i += 1
+        return sample
