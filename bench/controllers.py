@@ -13,15 +13,14 @@ import time
 import numpy as np
 
 from bench.common import Row
-from labd.simulate import simulate
+from controllers.base import ControlLayout
 from controllers.dla import cart_law_from_config
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumModel, CartPendulumParams
 from controllers.observer import LuenbergerObserver
-from controllers.pipeline import ControlPipeline
 from labd.assembly import build_pipeline
 from labd.config import LabConfig, load_config
-from logs.record import CONTROL_FIELDS
+from labd.simulate import simulate
 
 AREA = "controllers"
 
@@ -142,7 +141,7 @@ def _timing(fn: object, n: int) -> tuple[float, float]:
 
 def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
     plant = CartPendulumParams.from_config(cfg.rig.plant)
-    rec = [0.0] * len(CONTROL_FIELDS)
+    rec = [0.0] * ControlLayout(2, 1).size
     fast = CartDla(plant, cfg.controller.dla)
     state = [0.01, 0.002, 0.02, -0.01, 0.012, 0.03, 0.01]
     period = 1.0 / cfg.loop.rate_hz

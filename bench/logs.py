@@ -12,13 +12,16 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import Row
+from labd.assembly import schema_for
+from labd.config import load_config
 from logs.mcapfile import TickLogFile
 from logs.reader import open_log
-from logs.record import TICK_DTYPE, TICK_FIELDS
 from logs.ring import TickRing
 from logs.writer import start_writer_process
 
 AREA = "logs"
+SCHEMA = schema_for(load_config())  # the lab cart's tick layout
+TICK_DTYPE, TICK_FIELDS = SCHEMA.dtype, SCHEMA.fields
 
 
 def _records(n: int) -> np.ndarray:
@@ -36,7 +39,7 @@ def _records(n: int) -> np.ndarray:
 
 
 def _push_cost(rows: list[list[float | int]]) -> tuple[float, float]:
-    ring = TickRing.create(len(rows) + 16)
+    ring = TickRing.create(len(rows) + 16, SCHEMA)
     try:
         push = ring.push
         clock = time.perf_counter_ns
@@ -53,7 +56,7 @@ def _push_cost(rows: list[list[float | int]]) -> tuple[float, float]:
 
 def _sustained(rows: list[list[float | int]], path: Path) -> float:
     """Ticks/s through ring → writer process → file, the producer pushing as fast as the ring allows."""
-    ring = TickRing.create(20000)
+    ring = TickRing.create(20000, SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={"run_id": "bench"}, config={"log": {}})
         t0 = time.perf_counter()
@@ -72,7 +75,7 @@ def _sustained(rows: list[list[float | int]], path: Path) -> float:
 
 def _writer_cpu_at(rate_hz: float, seconds: float, rows: list[list[float | int]], path: Path) -> float:
     """The writer process's CPU share (of one core) while a producer hands it ticks at rate_hz."""
-    ring = TickRing.create(20000)
+    ring = TickRing.create(20000, SCHEMA)
     try:
         writer = start_writer_process(path, ring, metadata={"run_id": "bench"}, config={"log": {}})
         ticks_per_ms = rate_hz / 1000.0
@@ -101,7 +104,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def _encode_in_process(recs: np.ndarray, path: Path) -> float:
-    f = TickLogFile(path)
+    f = TickLogFile(path, SCHEMA)
     t0 = time.perf_counter()
     for i in range(0, len(recs), 50):  # the writer's batch at 5 kHz with a 10 ms poll
         f.add_ticks(recs[i : i + 50])

@@ -125,6 +125,8 @@ class LqrStateFeedback(StateFeedback):
         try:
             p = scipy.linalg.solve_discrete_are(a_d, b_d, qm, rm)
         except (np.linalg.LinAlgError, ValueError) as err:
-            raise ConfigError(f"controller.lqr: the design failed for q_diag {list(q_diag)}, r {r}: {err}") from err
+            raise ConfigError(
+                f"controller.lqr: the design failed for q_diag {list(q_diag)}, r {r}: {err}"
+            ) from err
         k = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
         super().__init__(-k, specified)

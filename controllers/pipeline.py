@@ -75,14 +75,24 @@ class ControlPipeline:
         # a command beyond the limit for more than this many consecutive ticks is a runaway
         self.runaway_ticks = runaway_ticks
         self.record: list[float] = [0.0] * layout.size
-        # per-tick index tuples, resolved once
+        # per-tick slices and indices, resolved once (the record's layout is fixed: controllers.base)
+        n = layout.n
         self._pos = layout.position
         self._est = layout.estimate
         self._rate = layout.rate_estimate
+        self._pos_slice = slice(0, n)
+        self._est_slice = slice(n, 3 * n, 2)
+        self._rate_slice = slice(n + 1, 3 * n, 2)
+        self._q_slice = self._est_slice if use_estimated_positions else self._pos_slice
         lay = layout
-        self._spec_d = tuple(lay.desired[i] for i in self.specified)
-        self._spec_dd = tuple(lay.desired_rate[i] for i in self.specified)
-        self._spec_ddd = tuple(lay.desired_acceleration[i] for i in self.specified)
+        self._spec_slots = tuple(
+            (j, lay.desired[i], lay.desired_rate[i], lay.desired_acceleration[i])
+            for j, i in enumerate(self.specified)
+        )
+        self._law_i, self._ff_i, self._cmd_i = lay.law, lay.feedforward, lay.command
+        self._sample = trajectory.sample
+        self._update = law.update
+        self._step = observer.step
         self.reset()
 
     @property
@@ -111,13 +121,12 @@ class ControlPipeline:
             u = [prev_applied[0] - ff[0]]
         else:
             u = [a - f for a, f in zip(prev_applied, ff, strict=True)]
-        est = self.observer.step(q, u)
+        est = self._step(q, u)
         rec = self.record
         n = self.n
-        for i in range(n):
-            rec[self._pos[i]] = q[i]
-            rec[self._est[i]] = est[i]
-            rec[self._rate[i]] = est[n + i]
+        rec[self._pos_slice] = q
+        rec[self._est_slice] = est[:n]
+        rec[self._rate_slice] = est[n:]
 
     def observe_state(self, q: Sequence[float], dq: Sequence[float]) -> None:
         """Exact-state mode (studies of the law alone): the state is taken as measured and estimated."""
@@ -130,21 +139,18 @@ class ControlPipeline:
     def control(self, t_s: float) -> list[float]:
         """commands = law + anti-stiction at time t_s (unclamped). Raises ControllerFault."""
         rec = self.record
-        desired = self.trajectory.sample(t_s)
+        desired = self._sample(t_s)
         pos, vel, acc = desired
-        for j, (a, b, c) in enumerate(zip(self._spec_d, self._spec_dd, self._spec_ddd, strict=True)):
+        for j, a, b, c in self._spec_slots:
             rec[a] = pos[j]
             rec[b] = vel[j]
             rec[c] = acc[j]
-        src = self._est if self.use_estimated_positions else self._pos
-        q = [rec[i] for i in src]
-        dq = [rec[i] for i in self._rate]
-        law = self.law.update(q, dq, desired, self.period_s, rec)
-        lay = self.layout
+        dq = rec[self._rate_slice]
+        law = self._update(rec[self._q_slice], dq, desired, self.period_s, rec)
         beyond = False
-        for j, v in enumerate(law):
+        for v in law:
             if not math.isfinite(v):
-                raise ControllerFault(f"{self.law.name}: command {j + 1} is not finite ({v!r})")
+                raise ControllerFault(f"{self.law.name}: a command is not finite ({law!r})")
             if abs(v) > self.runaway_limit:
                 beyond = True
         if beyond:
@@ -157,15 +163,23 @@ class ControlPipeline:
                 )
         else:
             self._beyond = 0
+        prev_ff = self._prev_ff
         ff = self.feedforward
         if ff is not None:
             v_ff = ff.volts(dq[0])  # the friction of the first actuated axis (the cart's drive)
-            self._prev_ff[0] = v_ff
-            rec[lay.feedforward[0]] = v_ff
+            prev_ff[0] = v_ff
+            rec[self._ff_i[0]] = v_ff
+        law_i, cmd_i = self._law_i, self._cmd_i
+        if self.m == 1:
+            v = law[0]
+            cmd = v + prev_ff[0]
+            rec[law_i[0]] = v
+            rec[cmd_i[0]] = cmd
+            return [cmd]
         out: list[float] = []
         for j, v in enumerate(law):
-            cmd = v + self._prev_ff[j]
-            rec[lay.law[j]] = v
-            rec[lay.command[j]] = cmd
+            cmd = v + prev_ff[j]
+            rec[law_i[j]] = v
+            rec[cmd_i[j]] = cmd
             out.append(cmd)
         return out

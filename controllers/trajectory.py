@@ -219,7 +219,7 @@ def _spline_peaks(knots: list[float], coef: list[tuple[float, float, float, floa
 
 
 class SingleAxis:
-    """A one-axis trajectory as the pipeline's (positions, velocities, accelerations) of the specified axes."""
+    """A one-axis trajectory as the pipeline's (positions, velocities, accelerations) of specified axes."""
 
     def __init__(self, trajectory: Trajectory) -> None:
         self.trajectory = trajectory

@@ -55,7 +55,7 @@ class RigidPlant:
             self.mode = MODE_FORWARD if y[self.n] > 0 else MODE_BACKWARD
 
     def _sliding(self, v: float, mode: int) -> float:
-        f = self.friction
+        f: Any = self.friction
         r = v / f.stribeck_velocity_mps
         boost = math.exp(-r * r) if r * r < 40.0 else 0.0
         if mode == MODE_FORWARD:

@@ -239,7 +239,9 @@ class SimBackend(Backend):
             v = float(command[0])
         except (TypeError, ValueError, IndexError) as err:
             self._zero_output()
-            raise HardwareError(f"sim: write({command!r}) is not a number of volts; output set to 0 V") from err
+            raise HardwareError(
+                f"sim: write({command!r}) is not a number of volts; output set to 0 V"
+            ) from err
         if not math.isfinite(v):
             self._zero_output()
             raise HardwareError(f"sim: write({v!r}) is not a finite voltage; output set to 0 V")

@@ -11,8 +11,8 @@ forces per axis over time windows (a push on the rolling wheel).
 from __future__ import annotations
 
 import collections
-import time
 import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -200,7 +200,9 @@ class RigSimBackend(SimBackend):
         q = y.tolist()
         counts = []
         noise = self._rng.normal(0.0, self._noise_std, len(self._scales)) if self._noise_std > 0 else None
-        for i, (scale, axis, grid) in enumerate(zip(self._scales, self._sensor_axes, self._grids, strict=True)):
+        for i, (scale, axis, grid) in enumerate(
+            zip(self._scales, self._sensor_axes, self._grids, strict=True)
+        ):
             g = grid + (float(noise[i]) if noise is not None else 0.0)
             counts.append(scale.counts(q[axis], g))
         bits = 0

@@ -1,4 +1,4 @@
-"""Building a run's parts from the config: the rig model, its tick schema, the control pipeline, the true plant.
+"""Building a run's parts from the config: the rig model, its tick schema, the pipeline, the true plant.
 
 This is the one place that reads the whole :class:`~labd.config.LabConfig` and hands each part its own
 section: the rig gets its plant, sensors and limits blocks, the law its ``[controller]`` block, the
@@ -9,6 +9,7 @@ here, so a run and its replay cannot be assembled differently.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout
@@ -36,7 +37,7 @@ def true_plant(config: LabConfig) -> RigModel:
     return rig
 
 
-def sensors_section(config: LabConfig) -> object:
+def sensors_section(config: LabConfig) -> Any:
     """The rig's sensors block (``[rig.encoders]`` for the carts, ``[rig.sensors]`` for the others)."""
     return getattr(config.rig, rig_class(config.rig.model).sensors_key)
 

@@ -221,6 +221,11 @@ class RigProcess:
         return self._proc is not None and self._proc.is_alive()
 
     @property
+    def live_fields(self) -> tuple[str, ...]:
+        """The tick fields the live words carry (the rig's positions, desired, rates, commands)."""
+        return self._control.live_fields
+
+    @property
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 

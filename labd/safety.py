@@ -220,7 +220,9 @@ class SafetyMonitor:
         return out
 
 
-def guards_for(rig: RigModel, cfg: SafetyConfig, *, balancing: bool, travel_checked: bool = True) -> list[AxisGuard]:
+def guards_for(
+    rig: RigModel, cfg: SafetyConfig, *, balancing: bool, travel_checked: bool = True
+) -> list[AxisGuard]:
     """The rig's axis limits as guards (``travel_checked`` False drops travel limits: on-blocks runs)."""
     out: list[AxisGuard] = []
     for lim in rig.safety_limits(cfg, balancing):

@@ -155,12 +155,11 @@ def simulate(
     memory instead of a log. ``exact_states`` feeds the law the plant's true state (no observer, no
     quantisation): the law alone. ``initial_state`` (q, q̇) overrides ``sim.initial``.
     """
-    from hw.sim import SimBackend
     from labd.loop import LoopControl, execute_run
     from labd.runs import RunSpec, resolve_run
     from logs.ring import WRITER_RUNNING, TickRing
 
-    items = list(overrides) + ["sim.clock=\"simulated\""]
+    items = [*overrides, 'sim.clock="simulated"']
     if exact_states:
         items.append("sim.exact_states=true")
     if initial_state is not None:
@@ -192,8 +191,10 @@ def simulate(
     done = len(ticks)
     schema = run.schema
     fault = next((f for f in outcome.faults), None)
-    records = np.stack([ticks[name] for name in schema.control_fields], axis=1) if done else np.zeros(
-        (0, len(schema.control_fields))
+    records = (
+        np.stack([ticks[name] for name in schema.control_fields], axis=1)
+        if done
+        else np.zeros((0, len(schema.control_fields)))
     )
     res = ClosedLoopResult(
         controller=pipe.controller_name,
@@ -207,7 +208,9 @@ def simulate(
         fault=fault.message if fault is not None else None,
         fault_t_s=fault.t_s if fault is not None else None,
     )
-    _summarise(res, run.config.rig.limits.travel_m if hasattr(run.config.rig.limits, "travel_m") else math.inf)
+    _summarise(
+        res, run.config.rig.limits.travel_m if hasattr(run.config.rig.limits, "travel_m") else math.inf
+    )
     return res
 
 

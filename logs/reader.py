@@ -285,7 +285,9 @@ class _ChunkDecoder:
                         )
                         if decode_fixed(wire, fields, out=sink.take(k)) is None:
                             sink.untake(k)
-                            msgs = [data[o : o + msg_size] for o in range(first, first + k * rec_size, rec_size)]
+                            msgs = [
+                                data[o : o + msg_size] for o in range(first, first + k * rec_size, rec_size)
+                            ]
                             sink.put(decode_generic(msgs, fields))
                         pos += k * rec_size
                         continue
@@ -352,7 +354,8 @@ def decode_scan(scan: LogScan, *, validate_crc: bool = True, strict: bool = True
     fields = scan.tick_fields
     dec = _ChunkDecoder(scan.channel_id(TICK_TOPIC), scan.channel_id(EVENTS_TOPIC), fields)
     rec_size = 9 + _MSG_FIXED.size + dec.msg_size
-    sink = _TickSink(sum(ref.uncompressed_size for ref in scan.chunks) // rec_size + 1, np.dtype(list(fields)))
+    expected = sum(ref.uncompressed_size for ref in scan.chunks) // rec_size + 1
+    sink = _TickSink(expected, np.dtype(list(fields)))
     events: list[LogEvent] = []
     bad: list[str] = []
     ok = 0
@@ -436,10 +439,20 @@ class RunLog:
         return "ideal-cart" if plant.get("input") == "force" else "lab-cart"
 
     @cached_property
+    def _renames(self) -> dict[str, str]:
+        """Field names of a log from before rig models whose meaning now has another name: the Chapter 3
+        cart logged its newtons as ``volts_*``; its rig calls them ``force_n_*``."""
+        if self.metadata.get("labd", {}).get("rig") or self.rig != "ideal-cart":
+            return {}
+        fields = self._scan.tick_fields
+        return {n: "force_n_" + n.removeprefix("volts_") for n, _ in fields if n.startswith("volts_")}
+
+    @cached_property
     def schema(self) -> TickSchema:
         """The tick layout the log was written with (from its own /tick schema record)."""
+        fields = [(self._renames.get(n, n), k) for n, k in self._scan.tick_fields]
         try:
-            return schema_from_fields(self._scan.tick_fields, rig=self.rig)
+            return schema_from_fields(fields, rig=self.rig)
         except ValueError as err:
             raise LogError(f"{self.path}: {err}") from err
 
@@ -449,7 +462,12 @@ class RunLog:
 
     def ticks(self) -> np.ndarray:
         """Every logged tick, as one array of the log's own schema, in tick order."""
-        return self._decoded.ticks
+        ticks = self._decoded.ticks
+        names = ticks.dtype.names
+        if self._renames and names is not None:
+            ticks = ticks.view()
+            ticks.dtype.names = tuple(self._renames.get(n, n) for n in names)
+        return ticks
 
     def events(self) -> list[LogEvent]:
         return list(self._decoded.events)

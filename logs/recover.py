@@ -17,6 +17,7 @@ import numpy as np
 from labd.errors import LogError
 from logs.mcapfile import TickLogFile, json_metadata
 from logs.reader import LogEvent, decode_scan, scan_file
+from logs.record import schema_from_fields
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,8 @@ def recover_log(src: str | Path, out: str | Path | None = None) -> RecoverResult
     original_summary = next((md for name, md in reversed(scan.metadata) if name == "summary"), None)
 
     try:
-        f = TickLogFile(target, chunk_size_bytes=chunk_size, start_unix_ns=start_unix_ns)
+        schema = schema_from_fields(scan.tick_fields, rig=labd_md.get("rig", ""))
+        f = TickLogFile(target, schema, chunk_size_bytes=chunk_size, start_unix_ns=start_unix_ns)
     except OSError as err:
         raise LogError(f"cannot write {target}: {err.strerror or err}") from err
     try:

@@ -269,7 +269,6 @@ def _fmt(v: Any) -> str:
 
 
 __all__ = [
-    "OBSERVER_FIELDS",
     "RerunResult",
     "logged_config",
     "rerun",

@@ -41,7 +41,8 @@ _MAGIC = 0x4C41424452494E47  # "LABDRING"
 _LAYOUT_VERSION = 2  # 2: the tick schema (JSON) travels in the ring, after the header
 
 # header word indices (int64 words; the hot counters each sit on their own 64-byte cache line)
-_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE, _W_SCHEMA_LEN = range(7)
+_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE = range(6)
+_W_SCHEMA_LEN = 6
 _W_PRODUCED = 8
 _W_CONSUMED = 16
 _W_PRODUCER_PID, _W_HEARTBEAT_NS, _W_PRODUCER_DONE = 24, 25, 26
@@ -131,12 +132,12 @@ class TickRing:
     # --- construction -------------------------------------------------------------------------
     @classmethod
     def create(cls, capacity_ticks: int, schema: TickSchema) -> TickRing:
-        """Allocate a ring for ``capacity_ticks`` records of ``schema``; the creating process is the producer."""
+        """A ring for ``capacity_ticks`` records of ``schema``; the creating process is the producer."""
         if not isinstance(capacity_ticks, int) or capacity_ticks < 16:
             raise LogError(f"tick ring capacity {capacity_ticks!r} must be an integer >= 16 ticks")
         schema_json = schema.to_json().encode()
         if len(schema_json) > _SCHEMA_BYTES:
-            raise LogError(f"tick schema of rig {schema.rig!r} is too large for the ring ({len(schema_json)} B)")
+            raise LogError(f"tick schema of rig {schema.rig!r}: {len(schema_json)} B, too large for the ring")
         rec_size = schema.dtype.itemsize
         size = _HEADER_BYTES + _SCHEMA_BYTES + capacity_ticks * rec_size + _EVENT_SLOTS * _EVENT_SLOT_SIZE
         name = f"labd-ring-{os.getpid()}-{secrets.token_hex(4)}"
@@ -147,9 +148,9 @@ class TickRing:
         except OSError as err:
             raise LogError(f"cannot allocate the log hand-off ring ({size} bytes at {path}): {err}") from err
         header = np.zeros(_HEADER_WORDS, dtype="<i8")
-        header[
-            [_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE, _W_SCHEMA_LEN]
-        ] = (_MAGIC, _LAYOUT_VERSION, capacity_ticks, rec_size, _EVENT_SLOTS, _EVENT_SLOT_SIZE, len(schema_json))
+        words = [_W_MAGIC, _W_VERSION, _W_CAPACITY, _W_RECORD_SIZE, _W_EVENT_SLOTS, _W_EVENT_SLOT_SIZE]
+        header[words] = (_MAGIC, _LAYOUT_VERSION, capacity_ticks, rec_size, _EVENT_SLOTS, _EVENT_SLOT_SIZE)
+        header[_W_SCHEMA_LEN] = len(schema_json)
         header[_W_PRODUCER_PID] = os.getpid()
         header[_W_HEARTBEAT_NS] = time.monotonic_ns()
         os.pwrite(fd, header.tobytes(), 0)

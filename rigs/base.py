@@ -399,9 +399,7 @@ class RigModel(ABC):
     def plots(self) -> list[PlotSpec]:
         """The overview plot's panels (default: each axis against its desired history, and the inputs)."""
         out = [PlotSpec(ax.label, (ax.position_field, ax.desired_fields[0]), ax.unit) for ax in self.axes]
-        out.append(
-            PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit)
-        )
+        out.append(PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit))
         return out
 
     @property
@@ -563,7 +561,10 @@ def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
     key = (cls, "sensors")
     if key not in _GENERATED:
         fields: dict[str, Any] = {
-            f"{s.name}_offset_counts": (float, q(0.0, "counts (fractional offset of the grid)", allow_inf_nan=False))
+            f"{s.name}_offset_counts": (
+                float,
+                q(0.0, "counts (fractional offset of the grid)", allow_inf_nan=False),
+            )
             for s in cls.sensors
         }
         fields["noise_counts_std"] = (float, q(0.0, "counts, standard deviation of added sensor noise", ge=0))

@@ -23,7 +23,9 @@ def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesig
     period = 1.0 / rate
     profile = VoltageProfile.from_segments(design.segments())
     n = round(profile.duration_s * rate)
-    ticks = np.zeros(n, dtype=[("t_ns", "i8"), ("seq", "i8"), ("cart_counts", "i8"), ("status", "i8"), ("volts_applied", "f8")])
+    # the fields an on-blocks fit reads (sysid.data.OnBlocksData.from_ticks)
+    fields = [("t_ns", "i8"), ("seq", "i8"), ("cart_counts", "i8"), ("status", "i8"), ("volts_applied", "f8")]
+    ticks = np.zeros(n, dtype=fields)
     saturated = int(StatusFlags.SATURATED)
     backend = SimBackend(config)
     with backend:

@@ -5,16 +5,15 @@ from __future__ import annotations
 import control
 import numpy as np
 import pytest
+from cart_schema import CONTROL_FIELDS
 
 from controllers.base import LAW_FIELDS
-from labd.simulate import simulate
 from controllers.linear import LinearFeedback, LqrFeedback, lqr_gain
 from controllers.model import CartPendulumModel
 from controllers.observer import discretize
-from controllers.pipeline import ControlPipeline
 from labd.assembly import build_pipeline
 from labd.config import load_config
-from cart_schema import CONTROL_FIELDS
+from labd.simulate import simulate
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

@@ -6,16 +6,15 @@ import math
 
 import numpy as np
 import pytest
+from cart_schema import CONTROL_FIELDS, FIELD_INDEX
 
-from cart_schema import FIELD_INDEX
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumParams
 from controllers.pipeline import ControlPipeline
-from labd.assembly import build_pipeline
 from hw.sim import SimBackend
+from labd.assembly import build_pipeline
 from labd.config import load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
-from cart_schema import CONTROL_FIELDS
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labd.simulate import simulate
 from labd.config import load_config
+from labd.simulate import simulate
 
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # DESIGN §4: what the robust variant needs under friction
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2

@@ -6,16 +6,16 @@ import math
 
 import numpy as np
 import pytest
+from cart_schema import CONTROL_FIELDS
 from dla_appendix_code import appendix_dla
 
 from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
-from labd.simulate import simulate
 from controllers.dla import DlaLaw, cart_law_from_config
 from controllers.dla_cart import CartDla, radial_kd_scale
 from controllers.model import CartPendulumModel, CartPendulumParams
 from labd.config import config_dir, load_config
 from labd.errors import ControllerFault
-from cart_schema import CONTROL_FIELDS
+from labd.simulate import simulate
 
 LAB = load_config()
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cart_schema import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS, TICK_MESSAGE_SIZE, TICK_SCHEMA_DATA
 from google.protobuf import descriptor_pb2
 
 from labd.errors import LogError
-from cart_schema import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
-from cart_schema import TICK_MESSAGE_SIZE, TICK_SCHEMA_DATA
 from logs.tickcodec import decode_fixed, decode_generic, encode_ticks, tick_message_class, tick_proto_source
 
 

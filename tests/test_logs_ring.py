@@ -8,9 +8,9 @@ import textwrap
 
 import numpy as np
 import pytest
+from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELDS
 
 from labd.errors import LogError
-from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELDS
 from logs.ring import TickRing, capacity_for
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
@@ -27,7 +28,6 @@ from mcap_protobuf.decoder import DecoderFactory
 from labd.cli import main as labd_main
 from labd.errors import LogError
 from logs.reader import open_log
-from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
 from logs.ring import TickRing
 from logs.writer import check_log_path, start_writer_process
 

@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-from cart_schema import CART_SCHEMA
 import pickle
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from cart_schema import CART_SCHEMA
 
-from labd.simulate import simulate
 from hw.sim import SimBackend
 from labd.config import load_config
 from labd.errors import ConfigError, LogError
 from labd.loop import Pacing, RunRefused, choose_pacing
 from labd.rig import run_in_process
 from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_run
+from labd.simulate import simulate
 from logs.reader import open_log
 
 

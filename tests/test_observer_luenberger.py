@@ -8,11 +8,11 @@ import control
 import numpy as np
 import pytest
 
-from labd.simulate import simulate
 from controllers.model import CartPendulumModel
 from controllers.observer import MEASUREMENT_MATRIX, LuenbergerObserver, discretize
 from labd.config import load_config
 from labd.errors import ConfigError
+from labd.simulate import simulate
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

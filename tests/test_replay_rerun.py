@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cart_schema import CONTROL_FIELDS, TICK_FIELD_NAMES
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labd.cli import main as labd_main
 from logs.reader import open_log
-from cart_schema import CONTROL_FIELDS, TICK_FIELD_NAMES
 from logs.replay import rerun
 
 DURATION_S = 3.0

@@ -10,11 +10,10 @@ garbage: counted, flagged BAD_FRAME on the next sample and kept as events, never
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import itertools
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import can

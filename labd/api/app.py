@@ -67,7 +67,7 @@ def create_app(
     app = FastAPI(
         title="labd",
         version=__version__,
-        summary="Hardware-in-the-loop lab daemon for the inverted pendulum cart",
+        summary="Hardware-in-the-loop lab daemon for underactuated rigs",
         description=(
             "Start runs, watch them live, stop them, fetch their MCAP logs. State-changing endpoints "
             "need `Authorization: Bearer <token>` (`labd token new`)."

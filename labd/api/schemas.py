@@ -43,13 +43,20 @@ class RunStopped(BaseModel):
     state: RunStateName
 
 
-class RigSampleSI(BaseModel):
-    t_s: float
-    x_m: float = Field(description="cart position (m)")
-    x_d_m: float = Field(description="desired cart position (m)")
-    theta_rad: float = Field(description="pendulum angle from upright (rad)")
-    theta_d_rad: float = Field(description="desired pendulum angle (rad)")
-    volts_applied: float = Field(description="command written to the amplifier (DAQ volts)")
+class RigModelInfo(BaseModel):
+    """The rig model the daemon runs (``labd rigs show``): axes, inputs, what the live stream carries."""
+
+    name: str
+    title: str
+    source: str
+    axes: list[dict[str, Any]]
+    inputs: list[dict[str, Any]]
+    sensors: list[dict[str, Any]]
+    specified: list[str]
+    trajectories: list[str]
+    parameters: list[dict[str, Any]]
+    live_fields: list[str] = Field(description="the fields of /live samples (after t_s), units in the names")
+    plots: list[dict[str, Any]] = Field(description="panels of the rig's overview plot: title, fields, unit")
 
 
 class LatenessInfo(BaseModel):
@@ -71,7 +78,10 @@ class RigInfo(BaseModel):
     active_run: str | None
     fault_latched: bool
     faults: list[str] = Field(description="latched faults, oldest first; POST /reset clears them")
-    latest: RigSampleSI | None = Field(None, description="the latest sample in SI units")
+    model: RigModelInfo = Field(description="the rig model (axes, inputs, parameters, live fields)")
+    latest: dict[str, float] | None = Field(
+        None, description="the latest tick's live fields in SI units (t_s, x_m, x_d_m … for the cart)"
+    )
     ticks: int = Field(description="ticks of the current (or last) run")
     lateness: LatenessInfo = Field(description="loop lateness of the current (or last) run")
     max_rate_hz: float

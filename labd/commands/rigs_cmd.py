@@ -73,8 +73,12 @@ def _show(args: argparse.Namespace) -> int:
     for col in ("name", "value", "unit", "source"):
         params.add_column(col)
     for p in d["parameters"]:
-        params.add_row(p["name"], f"{p['value']:g}" if isinstance(p["value"], float) else str(p["value"]),
-                       p["unit"], p["source"])
+        params.add_row(
+            p["name"],
+            f"{p['value']:g}" if isinstance(p["value"], float) else str(p["value"]),
+            p["unit"],
+            p["source"],
+        )
     con.print(params)
     con.print(f"trajectories: {', '.join(d['trajectories'])}")
     return 0

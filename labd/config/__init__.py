@@ -98,7 +98,9 @@ class LabConfig(Section):
                 problems += [f"{path}.{m}" for m in format_errors(err, model)]
         for key in ("encoders", "sensors"):
             if f"rig.{key}" not in owned and getattr(self.rig, key) is not None:
-                problems.append(f"rig.{key}: rig {cls.name} has no such block (its sensors are rig.{cls.sensors_key})")
+                problems.append(
+                    f"rig.{key}: rig {cls.name} has no such block (its sensors are rig.{cls.sensors_key})"
+                )
         problems += _dimension_problems(self, cls)
         if problems:
             raise SectionErrors(problems)
@@ -136,7 +138,8 @@ def _dimension_problems(cfg: LabConfig, cls: Any) -> list[str]:
     kind = cfg.trajectory.kind
     if kind not in cls.trajectories:
         out.append(
-            f"trajectory.kind: {kind!r} is not a trajectory of rig {cls.name} (it takes {', '.join(cls.trajectories)})"
+            f"trajectory.kind: {kind!r} is not a trajectory of rig {cls.name} "
+            f"(it takes {', '.join(cls.trajectories)})"
         )
     return out
 

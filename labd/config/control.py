@@ -142,7 +142,9 @@ class TrajectoryConfig(Section):
     amplitude_m: float = q(0.2, "m: a of x_d = a(1 - cos ωt)")
     omega_radps: float = q(0.25, "rad/s: ω of x_d = a(1 - cos ωt)", gt=0)
     offset_m: float = q(0.0, "m added to a cosine path (the ball's r_d = a(1 - cos ωt) + offset, (3.4))")
-    radius_m: float = q(10.0, "m: r of a figure-eight path x_d = r sin ωt, y_d = r sin ωt cos ωt (4.6)–(4.7)", gt=0)
+    radius_m: float = q(
+        10.0, "m: r of a figure-eight path x_d = r sin ωt, y_d = r sin ωt cos ωt (4.6)–(4.7)", gt=0
+    )
     start_m: float = q(0.0, "m (smooth_step, min_jerk)")
     target_m: float = q(0.1, "m (smooth_step, min_jerk)")
     move_s: float = q(2.0, "s (smooth_step, min_jerk)", gt=0)

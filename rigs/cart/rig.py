@@ -138,8 +138,12 @@ class LabCartRig(RigModel):
         return [
             Parameter("pendulum_mass_kg", p.pendulum_mass_kg, "kg", src),
             Parameter("pendulum_length_m", p.pendulum_length_m, "m", src),
-            Parameter("pendulum_inertia_kgm2", self.params.pendulum_inertia_kgm2, "kg·m²",
-                      src if p.pendulum_inertia_kgm2 is not None else "m_p l²/3 (5.3)"),
+            Parameter(
+                "pendulum_inertia_kgm2",
+                self.params.pendulum_inertia_kgm2,
+                "kg·m²",
+                src if p.pendulum_inertia_kgm2 is not None else "m_p l²/3 (5.3)",
+            ),
             Parameter("gravity_mps2", p.gravity_mps2, "m/s²", src),
             Parameter("a1_kg", p.a1_kg, "kg", src),
             Parameter("a2_kg", p.a2_kg, "kg", src),

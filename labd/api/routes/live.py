@@ -1,8 +1,9 @@
 """``GET /live``: the active run as server-sent events, decimated to ``api.live_rate_hz`` (~50 Hz).
 
-Events: ``run`` (run id, kind) once, then ``sample`` ``{"t_s", "x_m", "x_d_m", "theta_rad",
-"theta_d_rad", "volts_applied"}`` at most ``live_rate_hz`` times a second, then ``end`` (run id, final
-state) when the run ends. ``curl -N -H "Authorization: Bearer $TOKEN" http://127.0.0.1:8400/live``.
+Events: ``run`` (run id, kind, the rig and its live fields) once, then ``sample`` ``{"t_s", …}`` with
+the rig's live fields (for the cart ``x_m``, ``x_d_m``, ``dx_hat_mps``, ``theta_rad``, ``theta_d_rad``,
+``dtheta_hat_radps``, ``volts_applied``; ``GET /rig`` lists them) at most ``live_rate_hz`` times a
+second, then ``end`` (run id, final state) when the run ends. ``curl -N -H "Authorization: Bearer $TOKEN" http://127.0.0.1:8400/live``.
 """
 
 from __future__ import annotations
@@ -20,8 +21,6 @@ from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.schemas import ErrorBody
 
 router = APIRouter(tags=["live"])
-
-LIVE_FIELDS = ("t_s", "x_m", "x_d_m", "theta_rad", "theta_d_rad", "volts_applied")
 
 
 def _event(name: str, data: dict[str, Any]) -> bytes:
@@ -43,9 +42,11 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
     if record is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, detail="no run is active")
     period_s = 1.0 / daemon.config.api.live_rate_hz
+    fields = ("t_s", *daemon.rig.live_fields)
 
     async def stream() -> AsyncIterator[bytes]:
-        yield _event("run", {"run_id": record.run_id, "kind": record.kind, "rate_hz": record.rate_hz})
+        yield _event("run", {"run_id": record.run_id, "kind": record.kind, "rate_hz": record.rate_hz,
+                             "rig": daemon.config.rig.model, "fields": list(fields)})
         last_t = math.nan
         loop = asyncio.get_running_loop()
         next_at = loop.time()
@@ -56,7 +57,7 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
             frame = daemon.live()
             if frame is not None and frame.get("t_s") != last_t:
                 last_t = frame.get("t_s", math.nan)
-                yield _event("sample", {k: _finite(frame.get(k)) for k in LIVE_FIELDS})
+                yield _event("sample", {k: _finite(frame.get(k)) for k in fields})
             if await request.is_disconnected():
                 return
             # absolute deadlines: the stream keeps its rate instead of drifting by each poll's cost

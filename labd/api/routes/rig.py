@@ -11,7 +11,7 @@ from fastapi.responses import PlainTextResponse
 from labd.api.daemon import format_fault
 from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.metrics import CONTENT_TYPE, render_metrics
-from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigSampleSI
+from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigModelInfo
 
 router = APIRouter(tags=["rig"])
 
@@ -33,7 +33,7 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
     faults = daemon.fault_dicts()
     info = daemon.rig.backend_info
     sample = status.sample
-    latest = RigSampleSI(**{k: _f(sample.get(k, 0.0)) for k in RigSampleSI.model_fields}) if sample else None
+    latest = {k: _f(v) for k, v in sample.items() if isinstance(v, (int, float))} if sample else None
     lat = status.lateness
     return RigInfo(
         backend=status.backend,
@@ -46,6 +46,7 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
         active_run=status.run_id,
         fault_latched=bool(faults),
         faults=[format_fault(f) for f in faults],
+        model=_model_info(daemon),
         latest=latest,
         ticks=status.ticks,
         lateness=LatenessInfo(
@@ -83,3 +84,15 @@ def health(daemon: DaemonDep) -> Health:
 )
 def metrics(daemon: DaemonDep) -> PlainTextResponse:
     return PlainTextResponse(render_metrics(daemon), media_type=CONTENT_TYPE)
+
+
+def _model_info(daemon: Any) -> RigModelInfo:
+    from labd.assembly import rig_model
+
+    rig = rig_model(daemon.config)
+    d = rig.describe()
+    plots = [
+        {"title": p.title, "fields": list(p.fields), "unit": p.unit, "scale": p.scale} for p in rig.plots()
+    ]
+    keep = {k: d[k] for k in RigModelInfo.model_fields if k in d}
+    return RigModelInfo(**keep, live_fields=list(daemon.rig.live_fields), plots=plots)

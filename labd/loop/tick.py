@@ -8,310 +8,32 @@ log ring. Every exit path — the end of the run, a fault, a stop request, an ex
 SIGINT — leaves 0 V written (``try/finally`` around the ticks, then ``backend.disarm()``).
 
 :func:`execute_run` runs one resolved run in the calling process; :mod:`labd.rig` calls it inside the
-rig's own process, ``labd run trajectory --fast`` may call it in the command's own process.
-"""
+rig's own process, ``labd run trajectory --fast`` may call it in the command's own process."""
 
 from __future__ import annotations
 
 import array
 import bisect
-import ctypes
-import enum
 import gc
 import math
 import os
-import signal
 import statistics
-import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
-from multiprocessing.sharedctypes import RawArray
-from types import FrameType
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from hw.base import Backend, Clock
 from labd.errors import ConfigError, ControllerFault, LabError, LogError
+from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl
+from labd.loop.pacing import Pacing, choose_pacing, tune_process, untune_process
+from labd.loop.signals import LoopSignals, _Wake
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
-from logs.record import TickSchema
 from logs.ring import TickRing
-
-# --- the shared control block ------------------------------------------------------------------
-
-#: lateness histogram bucket upper bounds, ns (Prometheus-style; the last bucket is +Inf)
-LATENESS_BUCKETS_NS: tuple[int, ...] = (
-    5_000,
-    10_000,
-    20_000,
-    50_000,
-    100_000,
-    200_000,
-    500_000,
-    1_000_000,
-    2_000_000,
-    5_000_000,
-    10_000_000,
-    20_000_000,
-)
-
-
-class Ctl(enum.IntEnum):
-    """Word indices of :class:`LoopControl` (float64 words shared by the loop and its owner)."""
-
-    ATTENTION = 0  # set by the owner whenever it sets a request below: one load per tick
-    ESTOP = 1  # e-stop requested (latched until reset)
-    STOP = 2  # stop the run: ramp to 0 V over safety.stop_ramp_s
-    ABORT = 3  # stop the run now (signal): 0 V on the next tick
-    LOG_FAULT = 4  # the owner saw the log writer fail
-    ESTOP_REQUEST_NS = 5  # time.monotonic_ns() of the e-stop request
-    ESTOP_DONE_NS = 6  # time.monotonic_ns() when 0 V was written after it
-    RUN_STATE = 7  # index into RUN_STATES
-    ARMED = 8
-    FAULT = 9  # latched FaultCode (0 = none)
-    RUN_SERIAL = 10  # +1 per run started
-    TICKS = 11  # ticks done in the current run
-    LIVE_SEQ = 12  # seqlock over T_S and the live words: odd while they are being written
-    T_S = 13
-    LATE_TICKS = 23
-    LATENESS_LAST_NS = 24
-    LATENESS_MAX_NS = 25
-    WORK_LAST_NS = 26
-    HEARTBEAT_NS = 27  # time.monotonic_ns() of the last tick (or idle beat)
-    HIST = 32  # LATENESS_BUCKETS_NS + 1 counts from here (current run)
-
-
-#: the first live word (one per live field of the rig, up to LIVE_CAPACITY)
-LIVE_BASE = int(Ctl.HIST) + len(LATENESS_BUCKETS_NS) + 1
-LIVE_CAPACITY = 64
-_CTL_WORDS = LIVE_BASE + LIVE_CAPACITY
-RUN_STATES: tuple[RunState, ...] = tuple(RunState)
-
-
-def live_fields(schema: TickSchema, layout: Any) -> tuple[str, ...]:
-    """The tick fields the live stream carries: each axis's position, desired position and rate
-    estimate, then each input's applied command (the cart: x_m, x_d_m, dx_hat_mps, theta_rad …)."""
-    names = schema.control_fields
-    out: list[str] = []
-    for i in range(layout.n):
-        out += [names[layout.position[i]], names[layout.desired[i]], names[layout.rate_estimate[i]]]
-    out += schema.applied
-    return tuple(out[:LIVE_CAPACITY])
-
-
-class LoopControl:
-    """A few shared float64 words between the loop and whoever owns it: requests in, live state out.
-
-    Built on :func:`multiprocessing.sharedctypes.RawArray`, so it can be handed to a spawned process
-    as an argument; single aligned 8-byte stores, no locks (the live words use a seqlock).
-    """
-
-    def __init__(self, words: Any | None = None, live_fields: tuple[str, ...] = ()) -> None:
-        self.words: Any = words if words is not None else RawArray(ctypes.c_double, _CTL_WORDS)
-        self.live_fields = tuple(live_fields)[:LIVE_CAPACITY]
-        self._live = tuple(
-            [("t_s", int(Ctl.T_S))] + [(name, LIVE_BASE + j) for j, name in enumerate(self.live_fields)]
-        )
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {"words": self.words, "live_fields": self.live_fields}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__init__(state["words"], state.get("live_fields", ()))  # type: ignore[misc]
-
-    def live_slots(self, schema: TickSchema) -> list[tuple[int, int]]:
-        """(live word, tick-record index) for each live field this schema has."""
-        names = schema.names
-        return [(LIVE_BASE + j, names.index(f)) for j, f in enumerate(self.live_fields) if f in names]
-
-    def __getitem__(self, i: int) -> float:
-        return float(self.words[i])
-
-    def __setitem__(self, i: int, v: float) -> None:
-        self.words[i] = v
-
-    def request(self, which: Ctl) -> None:
-        self.words[which] = 1.0
-        self.words[Ctl.ATTENTION] = 1.0
-
-    def live(self) -> dict[str, float]:
-        """A consistent copy of the latest tick's live values (seqlock read)."""
-        w = self.words
-        for _ in range(1000):
-            s0 = w[Ctl.LIVE_SEQ]
-            if int(s0) % 2:
-                continue
-            out = {name: float(w[i]) for name, i in self._live}
-            if w[Ctl.LIVE_SEQ] == s0:
-                return out
-        return {name: float(w[i]) for name, i in self._live}
-
-    def run_state(self) -> RunState:
-        return RUN_STATES[int(self.words[Ctl.RUN_STATE])]
-
-    def lateness_histogram(self) -> list[tuple[float, int]]:
-        """(upper bound in µs, count) per bucket of the current run; the last bound is +inf."""
-        bounds = [b / 1000.0 for b in LATENESS_BUCKETS_NS] + [math.inf]
-        return [(b, int(self.words[Ctl.HIST + i])) for i, b in enumerate(bounds)]
-
-    def clear_run_words(self) -> None:
-        w = self.words
-        i: int
-        for i in (Ctl.STOP, Ctl.ABORT, Ctl.LOG_FAULT, Ctl.TICKS, Ctl.LATE_TICKS, Ctl.LATENESS_LAST_NS,
-                  Ctl.LATENESS_MAX_NS, Ctl.WORK_LAST_NS):
-            w[i] = 0.0
-        for i in range(len(LATENESS_BUCKETS_NS) + 1):
-            w[Ctl.HIST + i] = 0.0
-        w[Ctl.ATTENTION] = 1.0 if w[Ctl.ESTOP] else 0.0
-
-
-# --- pacing --------------------------------------------------------------------------------------
-
-
-class Pacing(enum.Enum):
-    HOST = "host"  # absolute host-clock deadlines: sleep, then spin
-    DAQ = "daq"  # backend.read() blocks until the DAQ's next sample
-    SIMULATED = "simulated"  # no waiting: as fast as the CPU allows
-
-
-def choose_pacing(pacing: str, clock: Clock, realtime: bool | None, backend_name: str) -> Pacing:
-    """The pacing for a run, from the config's ``loop.pacing``, the backend clock and --realtime/--fast."""
-    if pacing == "auto":
-        if clock is Clock.DAQ:
-            chosen = Pacing.DAQ
-        elif clock is Clock.HOST:
-            chosen = Pacing.HOST
-        else:
-            chosen = Pacing.HOST if realtime else Pacing.SIMULATED
-    else:
-        chosen = Pacing(pacing)
-    if chosen is Pacing.SIMULATED and clock is not Clock.SIMULATED:
-        raise ConfigError(
-            f"backend {backend_name!r} runs on the {clock.value} clock: it cannot run fast "
-            "(loop.pacing 'simulated' / --fast need a simulated clock, e.g. sim.clock = 'simulated')"
-        )
-    if chosen is Pacing.DAQ and clock is not Clock.DAQ:
-        raise ConfigError(f"loop.pacing 'daq': backend {backend_name!r} has no DAQ clock ({clock.value})")
-    if realtime is False and chosen is not Pacing.SIMULATED:
-        raise ConfigError(
-            f"--fast: backend {backend_name!r} runs in real time ({clock.value} clock); fast runs need a "
-            "simulated clock"
-        )
-    return chosen
-
-
-@dataclass
-class ProcessTuning:
-    """What :func:`tune_process` managed to do (reported in the run's start event)."""
-
-    timer_slack_ns: int | None = None
-    cpu: int | None = None
-    sched_fifo: bool = False
-    notes: list[str] = field(default_factory=list)
-    saved_cpus: set[int] | None = None
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"timer_slack_ns": self.timer_slack_ns, "cpu": self.cpu, "sched_fifo": self.sched_fifo,
-                "notes": list(self.notes)}
-
-
-_PR_SET_TIMERSLACK = 29
-
-
-def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int) -> ProcessTuning:
-    """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits."""
-    tuning = ProcessTuning()
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0) == 0:
-                tuning.timer_slack_ns = timer_slack_ns
-            else:
-                tuning.notes.append(f"timer slack: errno {ctypes.get_errno()}")
-        except (OSError, AttributeError) as err:
-            tuning.notes.append(f"timer slack: {err}")
-    if cpu is not None:
-        try:
-            tuning.saved_cpus = set(os.sched_getaffinity(0))
-            os.sched_setaffinity(0, {cpu})
-            tuning.cpu = cpu
-        except (OSError, AttributeError, ValueError) as err:
-            tuning.notes.append(f"cpu {cpu}: {err}")
-    if sched_fifo:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            tuning.sched_fifo = True
-        except (OSError, AttributeError) as err:
-            tuning.notes.append(f"SCHED_FIFO not permitted: {err}")
-    return tuning
-
-
-def untune_process(tuning: ProcessTuning | None = None) -> None:
-    """Back to SCHED_OTHER and the CPUs it had (an idle rig process must not hold a real-time core)."""
-    if tuning is not None and tuning.saved_cpus is not None:
-        with suppress(OSError, AttributeError):
-            os.sched_setaffinity(0, tuning.saved_cpus)
-    try:
-        if os.sched_getscheduler(0) != os.SCHED_OTHER:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
-
-
-# --- signals ---------------------------------------------------------------------------------------
-
-
-class _Wake(BaseException):
-    """Raised by the signal handler only inside the loop's sleep, to start the next tick at once."""
-
-
-class LoopSignals:
-    """SIGTERM/SIGINT abort the run (0 V on the next tick); SIGUSR1 wakes a sleeping loop (e-stop).
-
-    Handlers only set flags — and raise :class:`_Wake` when the loop is inside its sleep, so an
-    e-stop does not wait for the rest of the period.
-    """
-
-    def __init__(self, control: LoopControl) -> None:
-        self.control = control
-        self.sleeping = False
-        self.signal_name: str | None = None
-        self.terminate = False  # SIGTERM: the process is asked to exit once the run has stopped
-        self.on_idle_estop: Callable[[], None] | None = None
-        self._saved: dict[int, Any] = {}
-
-    def _handler(self, signum: int, frame: FrameType | None) -> None:
-        if signum != signal.SIGUSR1:
-            self.signal_name = signal.Signals(signum).name
-            self.terminate = self.terminate or signum == signal.SIGTERM
-            self.control.request(Ctl.ABORT)
-        elif self.on_idle_estop is not None:
-            self.on_idle_estop()
-        if self.sleeping:
-            self.sleeping = False
-            raise _Wake
-
-    @contextmanager
-    def installed(self) -> Iterator[LoopSignals]:
-        import threading
-
-        if threading.current_thread() is not threading.main_thread():
-            yield self  # signals can only be handled on the main thread; flags still work
-            return
-        for signum in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
-            self._saved[signum] = signal.signal(signum, self._handler)
-        try:
-            yield self
-        finally:
-            for saved, handler in self._saved.items():
-                signal.signal(saved, handler)
-            self._saved.clear()
-
-
-# --- one run ----------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -390,7 +112,9 @@ class _RunLoop:
             cfg.safety,
             period_s=run.period_s,
             guards=guards_for(
-                rig, cfg.safety, balancing=run.kind.balancing and not run.spec.on_blocks,
+                rig,
+                cfg.safety,
+                balancing=run.kind.balancing and not run.spec.on_blocks,
                 travel_checked=not run.spec.on_blocks,
             ),
             n_axes=rig.n,
@@ -455,7 +179,11 @@ class _RunLoop:
         ramp_ticks = max(1, round(cfg.safety.stop_ramp_s * run.rate_hz))
         capacity_margin = ring.capacity - 128
         ATT, ESTOP, STOP, ABORT, LOGF = (
-            int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.STOP), int(Ctl.ABORT), int(Ctl.LOG_FAULT)
+            int(Ctl.ATTENTION),
+            int(Ctl.ESTOP),
+            int(Ctl.STOP),
+            int(Ctl.ABORT),
+            int(Ctl.LOG_FAULT),
         )
         LIVE_SEQ = int(Ctl.LIVE_SEQ)
         HIST = int(Ctl.HIST)
@@ -477,9 +205,9 @@ class _RunLoop:
         a0 = I_APPLIED[0]
         applied_slice = slice(a0, a0 + n_in)
         I_SAT, I_FAULT = idx("saturated"), idx("fault")
-        I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = (idx(k) for k in ("lateness_ns", "read_ns",
-                                                                           "observe_ns", "control_ns",
-                                                                           "write_ns", "log_ns"))
+        I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = (
+            idx(k) for k in ("lateness_ns", "read_ns", "observe_ns", "control_ns", "write_ns", "log_ns")
+        )
         R_Q, R_DQ, R_QD = layout.position, layout.rate_estimate, layout.desired
         R_ERR = [(R_Q[i], R_QD[i]) for i in (rig.axis_index(a) for a in rig.tracking_axes)]
         # live words: (word, record index) for the owner's live field names this rig has
@@ -499,7 +227,10 @@ class _RunLoop:
         max_cmd = self.max_abs_cmd
         W_T_S = int(Ctl.T_S)
         W_TICKS, W_LATE, W_LAT_LAST, W_WORK_LAST = (
-            int(Ctl.TICKS), int(Ctl.LATE_TICKS), int(Ctl.LATENESS_LAST_NS), int(Ctl.WORK_LAST_NS)
+            int(Ctl.TICKS),
+            int(Ctl.LATE_TICKS),
+            int(Ctl.LATENESS_LAST_NS),
+            int(Ctl.WORK_LAST_NS),
         )
         last_tick = n_ticks - 1
         housekeeping_ticks = max(1, round(0.1 * run.rate_hz))
@@ -578,13 +309,16 @@ class _RunLoop:
                 if late_run == max_late:
                     if overrun_fault:
                         code = safety.latch(
-                            FaultCode.OVERRUN, t_s,
+                            FaultCode.OVERRUN,
+                            t_s,
                             f"{late_run} consecutive late ticks (> {half_period_ns / 1000:.0f} µs late)",
                         )
                     else:
                         self.overrun_events += 1
-                        ring.push_event("overrun", {"t_s": t_s, "consecutive_late": late_run,
-                                                    "lateness_us": lateness / 1000})
+                        ring.push_event(
+                            "overrun",
+                            {"t_s": t_s, "consecutive_late": late_run, "lateness_us": lateness / 1000},
+                        )
             else:
                 late_run = 0
             # --- observe -----------------------------------------------------------------------
@@ -598,7 +332,7 @@ class _RunLoop:
             t_obs = perf()
             # --- control -----------------------------------------------------------------------
             if open_loop:
-                volts_cmd = [profile.volts_at(t_s) if profile is not None else 0.0] + zero_cmd[1:]
+                volts_cmd = [profile.volts_at(t_s) if profile is not None else 0.0, *zero_cmd[1:]]
             elif not code:
                 try:
                     volts_cmd = control_law(t_s)
@@ -771,8 +505,10 @@ class _RunLoop:
         rig = self.rig
         lat = np.frombuffer(self.lateness, dtype=np.int64)[:n]
         work = np.frombuffer(self.work, dtype=np.int64)[:n]
+
         def pct(a: np.ndarray, p: float) -> float | None:
             return round(float(np.percentile(a, p)) / 1000.0, 3) if a.size else None
+
         closed = not run.kind.open_loop
         n_err = n * len(rig.tracking_axes)
         out: dict[str, Any] = {
@@ -791,18 +527,20 @@ class _RunLoop:
             "max_abs_tracking_error_m": self.max_abs_err if closed and n else None,
         }
         out.update(rig.summary_maxima(self.max_abs_q if n else None, self.max_abs_cmd))
-        out.update({
-            "late_ticks": self.late_ticks,
-            "overrun_warnings": self.overrun_events,
-            "lateness_p50_us": pct(lat, 50),
-            "lateness_p99_us": pct(lat, 99),
-            "lateness_p999_us": pct(lat, 99.9),
-            "lateness_max_us": round(float(lat.max()) / 1000.0, 3) if n else None,
-            "work_p50_us": pct(work, 50),
-            "work_p99_us": pct(work, 99),
-            "work_max_us": round(float(work.max()) / 1000.0, 3) if n else None,
-            "faults": [self.safety.fault.as_dict()] if self.safety.fault else [],
-        })
+        out.update(
+            {
+                "late_ticks": self.late_ticks,
+                "overrun_warnings": self.overrun_events,
+                "lateness_p50_us": pct(lat, 50),
+                "lateness_p99_us": pct(lat, 99),
+                "lateness_p999_us": pct(lat, 99.9),
+                "lateness_max_us": round(float(lat.max()) / 1000.0, 3) if n else None,
+                "work_p50_us": pct(work, 50),
+                "work_p99_us": pct(work, 99),
+                "work_max_us": round(float(work.max()) / 1000.0, 3) if n else None,
+                "faults": [self.safety.fault.as_dict()] if self.safety.fault else [],
+            }
+        )
         return out
 
 
@@ -842,7 +580,9 @@ def execute_run(
         pipeline = build_pipeline(cfg)
     want = ring.schema.control_slice.stop - ring.schema.control_slice.start
     if len(pipeline.record) != want:
-        raise ConfigError(f"pipeline record has {len(pipeline.record)} fields, the {run.rig.name} schema {want}")
+        raise ConfigError(
+            f"pipeline record has {len(pipeline.record)} fields, the {run.rig.name} schema {want}"
+        )
     backend.configure(period_s=run.period_s, on_blocks=run.spec.on_blocks)
     measured_us: float | None = None
     if pacing is not Pacing.SIMULATED:
@@ -884,12 +624,21 @@ def execute_run(
             armed = True
             words[Ctl.ARMED] = 1.0
             words[Ctl.RUN_STATE] = RUN_STATES.index(RunState.RUNNING)
-            ring.push_event("run_start", {
-                "run_id": run.run_id, "kind": run.kind.name, "rate_hz": run.rate_hz,
-                "duration_s": run.duration_s, "pacing": pacing.value, "backend": backend.name,
-                "on_blocks": run.spec.on_blocks, "tuning": tuning.as_dict(),
-                "measured_work_us": measured_us, "label": run.spec.label,
-            })
+            ring.push_event(
+                "run_start",
+                {
+                    "run_id": run.run_id,
+                    "kind": run.kind.name,
+                    "rate_hz": run.rate_hz,
+                    "duration_s": run.duration_s,
+                    "pacing": pacing.value,
+                    "backend": backend.name,
+                    "on_blocks": run.spec.on_blocks,
+                    "tuning": tuning.as_dict(),
+                    "measured_work_us": measured_us,
+                    "label": run.spec.label,
+                },
+            )
             if on_armed is not None:
                 on_armed(
                     {"pacing": pacing.value, "tuning": tuning.as_dict(), "measured_work_us": measured_us}
@@ -927,8 +676,9 @@ def execute_run(
             ring.push_event("fault", fault.as_dict())
     summary = loop.summary()
     with suppress(LogError):
-        ring.push_event("run_stop", {"status": loop.state.value, "reason": loop.stop_reason,
-                                     "ticks": loop.ticks})
+        ring.push_event(
+            "run_stop", {"status": loop.state.value, "reason": loop.stop_reason, "ticks": loop.ticks}
+        )
     words[Ctl.RUN_STATE] = RUN_STATES.index(loop.state)
     return LoopOutcome(
         state=loop.state,

@@ -1,0 +1,29 @@
+"""The fixed-rate loop: the only caller of the backend and the controllers during a run.
+
+``control`` — the words shared with the loop's owner; ``pacing`` — how ticks are waited for and the
+process tuned; ``signals`` — SIGTERM/SIGINT/SIGUSR1 in the loop's process; ``tick`` — one run's ticks
+(:func:`execute_run`). docs/architecture.md follows one tick through the code.
+"""
+
+from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl, live_fields
+from labd.loop.pacing import Pacing, ProcessTuning, choose_pacing, tune_process, untune_process
+from labd.loop.signals import LoopSignals
+from labd.loop.tick import LoopOutcome, RunRefused, execute_run, measure_work_ns
+
+__all__ = [
+    "LATENESS_BUCKETS_NS",
+    "RUN_STATES",
+    "Ctl",
+    "LoopControl",
+    "LoopOutcome",
+    "LoopSignals",
+    "Pacing",
+    "ProcessTuning",
+    "RunRefused",
+    "choose_pacing",
+    "execute_run",
+    "live_fields",
+    "measure_work_ns",
+    "tune_process",
+    "untune_process",
+]

@@ -1,0 +1,109 @@
+"""How the loop waits for its ticks (host deadlines, the DAQ's samples, a simulated clock) and how its
+process is tuned for it (timer slack, CPU pinning, SCHED_FIFO where permitted)."""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import os
+import sys
+from contextlib import suppress
+from dataclasses import dataclass, field
+from typing import Any
+
+from hw.base import Clock
+from labd.errors import ConfigError
+
+
+class Pacing(enum.Enum):
+    HOST = "host"  # absolute host-clock deadlines: sleep, then spin
+    DAQ = "daq"  # backend.read() blocks until the DAQ's next sample
+    SIMULATED = "simulated"  # no waiting: as fast as the CPU allows
+
+
+def choose_pacing(pacing: str, clock: Clock, realtime: bool | None, backend_name: str) -> Pacing:
+    """The pacing for a run, from the config's ``loop.pacing``, the backend clock and --realtime/--fast."""
+    if pacing == "auto":
+        if clock is Clock.DAQ:
+            chosen = Pacing.DAQ
+        elif clock is Clock.HOST:
+            chosen = Pacing.HOST
+        else:
+            chosen = Pacing.HOST if realtime else Pacing.SIMULATED
+    else:
+        chosen = Pacing(pacing)
+    if chosen is Pacing.SIMULATED and clock is not Clock.SIMULATED:
+        raise ConfigError(
+            f"backend {backend_name!r} runs on the {clock.value} clock: it cannot run fast "
+            "(loop.pacing 'simulated' / --fast need a simulated clock, e.g. sim.clock = 'simulated')"
+        )
+    if chosen is Pacing.DAQ and clock is not Clock.DAQ:
+        raise ConfigError(f"loop.pacing 'daq': backend {backend_name!r} has no DAQ clock ({clock.value})")
+    if realtime is False and chosen is not Pacing.SIMULATED:
+        raise ConfigError(
+            f"--fast: backend {backend_name!r} runs in real time ({clock.value} clock); fast runs need a "
+            "simulated clock"
+        )
+    return chosen
+
+
+@dataclass
+class ProcessTuning:
+    """What :func:`tune_process` managed to do (reported in the run's start event)."""
+
+    timer_slack_ns: int | None = None
+    cpu: int | None = None
+    sched_fifo: bool = False
+    notes: list[str] = field(default_factory=list)
+    saved_cpus: set[int] | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "timer_slack_ns": self.timer_slack_ns,
+            "cpu": self.cpu,
+            "sched_fifo": self.sched_fifo,
+            "notes": list(self.notes),
+        }
+
+
+_PR_SET_TIMERSLACK = 29
+
+
+def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int) -> ProcessTuning:
+    """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits."""
+    tuning = ProcessTuning()
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(timer_slack_ns), 0, 0, 0) == 0:
+                tuning.timer_slack_ns = timer_slack_ns
+            else:
+                tuning.notes.append(f"timer slack: errno {ctypes.get_errno()}")
+        except (OSError, AttributeError) as err:
+            tuning.notes.append(f"timer slack: {err}")
+    if cpu is not None:
+        try:
+            tuning.saved_cpus = set(os.sched_getaffinity(0))
+            os.sched_setaffinity(0, {cpu})
+            tuning.cpu = cpu
+        except (OSError, AttributeError, ValueError) as err:
+            tuning.notes.append(f"cpu {cpu}: {err}")
+    if sched_fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            tuning.sched_fifo = True
+        except (OSError, AttributeError) as err:
+            tuning.notes.append(f"SCHED_FIFO not permitted: {err}")
+    return tuning
+
+
+def untune_process(tuning: ProcessTuning | None = None) -> None:
+    """Back to SCHED_OTHER and the CPUs it had (an idle rig process must not hold a real-time core)."""
+    if tuning is not None and tuning.saved_cpus is not None:
+        with suppress(OSError, AttributeError):
+            os.sched_setaffinity(0, tuning.saved_cpus)
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass

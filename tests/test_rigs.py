@@ -1,0 +1,237 @@
+"""Rig models as plugins: the registry, consistency checks, the schema rule, old logs, exact-state runs."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+
+from labd.assembly import rig_model, schema_for
+from labd.config import load_config
+from labd.errors import ConfigError
+from labd.rig import run_in_process
+from labd.runs import RunSpec, RunState
+from logs.reader import open_log
+from logs.replay import rerun
+from rigs.base import Axis, AxisKind, Input, check_rig
+from rigs.cart import IdealCartRig, LabCartRig
+from rigs.registry import available_rigs, rig_class
+
+DATA = Path(__file__).parent / "data"
+OLD_LAB_LOG = DATA / "lab-cart-c36f5ce.mcap"
+OLD_CH3_LOG = DATA / "chapter3-cart-c36f5ce.mcap"
+
+
+def test_the_carts_are_registered_and_an_unknown_rig_is_refused_in_one_line() -> None:
+    assert {"lab-cart", "ideal-cart"} <= set(available_rigs())
+    assert rig_class("lab-cart") is LabCartRig and rig_class("ideal-cart") is IdealCartRig
+    with pytest.raises(ConfigError, match=r"rig.model: unknown rig 'nope'; available: .*lab-cart"):
+        load_config(overrides=["rig.model=nope"])
+
+
+def test_configs_select_their_rigs_and_blocks_are_validated_by_the_rig() -> None:
+    assert rig_model(load_config()).name == "lab-cart"
+    ch3 = load_config("configs/chapter3-cart.toml")
+    assert rig_model(ch3).name == "ideal-cart" and ch3.rig.plant.a4_n_per_v == 1.0
+    with pytest.raises(ConfigError, match=r"rig\.plant\.a4_n_per_v: -1 is not > 0 \(N/V\)"):
+        load_config(overrides=["rig.plant.a4_n_per_v=-1"])
+    with pytest.raises(ConfigError, match=r"observer\.poles: has 2 values; rig lab-cart needs 2n = 4"):
+        load_config(overrides=["observer.poles=[-1.0, -2.0]"])
+    with pytest.raises(
+        ConfigError, match=r"trajectory\.kind: 'figure_eight' is not a trajectory of rig lab-cart"
+    ):
+        load_config(overrides=['trajectory.kind="figure_eight"'])
+
+
+class _BadRig(LabCartRig):
+    name = "bad-rig"
+
+
+def test_an_inconsistent_rig_plugin_is_refused_naming_the_rig_and_what_is_expected() -> None:
+    class Unactuated(_BadRig):
+        axes: ClassVar[tuple[Axis, ...]] = (
+            Axis("theta", AxisKind.ANGULAR, False, "pendulum"),
+            Axis("x", AxisKind.LINEAR, True, "cart"),
+        )
+
+    class Elsewhere(_BadRig):
+        specified = ("y",)
+
+    class WrongShape(_BadRig):
+        def gravity_vector(self, q: Any) -> Any:
+            return np.zeros(3)
+
+    plant = load_config().rig.plant
+    with pytest.raises(ConfigError, match=r"rig bad-rig: the 1 actuated axes must come first"):
+        check_rig(Unactuated(plant))
+    with pytest.raises(
+        ConfigError, match=r"rig bad-rig: trajectory specifies axis 'y', which the rig does not"
+    ):
+        check_rig(Elsewhere(plant))
+    with pytest.raises(ConfigError, match=r"rig bad-rig: G\(q\) has shape \(3,\), expected \(2,\)"):
+        check_rig(WrongShape(plant))
+
+
+def test_the_schema_rule_gives_the_cart_the_names_every_cart_log_has() -> None:
+    old = open_log(OLD_LAB_LOG)
+    new = schema_for(load_config())
+    assert new.fields == old.schema.fields  # names, order and types of the c36f5ce layout
+    assert new.rig == "lab-cart" and new.applied == ("volts_applied",)
+    assert new.counts == ("cart_counts", "pendulum_counts")
+
+
+def test_the_rule_names_any_rig_from_its_axes() -> None:
+    from types import SimpleNamespace
+
+    from rigs.schema import control_fields
+
+    wheel = SimpleNamespace(
+        axes=(
+            Axis("psi", AxisKind.ANGULAR, True, "roll"),
+            Axis("theta", AxisKind.ANGULAR, True, "tilt"),
+            Axis("phi", AxisKind.ANGULAR, False, "heading"),
+        ),
+        inputs=(Input("tau_psi_nm", "N·m", "psi", ""), Input("tau_theta_nm", "N·m", "theta", "")),
+        n=3,
+        m=2,
+    )
+    fields = control_fields(wheel)  # type: ignore[arg-type]
+    assert fields[:3] == ("psi_rad", "theta_rad", "phi_rad")
+    assert fields[3:5] == ("psi_hat_rad", "dpsi_hat_radps")
+    assert fields[9:12] == ("psi_d_rad", "dpsi_d_radps", "ddpsi_d_radps2")
+    assert fields[18:24] == ("kd11", "kd12", "kd13", "kd22", "kd23", "kd33")
+    vectors = tuple(f for f in fields if f.split("_")[0] in ("u1", "u2", "f1", "f2"))
+    assert vectors == ("u1_1", "u1_2", "u2", "f1_1", "f1_2", "f2_1", "f2_2")
+    assert fields[-2:] == ("tau_psi_nm_cmd", "tau_theta_nm_cmd")
+
+
+def test_logs_of_the_previous_version_open_and_rerun_bit_exactly(tmp_path: Path) -> None:
+    for path, rig in ((OLD_LAB_LOG, "lab-cart"), (OLD_CH3_LOG, "ideal-cart")):
+        log = open_log(path)
+        assert log.rig == rig
+        res = rerun(log)
+        assert res.exact and res.ticks == len(log.ticks()) and res.law_ticks > 0
+        assert any(name.endswith("_cmd") for name in res.field_max_abs_diff)  # the commands are compared
+    out = subprocess.run(
+        [sys.executable, "-m", "labd.cli", "logs", "info", str(OLD_LAB_LOG)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0 and "/tick" in out.stdout, out.stderr
+
+
+def test_a_new_log_carries_its_rig_and_schema_version(tmp_path: Path) -> None:
+    result = run_in_process(load_config(), RunSpec(duration_s=0.5, realtime=False, out=tmp_path / "n.mcap"))
+    assert result.state is RunState.DONE
+    log = open_log(tmp_path / "n.mcap")
+    md = log.run_metadata
+    assert md["rig"] == "lab-cart" and md["tick_schema_version"] == "1"
+    assert result.summary["rig"] == "lab-cart" and result.summary["tracking_axes"] == ["x"]
+    assert rerun(log).exact
+
+
+@pytest.mark.slow
+def test_chapter3_config_reproduces_table_3_2_from_its_own_log(tmp_path: Path) -> None:
+    """The thesis's Chapter 3 study through the product: exact states, the run's MCAP log, Table 3.2."""
+    cfg = load_config("configs/chapter3-cart.toml")
+    result = run_in_process(cfg, RunSpec(realtime=False, out=tmp_path / "ch3.mcap"))
+    assert result.state is RunState.DONE, result.summary.get("faults")
+    ticks = open_log(tmp_path / "ch3.mcap").ticks()
+    assert len(ticks) == 80000
+    assert ticks["bound_delta"].max() == pytest.approx(23.3836, abs=5e-4)
+    assert ticks["bound_c1"][0] == pytest.approx(100.0, rel=1e-3)
+    assert ticks["bound_c2"][0] == pytest.approx(750.1, rel=1e-3)
+    assert ticks["bound_c3"].min() == pytest.approx(129.97, rel=0.01)
+    assert np.all(ticks["x_m"] == ticks["x_hat_m"])  # the law saw the plant's exact state
+    assert rerun(open_log(tmp_path / "ch3.mcap")).exact
+
+
+def test_exact_states_are_refused_on_a_backend_that_measures(tmp_path: Path) -> None:
+    from hw.base import Backend, Clock, Sample, StatusFlags
+    from labd.loop import LoopControl, RunRefused, execute_run
+    from labd.runs import resolve_run
+    from logs.ring import TickRing
+
+    class Daq(Backend):
+        name = "daq"
+
+        @property
+        def clock(self) -> Clock:
+            return Clock.SIMULATED
+
+        def _read(self) -> Sample:
+            return Sample(0, 0, (0, 0), StatusFlags.OK)
+
+        def _write(self, command: Any) -> None:
+            pass
+
+        def _close(self) -> None:
+            pass
+
+    cfg = load_config(overrides=["sim.exact_states=true"])
+    run = resolve_run(cfg, RunSpec(duration_s=0.1, realtime=False, out=tmp_path / "x.mcap"))
+    ring = TickRing.create(256, run.schema)
+    try:
+        with Daq(run.config) as bk, pytest.raises(RunRefused, match=r"sim\.exact_states: only the simulator"):
+            execute_run(run, bk, ring, LoopControl())
+    finally:
+        ring.close()
+        ring.unlink()
+
+
+def test_the_generic_observer_and_lqr_equal_the_carts_fast_ones() -> None:
+    from controllers.linear import LqrStateFeedback
+    from controllers.observer import LinearObserver
+
+    cfg = load_config()
+    rig = rig_model(cfg)
+    period = 1 / 400
+    fast = rig.build_observer(cfg.observer.poles, period)
+    a, b = rig.linearized()
+    generic = LinearObserver(a, b, rig.measurement_matrix(), cfg.observer.poles, period)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        y, u = rng.normal(0, 0.01, 2).tolist(), rng.normal(0, 1, 1).tolist()
+        np.testing.assert_allclose(fast.step(y, u), generic.step(y, u), rtol=0, atol=1e-12)
+    lq = cfg.controller.lqr
+    gen = LqrStateFeedback(a, b, lq.q_diag, lq.r, period, rig.specified_indices)
+    cart = rig.build_law("lqr", cfg.controller, period)
+    rec = [0.0] * 64
+    for _ in range(50):
+        q, dq = rng.normal(0, 0.05, 2).tolist(), rng.normal(0, 0.1, 2).tolist()
+        desired = ((0.1,), (0.02,), (0.0,))
+        assert gen.update(q, dq, desired, period, rec)[0] == pytest.approx(
+            cart.update(q, dq, desired, period, rec)[0], abs=1e-9
+        )
+
+
+def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
+    """The RK4 plant every other rig runs on, given the cart's model, follows the cart's own kernel."""
+    from hw.sim import SimBackend
+
+    cfg = load_config(overrides=["sim.friction.enabled=false", "sim.initial.pendulum_angle_rad=0.05"])
+
+    class GenericCart(LabCartRig):
+        sim_kernel = ""  # force the generic path
+
+    fast = SimBackend(cfg)
+    generic = SimBackend(cfg, GenericCart(cfg.sim.plant))
+    assert type(generic).__name__ == "RigSimBackend"
+    for bk in (fast, generic):
+        bk.configure(period_s=1e-3)
+        bk.arm()
+    for k in range(500):
+        a, b = fast.read(), generic.read()
+        v = 1.0 if k < 250 else -1.0
+        fast.write(v)
+        generic.write(v)
+    np.testing.assert_allclose(fast.true_state, generic.true_state, rtol=0, atol=1e-6)
+    assert abs(a.counts[0] - b.counts[0]) <= 1
+    fast.close()
+    generic.close()
