@@ -35,12 +35,11 @@ except ImportError:
     from labd.rig import run_in_process, RigProcess
 from labd.runs import RunSpec
 if what == "fast":
-    spec = RunSpec(duration_s=20.0, realtime=False, out=out_dir / "fast.mcap")
-    run_in_process(cfg, RunSpec(duration_s=0.5, realtime=False, out=out_dir / "warm.mcap"))
-    t0 = time.perf_counter()
-    res = run_in_process(cfg, spec)
-    wall = time.perf_counter() - t0
-    print(json.dumps({"x_real_time": 20.0 / wall, "ticks": res.summary["ticks"]}))
+    from logs.reader import open_log
+    res = run_in_process(cfg, RunSpec(duration_s=60.0, realtime=False, out=out_dir / "fast.mcap"))
+    events = open_log(out_dir / "fast.mcap").events()  # run_start → run_stop: the loop itself
+    loop_wall = (events[-1].wall_ns - events[0].wall_ns) * 1e-9
+    print(json.dumps({"x_real_time": 60.0 / loop_wall, "ticks": res.summary["ticks"]}))
 elif what == "pipeline":
     try:
         from labd.assembly import build_pipeline
@@ -103,7 +102,7 @@ def run() -> list[Row]:
         repeats = int(os.environ.get("LABD_BENCH_REPEATS", "3"))
         rows: list[Row] = []
         for what, key, label, better, target in (
-            ("fast", "x_real_time", "loop fast mode, 400 Hz (× real time)", max, "within 10 %"),
+            ("fast", "x_real_time", "loop fast mode, 400 Hz, loop only (× real time)", max, "within 10 %"),
             ("pipeline", "p50_us", "pipeline per tick, median (µs)", min, "within 10 %"),
             ("rt5k", "work_p99_us", "5 kHz real time: work per tick p99 (µs)", min, "within 10 %"),
         ):

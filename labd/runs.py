@@ -166,7 +166,8 @@ class RunResult:
     summary: dict[str, Any]
 
 
-#: keys every run summary has (issue 4 item 2); values are None where they do not apply
+#: keys every run summary has; values are None where they do not apply. The rig adds its own maxima
+#: (the cart's ``max_abs_pendulum_rad`` and ``max_abs_volts``; other rigs' are named after their fields)
 SUMMARY_KEYS: tuple[str, ...] = (
     "run_id",
     "log",
@@ -177,8 +178,6 @@ SUMMARY_KEYS: tuple[str, ...] = (
     "duration_s",
     "rms_tracking_error_m",
     "max_abs_tracking_error_m",
-    "max_abs_pendulum_rad",
-    "max_abs_volts",
     "late_ticks",
     "lateness_p50_us",
     "lateness_p99_us",

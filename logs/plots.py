@@ -1,10 +1,11 @@
 """Run plots (PNG, matplotlib Agg): what a lab user looks at after a run.
 
-``write_run_plots(log, out_dir)`` writes
+``write_run_plots(log, out_dir)`` writes, from the log's own schema (so for any rig)
 
-- ``cart.png`` — cart position x, its estimate and the desired x_d; tracking error below;
-- ``pendulum.png`` — θ, its estimate and the law's θ_d;
-- ``volts.png`` — the law's command, the anti-stiction feed-forward and the applied volts;
+- one plot per axis, named after its sensor (the cart's ``cart.png`` and ``pendulum.png``): measured,
+  observer estimate and desired history; the tracking error below for the tracked axes;
+- one plot per input (the cart's ``volts.png``): the law's command, the anti-stiction feed-forward and
+  what was applied;
 - ``sliding.png`` — ‖s‖ beside the Lemma 2.1 ultimate bound B (2.53), log scale;
 - ``lateness.png`` — histogram of tick lateness, with the half-period "late" threshold.
 
@@ -79,82 +80,12 @@ def write_run_plots(
             plt.close(fig)
         paths.append(p)
 
-    # --- cart ----------------------------------------------------------------------------------
-    fig, (ax, ax_err) = plt.subplots(
-        2, 1, figsize=_SIZE, sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
-    )
-    ax.plot(t, ticks["x_d_m"] * 1e3, color="0.35", lw=1.6, ls="--", label="desired $x_d$")
-    ax.plot(t, ticks["x_m"] * 1e3, color="tab:blue", lw=1.1, label="measured $x$")
-    if np.any(ticks["x_hat_m"] != ticks["x_m"]):
-        ax.plot(t, ticks["x_hat_m"] * 1e3, color="tab:cyan", lw=0.8, alpha=0.8, label=r"observer $\hat x$")
-    ax.set_ylabel("cart position [mm]")
-    ax.legend(loc="best", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.set_title(_title(run, "Cart position"))
-    err_mm = (ticks["x_m"] - ticks["x_d_m"]) * 1e3
-    ax_err.plot(t, err_mm, color="tab:red", lw=0.9)
-    rms = float(np.sqrt(np.mean(err_mm**2)))
-    ax_err.axhline(0, color="0.5", lw=0.6)
-    ax_err.set_ylabel("$x - x_d$ [mm]")
-    ax_err.set_xlabel("time [s]")
-    ax_err.grid(alpha=0.3)
-    ax_err.set_title(
-        f"tracking error: RMS {rms:.3g} mm, max |e| {np.max(np.abs(err_mm)):.3g} mm", fontsize=9, loc="left"
-    )
-    save(fig, "cart.png")
-
-    # --- pendulum ---------------------------------------------------------------------------------
-    fig, ax = plt.subplots(figsize=_SIZE)
-    ax.plot(
-        t, np.degrees(ticks["theta_d_rad"]), color="0.35", lw=1.6, ls="--", label=r"law's desired $\theta_d$"
-    )
-    ax.plot(t, np.degrees(ticks["theta_rad"]), color="tab:green", lw=1.1, label=r"measured $\theta$")
-    if np.any(ticks["theta_hat_rad"] != ticks["theta_rad"]):
-        ax.plot(
-            t,
-            np.degrees(ticks["theta_hat_rad"]),
-            color="tab:olive",
-            lw=0.8,
-            alpha=0.8,
-            label=r"observer $\hat\theta$",
-        )
-    ax.set_ylabel("pendulum angle from upright [deg]")
-    ax.set_xlabel("time [s]")
-    ax.legend(loc="best", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.set_title(_title(run, "Pendulum angle"))
-    save(fig, "pendulum.png")
-
-    # --- volts ------------------------------------------------------------------------------------
-    fig, ax = plt.subplots(figsize=_SIZE)
-    ax.plot(t, ticks["volts_law"], color="tab:purple", lw=0.9, label="control law")
-    if np.any(ticks["volts_antistiction"] != 0):
-        ax.plot(
-            t, ticks["volts_antistiction"], color="tab:orange", lw=0.9, label="anti-stiction feed-forward"
-        )
-    ax.plot(t, ticks["volts_applied"], color="black", lw=0.8, alpha=0.75, label="applied (after clamp/slew)")
-    if rerun is not None and rerun.overrides and len(rerun.records):
-        tr = (rerun.records["t_ns"] - ticks["t_ns"][0]) * 1e-9
-        ax.plot(
-            tr,
-            rerun.records["volts_cmd"],
-            color="tab:red",
-            lw=0.9,
-            ls=":",
-            label="rerun command with " + ", ".join(rerun.overrides),
-        )
-    sat = ticks["saturated"] != 0
-    if sat.any():
-        ax.plot(
-            t[sat], ticks["volts_applied"][sat], "|", color="tab:red", ms=6, label="clamped / slew-limited"
-        )
-    ax.axhline(0, color="0.5", lw=0.6)
-    ax.set_ylabel("volts [V]")
-    ax.set_xlabel("time [s]")
-    ax.legend(loc="best", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.set_title(_title(run, "Motor voltage"))
-    save(fig, "volts.png")
+    schema = run.schema
+    tracked = _tracked_axes(run, schema)
+    for i, _axis in enumerate(schema.axes):
+        save(_axis_figure(plt, run, ticks, t, schema, i, tracked), f"{_axis_stem(schema, i)}.png")
+    for stem in schema.inputs:
+        save(_input_figure(plt, run, ticks, t, stem, rerun), f"{stem}.png")
 
     # --- sliding vector and the Lemma 2.1 bound ------------------------------------------------------
     fig, ax = plt.subplots(figsize=_SIZE)
@@ -246,3 +177,109 @@ def write_run_plots(
 def _positive_floor(*arrays: np.ndarray) -> float:
     pos = np.concatenate([a[a > 0] for a in arrays])
     return float(pos.min()) * 0.5 if len(pos) else 1e-12
+
+
+def _axis_stem(schema: Any, i: int) -> str:
+    """The plot's name: the sensor on the axis (the cart's ``cart``, ``pendulum``), else the axis."""
+    if i < len(schema.counts):
+        return str(schema.counts[i]).removesuffix("_counts")
+    return str(schema.axes[i]).rsplit("_", 1)[0]
+
+
+def _tracked_axes(run: RunLog, schema: Any) -> set[str]:
+    """Axes whose error is the run's tracking error (the summary says; before rig models: the cart's x)."""
+    names = run.summary.get("tracking_axes") or [str(schema.axes[0]).rsplit("_", 1)[0]]
+    return {str(a) for a in names}
+
+
+def _axis_figure(
+    plt: Any, run: RunLog, ticks: np.ndarray, t: np.ndarray, schema: Any, i: int, tracked: set[str]
+) -> Any:
+    """One axis: measured, observer estimate and desired history; its tracking error when it is tracked."""
+    n = len(schema.axes)
+    cf = schema.control_fields
+    pos, est, des = cf[i], cf[n + 2 * i], cf[3 * n + 3 * i]
+    axis = pos.rsplit("_", 1)[0]
+    linear = pos.endswith("_m")
+    scale, unit = (1e3, "mm") if linear else (180.0 / np.pi, "deg")
+    stem = _axis_stem(schema, i)
+    what = "position" if linear else "angle"
+    sym = {"theta": r"\theta", "phi": r"\phi", "psi": r"\psi"}.get(axis, axis)
+    is_tracked = axis in tracked
+    if is_tracked:
+        fig, (ax, ax_err) = plt.subplots(
+            2, 1, figsize=_SIZE, sharex=True, gridspec_kw={"height_ratios": [3, 1.4]}
+        )
+    else:
+        fig, ax = plt.subplots(figsize=_SIZE)
+    ax.plot(t, ticks[des] * scale, color="0.35", lw=1.6, ls="--", label=f"desired ${sym}_d$")
+    ax.plot(
+        t, ticks[pos] * scale, color="tab:blue" if linear else "tab:green", lw=1.1, label=f"measured ${sym}$"
+    )
+    if np.any(ticks[est] != ticks[pos]):
+        ax.plot(
+            t,
+            ticks[est] * scale,
+            color="tab:cyan" if linear else "tab:olive",
+            lw=0.8,
+            alpha=0.8,
+            label=rf"observer $\hat{{{sym}}}$",
+        )
+    ax.set_ylabel(f"{stem} {what} [{unit}]")
+    ax.legend(loc="best", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.set_title(_title(run, f"{stem.capitalize()} {what}"))
+    if is_tracked:
+        err = (ticks[pos] - ticks[des]) * scale
+        ax_err.plot(t, err, color="tab:red", lw=0.9)
+        rms = float(np.sqrt(np.mean(err**2)))
+        ax_err.axhline(0, color="0.5", lw=0.6)
+        ax_err.set_ylabel(f"${sym} - {sym}_d$ [{unit}]")
+        ax_err.set_xlabel("time [s]")
+        ax_err.grid(alpha=0.3)
+        ax_err.set_title(
+            f"tracking error: RMS {rms:.3g} {unit}, max |e| {np.max(np.abs(err)):.3g} {unit}",
+            fontsize=9,
+            loc="left",
+        )
+    else:
+        ax.set_xlabel("time [s]")
+    return fig
+
+
+_INPUT_UNITS = {"volts": ("Motor voltage", "V"), "force_n": ("Force", "N")}
+
+
+def _input_figure(
+    plt: Any, run: RunLog, ticks: np.ndarray, t: np.ndarray, stem: str, rerun: RerunResult | None
+) -> Any:
+    """One input: the law's command, the anti-stiction feed-forward, what was applied, a rerun's command."""
+    title, unit = _INPUT_UNITS.get(stem, (f"Command {stem}", "N·m" if stem.endswith("_nm") else stem))
+    fig, ax = plt.subplots(figsize=_SIZE)
+    ax.plot(t, ticks[f"{stem}_law"], color="tab:purple", lw=0.9, label="control law")
+    if np.any(ticks[f"{stem}_antistiction"] != 0):
+        ax.plot(
+            t, ticks[f"{stem}_antistiction"], color="tab:orange", lw=0.9, label="anti-stiction feed-forward"
+        )
+    applied = ticks[f"{stem}_applied"]
+    ax.plot(t, applied, color="black", lw=0.8, alpha=0.75, label="applied (after clamp/slew)")
+    if rerun is not None and rerun.overrides and len(rerun.records):
+        tr = (rerun.records["t_ns"] - ticks["t_ns"][0]) * 1e-9
+        ax.plot(
+            tr,
+            rerun.records[f"{stem}_cmd"],
+            color="tab:red",
+            lw=0.9,
+            ls=":",
+            label="rerun command with " + ", ".join(rerun.overrides),
+        )
+    sat = ticks["saturated"] != 0
+    if sat.any():
+        ax.plot(t[sat], applied[sat], "|", color="tab:red", ms=6, label="clamped / slew-limited")
+    ax.axhline(0, color="0.5", lw=0.6)
+    ax.set_ylabel(f"{stem} [{unit}]")
+    ax.set_xlabel("time [s]")
+    ax.legend(loc="best", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.set_title(_title(run, title))
+    return fig

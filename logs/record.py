@@ -91,6 +91,21 @@ class TickSchema:
     def control_fields(self) -> tuple[str, ...]:
         return self.names[self.control_slice]
 
+    @cached_property
+    def axes(self) -> tuple[str, ...]:
+        """The axes' position fields: the control block's first fields, before the first estimate."""
+        out = []
+        for name in self.control_fields:
+            if "_hat_" in name:
+                break
+            out.append(name)
+        return tuple(out)
+
+    @cached_property
+    def inputs(self) -> tuple[str, ...]:
+        """The inputs' field stems (``volts`` for the lab cart)."""
+        return tuple(a.removesuffix("_applied") for a in self.applied)
+
     def control_index(self, name: str) -> int:
         """Index of a control field inside the pipeline's control record."""
         return self.control_fields.index(name)

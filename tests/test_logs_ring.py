@@ -69,9 +69,9 @@ def test_overflow_raises_a_clear_log_error(ring: TickRing) -> None:
 
 
 def test_a_wrong_record_is_a_log_error(ring: TickRing) -> None:
-    with pytest.raises(LogError, match="TICK_FIELDS"):
+    with pytest.raises(LogError, match="does not match the lab-cart schema"):
         ring.push([1.0, 2.0])
-    with pytest.raises(LogError, match="TICK_FIELDS"):
+    with pytest.raises(LogError, match="does not match the lab-cart schema"):
         ring.push([0.5] * len(TICK_FIELDS))  # floats where t_ns, seq … are integers
 
 
@@ -114,8 +114,8 @@ def test_a_producer_in_another_process_hands_over_every_tick_and_is_seen_to_exit
         code = textwrap.dedent(
             f"""
             from logs.ring import TickRing
-            from cart_schema import TICK_FIELDS
             r = TickRing.attach({ring.name!r})
+            TICK_FIELDS = r.schema.fields  # the ring carries its schema
             for k in range(1000):
                 while r.backlog >= r.capacity:
                     pass

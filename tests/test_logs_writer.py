@@ -175,7 +175,10 @@ _PRODUCER = textwrap.dedent(
     import json, sys, time
     from logs.ring import TickRing
     from logs.writer import start_writer_process
-    from cart_schema import TICK_FIELDS
+    from labd.assembly import schema_for
+    from labd.config import load_config
+    CART_SCHEMA = schema_for(load_config())
+    TICK_FIELDS = CART_SCHEMA.fields
     path, rate = sys.argv[1], float(sys.argv[2])
     ring = TickRing.create(8192, CART_SCHEMA)
     w = start_writer_process(path, ring, metadata={"run_id": "doomed"}, config={"log": {}})
@@ -241,8 +244,8 @@ _ATTACHED_PRODUCER = textwrap.dedent(
     """
     import sys, time
     from logs.ring import TickRing
-    from cart_schema import TICK_FIELDS
     ring = TickRing.attach(sys.argv[1])
+    TICK_FIELDS = ring.schema.fields  # the ring carries its schema
     row = [0 if t == "i8" else 0.0 for _, t in TICK_FIELDS]
     k = 0
     while True:

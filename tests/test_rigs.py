@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from labd.assembly import rig_model, schema_for
-from labd.config import load_config
+from labd.config import config_dir, load_config
 from labd.errors import ConfigError
 from labd.rig import run_in_process
 from labd.runs import RunSpec, RunState
@@ -35,7 +35,7 @@ def test_the_carts_are_registered_and_an_unknown_rig_is_refused_in_one_line() ->
 
 def test_configs_select_their_rigs_and_blocks_are_validated_by_the_rig() -> None:
     assert rig_model(load_config()).name == "lab-cart"
-    ch3 = load_config("configs/chapter3-cart.toml")
+    ch3 = load_config(config_dir() / "chapter3-cart.toml")
     assert rig_model(ch3).name == "ideal-cart" and ch3.rig.plant.a4_n_per_v == 1.0
     with pytest.raises(ConfigError, match=r"rig\.plant\.a4_n_per_v: -1 is not > 0 \(N/V\)"):
         load_config(overrides=["rig.plant.a4_n_per_v=-1"])
@@ -139,7 +139,7 @@ def test_a_new_log_carries_its_rig_and_schema_version(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_chapter3_config_reproduces_table_3_2_from_its_own_log(tmp_path: Path) -> None:
     """The thesis's Chapter 3 study through the product: exact states, the run's MCAP log, Table 3.2."""
-    cfg = load_config("configs/chapter3-cart.toml")
+    cfg = load_config(config_dir() / "chapter3-cart.toml")
     result = run_in_process(cfg, RunSpec(realtime=False, out=tmp_path / "ch3.mcap"))
     assert result.state is RunState.DONE, result.summary.get("faults")
     ticks = open_log(tmp_path / "ch3.mcap").ticks()

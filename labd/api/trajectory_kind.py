@@ -1,4 +1,4 @@
-"""The ``trajectory`` run kind of ``POST /runs``: closed-loop tracking of a desired cart trajectory."""
+"""The ``trajectory`` run kind of ``POST /runs``: closed-loop tracking of the rig's desired trajectory."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ TrajectoryFields = _partial(TrajectoryConfig, "TrajectoryFields")
 
 
 class TrajectoryRunRequest(RunRequestBase):
-    """Track a desired cart trajectory with the configured (or named) control law."""
+    """Track the rig's desired trajectory with the configured (or named) control law."""
 
     kind: Literal["trajectory"]
     trajectory: TrajectoryFields | None = Field(  # type: ignore[valid-type]
@@ -43,7 +43,9 @@ class TrajectoryRunRequest(RunRequestBase):
     rate_hz: float | None = Field(
         None, gt=0, description="Hz (default: loop.rate_hz); at most what the backend can pace"
     )
-    controller: Literal["dla", "linear", "lqr"] | None = Field(None, description="control law")
+    controller: Literal["dla", "linear", "lqr", "feedforward"] | None = Field(
+        None, description="control law (feedforward: where the rig has inverse-dynamics torques)"
+    )
     antistiction: bool | None = Field(None, description="friction feed-forward on/off")
     overrides: dict[str, OverrideValue] = Field(
         default_factory=dict,

@@ -189,6 +189,7 @@ def _fmt(v: Any) -> str:
 
 SUMMARY_ROWS: tuple[tuple[str, str], ...] = (
     ("run_id", "run"),
+    ("rig", "rig"),
     ("status", "status"),
     ("stop_reason", "ended by"),
     ("ticks", "ticks"),
@@ -216,9 +217,13 @@ def _print_summary(summary: dict[str, Any]) -> None:
     table = Table(title="run summary", show_header=False)
     table.add_column("figure", style="bold")
     table.add_column("value")
+    shown = {key for key, _ in SUMMARY_ROWS}
     for key, label in SUMMARY_ROWS:
         if key in summary:
             table.add_row(label, _fmt(summary[key]))
+        if key == "max_abs_volts":  # the rig's other maxima (named after its fields) follow the cart's
+            for other in sorted(k for k in summary if k.startswith("max_abs_") and k not in shown):
+                table.add_row(f"max |{other.removeprefix('max_abs_')}|", _fmt(summary[other]))
     Console().print(table)
     # paths on lines of their own, unwrapped, so they can be copied
     if summary.get("log"):
