@@ -348,6 +348,10 @@ class DlaLaw:
     def _pivot_ratio(self, kd: FloatArray, minv: FloatArray) -> float:
         """σ_min(P₁₁)/σ_max(|K_D,1:| |M⁻¹_:1|): 0 at the (2.19) singularity, 1 without cancellation."""
         m = self.m
+        if m == 1:
+            num = abs(float(kd[0] @ minv[:, 0]))
+            den = float(np.abs(kd[0]) @ np.abs(minv[:, 0]))
+            return num / den if den > 0 else 0.0
         p11 = kd[:m, :] @ minv[:, :m]
         scale = np.abs(kd[:m, :]) @ np.abs(minv[:, :m])
         smax = float(np.linalg.norm(scale, 2))
@@ -416,7 +420,12 @@ class DlaLaw:
             ddq_d[U] = self._solve_lower(mm[np.ix_(L, U)], rest, "q̈_d", q)
         ddq_r = ddq_d - lam * de
         p1, p2 = p[:, :m], p[:, m:]
-        u1 = -np.linalg.solve(p1.T @ p1, p1.T @ (s + p2 @ u2))
+        w = s + p2 @ u2
+        if m == 1:
+            col = p[:, 0]
+            u1 = np.array([-float(col @ w) / float(col @ col)])
+        else:
+            u1 = -np.linalg.solve(p1.T @ p1, p1.T @ w)
         f1 = f1m @ s
         f2 = -self.alpha1 * (p1.T @ s)
         ms = mm @ s
@@ -454,6 +463,14 @@ class DlaLaw:
 
     def _solve_lower(self, a: FloatArray, rhs: FloatArray, what: str, q: FloatArray) -> FloatArray:
         """−a⁻¹ rhs for the unspecified axes, or a fault where the lower rows lose them."""
+        if a.shape == (1, 1):
+            a00 = float(a[0, 0])
+            if abs(a00) > 1e-12 * max(1.0, abs(float(rhs[0]))):
+                return np.array([-float(rhs[0]) / a00])
+            raise ControllerFault(
+                f"DLA: the lower row of (2.2) does not determine {what} of the unspecified axis "
+                f"(coefficient {a00:.3g}) at q = {q.tolist()}"
+            )
         sv = np.linalg.svd(a, compute_uv=False)
         if not (sv[-1] > 1e-12 * max(1.0, float(np.max(np.abs(rhs)))) and math.isfinite(float(sv[0]))):
             raise ControllerFault(

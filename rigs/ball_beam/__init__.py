@@ -1,0 +1,6 @@
+"""The ball and beam of thesis Chapter 3: a torque on the beam, the ball's position specified."""
+
+from rigs.ball_beam.model import BallBeamPlant, BallBeamRig, BallBeamSensors
+from rigs.ball_beam.trajectory import BallCosineTrajectory, validate_ball_trajectory
+
+__all__ = ["BallBeamPlant", "BallBeamRig", "BallBeamSensors", "BallCosineTrajectory", "validate_ball_trajectory"]

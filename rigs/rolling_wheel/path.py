@@ -1,0 +1,142 @@
+"""The figure-eight path (4.6)–(4.7) and the wheel's desired angles along it (4.4)–(4.5), (4.1).
+
+    x_d = r sin ωt,  y_d = r sin ωt cos ωt   (so x_d⁴ = r²(x_d² − y_d²), (4.6))
+    φ_d = atan2(ẏ_d, ẋ_d) (4.4), kept continuous: a plain arctan(ẏ_d/ẋ_d) jumps by π where ẋ_d = 0
+    ψ̇_d = (ẋ_d cos φ_d + ẏ_d sin φ_d)/R = v/R (4.5), v = √(ẋ_d² + ẏ_d²) > 0 along this path
+    θ_d from the φ row of (4.1) along the path (scheme 1):
+        3/2 sin θ ψ̈_d + (6 − 5 cos²θ)/4 φ̈_d + ½ cos θ (ψ̇_d + 5 sin θ φ̇_d) θ̇ = 0
+
+ψ_d, φ_d's branch and θ_d are integrated once, at construction, to a tight tolerance (ψ_d has no
+closed form); θ̈_d is the time derivative of the φ row, solved for θ̈ (no numerical differencing).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from controllers.trajectory import TrajectoryPeaks
+from labd.errors import TrajectoryError
+from rigs.base import FloatArray
+
+
+class FigureEightPath:
+    """(q_d, q̇_d, q̈_d) of (ψ, θ, φ) along the figure eight of Table 4.1 (r = 10 m, ω = 0.5 rad/s)."""
+
+    kind = "figure-eight"
+
+    def __init__(
+        self,
+        size_m: float = 10.0,
+        omega_radps: float = 0.5,
+        wheel_radius_m: float = 0.5,
+        duration_s: float = 30.0,
+        theta0_rad: float = 0.0,
+    ) -> None:
+        if not (size_m > 0 and omega_radps > 0 and wheel_radius_m > 0 and duration_s > 0):
+            raise TrajectoryError(
+                f"figure eight needs size_m, omega_radps, wheel_radius_m, duration_s > 0; got {size_m}, "
+                f"{omega_radps}, {wheel_radius_m}, {duration_s}"
+            )
+        self.size_m, self.omega_radps, self.wheel_radius_m = size_m, omega_radps, wheel_radius_m
+        self.duration_s = duration_s
+        self.description = f"figure eight x_d = {size_m:g} sin {omega_radps:g}t, y_d = x_d cos {omega_radps:g}t"
+        # state (ψ_d, φ_d, θ_d): ψ̇_d = v/R, φ̇_d = curvature·v, θ̇_d from the φ row of (4.1)
+        _, _, phi0 = self._planar(0.0)
+        z0 = np.array([0.0, math.atan2(phi0[1], phi0[0]), theta0_rad])
+        sol = solve_ivp(
+            self._rates, (0.0, duration_s), z0, method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True
+        )
+        if not sol.success:
+            raise TrajectoryError(f"figure eight: θ_d did not integrate ({sol.message})")
+        self._sol = sol
+
+    # --- the plane ---------------------------------------------------------------------------------
+    def _derivs(self, t: float) -> tuple[FloatArray, FloatArray]:
+        """(x, ẋ, ẍ, x⃛, x⁗) and the same for y at t."""
+        r, w = self.size_m, self.omega_radps
+        xs = np.array([r * w**k * math.sin(w * t + k * math.pi / 2) for k in range(5)])
+        ys = np.array([0.5 * r * (2 * w) ** k * math.sin(2 * w * t + k * math.pi / 2) for k in range(5)])
+        return xs, ys
+
+    def _planar(self, t: float) -> tuple[tuple[float, float, float], tuple[float, float, float], FloatArray]:
+        """(ψ̇, ψ̈, ψ⃛), (φ̇, φ̈, φ⃛) and (ẋ, ẏ) from the plane's derivatives (v > 0 always here)."""
+        xs, ys = self._derivs(t)
+        dx, ddx, d3x, d4x = xs[1], xs[2], xs[3], xs[4]
+        dy, ddy, d3y, d4y = ys[1], ys[2], ys[3], ys[4]
+        d = dx * dx + dy * dy  # v²
+        v = math.sqrt(d)
+        dd = 2.0 * (dx * ddx + dy * ddy)
+        ddd = 2.0 * (ddx * ddx + dx * d3x + ddy * ddy + dy * d3y)
+        dv = 0.5 * dd / v
+        ddv = (0.5 * ddd - dv * dv) / v
+        big_r = self.wheel_radius_m
+        num = dx * ddy - dy * ddx  # φ̇ = num / v²
+        dnum = dx * d3y - dy * d3x
+        ddnum = ddx * d3y + dx * d4y - ddy * d3x - dy * d4x
+        dphi = num / d
+        ddphi = dnum / d - num * dd / (d * d)
+        d3phi = ddnum / d - 2.0 * dnum * dd / d**2 - num * ddd / d**2 + 2.0 * num * dd * dd / d**3
+        return (v / big_r, dv / big_r, ddv / big_r), (dphi, ddphi, d3phi), np.array([dx, dy])
+
+    @staticmethod
+    def _theta_rates(
+        th: float, psi: tuple[float, float, float], phi: tuple[float, float, float]
+    ) -> tuple[float, float]:
+        """(θ̇, θ̈) from the φ row of (4.1) and its time derivative."""
+        s, c = math.sin(th), math.cos(th)
+        dpsi, ddpsi, d3psi = psi
+        dphi, ddphi, d3phi = phi
+        coef = 0.5 * c * (dpsi + 5.0 * s * dphi)
+        dth = -(1.5 * s * ddpsi + (6.0 - 5.0 * c * c) / 4.0 * ddphi) / coef
+        # d/dt of 3/2 s ψ̈ + (6 − 5c²)/4 φ̈ + ½ c (ψ̇ + 5 s φ̇) θ̇ = 0, solved for θ̈
+        rest = (
+            1.5 * c * dth * ddpsi
+            + 1.5 * s * d3psi
+            + 2.5 * c * s * dth * ddphi
+            + (6.0 - 5.0 * c * c) / 4.0 * d3phi
+            + 0.5 * (-s * dth * (dpsi + 5.0 * s * dphi) + c * (ddpsi + 5.0 * c * dth * dphi + 5.0 * s * ddphi)) * dth
+        )
+        return dth, -rest / coef
+
+    def _rates(self, t: float, z: FloatArray) -> FloatArray:
+        psi, phi, _ = self._planar(t)
+        return np.array([psi[0], phi[0], self._theta_rates(float(z[2]), psi, phi)[0]])
+
+    # --- samples -----------------------------------------------------------------------------------
+    def _check(self, t_s: float) -> None:
+        if not 0.0 <= t_s <= self.duration_s:
+            raise TrajectoryError(
+                f"figure eight sampled at t = {t_s:g} s, outside its 0…{self.duration_s:g} s "
+                "(build it with a longer duration_s)"
+            )
+
+    def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(q_d, q̇_d, q̈_d) of (ψ, θ, φ) in rad, rad/s, rad/s² at t_s."""
+        self._check(t_s)
+        psi, phi, vel = self._planar(t_s)
+        z = self._sol.sol(t_s)
+        dth, ddth = self._theta_rates(float(z[2]), psi, phi)
+        # φ_d = atan2(ẏ_d, ẋ_d) on the branch the integral of φ̇_d has reached (continuous)
+        a = math.atan2(vel[1], vel[0])
+        phi_d = a + 2.0 * math.pi * round((float(z[1]) - a) / (2.0 * math.pi))
+        return (
+            np.array([float(z[0]), float(z[2]), phi_d]),
+            np.array([psi[0], dth, phi[0]]),
+            np.array([psi[1], ddth, phi[1]]),
+        )
+
+    def xy(self, t_s: float) -> tuple[float, float]:
+        """The desired contact point (x_d, y_d) m (4.7)."""
+        r, w = self.size_m, self.omega_radps
+        return r * math.sin(w * t_s), r * math.sin(w * t_s) * math.cos(w * t_s)
+
+    def peaks(self, samples: int = 2001) -> TrajectoryPeaks:
+        """Largest |θ_d| (the tilt: the only bounded angle), |ψ̇_d| and |ψ̈_d| over the duration."""
+        ts = np.linspace(0.0, self.duration_s, samples)
+        pk = [self.sample(float(t)) for t in ts]
+        return TrajectoryPeaks(
+            max(abs(p[0][1]) for p in pk), max(abs(p[1][0]) for p in pk), max(abs(p[2][0]) for p in pk)
+        )
