@@ -26,6 +26,7 @@ class FigureEightPath:
     """(q_d, q̇_d, q̈_d) of (ψ, θ, φ) along the figure eight of Table 4.1 (r = 10 m, ω = 0.5 rad/s)."""
 
     kind = "figure-eight"
+    GRID_S = 0.002
 
     def __init__(
         self,
@@ -51,17 +52,32 @@ class FigureEightPath:
         )
         if not sol.success:
             raise TrajectoryError(f"figure eight: θ_d did not integrate ({sol.message})")
-        self._sol = sol
+        # a cubic Hermite table of (ψ_d, φ_d, θ_d) with their exact rates: per-sample cost without the
+        # dense-output call; error ≤ h⁴/384·max|z⁗| ≈ 1e-11 rad at h = 2 ms
+        steps = math.ceil(duration_s / self.GRID_S)
+        ts = np.linspace(0.0, steps * self.GRID_S, steps + 1)
+        ts[-1] = min(ts[-1], duration_s)
+        self._solution = sol  # kept for checks against the dense output
+        zs = sol.sol(ts).T
+        self._z: list[list[float]] = zs.tolist()
+        self._dz: list[list[float]] = [self._rates(float(t), z).tolist() for t, z in zip(ts, zs, strict=True)]
+        self._ts: list[float] = ts.tolist()
 
     # --- the plane ---------------------------------------------------------------------------------
-    def _derivs(self, t: float) -> tuple[FloatArray, FloatArray]:
+    def _derivs(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """(x, ẋ, ẍ, x⃛, x⁗) and the same for y at t."""
         r, w = self.size_m, self.omega_radps
-        xs = np.array([r * w**k * math.sin(w * t + k * math.pi / 2) for k in range(5)])
-        ys = np.array([0.5 * r * (2 * w) ** k * math.sin(2 * w * t + k * math.pi / 2) for k in range(5)])
+        sx, cx = math.sin(w * t), math.cos(w * t)
+        sy, cy = math.sin(2 * w * t), math.cos(2 * w * t)
+        a, b = r, 0.5 * r
+        w2 = 2 * w
+        xs = (a * sx, a * w * cx, -a * w**2 * sx, -a * w**3 * cx, a * w**4 * sx)
+        ys = (b * sy, b * w2 * cy, -b * w2**2 * sy, -b * w2**3 * cy, b * w2**4 * sy)
         return xs, ys
 
-    def _planar(self, t: float) -> tuple[tuple[float, float, float], tuple[float, float, float], FloatArray]:
+    def _planar(
+        self, t: float
+    ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float]]:
         """(ψ̇, ψ̈, ψ⃛), (φ̇, φ̈, φ⃛) and (ẋ, ẏ) from the plane's derivatives (v > 0 always here)."""
         xs, ys = self._derivs(t)
         dx, ddx, d3x, d4x = xs[1], xs[2], xs[3], xs[4]
@@ -79,7 +95,7 @@ class FigureEightPath:
         dphi = num / d
         ddphi = dnum / d - num * dd / (d * d)
         d3phi = ddnum / d - 2.0 * dnum * dd / d**2 - num * ddd / d**2 + 2.0 * num * dd * dd / d**3
-        return (v / big_r, dv / big_r, ddv / big_r), (dphi, ddphi, d3phi), np.array([dx, dy])
+        return (v / big_r, dv / big_r, ddv / big_r), (dphi, ddphi, d3phi), (dx, dy)
 
     @staticmethod
     def _theta_rates(
@@ -117,16 +133,28 @@ class FigureEightPath:
         """(q_d, q̇_d, q̈_d) of (ψ, θ, φ) in rad, rad/s, rad/s² at t_s."""
         self._check(t_s)
         psi, phi, vel = self._planar(t_s)
-        z = self._sol.sol(t_s)
-        dth, ddth = self._theta_rates(float(z[2]), psi, phi)
+        z = self._table(t_s)
+        dth, ddth = self._theta_rates(z[2], psi, phi)
         # φ_d = atan2(ẏ_d, ẋ_d) on the branch the integral of φ̇_d has reached (continuous)
         a = math.atan2(vel[1], vel[0])
-        phi_d = a + 2.0 * math.pi * round((float(z[1]) - a) / (2.0 * math.pi))
+        phi_d = a + 2.0 * math.pi * round((z[1] - a) / (2.0 * math.pi))
         return (
-            np.array([float(z[0]), float(z[2]), phi_d]),
+            np.array([z[0], z[2], phi_d]),
             np.array([psi[0], dth, phi[0]]),
             np.array([psi[1], ddth, phi[1]]),
         )
+
+    def _table(self, t_s: float) -> tuple[float, float, float]:
+        """(ψ_d, φ_d integral, θ_d) at t_s by cubic Hermite interpolation of the table."""
+        ts = self._ts
+        i = min(int(t_s / self.GRID_S), len(ts) - 2)
+        h = ts[i + 1] - ts[i]
+        tau = (t_s - ts[i]) / h
+        t2, t3 = tau * tau, tau * tau * tau
+        h00, h10, h01, h11 = 2 * t3 - 3 * t2 + 1, (t3 - 2 * t2 + tau) * h, -2 * t3 + 3 * t2, (t3 - t2) * h
+        z0, z1, d0, d1 = self._z[i], self._z[i + 1], self._dz[i], self._dz[i + 1]
+        out = [h00 * z0[k] + h10 * d0[k] + h01 * z1[k] + h11 * d1[k] for k in range(3)]
+        return out[0], out[1], out[2]
 
     def xy(self, t_s: float) -> tuple[float, float]:
         """The desired contact point (x_d, y_d) m (4.7)."""
