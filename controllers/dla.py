@@ -192,6 +192,14 @@ class DlaStep:
     residual: float = 0.0  # ‖sym(P X) + β(K_D − K_Df)‖ of (2.19) after the (minimum-norm) solve
 
 
+def _singular_values_2x2(a: FloatArray) -> tuple[float, float]:
+    """(σ_min, σ_max) of a 2 × 2 matrix in closed form."""
+    f2 = float(a[0, 0] ** 2 + a[0, 1] ** 2 + a[1, 0] ** 2 + a[1, 1] ** 2)
+    det = abs(float(a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]))
+    smax = math.sqrt(0.5 * (f2 + math.sqrt(max(f2 * f2 - 4.0 * det * det, 0.0))))
+    return (det / smax if smax > 0 else 0.0), smax
+
+
 class DlaLaw:
     """Generic DLA law with explicit, resettable state (K_D, q_d and q̇_d of the unspecified axes).
 
@@ -293,6 +301,18 @@ class DlaLaw:
                 if i != j:
                     basis[col, j, i] -= 1.0
         self._basis = basis
+        # sym(P X_k) is linear in P: the (2.19) matrix is one product with vec(P) per tick
+        n_eq, n_unk = len(self._eqs), len(unknowns)
+        lin = np.zeros((n_eq, n_unk, n * n))
+        for col in range(n_unk):
+            for r_i, (i, j) in enumerate(self._eqs):
+                for l_ in range(n * n):
+                    pe = np.zeros(n * n)
+                    pe[l_] = 1.0
+                    pm = pe.reshape(n, n)
+                    lin[r_i, col, l_] = (pm @ basis[col] + basis[col].T @ pm.T)[i, j]
+        self._lin = lin.reshape(n_eq * n_unk, n * n)
+        self._shape_a = (n_eq, n_unk)
         self._eq_rows = np.array([i for i, _ in self._eqs], dtype=np.intp)
         self._eq_cols = np.array([j for _, j in self._eqs], dtype=np.intp)
         self._n_f = m * n
@@ -329,15 +349,15 @@ class DlaLaw:
     def _first_matching(self, p: FloatArray, kd: FloatArray) -> tuple[FloatArray, FloatArray, float]:
         """(2.19) solved for F_1m and C̄_D (exactly for m = 1, minimum norm for m ≥ 2), and its residual."""
         n, m = self.n, self.m
-        px = p @ self._basis  # (unknowns, n, n): P X_k for each unit unknown
-        sym = px + px.transpose(0, 2, 1)
-        a = sym[:, self._eq_rows, self._eq_cols].T
+        a = (self._lin @ p.ravel()).reshape(self._shape_a)  # column k: upper triangle of sym(P X_k)
         r = -self.beta * (kd - self.kdf)[self._eq_rows, self._eq_cols]
         if self._exact:
             z = np.linalg.solve(a, r)
         else:
-            z = np.linalg.lstsq(a, r, rcond=None)[0]
-        residual = float(np.linalg.norm(a @ z - r))
+            # minimum norm: z = Aᵀ(AAᵀ)⁻¹r (A has full row rank away from the pivot singularity)
+            z = a.T @ np.linalg.solve(a @ a.T, r)
+        res = a @ z - r
+        residual = math.sqrt(float(res @ res))
         f1m = z[: self._n_f].reshape(m, n)
         cbar = np.zeros((n, n))
         cvals = z[self._n_f :]
@@ -354,8 +374,13 @@ class DlaLaw:
             return num / den if den > 0 else 0.0
         p11 = kd[:m, :] @ minv[:, :m]
         scale = np.abs(kd[:m, :]) @ np.abs(minv[:, :m])
-        smax = float(np.linalg.norm(scale, 2))
-        return float(np.linalg.svd(p11, compute_uv=False)[-1]) / smax if smax > 0 else 0.0
+        if m == 2:
+            smax = _singular_values_2x2(scale)[1]
+            smin = _singular_values_2x2(p11)[0]
+        else:
+            smax = float(np.linalg.svd(scale, compute_uv=False)[0])
+            smin = float(np.linalg.svd(p11, compute_uv=False)[-1])
+        return smin / smax if smax > 0 else 0.0
 
     def _evaluate(
         self,
@@ -435,7 +460,8 @@ class DlaLaw:
         eig_kd = np.linalg.eigvalsh(kd)
         c1, c2 = float(eig_kd[0]), float(eig_kd[-1])
         c3 = float(np.linalg.eigvalsh(kv)[0])
-        delta = float(np.linalg.norm(minv @ np.concatenate([u1, u2])))
+        mu = minv @ np.concatenate([u1, u2])
+        delta = math.sqrt(float(mu @ mu))
         bound = c2 / c3 * math.sqrt(c2 / c1) * delta / self.bound_theta if c3 > 0 and c1 > 0 else 0.0
         return DlaStep(
             tau,
