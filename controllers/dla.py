@@ -229,7 +229,17 @@ class DlaLaw:
         initial_q_d: Sequence[float] | None = None,
         initial_dq_d: Sequence[float] | None = None,
     ) -> None:
-        rig: LawModel = StabilisedModel(model, stabiliser) if stabiliser is not None else model  # type: ignore[arg-type,assignment]
+        rig: LawModel
+        if stabiliser is not None:
+            if not isinstance(model, MechanicalModel):
+                raise ConfigError(f"a stabiliser goes with a MechanicalModel, not {type(model).__name__}")
+            rig = StabilisedModel(model, stabiliser)
+        elif isinstance(model, MechanicalModel) and not hasattr(model, "specified_indices"):
+            raise ConfigError(
+                f"{type(model).__name__} says nothing about specified axes: pass its u₂ stabiliser, or a rig"
+            )
+        else:
+            rig = model  # type: ignore[assignment]
         n, m = rig.n, rig.m
         self.rig, self.n, self.m = rig, n, m
         self.model = model
@@ -275,10 +285,13 @@ class DlaLaw:
         k_u = len(self.unspec)
         if sorted([*self.spec.tolist(), *self.unspec.tolist()]) != list(range(n)):
             raise ConfigError(
-                f"specified axes {self.spec.tolist()} and unspecified {self.unspec.tolist()} must split 0…{n - 1}"
+                f"specified axes {self.spec.tolist()} and unspecified {self.unspec.tolist()} "
+                f"must split 0…{n - 1}"
             )
         if self.mode == "none" and k_u:
-            raise ConfigError(f"desired_mode 'none' needs every axis specified; {self.unspec.tolist()} are not")
+            raise ConfigError(
+                f"desired_mode 'none' needs every axis specified; {self.unspec.tolist()} are not"
+            )
         if self.mode != "none" and k_u != n - m:
             raise ConfigError(
                 f"desired_mode {self.mode!r} solves the {n - m} lower rows of (2.2) for the unspecified "
@@ -351,11 +364,8 @@ class DlaLaw:
         n, m = self.n, self.m
         a = (self._lin @ p.ravel()).reshape(self._shape_a)  # column k: upper triangle of sym(P X_k)
         r = -self.beta * (kd - self.kdf)[self._eq_rows, self._eq_cols]
-        if self._exact:
-            z = np.linalg.solve(a, r)
-        else:
-            # minimum norm: z = Aᵀ(AAᵀ)⁻¹r (A has full row rank away from the pivot singularity)
-            z = a.T @ np.linalg.solve(a @ a.T, r)
+        # m = 1: square; m ≥ 2: minimum norm z = Aᵀ(AAᵀ)⁻¹r (full row rank away from the singularity)
+        z = np.linalg.solve(a, r) if self._exact else a.T @ np.linalg.solve(a @ a.T, r)
         res = a @ z - r
         residual = math.sqrt(float(res @ res))
         f1m = z[: self._n_f].reshape(m, n)

@@ -38,7 +38,7 @@ def run(
     aux0: FloatArray | None = None,
 ) -> ClosedLoop:
     n = plant.n
-    ticks = int(round(duration_s * rate_hz))
+    ticks = round(duration_s * rate_hz)
     period = 1.0 / rate_hz
     h = period / substeps
     bmat = plant.input_matrix()

@@ -111,7 +111,9 @@ def test_lyapunov_derivative_is_exactly_the_perturbation_term(which: str) -> Non
         out = law.step(q, dq, q_d[spec], dq_d[spec], ddq_d[spec], period)
         force = rig.input_matrix() @ out.command
         mm = rig.mass_matrix(q)
-        ddq = np.linalg.solve(mm, force - (rig.coriolis_matrix(q, dq) + rig.damping_matrix()) @ dq - rig.gravity_vector(q))
+        ddq = np.linalg.solve(
+            mm, force - (rig.coriolis_matrix(q, dq) + rig.damping_matrix()) @ dq - rig.gravity_vector(q)
+        )
         lam = law.lam_v
         ddq_r = out.ddq_d - lam * (dq - out.dq_d)
         s = (dq - out.dq_d) + lam * (q - out.q_d)
@@ -120,7 +122,9 @@ def test_lyapunov_derivative_is_exactly_the_perturbation_term(which: str) -> Non
         vdot = float(s @ kd @ sdot + 0.5 * s @ out.kd_dot @ s)
         p = kd @ np.linalg.inv(mm / law.b)
         expected = float(-s @ out.kv @ s + s @ p @ np.concatenate([out.u1, out.u2]))
-        scale = float(abs(s @ kd @ sdot) + abs(s @ out.kv @ s) + abs(s @ p @ np.concatenate([out.u1, out.u2])))
+        scale = float(
+            abs(s @ kd @ sdot) + abs(s @ out.kv @ s) + abs(s @ p @ np.concatenate([out.u1, out.u2]))
+        )
         worst = max(worst, abs(vdot - expected) / scale)
     assert worst < 1e-9, worst
 
@@ -145,7 +149,9 @@ def test_lower_rows_of_the_control_law_vanish(which: str) -> None:
         lower = rows[law.m :] / b + out.u2
         assert np.max(np.abs(lower)) < 1e-10 * max(1.0, float(np.max(np.abs(rows)))), lower
         if law.mode == "velocity":  # the backward difference, on the unspecified axis
-            np.testing.assert_allclose(out.ddq_d[law.unspec], (out.dq_d[law.unspec] - prev) / 2e-3, rtol=1e-12)
+            np.testing.assert_allclose(
+                out.ddq_d[law.unspec], (out.dq_d[law.unspec] - prev) / 2e-3, rtol=1e-12
+            )
         # the specified axes keep exactly what the trajectory asked
         np.testing.assert_array_equal(out.q_d[law.spec], q_d[law.spec])
         np.testing.assert_array_equal(out.ddq_d[law.spec], ddq_d[law.spec])
@@ -198,7 +204,9 @@ def test_ball_beam_law_generates_the_beam_angle_from_the_r_row() -> None:
     e_th, de_th = q[0] - 0.01, dq[0] - 0.02
     expected = l1 * de_th + m * q[1] * dq[0] * l1 * e_th / (1.4 * m * ro)
     assert out.ddq_d[0] == pytest.approx(expected, rel=1e-10)
-    assert law.q_d_u[0] == pytest.approx(0.01 + 1e-3 * 0.02) and law.dq_d_u[0] == pytest.approx(0.02 + 1e-3 * expected)
+    assert law.q_d_u[0] == pytest.approx(0.01 + 1e-3 * 0.02) and law.dq_d_u[0] == pytest.approx(
+        0.02 + 1e-3 * expected
+    )
     law.reset()
     assert law.q_d_u[0] == 0.01 and law.dq_d_u[0] == 0.02
 

@@ -15,7 +15,13 @@ from scipy.integrate import solve_ivp
 
 from controllers.dla import DlaLaw
 from labd.errors import TrajectoryError
-from rigs.ball_beam import BallBeamPlant, BallBeamRig, BallBeamSensors, BallCosineTrajectory, validate_ball_trajectory
+from rigs.ball_beam import (
+    BallBeamPlant,
+    BallBeamRig,
+    BallBeamSensors,
+    BallCosineTrajectory,
+    validate_ball_trajectory,
+)
 from rigs.base import check_rig
 
 PLANT = BallBeamPlant()
@@ -69,7 +75,9 @@ def _ball_kinetic_energy(q: np.ndarray, dq: np.ndarray, p: BallBeamPlant) -> flo
     vx = dr * math.cos(th) - r * math.sin(th) * dth - ro * math.cos(th) * dth
     vy = dr * math.sin(th) + r * math.cos(th) * dth - ro * math.sin(th) * dth
     spin = dth - dr / ro  # rolling without slip on the beam
-    return 0.5 * p.beam_inertia_kgm2 * dth**2 + 0.5 * m * (vx * vx + vy * vy) + 0.5 * 0.4 * m * ro * ro * spin**2
+    return (
+        0.5 * p.beam_inertia_kgm2 * dth**2 + 0.5 * m * (vx * vx + vy * vy) + 0.5 * 0.4 * m * ro * ro * spin**2
+    )
 
 
 def test_mass_matrix_is_the_rolling_sphere_kinetic_energy_and_g_its_potential() -> None:
@@ -82,11 +90,17 @@ def test_mass_matrix_is_the_rolling_sphere_kinetic_energy_and_g_its_potential() 
             for j in range(2):
                 e_i, e_j = np.eye(2)[i], np.eye(2)[j]
                 # T is quadratic in q̇: its Hessian is M exactly, by a polarisation identity
-                mass[i, j] = _ball_kinetic_energy(q, e_i + e_j, PLANT) - _ball_kinetic_energy(q, e_i - e_j, PLANT)
+                mass[i, j] = _ball_kinetic_energy(q, e_i + e_j, PLANT) - _ball_kinetic_energy(
+                    q, e_i - e_j, PLANT
+                )
         np.testing.assert_allclose(mass / 2.0, rig.mass_matrix(q), rtol=1e-12, atol=1e-15)
         h = 1e-6
         grad = [
-            (rig.energy_j(q + h * np.eye(2)[k], np.zeros(2)) - rig.energy_j(q - h * np.eye(2)[k], np.zeros(2))) / (2 * h)
+            (
+                rig.energy_j(q + h * np.eye(2)[k], np.zeros(2))
+                - rig.energy_j(q - h * np.eye(2)[k], np.zeros(2))
+            )
+            / (2 * h)
             for k in range(2)
         ]
         np.testing.assert_allclose(grad, rig.gravity_vector(q), rtol=1e-7, atol=1e-9)
@@ -98,11 +112,18 @@ def test_coriolis_matrix_matches_christoffel_symbols_of_m() -> None:
     h = 1e-6
     for _ in range(20):
         q, dq = rng.uniform(-0.4, 0.4, 2), rng.uniform(-2, 2, 2)
-        dm = [(rig.mass_matrix(q + h * np.eye(2)[k]) - rig.mass_matrix(q - h * np.eye(2)[k])) / (2 * h) for k in range(2)]
+        dm = [
+            (rig.mass_matrix(q + h * np.eye(2)[k]) - rig.mass_matrix(q - h * np.eye(2)[k])) / (2 * h)
+            for k in range(2)
+        ]
         # (C q̇)_i = Σ_jk ½(∂M_ij/∂q_k + ∂M_ik/∂q_j − ∂M_jk/∂q_i) q̇_j q̇_k
         cq = np.array(
             [
-                sum(0.5 * (dm[k][i, j] + dm[j][i, k] - dm[i][j, k]) * dq[j] * dq[k] for j in range(2) for k in range(2))
+                sum(
+                    0.5 * (dm[k][i, j] + dm[j][i, k] - dm[i][j, k]) * dq[j] * dq[k]
+                    for j in range(2)
+                    for k in range(2)
+                )
                 for i in range(2)
             ]
         )
@@ -115,13 +136,22 @@ def test_coriolis_matrix_matches_christoffel_symbols_of_m() -> None:
 def test_free_motion_without_damping_conserves_energy() -> None:
     rig = BallBeamRig(BallBeamPlant(rolling_damping_ns_per_m=0.0))
     x0 = np.array([0.1, 0.2, 0.5, -0.3])
-    sol = solve_ivp(lambda t, x: rig.dynamics(t, x, np.zeros(1)), (0, 3.0), x0, rtol=1e-11, atol=1e-12, dense_output=True)
+    sol = solve_ivp(
+        lambda t, x: rig.dynamics(t, x, np.zeros(1)), (0, 3.0), x0, rtol=1e-11, atol=1e-12, dense_output=True
+    )
     energies = [rig.energy_j(x[:2], x[2:]) for x in sol.sol(np.linspace(0, 3.0, 200)).T]
     assert abs(sol.y[1]).max() > 0.3  # it really moved (the ball rolls)
     assert np.ptp(energies) < 1e-8 * abs(energies[0])
     # with the printed C_d = 0.16 N s/m the energy only decreases
     damped = BallBeamRig()
-    sol = solve_ivp(lambda t, x: damped.dynamics(t, x, np.zeros(1)), (0, 3.0), x0, rtol=1e-11, atol=1e-12, dense_output=True)
+    sol = solve_ivp(
+        lambda t, x: damped.dynamics(t, x, np.zeros(1)),
+        (0, 3.0),
+        x0,
+        rtol=1e-11,
+        atol=1e-12,
+        dense_output=True,
+    )
     e = [damped.energy_j(x[:2], x[2:]) for x in sol.sol(np.linspace(0, 3.0, 200)).T]
     assert np.all(np.diff(e) < 1e-12)
 
@@ -160,7 +190,8 @@ def test_ball_still_tracks_with_20_percent_model_errors(
     the 0.2 m stroke, no drift. A wrong beam inertia hardly shows (≈ 0.05 mm).
     """
     model = BallBeamPlant(
-        ball_mass_kg=PLANT.ball_mass_kg * mass_factor, beam_inertia_kgm2=PLANT.beam_inertia_kgm2 * inertia_factor
+        ball_mass_kg=PLANT.ball_mass_kg * mass_factor,
+        beam_inertia_kgm2=PLANT.beam_inertia_kgm2 * inertia_factor,
     )
     res, log = _closed_loop(_law(model), 21.0, 1000.0)
     err = res.q[:, 1] - log["r_d"]
@@ -184,7 +215,9 @@ def test_trajectory_3_4_and_its_peaks() -> None:
 
 
 def test_a_path_off_the_beam_or_beyond_the_motor_is_refused() -> None:
-    with pytest.raises(TrajectoryError, match=r"\|r_d\| = 0\.9 m, beyond the beam's half length 0\.5 m") as err:
+    with pytest.raises(
+        TrajectoryError, match=r"\|r_d\| = 0\.9 m, beyond the beam's half length 0\.5 m"
+    ) as err:
         validate_ball_trajectory(BallCosineTrajectory(0.3, 0.3), PLANT)
     assert "\n" not in str(err.value)
     weak = BallBeamPlant(max_torque_nm=2.0)  # m g r_max = 1.5·9.81·0.3 = 4.4 N·m

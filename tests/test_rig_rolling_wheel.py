@@ -39,13 +39,13 @@ RATE_HZ = 500.0
 def _lagrangian(big_q: np.ndarray, big_dq: np.ndarray) -> float:
     """Uniform disc (½mR² about its axle, ¼mR² about a diameter); contact point (x, y), heading φ,
     tilt θ about the travel direction, rolling ψ about the axle."""
-    x, y, psi, th, phi = big_q
+    th, phi = big_q[3], big_q[4]  # L does not depend on x, y, ψ
     dx, dy, dpsi, dth, dphi = big_dq
     t = np.array([math.cos(phi), math.sin(phi), 0.0])  # travel direction
     nrm = np.array([-math.sin(phi), math.cos(phi), 0.0])  # horizontal, across
     z = np.array([0.0, 0.0, 1.0])
     u = math.cos(th) * z - math.sin(th) * nrm  # contact → centre, unit
-    axle = math.cos(th) * nrm + math.sin(th) * z  # u × t
+    axle = np.cross(u, t)  # = cos θ n + sin θ z
     du = dth * (-math.sin(th) * z - math.cos(th) * nrm) + dphi * math.sin(th) * t
     v_centre = np.array([dx, dy, 0.0]) + R * du
     omega = dphi * z + dth * t + dpsi * axle
@@ -66,12 +66,30 @@ def _reduced_equations(q: np.ndarray, dq: np.ndarray, ddq: np.ndarray) -> np.nda
     eye = np.eye(5)
 
     def dl_ddq(qq: np.ndarray, vv: np.ndarray) -> np.ndarray:  # ∂L/∂Q̇
-        return np.array([(_lagrangian(qq, vv + h * eye[i]) - _lagrangian(qq, vv - h * eye[i])) / (2 * h) for i in range(5)])
+        return np.array(
+            [
+                (_lagrangian(qq, vv + h * eye[i]) - _lagrangian(qq, vv - h * eye[i])) / (2 * h)
+                for i in range(5)
+            ]
+        )
 
-    hess_v = np.array([(dl_ddq(big_q, big_dq + h * eye[j]) - dl_ddq(big_q, big_dq - h * eye[j])) / (2 * h) for j in range(5)]).T
-    hess_q = np.array([(dl_ddq(big_q + h * eye[j], big_dq) - dl_ddq(big_q - h * eye[j], big_dq)) / (2 * h) for j in range(5)]).T
+    hess_v = np.array(
+        [
+            (dl_ddq(big_q, big_dq + h * eye[j]) - dl_ddq(big_q, big_dq - h * eye[j])) / (2 * h)
+            for j in range(5)
+        ]
+    ).T
+    hess_q = np.array(
+        [
+            (dl_ddq(big_q + h * eye[j], big_dq) - dl_ddq(big_q - h * eye[j], big_dq)) / (2 * h)
+            for j in range(5)
+        ]
+    ).T
     dl_dq = np.array(
-        [(_lagrangian(big_q + h * eye[i], big_dq) - _lagrangian(big_q - h * eye[i], big_dq)) / (2 * h) for i in range(5)]
+        [
+            (_lagrangian(big_q + h * eye[i], big_dq) - _lagrangian(big_q - h * eye[i], big_dq)) / (2 * h)
+            for i in range(5)
+        ]
     )
     euler = hess_v @ big_ddq + hess_q @ big_dq - dl_dq
     return jac.T @ euler
@@ -89,7 +107,9 @@ def test_model_4_1_is_the_rolling_disc() -> None:
         np.testing.assert_allclose(ours, _reduced_equations(q, dq, ddq), rtol=1e-5, atol=1e-5)
         # the velocity terms alone (q̈ = 0): C q̇ + G, so C is checked apart from M
         np.testing.assert_allclose(
-            rig.coriolis_matrix(q, dq) @ dq + rig.gravity_vector(q), _reduced_equations(q, dq, np.zeros(3)), atol=1e-5
+            rig.coriolis_matrix(q, dq) @ dq + rig.gravity_vector(q),
+            _reduced_equations(q, dq, np.zeros(3)),
+            atol=1e-5,
         )
 
 
@@ -100,7 +120,9 @@ def test_free_wheel_conserves_energy_and_c_is_not_christoffel() -> None:
     def rates(t: float, x: np.ndarray) -> np.ndarray:
         return np.concatenate([rig.dynamics(t, x[:6], np.zeros(2)), contact_velocity(x[:3], x[3:6], R)])
 
-    sol = solve_ivp(rates, (0.0, 5.0), np.concatenate([x0, [0.0, 0.0]]), rtol=1e-11, atol=1e-12, dense_output=True)
+    sol = solve_ivp(
+        rates, (0.0, 5.0), np.concatenate([x0, [0.0, 0.0]]), rtol=1e-11, atol=1e-12, dense_output=True
+    )
     xs = sol.sol(np.linspace(0, 5.0, 300)).T
     energies = [rig.energy_j(x[:3], x[3:6]) for x in xs]
     assert np.ptp(energies) < 1e-8 * abs(energies[0])
@@ -128,12 +150,14 @@ def test_rigs_and_schemes() -> None:
         assert [s.kind for s in rig.sensors] == ["encoder"] * 3
     assert one.desired_mode == "none" and one.specified_indices == (0, 1, 2)
     assert two.desired_mode == "velocity" and two.unspecified_indices == (1,)
-    np.testing.assert_allclose(RollingWheelSensors().positions(1024, -512, 2048), [math.pi / 2, -math.pi / 4, math.pi])
+    np.testing.assert_allclose(
+        RollingWheelSensors().positions(1024, -512, 2048), [math.pi / 2, -math.pi / 4, math.pi]
+    )
 
 
 def test_figure_eight_path() -> None:
-    """(4.4)–(4.7): the start values of Chapter 4, a continuous heading, and (4.2)–(4.3) reproduce x_d, y_d."""
-    q_d, dq_d, ddq_d = PATH.sample(0.0)
+    """(4.4)–(4.7): Chapter 4's start values, a continuous heading; (4.2)–(4.3) reproduce x_d, y_d."""
+    q_d, dq_d, _ = PATH.sample(0.0)
     assert dq_d[0] == pytest.approx(14.1421, abs=1e-4) and q_d[2] == pytest.approx(0.7854, abs=1e-4)
     assert dq_d[1] == pytest.approx(0.013258, abs=1e-6)  # θ̇_d(0) consistent with the φ row (not 0.0531)
     t = np.linspace(0.0, 14.0, 7001)
@@ -156,7 +180,9 @@ def test_figure_eight_path() -> None:
     np.testing.assert_allclose(xy, np.array([PATH.xy(float(x)) for x in t]), atol=2e-4)
     # the per-sample table agrees with the integrator's dense output
     rng = np.random.default_rng(2)
-    worst = max(np.abs(np.array(PATH._table(tc)) - PATH._solution.sol(tc)).max() for tc in rng.uniform(0, 15, 500))
+    worst = max(
+        np.abs(np.array(PATH._table(tc)) - PATH._solution.sol(tc)).max() for tc in rng.uniform(0, 15, 500)
+    )
     assert worst < 1e-9
     with pytest.raises(TrajectoryError, match="outside its 0…15 s"):
         PATH.sample(20.0)
@@ -172,15 +198,19 @@ def _run(controller: str, disturbed: bool, dtheta0: float | None = None) -> dict
             return ff.torques(t)
 
     else:
-        rig = RollingWheelRig(RollingWheelPlant(theta_desired="law" if controller == "dla-2" else "inverse-dynamics"))
-        init = {"initial_q_d": [0.0], "initial_dq_d": [PATH.sample(0.0)[1][1]]} if controller == "dla-2" else {}
+        rig = RollingWheelRig(
+            RollingWheelPlant(theta_desired="law" if controller == "dla-2" else "inverse-dynamics")
+        )
+        init = (
+            {"initial_q_d": [0.0], "initial_dq_d": [PATH.sample(0.0)[1][1]]} if controller == "dla-2" else {}
+        )
         law = DlaLaw(rig, kdf=KDF, lam=[1.0, 1.0, 10.0], gamma=0.75, alpha1=1.0, beta=-100.0, **init)  # type: ignore[arg-type]
         spec = list(rig.specified_indices)
 
         def control(t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
             q_d, dq_d, ddq_d = PATH.sample(t)
             st = law.step(q, dq, q_d[spec], dq_d[spec], ddq_d[spec], 1.0 / RATE_HZ)
-            log.append(np.linalg.eigvalsh(st.kd)[[0]].tolist() + [st.kd[2, 2], st.residual])
+            log.append(np.array([np.linalg.eigvalsh(st.kd)[0], st.kd[2, 2], st.residual]))
             return st.command
 
     def disturbance(t: float) -> np.ndarray:
@@ -209,7 +239,11 @@ def _run(controller: str, disturbed: bool, dtheta0: float | None = None) -> dict
     }
     if log:
         arr = np.array(log)
-        out |= {"kd_min_eig": float(arr[:, 0].min()), "kd33_max": float(arr[:, 1].max()), "residual": float(arr[:, 2].max())}
+        out |= {
+            "kd_min_eig": float(arr[:, 0].min()),
+            "kd33_max": float(arr[:, 1].max()),
+            "residual": float(arr[:, 2].max()),
+        }
     return out
 
 

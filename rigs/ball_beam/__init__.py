@@ -3,4 +3,10 @@
 from rigs.ball_beam.model import BallBeamPlant, BallBeamRig, BallBeamSensors
 from rigs.ball_beam.trajectory import BallCosineTrajectory, validate_ball_trajectory
 
-__all__ = ["BallBeamPlant", "BallBeamRig", "BallBeamSensors", "BallCosineTrajectory", "validate_ball_trajectory"]
+__all__ = [
+    "BallBeamPlant",
+    "BallBeamRig",
+    "BallBeamSensors",
+    "BallCosineTrajectory",
+    "validate_ball_trajectory",
+]

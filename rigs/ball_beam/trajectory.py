@@ -14,7 +14,9 @@ class BallCosineTrajectory:
 
     kind = "ball-cosine"
 
-    def __init__(self, amplitude_m: float = 0.1, omega_radps: float = 0.3, offset_m: float | None = None) -> None:
+    def __init__(
+        self, amplitude_m: float = 0.1, omega_radps: float = 0.3, offset_m: float | None = None
+    ) -> None:
         self.amplitude_m = amplitude_m
         self.omega_radps = omega_radps
         self.offset_m = amplitude_m if offset_m is None else offset_m

@@ -1,4 +1,4 @@
-"""The contact point (x, y) of the wheel, an auxiliary state of (4.1): ẋ = R cos φ ψ̇, ẏ = R sin φ ψ̇ (4.2)–(4.3)."""
+"""The wheel's contact point (x, y), auxiliary states of (4.1): ẋ = R cos φ ψ̇, ẏ = R sin φ ψ̇ (4.2)–(4.3)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,11 @@ def contact_velocity(q: FloatArray, dq: FloatArray, wheel_radius_m: float) -> Fl
 
 
 def integrate_contact_xy(
-    t_s: FloatArray, q: FloatArray, dq: FloatArray, wheel_radius_m: float, xy0: tuple[float, float] = (0.0, 0.0)
+    t_s: FloatArray,
+    q: FloatArray,
+    dq: FloatArray,
+    wheel_radius_m: float,
+    xy0: tuple[float, float] = (0.0, 0.0),
 ) -> FloatArray:
     """(x, y) at each sample (rows of q, q̇ at times t_s) by the trapezoidal rule from xy0.
 

@@ -27,4 +27,8 @@ class WheelFeedForward:
     def inverse_dynamics(self, q: FloatArray, dq: FloatArray, ddq: FloatArray) -> FloatArray:
         """All three generalised forces M q̈ + (C + C_D) q̇ + G of (4.1); the φ entry is 0 along the path."""
         rig = self.rig
-        return rig.mass_matrix(q) @ ddq + (rig.coriolis_matrix(q, dq) + rig.damping_matrix()) @ dq + rig.gravity_vector(q)
+        return (
+            rig.mass_matrix(q) @ ddq
+            + (rig.coriolis_matrix(q, dq) + rig.damping_matrix()) @ dq
+            + rig.gravity_vector(q)
+        )

@@ -128,7 +128,11 @@ class RollingWheelRig(RigModel):
         k = self._mr2
         s, c = math.sin(q[1]), math.cos(q[1])
         return np.array(
-            [[1.5 * k, 0.0, 1.5 * k * s], [0.0, 1.25 * k, 0.0], [1.5 * k * s, 0.0, k * (6.0 - 5.0 * c * c) / 4.0]]
+            [
+                [1.5 * k, 0.0, 1.5 * k * s],
+                [0.0, 1.25 * k, 0.0],
+                [1.5 * k * s, 0.0, k * (6.0 - 5.0 * c * c) / 4.0],
+            ]
         )
 
     def coriolis_matrix(self, q: FloatArray, dq: FloatArray) -> FloatArray:

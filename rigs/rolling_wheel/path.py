@@ -43,7 +43,9 @@ class FigureEightPath:
             )
         self.size_m, self.omega_radps, self.wheel_radius_m = size_m, omega_radps, wheel_radius_m
         self.duration_s = duration_s
-        self.description = f"figure eight x_d = {size_m:g} sin {omega_radps:g}t, y_d = x_d cos {omega_radps:g}t"
+        self.description = (
+            f"figure eight x_d = {size_m:g} sin {omega_radps:g}t, y_d = x_d cos {omega_radps:g}t"
+        )
         # state (ψ_d, φ_d, θ_d): ψ̇_d = v/R, φ̇_d = curvature·v, θ̇_d from the φ row of (4.1)
         _, _, phi0 = self._planar(0.0)
         z0 = np.array([0.0, math.atan2(phi0[1], phi0[0]), theta0_rad])
@@ -113,7 +115,9 @@ class FigureEightPath:
             + 1.5 * s * d3psi
             + 2.5 * c * s * dth * ddphi
             + (6.0 - 5.0 * c * c) / 4.0 * d3phi
-            + 0.5 * (-s * dth * (dpsi + 5.0 * s * dphi) + c * (ddpsi + 5.0 * c * dth * dphi + 5.0 * s * ddphi)) * dth
+            + 0.5
+            * (-s * dth * (dpsi + 5.0 * s * dphi) + c * (ddpsi + 5.0 * c * dth * dphi + 5.0 * s * ddphi))
+            * dth
         )
         return dth, -rest / coef
 
