@@ -89,6 +89,7 @@ LAWS = {
     ),
     "wheel scheme 1 (all specified)": lambda: wheel_law("inverse-dynamics"),
     "wheel scheme 2 (θ at velocity level)": lambda: wheel_law("law"),
+    "wheel scheme 2, RK4": lambda: wheel_law("law", integrator="rk4"),
 }
 
 
@@ -273,3 +274,20 @@ def test_step_refuses_desired_values_of_the_wrong_size() -> None:
     law = wheel_law("law")
     with pytest.raises(ConfigError, match="specified axes"):
         law.step(np.zeros(3), np.array([14.0, 0.0, 0.0]), [0.0, 0.0, 0.0], [0.0] * 3, [0.0] * 3, 2e-3)
+
+
+def test_velocity_mode_integrates_theta_d_once_and_keeps_theta_dot_d_for_the_difference() -> None:
+    """Scheme 2: q_d,θ ← q_d,θ + T q̇_d,θ (Euler; RK4 agrees to O(T²)), q̇_d,θ is algebraic each tick."""
+    q_d, dq_d, ddq_d = PATH.sample(2.0)
+    q, dq = q_d + np.array([0.01, 0.02, -0.01]), dq_d + np.array([0.05, -0.02, 0.01])
+    spec = [0, 2]
+    steps = {}
+    for integ in ("euler", "rk4"):
+        law = wheel_law("law", integrator=integ, initial_q_d=[q_d[1]], initial_dq_d=[dq_d[1]])
+        out = law.step(q, dq, q_d[spec], dq_d[spec], ddq_d[spec], 2e-3)
+        assert law.dq_d_u[0] == out.dq_d[1]  # this tick's θ̇_d, for the next backward difference
+        steps[integ] = law.q_d_u[0]
+        if integ == "euler":
+            assert law.q_d_u[0] == pytest.approx(q_d[1] + 2e-3 * out.dq_d[1], rel=1e-14)
+    assert steps["rk4"] == pytest.approx(steps["euler"], abs=1e-4 * 2e-3)
+    assert steps["rk4"] != steps["euler"]

@@ -20,6 +20,7 @@ from rigs.ball_beam import (
     BallBeamRig,
     BallBeamSensors,
     BallCosineTrajectory,
+    thesis_law,
     validate_ball_trajectory,
 )
 from rigs.base import check_rig
@@ -30,9 +31,10 @@ KDF = [[5.0, -25.0], [-25.0, 606.0]]  # Table 3.3, order (θ, r)
 
 def _law(plant: BallBeamPlant = PLANT) -> DlaLaw:
     """Table 3.3: Λ = diag(0.05, 2), γ = 0 (the printed "ν"), α = 1, β = −1000; θ = 0.9910 (Table 3.4)."""
-    return DlaLaw(
-        BallBeamRig(plant), kdf=KDF, lam=[0.05, 2.0], gamma=0.0, alpha1=1.0, beta=-1000.0, bound_theta=0.9910
-    )
+    law = thesis_law(plant)
+    np.testing.assert_array_equal(law.kdf, KDF)
+    assert (law.gamma, law.alpha1, law.beta, law.bound_theta) == (0.0, 1.0, -1000.0, 0.9910)
+    return law
 
 
 def _closed_loop(law: DlaLaw, duration_s: float, rate_hz: float) -> tuple[ClosedLoop, dict[str, np.ndarray]]:

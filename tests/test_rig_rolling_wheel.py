@@ -14,7 +14,6 @@ import pytest
 from rig_closed_loop import run
 from scipy.integrate import solve_ivp
 
-from controllers.dla import DlaLaw
 from labd.errors import TrajectoryError
 from rigs.base import check_rig
 from rigs.rolling_wheel import (
@@ -26,6 +25,7 @@ from rigs.rolling_wheel import (
     WheelFeedForward,
     contact_velocity,
     integrate_contact_xy,
+    thesis_law,
 )
 
 PLANT = RollingWheelPlant()
@@ -198,13 +198,10 @@ def _run(controller: str, disturbed: bool, dtheta0: float | None = None) -> dict
             return ff.torques(t)
 
     else:
-        rig = RollingWheelRig(
-            RollingWheelPlant(theta_desired="law" if controller == "dla-2" else "inverse-dynamics")
-        )
-        init = (
-            {"initial_q_d": [0.0], "initial_dq_d": [PATH.sample(0.0)[1][1]]} if controller == "dla-2" else {}
-        )
-        law = DlaLaw(rig, kdf=KDF, lam=[1.0, 1.0, 10.0], gamma=0.75, alpha1=1.0, beta=-100.0, **init)  # type: ignore[arg-type]
+        model = RollingWheelPlant(theta_desired="law" if controller == "dla-2" else "inverse-dynamics")
+        law = thesis_law(PATH, model)
+        np.testing.assert_array_equal(law.kdf, KDF)
+        rig = law.rig
         spec = list(rig.specified_indices)
 
         def control(t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:

@@ -1,5 +1,6 @@
 """The ball and beam of thesis Chapter 3: a torque on the beam, the ball's position specified."""
 
+from rigs.ball_beam.law import thesis_law
 from rigs.ball_beam.model import BallBeamPlant, BallBeamRig, BallBeamSensors
 from rigs.ball_beam.trajectory import BallCosineTrajectory, validate_ball_trajectory
 
@@ -8,5 +9,6 @@ __all__ = [
     "BallBeamRig",
     "BallBeamSensors",
     "BallCosineTrajectory",
+    "thesis_law",
     "validate_ball_trajectory",
 ]

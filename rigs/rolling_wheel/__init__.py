@@ -2,6 +2,7 @@
 
 from rigs.rolling_wheel.contact import contact_velocity, integrate_contact_xy
 from rigs.rolling_wheel.feedforward import WheelFeedForward
+from rigs.rolling_wheel.law import thesis_law
 from rigs.rolling_wheel.model import (
     RollingWheelPlant,
     RollingWheelRig,
@@ -19,4 +20,5 @@ __all__ = [
     "WheelFeedForward",
     "contact_velocity",
     "integrate_contact_xy",
+    "thesis_law",
 ]
