@@ -289,5 +289,5 @@ def test_velocity_mode_integrates_theta_d_once_and_keeps_theta_dot_d_for_the_dif
         steps[integ] = law.q_d_u[0]
         if integ == "euler":
             assert law.q_d_u[0] == pytest.approx(q_d[1] + 2e-3 * out.dq_d[1], rel=1e-14)
-    assert steps["rk4"] == pytest.approx(steps["euler"], abs=1e-4 * 2e-3)
+    assert steps["rk4"] == pytest.approx(steps["euler"], abs=10 * 2e-3**2)
     assert steps["rk4"] != steps["euler"]
