@@ -361,6 +361,11 @@ class RigProcess:
         out["ticks"] = int(self._control[Ctl.TICKS])
         return out
 
+    def active_ring(self) -> tuple[str, str] | None:
+        """(run id, tick-ring name) of the active run, for observers that map the ring read-only."""
+        active = self._active  # one attribute read: never waits for the lock a submit may hold
+        return (active.resolved.run_id, active.ring.name) if active is not None else None
+
     def status(self) -> RigStatus:
         c = self._control
         with self._lock:

@@ -90,7 +90,9 @@ class _StartupTracebackFilter(logging.Filter):
         return not (failed and str(record.msg).startswith("Traceback"))
 
 
-def serve(config: LabConfig, *, host: str | None = None, port: int | None = None) -> int:
+def serve(
+    config: LabConfig, *, host: str | None = None, port: int | None = None, foxglove_port: int | None = None
+) -> int:
     """Run the daemon until SIGTERM/SIGINT; returns the exit status (0 after a clean stop).
 
     Refuses to start (ConfigError naming the key) when the token file is missing or too open.
@@ -120,11 +122,14 @@ def serve(config: LabConfig, *, host: str | None = None, port: int | None = None
     )
     logging.getLogger("uvicorn.error").addFilter(_StartupTracebackFilter(app))
     server = _Server(uv_config, notifier, config.backend)
+    bridge = _foxglove(app, bind, foxglove_port or config.api.foxglove_port)
     try:
         server.run()
     except SystemExit:
         pass  # uvicorn exits 3 when the lifespan failed; labd reports it below in one line
     finally:
+        if bridge is not None:
+            bridge.close()
         notifier.close()
     started = getattr(app.state, "started", False)
     if not started:
@@ -133,3 +138,14 @@ def serve(config: LabConfig, *, host: str | None = None, port: int | None = None
         print(f"labd: error: daemon did not start: {error or 'see the log above'}", file=sys.stderr)
         return 2
     return 0
+
+
+def _foxglove(app: Any, host: str, port: int) -> Any:
+    """The live ticks on the Foxglove WebSocket protocol (docs/dashboard.md), when a port is given."""
+    if not port:
+        return None
+    from labd.dashboard.foxglove import start_bridge
+
+    bridge = start_bridge(lambda: getattr(app.state, "daemon", None), host=host, port=port)
+    log.info("Foxglove stream of /tick on ws://%s:%d", host, bridge.port)
+    return bridge

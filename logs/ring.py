@@ -312,6 +312,45 @@ class TickRing:
         hdr[_W_CONSUMED] = consumed + n
         return out
 
+    # --- observers: read without consuming (the dashboard, the Foxglove stream) -------------------
+    @property
+    def dtype(self) -> np.dtype:
+        """The numpy layout of one record in this ring."""
+        return self._records.dtype
+
+    def latest(self, max_n: int) -> np.ndarray:
+        """The newest ``max_n`` records (fewer early in a run), oldest first, as a copy.
+
+        Never consumes, never writes the header: the writer still gets every tick and the producer
+        never notices the read.
+        """
+        records, _ = self.since(int(self._hdr[_W_PRODUCED]) - max_n, max_n)
+        return records
+
+    def since(self, index: int, max_n: int) -> tuple[np.ndarray, int]:
+        """Records from tick ``index`` on (at most the newest ``max_n``) and the index to ask for next.
+
+        A reader that falls behind skips ahead: records the producer may already have overwritten are
+        dropped, never returned torn.
+        """
+        produced = int(self._hdr[_W_PRODUCED])
+        first = max(index, produced - max_n, produced + 1 - self._capacity, 0)
+        n = produced - first
+        if n <= 0:
+            return np.empty(0, dtype=self._records.dtype), max(index, produced)
+        start = first % self._capacity
+        if start + n <= self._capacity:
+            out = self._records[start : start + n].copy()
+        else:
+            head = self._capacity - start
+            out = np.concatenate((self._records[start:], self._records[: n - head]))
+        # the slot of tick k is reused by tick k + capacity, and the producer may be writing the tick
+        # after the newest counted one: drop any record whose slot was (or is being) reused meanwhile
+        overwritten = int(self._hdr[_W_PRODUCED]) + 1 - self._capacity - first
+        if overwritten > 0:
+            out = out[overwritten:]
+        return out, produced
+
     def pop_events(self) -> list[RingEvent]:
         """Every event handed over since the last call, oldest first."""
         hdr = self._hdr

@@ -21,6 +21,7 @@ from labd.api.routes import live, rig, safety
 from labd.api.routes.runs import build_runs_router
 from labd.api.run_kinds import load_run_kinds
 from labd.config import LabConfig
+from labd.dashboard import routes as dashboard
 from labd.errors import LabError
 
 log = logging.getLogger("labd.api")
@@ -83,6 +84,7 @@ def create_app(
     app.include_router(safety.router)
     app.include_router(rig.router)
     app.include_router(live.router)
+    app.include_router(dashboard.router)  # the browser dashboard at / (docs/dashboard.md)
     app.add_middleware(WriteGate, access=access)
     if config.api.cors_origins:
         app.add_middleware(

@@ -6,6 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from labd.dashboard.scope import ScopeInfo
+
 RunStateName = Literal["idle", "starting", "running", "stopping", "done", "failed", "aborted"]
 
 
@@ -75,6 +77,8 @@ class RigInfo(BaseModel):
     ticks: int = Field(description="ticks of the current (or last) run")
     lateness: LatenessInfo = Field(description="loop lateness of the current (or last) run")
     max_rate_hz: float
+    model: dict[str, Any] = Field(default_factory=dict, description="the rig: name, plant, parameter set")
+    scope: ScopeInfo | None = Field(None, description="what the live scope plots (GET /live's fields)")
 
 
 class Health(BaseModel):

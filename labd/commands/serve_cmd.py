@@ -21,6 +21,12 @@ def register(sub: Any) -> None:
     add_config_args(serve)
     serve.add_argument("--host", help="address to bind (default: api.host, 127.0.0.1)")
     serve.add_argument("--port", type=int, help="TCP port (default: api.port, 8400)")
+    serve.add_argument(
+        "--foxglove",
+        type=int,
+        metavar="PORT",
+        help="also stream live ticks to Foxglove on PORT (default: api.foxglove_port, 0 = off)",
+    )
     serve.set_defaults(func=_serve)
 
     token = sub.add_parser("token", help="manage the API's bearer token")
@@ -46,7 +52,9 @@ def _serve(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     if args.port is not None and not 1 <= args.port <= 65535:
         raise ConfigError(f"--port: {args.port} is not within 1..65535")
-    return serve(config, host=args.host, port=args.port)
+    if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
+        raise ConfigError(f"--foxglove: {args.foxglove} is not within 1..65535")
+    return serve(config, host=args.host, port=args.port, foxglove_port=args.foxglove)
 
 
 def _token_new(args: argparse.Namespace) -> int:

@@ -20,6 +20,7 @@ class ApiConfig(Section):
     live_rate_hz: float = q(50.0, "Hz: decimation of the live stream", gt=0, le=200)
     watchdog: bool = q(True, "bool: ping systemd's watchdog while the loop and the API are healthy")
     max_runs_listed: int = q(200, "runs kept in the daemon's history", ge=1)
+    foxglove_port: int = q(0, "TCP port of the Foxglove stream of live ticks; 0 = off", ge=0, le=65535)
 
     @field_validator("host")
     @classmethod

@@ -1,8 +1,9 @@
 """``GET /live``: the active run as server-sent events, decimated to ``api.live_rate_hz`` (~50 Hz).
 
-Events: ``run`` (run id, kind) once, then ``sample`` ``{"t_s", "x_m", "x_d_m", "theta_rad",
-"theta_d_rad", "volts_applied"}`` at most ``live_rate_hz`` times a second, then ``end`` (run id, final
-state) when the run ends. ``curl -N -H "Authorization: Bearer $TOKEN" http://127.0.0.1:8400/live``.
+Events: ``run`` (run id, kind) once, then ``sample`` ``{"t_s", …}`` with the live scope's fields
+(``GET /rig`` → ``scope.fields``: x, x_d, θ, θ_d, volts, ‖s‖, bound B for the cart) at most
+``live_rate_hz`` times a second, then ``end`` (run id, final state) when the run ends.
+``curl -N -H "Authorization: Bearer $TOKEN" http://127.0.0.1:8400/live``.
 """
 
 from __future__ import annotations
@@ -18,10 +19,9 @@ from fastapi.responses import StreamingResponse
 
 from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.schemas import ErrorBody
+from labd.dashboard.frames import LiveFrames
 
 router = APIRouter(tags=["live"])
-
-LIVE_FIELDS = ("t_s", "x_m", "x_d_m", "theta_rad", "theta_d_rad", "volts_applied")
 
 
 def _event(name: str, data: dict[str, Any]) -> bytes:
@@ -45,6 +45,14 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
     period_s = 1.0 / daemon.config.api.live_rate_hz
 
     async def stream() -> AsyncIterator[bytes]:
+        frames = LiveFrames(daemon)  # the scope's fields (GET /rig → scope) of the newest tick
+        try:
+            async for chunk in _samples(frames):
+                yield chunk
+        finally:
+            frames.close()
+
+    async def _samples(frames: LiveFrames) -> AsyncIterator[bytes]:
         yield _event("run", {"run_id": record.run_id, "kind": record.kind, "rate_hz": record.rate_hz})
         last_t = math.nan
         loop = asyncio.get_running_loop()
@@ -53,10 +61,10 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
             current = daemon.active_run
             if current is None or current.run_id != record.run_id:
                 break
-            frame = daemon.live()
+            frame = frames.latest()
             if frame is not None and frame.get("t_s") != last_t:
                 last_t = frame.get("t_s", math.nan)
-                yield _event("sample", {k: _finite(frame.get(k)) for k in LIVE_FIELDS})
+                yield _event("sample", {k: _finite(frame.get(k)) for k in frames.fields})
             if await request.is_disconnected():
                 return
             # absolute deadlines: the stream keeps its rate instead of drifting by each poll's cost

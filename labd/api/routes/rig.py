@@ -12,6 +12,7 @@ from labd.api.daemon import format_fault
 from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.metrics import CONTENT_TYPE, render_metrics
 from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigSampleSI
+from labd.dashboard.scope import rig_model, scope_info
 
 router = APIRouter(tags=["rig"])
 
@@ -56,6 +57,8 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
             p99_us=lat.get("p99_us"),
         ),
         max_rate_hz=_f(info.get("max_rate_hz", 0.0)),
+        model=rig_model(daemon.config),
+        scope=scope_info(),
     )
 
 

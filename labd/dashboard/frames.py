@@ -1,0 +1,43 @@
+"""The ``/live`` sample: the scope's fields of the newest tick of the active run.
+
+Read from the run's tick ring (every field of the record is there, ‖s‖ and the bound included); before
+the ring has a tick, or when it cannot be mapped, from the loop's live words (t, x, x_d, θ, θ_d, volts).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from labd.api.daemon import Daemon
+from labd.dashboard.scope import live_fields
+from labd.dashboard.tap import RunTap
+from labd.errors import LabError
+
+
+class LiveFrames:
+    """One per stream: it maps the ring itself and unmaps it on :meth:`close`."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.fields = live_fields()
+        self._daemon = daemon
+        self._tap = RunTap(self._active_ring)
+
+    def _active_ring(self) -> tuple[str, str] | None:
+        try:
+            return self._daemon.rig.active_ring()
+        except LabError:  # the rig is closed (the daemon is stopping)
+            return None
+
+    def latest(self) -> dict[str, Any] | None:
+        """``{"t_s": …, field: value, …}`` of the newest tick; None when no run is active."""
+        records = self._tap.latest(1)
+        if records is None or len(records) == 0:
+            return self._daemon.live()
+        tick = records[-1]
+        names = tick.dtype.names or ()
+        frame: dict[str, Any] = {"t_s": int(tick["t_ns"]) * 1e-9}
+        frame.update({f: float(tick[f]) for f in self.fields if f in names})
+        return frame
+
+    def close(self) -> None:
+        self._tap.close()
