@@ -1,0 +1,106 @@
+"""`labd serve` as a subprocess on loopback (optionally with the Foxglove stream), and headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from labd.api.auth import new_token
+
+#: Debian's chromium (the Makefile's `browser` target installs it); Playwright's own download is not used
+CHROMIUM_CANDIDATES = ("/usr/bin/chromium", "/usr/bin/chromium-browser")
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--headless", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]  # fmt: skip
+
+
+def chromium_path() -> str | None:
+    for path in CHROMIUM_CANDIDATES:
+        if Path(path).is_file():
+            return path
+    return shutil.which("chromium")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass
+class Served:
+    proc: subprocess.Popen[bytes]
+    url: str
+    token: str
+    runs_dir: Path
+    foxglove_port: int | None
+
+    def client(self, *, token: bool = True) -> httpx.Client:
+        headers = {"Authorization": f"Bearer {self.token}"} if token else {}
+        return httpx.Client(base_url=self.url, headers=headers, timeout=30)
+
+    def wait_idle(self, timeout_s: float = 60.0) -> dict[str, Any]:
+        """Until no run is active; the rig."""
+        deadline = time.monotonic() + timeout_s
+        with self.client() as c:
+            while True:
+                rig: dict[str, Any] = c.get("/rig").json()
+                if rig["active_run"] is None or rig["run_state"] in ("done", "failed", "aborted", "idle"):
+                    return rig
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"run {rig['active_run']} still {rig['run_state']}")
+                time.sleep(0.05)
+
+
+@contextmanager
+def labd_serve(tmp: Path, *extra: str, foxglove: bool = False) -> Iterator[Served]:
+    """`labd serve` on a free loopback port with logs and the token under ``tmp``; killed on exit."""
+    new_token(tmp / "token")
+    port = free_port()
+    fox = free_port() if foxglove else None
+    cmd = [
+        sys.executable, "-m", "labd.cli", "serve",
+        "--set", f"log.dir={json.dumps(str(tmp / 'runs'))}",
+        "--set", f"api.token_file={json.dumps(str(tmp / 'token'))}",
+        "--set", f"params.dir={json.dumps(str(tmp / 'params'))}",
+        "--port", str(port), *(["--foxglove", str(fox)] if fox else []), *extra,
+    ]  # fmt: skip
+    log = (tmp / "serve.log").open("wb")
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    served = Served(proc, f"http://127.0.0.1:{port}", (tmp / "token").read_text().strip(), tmp / "runs", fox)
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"labd serve exited {proc.returncode}: {(tmp / 'serve.log').read_text()}")
+            try:
+                if httpx.get(f"{served.url}/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError("labd serve did not answer in 120 s")
+            time.sleep(0.1)
+        yield served
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+        log.close()
