@@ -73,6 +73,7 @@ def page(served: Served, tmp_path_factory: pytest.TempPathFactory) -> Iterator[P
 
 
 def _shot(page: Page, shots: Path, name: str) -> None:
+    page.evaluate("() => window.scrollTo(0, 0)")  # the bar is sticky: a full-page shot starts at the top
     page.screenshot(path=str(shots / f"{name}.png"), full_page=True)
 
 
@@ -179,7 +180,9 @@ def test_the_finished_run_shows_its_plots_replays_and_downloads_its_log(
     expect(page.locator("#detail-title")).to_contain_text(str(run_id))
     plots = page.locator("#detail-plots img")
     expect(plots).to_have_count(5)  # cart, lateness, pendulum, sliding, volts
-    page.wait_for_function("() => [...document.querySelectorAll('#detail-plots img')].every(i => i.naturalWidth > 500)")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#detail-plots img')].every(i => i.naturalWidth > 500)"
+    )
     _shot(page, shots, "07-runs")
 
     with page.expect_download() as info:
@@ -214,7 +217,6 @@ def test_the_finished_run_shows_its_plots_replays_and_downloads_its_log(
     page.click("#replay-go")
     expect(page.locator("#replay-result img")).to_be_visible(timeout=60_000)
     page.wait_for_function("() => document.querySelector('#replay-result img').naturalWidth > 500")
-    page.locator("#run-detail").scroll_into_view_if_needed()
     _shot(page, shots, "08-replay")
 
 

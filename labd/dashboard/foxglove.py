@@ -1,16 +1,20 @@
 """The live ticks on the Foxglove WebSocket protocol (``labd serve --foxglove PORT``).
 
 A thread follows the active run's tick ring (:class:`labd.dashboard.tap.RunTap`, read-only) and
-publishes every tick on the topic ``/tick`` of a ``foxglove-sdk`` server, protobuf-encoded with the
-very FileDescriptorSet the MCAP writer stores for ``/tick`` (docs/logs.md), so Foxglove shows a live run
-with the same layouts as its logs (``docs/foxglove-cart-layout.json``). Nothing is encoded while no
+publishes every tick on the topic ``/tick`` of a ``foxglove-websocket`` server (protocol
+``foxglove.websocket.v1``), protobuf-encoded with the very FileDescriptorSet the MCAP writer stores for
+``/tick`` (docs/logs.md), so Foxglove shows a live run with the same layouts as its logs
+(``docs/foxglove-cart-layout.json``). Nothing is encoded while no
 client is subscribed. The loop runs in its own process; this thread only reads shared memory.
 """
 
 from __future__ import annotations
 
+import asyncio
+import base64
 import logging
 import math
+import socket
 import threading
 import time
 from typing import Any
@@ -42,65 +46,117 @@ def tick_messages(records: np.ndarray) -> list[bytes]:
 
 
 class FoxgloveBridge:
-    """A Foxglove WebSocket server publishing the active run's ticks; :meth:`close` stops both."""
+    """A Foxglove WebSocket server publishing the active run's ticks; :meth:`close` stops both.
+
+    The server (``foxglove-websocket``, asyncio) runs on an event loop of its own in this bridge's
+    thread, so neither the API's event loop nor the loop process ever waits for a viewer.
+    """
 
     def __init__(self, source: RingSource, *, host: str = "127.0.0.1", port: int = 8765) -> None:
-        import foxglove
-
         self._tap = RunTap(source)
-        self._context = foxglove.Context()
-        try:
-            self._server = foxglove.start_server(name="labd", host=host, port=port, context=self._context)
-        except Exception as err:  # the SDK raises its own error type for a port in use
-            raise ConfigError(f"--foxglove: cannot listen on {host}:{port}: {err}") from err
-        name, encoding, data = tick_schema()
-        self._channel = foxglove.Channel(
-            TOPIC,
-            schema=foxglove.Schema(name=name, encoding=encoding, data=data),
-            message_encoding="protobuf",
-            context=self._context,
-        )
+        self._host = host
+        self._port = _check_port(host, port)
         self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
         self._offset_ns = 0  # wall clock minus the run's t_ns, fixed at the run's first batch
+        self._subscribers = 0
         self.published = 0
-        self._thread = threading.Thread(target=self._run, name="labd-foxglove", daemon=True)
+        self._thread = threading.Thread(target=self._thread_main, name="labd-foxglove", daemon=True)
         self._thread.start()
+        if not self._ready.wait(15.0) or self._error is not None:
+            self.close()
+            raise ConfigError(f"--foxglove: cannot serve on {host}:{port}: {self._error or 'timed out'}")
 
     @property
     def port(self) -> int:
-        port: int = self._server.port
-        return port
+        return self._port
 
-    def _run(self) -> None:
-        while not self._stop.wait(POLL_S):
-            try:
-                self.publish_once()
-            except Exception:  # the stream must never take the daemon down
-                log.exception("foxglove: publishing failed (continuing)")
+    def _thread_main(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as err:  # reported by __init__ (start-up) or logged (later)
+            self._error = err
+            if self._ready.is_set():
+                log.exception("foxglove: the stream stopped")
+        finally:
+            self._ready.set()
 
-    def publish_once(self) -> int:
-        """Publish what the ring holds since the last call; returns how many ticks were sent."""
+    async def _serve(self) -> None:
+        from foxglove_websocket.server import FoxgloveServer, FoxgloveServerListener
+
+        bridge = self
+
+        class _Subscriptions(FoxgloveServerListener):
+            def on_subscribe(self, server: Any, channel_id: int) -> None:
+                bridge._subscribers += 1
+
+            def on_unsubscribe(self, server: Any, channel_id: int) -> None:
+                bridge._subscribers = max(0, bridge._subscribers - 1)
+
+        name, encoding, data = tick_schema()
+        async with FoxgloveServer(
+            self._host, self._port, "labd", supported_encodings=[encoding], logger=_quiet_logger()
+        ) as server:
+            server.set_listener(_Subscriptions())
+            await server.wait_opened()
+            channel = await server.add_channel(
+                {
+                    "topic": TOPIC,
+                    "encoding": encoding,
+                    "schemaName": name,
+                    "schema": base64.b64encode(data).decode("ascii"),
+                    "schemaEncoding": encoding,
+                }
+            )
+            self._ready.set()
+            while not self._stop.is_set():
+                await asyncio.sleep(POLL_S)
+                try:
+                    batch = self.collect()
+                except Exception:  # the stream must never take the daemon down
+                    log.exception("foxglove: reading the ring failed (continuing)")
+                    continue
+                for message, log_time in batch:
+                    await server.send_message(channel, log_time, message)
+                self.published += len(batch)
+
+    def collect(self) -> list[tuple[bytes, int]]:
+        """The ticks the ring holds since the last call, encoded, with their log times (ns)."""
         read = self._tap.read(max_n=int(MAX_RATE_HZ * 2))
         if read is None or len(read.records) == 0:
-            return 0
+            return []
         records = read.records
         if read.first_of_run or not self._offset_ns:
             self._offset_ns = time.time_ns() - int(records["t_ns"][-1])
-        if not self._channel.has_sinks():
-            return 0
+        if not self._subscribers:
+            return []  # nothing is encoded while nobody listens
         records = records[:: _decimation(records)]
         log_times = (records["t_ns"].astype(np.int64) + self._offset_ns).tolist()
-        for message, log_time in zip(tick_messages(records), log_times, strict=True):
-            self._channel.log(message, log_time=log_time)
-        self.published += len(records)
-        return len(records)
+        return list(zip(tick_messages(records), log_times, strict=True))
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
         self._tap.close()
-        self._channel.close()
-        self._server.stop()
+
+
+def _check_port(host: str, port: int) -> int:
+    """The port, once it is known to be free (so a clash is a one-line error, not a dead thread)."""
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, port))
+            bound: int = s.getsockname()[1]
+    except OSError as err:
+        raise ConfigError(f"--foxglove: cannot listen on {host}:{port}: {err.strerror or err}") from err
+    return bound
+
+
+def _quiet_logger() -> logging.Logger:
+    out = logging.getLogger("labd.foxglove.server")
+    out.setLevel(logging.WARNING)  # the package logs every connection at INFO
+    return out
 
 
 def _decimation(records: np.ndarray) -> int:
@@ -128,3 +184,55 @@ def start_bridge(daemon_getter: Any, *, host: str, port: int) -> FoxgloveBridge:
         return ring
 
     return FoxgloveBridge(source, host=host, port=port)
+
+
+def cart_layout() -> dict[str, Any]:
+    """A Foxglove layout of the live scope's panels on ``/tick`` (docs/foxglove-cart-layout.json).
+
+    One Plot panel per scope panel (a 10 s following window, by receive time, so the same layout shows
+    a live run and an MCAP log), and the raw message beside them.
+    """
+    from labd.dashboard.scope import FIELD_LABELS, live_scope
+
+    config: dict[str, Any] = {}
+    plots: list[str] = []
+    for i, panel in enumerate(live_scope(), start=1):
+        key = f"Plot!labd{i}"
+        plots.append(key)
+        config[key] = {
+            "title": f"{panel.title} [{panel.unit}]",
+            "paths": [
+                {
+                    "value": f"{TOPIC}.{field}",
+                    "enabled": True,
+                    "timestampMethod": "receiveTime",
+                    "label": FIELD_LABELS.get(field, field),
+                }
+                for field in panel.fields
+            ],
+            "showXAxisLabels": True,
+            "showYAxisLabels": True,
+            "showLegend": True,
+            "legendDisplay": "floating",
+            "showPlotValuesInLegend": True,
+            "isSynced": True,
+            "xAxisVal": "timestamp",
+            "followingViewWidth": 10,
+            "sidebarDimension": 240,
+        }
+    raw = "RawMessages!labd"
+    config[raw] = {"topicPath": TOPIC, "diffEnabled": False, "diffMethod": "custom", "diffTopicPath": ""}
+
+    def column(keys: list[str]) -> Any:
+        if len(keys) == 1:
+            return keys[0]
+        half = len(keys) // 2
+        return {"first": column(keys[:half]), "second": column(keys[half:]), "direction": "column"}
+
+    return {
+        "configById": config,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {"first": column(plots), "second": raw, "direction": "row", "splitPercentage": 72},
+    }

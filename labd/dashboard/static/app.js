@@ -701,6 +701,7 @@
       return;
     }
     $("#replay-status").textContent = "replaying…";
+    $("#replay-result").replaceChildren();
     $("#replay-go").disabled = true;
     try {
       const res = await api("POST", `/runs/${encodeURIComponent(id)}/replay`, { set: changes });

@@ -1,0 +1,111 @@
+"""`labd serve --foxglove PORT`: a foxglove.websocket.v1 client subscribes to /tick during a real run and
+decodes what it receives with the schema the server advertised; every message is a tick of the run's log."""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from dashboard_support import Served, labd_serve
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from websockets.sync.client import connect
+
+from labd.dashboard.foxglove import cart_layout
+from logs.reader import open_log
+from logs.tickcodec import TICK_SCHEMA_DATA, TICK_SCHEMA_NAME
+
+pytestmark = [pytest.mark.slow, pytest.mark.realtime]
+
+RATE_HZ = 400.0
+RUN_S = 2.0
+LAYOUT = Path(__file__).resolve().parents[1] / "docs" / "foxglove-cart-layout.json"
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    with labd_serve(tmp_path_factory.mktemp("fox"), foxglove=True) as s:
+        yield s
+
+
+def _message_class(schema_b64: str) -> type:
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(schema_b64))
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(TICK_SCHEMA_NAME))
+
+
+def test_a_websocket_client_receives_and_decodes_the_live_ticks(served: Served) -> None:
+    assert served.foxglove_port is not None
+    with connect(
+        f"ws://127.0.0.1:{served.foxglove_port}", subprotocols=["foxglove.websocket.v1"], open_timeout=20
+    ) as ws:
+        assert ws.subprotocol == "foxglove.websocket.v1"
+        channel = None
+        deadline = time.monotonic() + 20
+        while channel is None and time.monotonic() < deadline:
+            msg = json.loads(ws.recv(timeout=20))
+            if msg["op"] == "advertise":
+                channel = next((c for c in msg["channels"] if c["topic"] == "/tick"), None)
+        assert channel is not None, "no /tick channel advertised"
+        assert (channel["encoding"], channel["schemaEncoding"], channel["schemaName"]) == (
+            "protobuf", "protobuf", TICK_SCHEMA_NAME,
+        )  # fmt: skip
+        assert base64.b64decode(channel["schema"]) == TICK_SCHEMA_DATA  # the MCAP /tick schema, byte for byte
+        tick_cls = _message_class(channel["schema"])
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
+
+        with served.client() as c:
+            r = c.post("/runs", json={"kind": "trajectory", "duration_s": RUN_S, "rate_hz": RATE_HZ})
+            assert r.status_code == 201, r.text
+            run_id = r.json()["run_id"]
+        received: list[tuple[int, object]] = []
+        end = time.monotonic() + RUN_S * 6 + 10
+        while time.monotonic() < end:
+            try:
+                frame = ws.recv(timeout=1.0)
+            except TimeoutError:  # a second without ticks: the run has ended (or not begun)
+                with served.client() as c:
+                    if received and c.get("/rig").json()["active_run"] is None:
+                        break
+                continue
+            if isinstance(frame, str):
+                continue
+            op, sub_id, log_time = struct.unpack_from("<BIQ", frame, 0)
+            assert (op, sub_id) == (0x01, 7)  # message data on our subscription
+            message = tick_cls.FromString(frame[13:])
+            received.append((log_time, message))
+    served.wait_idle()
+
+    ticks = open_log(served.runs_dir / f"{run_id}.mcap").ticks()
+    assert len(received) >= 0.6 * len(ticks), (len(received), len(ticks))  # live, most of the run
+    by_t = {int(t): i for i, t in enumerate(ticks["t_ns"])}
+    names = ticks.dtype.names or ()
+    for _, msg in received:
+        i = by_t[msg.t_ns]  # type: ignore[attr-defined]
+        for name in names:
+            assert getattr(msg, name) == ticks[name][i], name  # exactly the logged tick
+    log_times = np.array([t for t, _ in received], dtype=np.int64)
+    t_ns = np.array([m.t_ns for _, m in received], dtype=np.int64)  # type: ignore[attr-defined]
+    assert np.all(np.diff(t_ns) > 0)  # in order, no tick twice
+    # log times are wall-clock ns (Foxglove's receive time): t_ns plus one fixed offset per run
+    assert np.ptp(log_times - t_ns) == 0
+    assert abs(int(log_times[0]) - time.time_ns()) < 120e9
+
+
+def test_the_shipped_layout_is_the_scope_and_names_only_tick_fields() -> None:
+    layout = json.loads(LAYOUT.read_text(encoding="utf-8"))
+    assert layout == json.loads(json.dumps(cart_layout()))  # docs/ holds what the code generates
+    pool = descriptor_pool.DescriptorPool()
+    for fd in descriptor_pb2.FileDescriptorSet.FromString(TICK_SCHEMA_DATA).file:
+        pool.Add(fd)
+    fields = {f.name for f in pool.FindMessageTypeByName(TICK_SCHEMA_NAME).fields}
+    paths = [p["value"] for c in layout["configById"].values() for p in c.get("paths", [])]
+    assert paths and all(p.startswith("/tick.") and p.removeprefix("/tick.") in fields for p in paths)
+    assert {"/tick.x_m", "/tick.x_d_m", "/tick.theta_rad", "/tick.s_norm", "/tick.bound_b"} <= set(paths)
