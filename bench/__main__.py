@@ -19,6 +19,7 @@ MODULES: list[str] = [
     "bench.loop",
     "bench.controllers",
     "bench.api",
+    "bench.dashboard",
     "bench.can",
 ]
 

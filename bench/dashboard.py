@@ -1,0 +1,164 @@
+"""Does the live stream disturb the loop? Loop lateness p99 at 1 kHz: idle, then with the dashboard's
+live stream (``GET /live``, as the page reads it) and a Foxglove client subscribed to ``/tick``.
+
+A real ``labd serve`` (subprocess, loopback, ``--foxglove``) drives the simulated rig in its own loop
+process paced by the host clock. Runs alternate idle / streamed (``PAIRS`` pairs) so that the shared
+machine's drifting load falls on both; the figure is the median p99 of each kind and their ratio.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from bench.common import Row
+from labd.api.auth import new_token, read_token
+
+RATE_HZ = 1000.0
+RUN_S = float(os.environ.get("LABD_BENCH_DASH_RUN_S", "5"))
+PAIRS = int(os.environ.get("LABD_BENCH_DASH_PAIRS", "3"))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+class _Serve:
+    def __init__(self, tmp: Path) -> None:
+        new_token(tmp / "t")
+        self.token = read_token(tmp / "t")
+        port, self.fox_port = _free_port(), _free_port()
+        self.url = f"http://127.0.0.1:{port}"
+        cmd = [
+            sys.executable, "-m", "labd.cli", "serve",
+            "--set", f"log.dir={json.dumps(str(tmp / 'runs'))}",
+            "--set", f"api.token_file={json.dumps(str(tmp / 't'))}",
+            "--port", str(port), "--foxglove", str(self.fox_port),
+        ]  # fmt: skip
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                pass
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("the bench's labd serve did not start")
+            time.sleep(0.1)
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {self.token}"}, timeout=60)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(30)
+
+
+def _live_reader(srv: _Serve, stop: threading.Event, counts: dict[str, int]) -> None:
+    """What the dashboard does: follow GET /live, and poll GET /rig twice a second."""
+    with srv.client() as c:
+        while not stop.is_set():
+            try:
+                with c.stream("GET", "/live") as resp:
+                    if resp.status_code != 200:
+                        time.sleep(0.05)
+                        continue
+                    last_rig = 0.0
+                    for line in resp.iter_lines():
+                        if line.startswith("event: sample"):
+                            counts["sse"] = counts.get("sse", 0) + 1
+                        if time.monotonic() - last_rig > 0.5:
+                            c.get("/rig")
+                            last_rig = time.monotonic()
+                        if stop.is_set():
+                            return
+            except httpx.HTTPError:
+                time.sleep(0.05)
+
+
+def _foxglove_reader(srv: _Serve, stop: threading.Event, counts: dict[str, int]) -> None:
+    """A Foxglove viewer: subscribe to /tick and receive every message."""
+    from websockets.sync.client import connect
+
+    with connect(f"ws://127.0.0.1:{srv.fox_port}", subprotocols=["foxglove.websocket.v1"]) as ws:  # type: ignore[list-item]
+        while not stop.is_set():
+            try:
+                msg = ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            if isinstance(msg, str):
+                data = json.loads(msg)
+                if data.get("op") == "advertise":
+                    chan = next(ch["id"] for ch in data["channels"] if ch["topic"] == "/tick")
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": chan}]}))
+            else:
+                counts["foxglove"] = counts.get("foxglove", 0) + 1
+
+
+def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, int]]:
+    stop = threading.Event()
+    counts: dict[str, int] = {}
+    readers = [
+        threading.Thread(target=fn, args=(srv, stop, counts), daemon=True)
+        for fn in (_live_reader, _foxglove_reader)
+    ]
+    if streamed:
+        for t in readers:
+            t.start()
+        time.sleep(0.5)  # connected and subscribed before the run starts
+    with srv.client() as c:
+        r = c.post("/runs", json={"kind": "trajectory", "duration_s": RUN_S, "rate_hz": RATE_HZ})
+        r.raise_for_status()
+        run_id = r.json()["run_id"]
+        while (run := c.get(f"/runs/{run_id}").json())["state"] not in ("done", "failed", "aborted"):
+            time.sleep(0.1)
+    stop.set()
+    if streamed:
+        for t in readers:
+            t.join(10)
+    return run["summary"], counts
+
+
+def run() -> list[Row]:
+    idle: list[float] = []
+    streamed: list[float] = []
+    totals: dict[str, int] = {}
+    with tempfile.TemporaryDirectory(prefix="labd-bench-dash-") as tmp:
+        srv = _Serve(Path(tmp))
+        try:
+            for _ in range(PAIRS):
+                quiet, _ = _one_run(srv, streamed=False)
+                busy, counts = _one_run(srv, streamed=True)
+                idle.append(float(quiet["lateness_p99_us"]))
+                streamed.append(float(busy["lateness_p99_us"]))
+                for k, v in counts.items():
+                    totals[k] = totals.get(k, 0) + v
+        finally:
+            srv.close()
+    p_idle, p_streamed = statistics.median(idle), statistics.median(streamed)
+    ratio = p_streamed / p_idle if p_idle > 0 else float("nan")
+    per_run = f"{PAIRS} × {RUN_S:g} s runs each"
+    return [
+        Row("dashboard", "loop lateness p99 at 1 kHz, no viewer", f"{p_idle:.0f} µs", "",
+            f"median of {per_run}: " + ", ".join(f"{v:.0f}" for v in idle)),
+        Row("dashboard", "… with the page's /live stream and a Foxglove client", f"{p_streamed:.0f} µs",
+            "within 10 % of idle", ", ".join(f"{v:.0f}" for v in streamed)
+            + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks received"),
+        Row("dashboard", "ratio streamed / idle", f"{ratio:.2f}", "≤ 1.10", ""),
+    ]  # fmt: skip
