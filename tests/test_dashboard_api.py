@@ -69,7 +69,7 @@ def test_rig_describes_the_rig_and_its_scope(server: LiveServer) -> None:
     assert rig["model"]["name"] == "lab-cart" and rig["model"]["parameter_set"] == "none"
     scope = rig["scope"]
     assert scope["fields"] == list(live_fields())
-    assert [p["fields"] for p in scope["panels"]][0] == ["x_m", "x_d_m"]
+    assert scope["panels"][0]["fields"] == ["x_m", "x_d_m"]
     assert {"s_norm", "bound_b", "theta_d_rad", "volts_applied"} <= set(scope["fields"])
     assert all(f in {n for n, _ in TICK_FIELDS} for f in scope["fields"][1:])
 
