@@ -3,7 +3,8 @@ live stream (``GET /live``, as the page reads it) and a Foxglove client subscrib
 
 A real ``labd serve`` (subprocess, loopback, ``--foxglove``) drives the simulated rig in its own loop
 process paced by the host clock. Runs alternate idle / streamed (``PAIRS`` pairs) so that the shared
-machine's drifting load falls on both; the figure is the median p99 of each kind and their ratio.
+machine's drifting load falls on both; the figure is the median p99 of each kind and their ratio, and
+the CPU the daemon process (not the loop's) spends per second of run, which is what the stream costs.
 """
 
 from __future__ import annotations
@@ -111,6 +112,13 @@ def _foxglove_reader(srv: _Serve, stop: threading.Event, counts: dict[str, int])
                 counts["foxglove"] = counts.get("foxglove", 0) + 1
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of one process so far (/proc/PID/stat)."""
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, int]]:
     stop = threading.Event()
     counts: dict[str, int] = {}
@@ -122,12 +130,14 @@ def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, 
         for t in readers:
             t.start()
         time.sleep(0.5)  # connected and subscribed before the run starts
+    cpu0, t0 = _cpu_s(srv.proc.pid), time.monotonic()
     with srv.client() as c:
         r = c.post("/runs", json={"kind": "trajectory", "duration_s": RUN_S, "rate_hz": RATE_HZ})
         r.raise_for_status()
         run_id = r.json()["run_id"]
         while (run := c.get(f"/runs/{run_id}").json())["state"] not in ("done", "failed", "aborted"):
             time.sleep(0.1)
+    counts["daemon_cpu_pct"] = round(100 * (_cpu_s(srv.proc.pid) - cpu0) / (time.monotonic() - t0))
     stop.set()
     if streamed:
         for t in readers:
@@ -138,13 +148,17 @@ def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, 
 def run() -> list[Row]:
     idle: list[float] = []
     streamed: list[float] = []
+    cpu_idle: list[int] = []
+    cpu_streamed: list[int] = []
     totals: dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="labd-bench-dash-") as tmp:
         srv = _Serve(Path(tmp))
         try:
             for _ in range(PAIRS):
-                quiet, _ = _one_run(srv, streamed=False)
+                quiet, quiet_counts = _one_run(srv, streamed=False)
                 busy, counts = _one_run(srv, streamed=True)
+                cpu_idle.append(quiet_counts["daemon_cpu_pct"])
+                cpu_streamed.append(counts.pop("daemon_cpu_pct"))
                 idle.append(float(quiet["lateness_p99_us"]))
                 streamed.append(float(busy["lateness_p99_us"]))
                 for k, v in counts.items():
@@ -161,4 +175,7 @@ def run() -> list[Row]:
             "within 10 % of idle", ", ".join(f"{v:.0f}" for v in streamed)
             + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks received"),
         Row("dashboard", "ratio streamed / idle", f"{ratio:.2f}", "≤ 1.10", ""),
+        Row("dashboard", "daemon CPU during a 1 kHz run: no viewer / streamed",
+            f"{statistics.median(cpu_idle)} / {statistics.median(cpu_streamed)} %", "",
+            "% of one core, the API process only (the loop runs in its own process)"),
     ]  # fmt: skip

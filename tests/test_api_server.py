@@ -160,8 +160,8 @@ def test_complete_run_streamed_live_then_log_downloaded(server: LiveServer, tmp_
     assert 0.018 < float(np.median(np.diff(t))) < 0.03  # one sample per 20 ms of the run
     x_d = np.array([s["x_d_m"] for s in samples])
     np.testing.assert_allclose(x_d, AMPLITUDE_M * (1 - np.cos(OMEGA_RADPS * t)), atol=1e-9)
-    assert all(
-        set(s) == {"t_s", "x_m", "x_d_m", "theta_rad", "theta_d_rad", "volts_applied"} for s in samples
+    assert all(  # and the rest of the live scope's fields (GET /rig → scope, docs/dashboard.md)
+        {"t_s", "x_m", "x_d_m", "theta_rad", "theta_d_rad", "volts_applied"} <= set(s) for s in samples
     )
 
     assert run["state"] == "done" and run["log_available"] is True
