@@ -224,8 +224,10 @@ def test_a_dropped_connection_says_so_and_reconnects(page: Page, shots: Path) ->
     page.context.set_offline(True)
     expect(page.locator("#conn")).to_have_text("connection lost — retrying")
     expect(page.locator("#banner")).to_contain_text("reconnecting")
+    expect(page.locator("#state-badge")).to_have_text("LINK LOST")  # no stale state shown as current
     _shot(page, shots, "09-connection-lost")
     page.context.set_offline(False)
     expect(page.locator("#conn")).to_have_text("connected")
     expect(page.locator("#banner")).to_contain_text("reconnected")
+    expect(page.locator("#state-badge")).to_have_text("DISARMED")
     time.sleep(0.1)

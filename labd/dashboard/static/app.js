@@ -82,6 +82,10 @@
     } else if (!ok && state.connected !== false) {
       conn.textContent = "connection lost — retrying";
       conn.dataset.conn = "lost";
+      const badge = $("#state-badge");  // never show a stale state as if it were current
+      badge.textContent = "LINK LOST";
+      badge.className = "badge unknown";
+      badge.dataset.state = "unknown";
       banner(`${why || "connection lost"} — reconnecting…`, "warn");
       state.wasDown = true;
     }
@@ -425,6 +429,7 @@
   }
 
   // --- the live scope ------------------------------------------------------------------------------
+  const PLOT_HEIGHT = 230;
   const COLORS = ["#1f6fd1", "#8a8f98", "#2a9d4b", "#d9822b", "#7b3fc4", "#c0392b"];
 
   function display(unit) {
@@ -449,10 +454,10 @@
       const opts = {
         title: `${panel.title} [${d.unit}]`,
         width: Math.max(300, host.clientWidth - 24),
-        height: 190,
+        height: PLOT_HEIGHT,
         scales: { x: { time: false } },
         cursor: { drag: { x: true, y: false } },
-        axes: [{ label: "t [s]" }, { size: 70 }],
+        axes: [{ label: "t [s]", labelSize: 18, size: 36 }, { size: 70, space: 22 }],
         series: [{ label: "t [s]" }, ...panel.fields.map((f, j) => ({
           label: (scope.labels && scope.labels[f]) || f,
           stroke: COLORS[(j + 2 * i) % COLORS.length],
@@ -469,7 +474,7 @@
 
   function resizeScope() {
     const host = $("#scope-panels");
-    for (const { plot } of state.scope.plots) plot.setSize({ width: Math.max(300, host.clientWidth - 24), height: 190 });
+    for (const { plot } of state.scope.plots) plot.setSize({ width: Math.max(300, host.clientWidth - 24), height: PLOT_HEIGHT });
   }
 
   function addSample(s) {
