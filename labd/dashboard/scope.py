@@ -22,6 +22,7 @@ class ScopePanel:
     title: str
     unit: str  # SI unit of the fields ("m", "rad", "V", …); the page may show m as mm, rad as deg
     fields: tuple[str, ...]
+    log: bool = False  # a logarithmic axis (quantities spanning decades, such as ‖s‖ against B)
 
 
 #: short names the page puts in the legend (the tick field name is used where none is given)
@@ -43,7 +44,9 @@ def live_scope() -> list[ScopePanel]:
         ScopePanel("cart position", "m", ("x_m", "x_d_m")),
         ScopePanel("pendulum angle from upright", "rad", ("theta_rad", "theta_d_rad")),
         ScopePanel("motor voltage", "V", ("volts_applied", "volts_law")),
-        ScopePanel("sliding vector ‖s‖ (2.4) and its ultimate bound B (2.53)", "SI", ("s_norm", "bound_b")),
+        ScopePanel(
+            "sliding vector ‖s‖ (2.4) and its ultimate bound B (2.53)", "SI", ("s_norm", "bound_b"), log=True
+        ),
     ]
 
 
@@ -59,6 +62,7 @@ class ScopePanelInfo(BaseModel):
     title: str
     unit: str = Field(description="SI unit of the fields")
     fields: list[str] = Field(description="tick field names, as GET /live sends them")
+    log: bool = Field(False, description="plot on a logarithmic axis")
 
 
 class ScopeInfo(BaseModel):

@@ -455,7 +455,7 @@
         title: `${panel.title} [${d.unit}]`,
         width: Math.max(300, host.clientWidth - 24),
         height: PLOT_HEIGHT,
-        scales: { x: { time: false } },
+        scales: { x: { time: false }, y: panel.log ? { distr: 3, log: 10 } : {} },
         cursor: { drag: { x: true, y: false } },
         axes: [{ label: "t [s]", labelSize: 18, size: 36 }, { size: 70, space: 22 }],
         series: [{ label: "t [s]" }, ...panel.fields.map((f, j) => ({
@@ -499,7 +499,8 @@
     while (start < sc.t.length && sc.t[start] < t0) start++;
     const ts = sc.t.slice(start);
     for (const { plot, panel, k } of sc.plots) {
-      const cols = panel.fields.map((f) => sc.series[f].slice(start).map((v) => (v == null ? null : v * k)));
+      // a log axis has no place for 0 (a controller without the sliding vector): those points are gaps
+      const cols = panel.fields.map((f) => sc.series[f].slice(start).map((v) => (v == null || (panel.log && v <= 0) ? null : v * k)));
       plot.setData([ts, ...cols], false);
       plot.setScale("x", { min: Math.max(0, t0), max: Math.max(t1, t0 + sc.windowS) });
     }
