@@ -6,6 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from labd.dashboard.scope import ScopeInfo
+
 RunStateName = Literal["idle", "starting", "running", "stopping", "done", "failed", "aborted"]
 
 
@@ -43,22 +45,6 @@ class RunStopped(BaseModel):
     state: RunStateName
 
 
-class RigModelInfo(BaseModel):
-    """The rig model the daemon runs (``labd rigs show``): axes, inputs, what the live stream carries."""
-
-    name: str
-    title: str
-    source: str
-    axes: list[dict[str, Any]]
-    inputs: list[dict[str, Any]]
-    sensors: list[dict[str, Any]]
-    specified: list[str]
-    trajectories: list[str]
-    parameters: list[dict[str, Any]]
-    live_fields: list[str] = Field(description="the fields of /live samples (after t_s), units in the names")
-    plots: list[dict[str, Any]] = Field(description="panels of the rig's overview plot: title, fields, unit")
-
-
 class LatenessInfo(BaseModel):
     last_us: float
     max_us: float
@@ -78,13 +64,18 @@ class RigInfo(BaseModel):
     active_run: str | None
     fault_latched: bool
     faults: list[str] = Field(description="latched faults, oldest first; POST /reset clears them")
-    model: RigModelInfo = Field(description="the rig model (axes, inputs, parameters, live fields)")
     latest: dict[str, float] | None = Field(
         None, description="the latest tick's live fields in SI units (t_s, x_m, x_d_m … for the cart)"
     )
     ticks: int = Field(description="ticks of the current (or last) run")
     lateness: LatenessInfo = Field(description="loop lateness of the current (or last) run")
     max_rate_hz: float
+    model: dict[str, Any] = Field(
+        default_factory=dict,
+        description="the rig model (`labd rigs show`): axes, inputs, sensors, parameters with units and "
+        "sources, the parameter sets in use, the live fields and the rig's plot panels",
+    )
+    scope: ScopeInfo | None = Field(None, description="what the live scope plots (GET /live's fields)")
 
 
 class Health(BaseModel):

@@ -11,7 +11,8 @@ from fastapi.responses import PlainTextResponse
 from labd.api.daemon import format_fault
 from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.metrics import CONTENT_TYPE, render_metrics
-from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigModelInfo
+from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo
+from labd.dashboard.scope import rig_model, scope_info
 
 router = APIRouter(tags=["rig"])
 
@@ -46,7 +47,6 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
         active_run=status.run_id,
         fault_latched=bool(faults),
         faults=[format_fault(f) for f in faults],
-        model=_model_info(daemon),
         latest=latest,
         ticks=status.ticks,
         lateness=LatenessInfo(
@@ -57,6 +57,8 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
             p99_us=lat.get("p99_us"),
         ),
         max_rate_hz=_f(info.get("max_rate_hz", 0.0)),
+        model=rig_model(daemon.config, daemon.rig.live_fields),
+        scope=scope_info(daemon.config),
     )
 
 
@@ -84,15 +86,3 @@ def health(daemon: DaemonDep) -> Health:
 )
 def metrics(daemon: DaemonDep) -> PlainTextResponse:
     return PlainTextResponse(render_metrics(daemon), media_type=CONTENT_TYPE)
-
-
-def _model_info(daemon: Any) -> RigModelInfo:
-    from labd.assembly import rig_model
-
-    rig = rig_model(daemon.config)
-    d = rig.describe()
-    plots = [
-        {"title": p.title, "fields": list(p.fields), "unit": p.unit, "scale": p.scale} for p in rig.plots()
-    ]
-    keep = {k: d[k] for k in RigModelInfo.model_fields if k in d}
-    return RigModelInfo(**keep, live_fields=list(daemon.rig.live_fields), plots=plots)

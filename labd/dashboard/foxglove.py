@@ -1,0 +1,244 @@
+"""The live ticks on the Foxglove WebSocket protocol (``labd serve --foxglove PORT``).
+
+A thread follows the active run's tick ring (:class:`labd.dashboard.tap.RunTap`, read-only) and
+publishes every tick on the topic ``/tick`` of a ``foxglove-websocket`` server (protocol
+``foxglove.websocket.v1``), protobuf-encoded with the very FileDescriptorSet the MCAP writer stores for
+``/tick`` (docs/logs.md), so Foxglove shows a live run with the same layouts as its logs
+(``docs/foxglove-cart-layout.json``). Nothing is encoded while no
+client is subscribed. The loop runs in its own process; this thread only reads shared memory.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import logging
+import math
+import socket
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from labd.dashboard.tap import RingSource, RunTap
+from labd.errors import ConfigError, LabError
+from logs.record import TickSchema
+from logs.tickcodec import TICK_SCHEMA_NAME, encode_ticks, fields_of, message_size, schema_data
+
+log = logging.getLogger("labd.foxglove")
+
+TOPIC = "/tick"
+#: how often the thread looks at the ring (ticks are published in batches of ~20 ms)
+POLL_S = 0.02
+#: the most ticks a second sent to Foxglove; faster runs are decimated evenly
+MAX_RATE_HZ = 1000.0
+
+
+def tick_schema(schema: TickSchema) -> tuple[str, str, bytes]:
+    """(schema name, encoding, data) of ``/tick``: the same FileDescriptorSet the rig's MCAP logs carry."""
+    return TICK_SCHEMA_NAME, "protobuf", schema_data(schema.fields)
+
+
+def tick_messages(records: np.ndarray) -> list[bytes]:
+    """One encoded ``/tick`` message per record."""
+    wire = encode_ticks(records)
+    size = message_size(fields_of(records))
+    return [wire[i : i + size] for i in range(0, len(wire), size)]
+
+
+class FoxgloveBridge:
+    """A Foxglove WebSocket server publishing the active run's ticks; :meth:`close` stops both.
+
+    The server (``foxglove-websocket``, asyncio) runs on an event loop of its own in this bridge's
+    thread, so neither the API's event loop nor the loop process ever waits for a viewer.
+    """
+
+    def __init__(
+        self, source: RingSource, schema: TickSchema, *, host: str = "127.0.0.1", port: int = 8765
+    ) -> None:
+        self._schema = schema
+        self._tap = RunTap(source)
+        self._host = host
+        self._port = _check_port(host, port)
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._offset_ns = 0  # wall clock minus the run's t_ns, fixed at the run's first batch
+        self._subscribers = 0
+        self.published = 0
+        self._thread = threading.Thread(target=self._thread_main, name="labd-foxglove", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(15.0) or self._error is not None:
+            self.close()
+            raise ConfigError(f"--foxglove: cannot serve on {host}:{port}: {self._error or 'timed out'}")
+
+    @property
+    def port(self) -> int:
+        return self._port
+
+    def _thread_main(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as err:  # reported by __init__ (start-up) or logged (later)
+            self._error = err
+            if self._ready.is_set():
+                log.exception("foxglove: the stream stopped")
+        finally:
+            self._ready.set()
+
+    async def _serve(self) -> None:
+        from foxglove_websocket.server import FoxgloveServer, FoxgloveServerListener
+
+        bridge = self
+
+        class _Subscriptions(FoxgloveServerListener):
+            def on_subscribe(self, server: Any, channel_id: int) -> None:
+                bridge._subscribers += 1
+
+            def on_unsubscribe(self, server: Any, channel_id: int) -> None:
+                bridge._subscribers = max(0, bridge._subscribers - 1)
+
+        name, encoding, data = tick_schema(self._schema)
+        async with FoxgloveServer(
+            self._host, self._port, "labd", supported_encodings=[encoding], logger=_quiet_logger()
+        ) as server:
+            server.set_listener(_Subscriptions())
+            await server.wait_opened()
+            channel = await server.add_channel(
+                {
+                    "topic": TOPIC,
+                    "encoding": encoding,
+                    "schemaName": name,
+                    "schema": base64.b64encode(data).decode("ascii"),
+                    "schemaEncoding": encoding,
+                }
+            )
+            self._ready.set()
+            while not self._stop.is_set():
+                await asyncio.sleep(POLL_S)
+                try:
+                    batch = self.collect()
+                except Exception:  # the stream must never take the daemon down
+                    log.exception("foxglove: reading the ring failed (continuing)")
+                    continue
+                for message, log_time in batch:
+                    await server.send_message(channel, log_time, message)
+                self.published += len(batch)
+
+    def collect(self) -> list[tuple[bytes, int]]:
+        """The ticks the ring holds since the last call, encoded, with their log times (ns)."""
+        read = self._tap.read(max_n=int(MAX_RATE_HZ * 2))
+        if read is None or len(read.records) == 0:
+            return []
+        records = read.records
+        if read.first_of_run or not self._offset_ns:
+            self._offset_ns = time.time_ns() - int(records["t_ns"][-1])
+        if not self._subscribers:
+            return []  # nothing is encoded while nobody listens
+        records = records[:: _decimation(records)]
+        log_times = (records["t_ns"].astype(np.int64) + self._offset_ns).tolist()
+        return list(zip(tick_messages(records), log_times, strict=True))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self._tap.close()
+
+
+def _check_port(host: str, port: int) -> int:
+    """The port, once it is known to be free (so a clash is a one-line error, not a dead thread)."""
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host, port))
+            bound: int = s.getsockname()[1]
+    except OSError as err:
+        raise ConfigError(f"--foxglove: cannot listen on {host}:{port}: {err.strerror or err}") from err
+    return bound
+
+
+def _quiet_logger() -> logging.Logger:
+    out = logging.getLogger("labd.foxglove.server")
+    out.setLevel(logging.WARNING)  # the package logs every connection at INFO
+    return out
+
+
+def _decimation(records: np.ndarray) -> int:
+    """Every k-th tick so that at most MAX_RATE_HZ go out (k from the batch's own tick spacing)."""
+    if len(records) < 2:
+        return 1
+    span_ns = float(records["t_ns"][-1] - records["t_ns"][0])
+    if span_ns <= 0:
+        return 1
+    rate_hz = (len(records) - 1) * 1e9 / span_ns
+    return max(1, math.ceil(rate_hz / MAX_RATE_HZ - 1e-9))
+
+
+def start_bridge(daemon_getter: Any, schema: TickSchema, *, host: str, port: int) -> FoxgloveBridge:
+    """A bridge following ``daemon_getter()``'s rig (the daemon exists once the app's lifespan ran)."""
+
+    def source() -> tuple[str, str] | None:
+        daemon = daemon_getter()
+        if daemon is None:
+            return None
+        try:
+            ring: tuple[str, str] | None = daemon.rig.active_ring()
+        except LabError:  # the rig is not open (the daemon is starting or stopping)
+            return None
+        return ring
+
+    return FoxgloveBridge(source, schema, host=host, port=port)
+
+
+def cart_layout() -> dict[str, Any]:
+    """A Foxglove layout of the live scope's panels on ``/tick`` (docs/foxglove-cart-layout.json).
+
+    One Plot panel per scope panel (a 10 s following window, by receive time, so the same layout shows
+    a live run and an MCAP log), and the raw message beside them.
+    """
+    from labd.config import load_config
+    from labd.dashboard.scope import FIELD_LABELS, live_scope
+
+    config: dict[str, Any] = {}
+    plots: list[str] = []
+    for i, panel in enumerate(live_scope(load_config()), start=1):  # the lab cart's scope
+        key = f"Plot!labd{i}"
+        plots.append(key)
+        config[key] = {
+            "title": f"{panel.title} [{panel.unit}]",
+            "paths": [
+                {
+                    "value": f"{TOPIC}.{field}",
+                    "enabled": True,
+                    "timestampMethod": "receiveTime",
+                    "label": FIELD_LABELS.get(field, field),
+                }
+                for field in panel.fields
+            ],
+            "showXAxisLabels": True,
+            "showYAxisLabels": True,
+            "showLegend": True,
+            "legendDisplay": "floating",
+            "showPlotValuesInLegend": True,
+            "isSynced": True,
+            "xAxisVal": "timestamp",
+            "followingViewWidth": 10,
+            "sidebarDimension": 240,
+        }
+    raw = "RawMessages!labd"
+    config[raw] = {"topicPath": TOPIC, "diffEnabled": False, "diffMethod": "custom", "diffTopicPath": ""}
+
+    def column(keys: list[str]) -> Any:
+        if len(keys) == 1:
+            return keys[0]
+        half = len(keys) // 2
+        return {"first": column(keys[:half]), "second": column(keys[half:]), "direction": "column"}
+
+    return {
+        "configById": config,
+        "globalVariables": {},
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": {"first": column(plots), "second": raw, "direction": "row", "splitPercentage": 72},
+    }
