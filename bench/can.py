@@ -16,7 +16,7 @@ import numpy as np
 
 from bench.common import Row
 from hw.can.backend import CanBackend
-from hw.can.emulator import EmulatorProcess, private_udp_link, set_args
+from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from labd.config import load_config
 
 RATES_HZ = (400.0, 600.0, 800.0, 1000.0, 1500.0, 2000.0, 3000.0, 4000.0, 5000.0)

@@ -111,7 +111,7 @@ def _encode_in_process(recs: np.ndarray, path: Path) -> float:
 
 def _rerun_figures(tmp: Path) -> list[Row]:
     from labd.cli import main as labd_main
-    from logs.replay import rerun
+    from labd.replay import rerun
 
     out = tmp / "sim.mcap"
     with contextlib.redirect_stdout(io.StringIO()):

@@ -19,7 +19,7 @@ import numpy as np
 
 from bench.common import Row
 from labd.config import load_config
-from labd.rig import RigProcess, run_in_process
+from labd.loopproc import LoopProcess, run_in_process
 from labd.runs import RunSpec
 from logs.reader import open_log
 
@@ -30,7 +30,7 @@ def _seconds() -> float:
     return float(os.environ.get("LABD_BENCH_LOOP_S", "20"))
 
 
-def _realtime_rows(rig: RigProcess, out_dir: Path, rate: float, fifo: bool, seconds: float) -> list[Row]:
+def _realtime_rows(rig: LoopProcess, out_dir: Path, rate: float, fifo: bool, seconds: float) -> list[Row]:
     spec = RunSpec(
         duration_s=seconds,
         rate_hz=rate,
@@ -96,7 +96,7 @@ def _fast_rows(out_dir: Path) -> list[Row]:
                     f"{seconds / wall:.0f}× real time", "",
                     f"{wall:.2f} s including the writer start and finish (what `make run` does)"))
     t0 = time.perf_counter()
-    with RigProcess(cfg) as rig:
+    with LoopProcess(cfg) as rig:
         t_started = time.perf_counter()
         rig.wait(rig.submit(RunSpec(duration_s=seconds, realtime=False, out=out_dir / "fast-rig.mcap")))
         t_done = time.perf_counter()
@@ -154,7 +154,7 @@ def run() -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="labd-bench-loop-") as tmp:
         out_dir = Path(tmp)
         rows.extend(_fast_rows(out_dir))
-        with RigProcess(load_config()) as rig:
+        with LoopProcess(load_config()) as rig:
             for fifo in (False, True):
                 for rate in RATES_HZ:
                     rows.extend(_realtime_rows(rig, out_dir, rate, fifo, seconds))
@@ -169,7 +169,7 @@ def run() -> list[Row]:
                 if lat is not None:
                     latency.append(lat * 1e6)
             if latency:
-                rows.append(Row("loop", "e-stop latency p50 / max (RigProcess.estop → 0 V written, 1 kHz)",
+                rows.append(Row("loop", "e-stop latency p50 / max (LoopProcess.estop → 0 V written, 1 kHz)",
                                 f"{np.percentile(latency, 50):.0f} / {max(latency):.0f} µs", "",
                                 f"{len(latency)} e-stops; SIGUSR1 wakes the loop, no wait for a deadline"))
     return rows

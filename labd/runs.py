@@ -1,25 +1,38 @@
 """Runs as plain data: what to run (:class:`RunSpec`), how it went (:class:`RunResult`).
 
 A run is described completely before anything moves, validated by :func:`resolve_run`, and executed by
-the loop (:mod:`labd.loop`) inside the rig's own process (:mod:`labd.rig`). Kinds are open: a closed-loop
-trajectory, or an open-loop voltage profile for system identification; others register with
-:func:`register_run_kind`.
+the loop (:mod:`labd.loop`) inside the loop's own process (:mod:`labd.loopproc`). Kinds are open: a
+closed-loop trajectory, or an open-loop voltage profile for system identification; each is registered
+once in :mod:`labd.runkinds`.
 """
 
 from __future__ import annotations
 
-import bisect
 import enum
 import math
 import secrets
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from controllers.profile import VoltageProfile
 from labd.config import LabConfig, load_config
 from labd.errors import ConfigError
+from labd.runkinds.registry import RunKind, run_kind
+
+__all__ = [
+    "SUMMARY_KEYS",
+    "ResolvedRun",
+    "RunKind",
+    "RunResult",
+    "RunSpec",
+    "RunState",
+    "VoltageProfile",
+    "new_run_id",
+    "resolve_run",
+    "run_kind",
+]
 
 
 class RunState(enum.Enum):
@@ -36,102 +49,6 @@ class RunState(enum.Enum):
     @property
     def finished(self) -> bool:
         return self in (RunState.DONE, RunState.FAILED, RunState.ABORTED)
-
-
-@dataclass(frozen=True, slots=True)
-class RunKind:
-    """What a kind of run needs: an open-loop profile or a control law; a balancing pendulum or not."""
-
-    name: str
-    open_loop: bool  # the command comes from RunSpec.profile, not from the control law
-    balancing: bool  # the pendulum is held upright: the pendulum angle limit applies
-    description: str = ""
-
-
-RUN_KINDS: dict[str, RunKind] = {}
-
-
-def register_run_kind(kind: RunKind) -> RunKind:
-    """Add (or replace) a run kind; returns it."""
-    RUN_KINDS[kind.name] = kind
-    return kind
-
-
-register_run_kind(RunKind("trajectory", open_loop=False, balancing=True, description="closed-loop tracking"))
-register_run_kind(RunKind("sysid_step", open_loop=True, balancing=False, description="voltage steps (5.27)"))
-register_run_kind(RunKind("friction_ramp", open_loop=True, balancing=False, description="slow voltage ramps"))
-
-
-def run_kind(name: str) -> RunKind:
-    try:
-        return RUN_KINDS[name]
-    except KeyError:
-        raise ConfigError(f"unknown run kind {name!r}; known: {', '.join(sorted(RUN_KINDS))}") from None
-
-
-@dataclass(frozen=True)
-class VoltageProfile:
-    """An open-loop command: segments of (duration_s, start_volts, end_volts), linear within each.
-
-    A constant segment (start == end) is a step or a rest; a sloped one a ramp. After the last segment
-    the command is 0 V.
-    """
-
-    segments: tuple[tuple[float, float, float], ...]
-
-    def __post_init__(self) -> None:
-        segs = tuple((float(d), float(a), float(b)) for d, a, b in self.segments)
-        if not segs:
-            raise ConfigError("voltage profile: no segments")
-        for i, (d, a, b) in enumerate(segs):
-            if not (math.isfinite(d) and d > 0):
-                raise ConfigError(f"voltage profile segment {i}: duration {d!r} is not > 0 (seconds)")
-            if not (math.isfinite(a) and math.isfinite(b)):
-                raise ConfigError(f"voltage profile segment {i}: volts ({a!r}, {b!r}) are not finite")
-        object.__setattr__(self, "segments", segs)
-        ends: list[float] = []
-        t = 0.0
-        for d, _, _ in segs:
-            t += d
-            ends.append(t)
-        object.__setattr__(self, "_ends", tuple(ends))
-
-    @classmethod
-    def from_segments(cls, segments: Sequence[Sequence[float]]) -> VoltageProfile:
-        out: list[tuple[float, float, float]] = []
-        for i, seg in enumerate(segments):
-            if len(seg) != 3:
-                raise ConfigError(
-                    f"voltage profile segment {i}: {list(seg)!r} is not (duration_s, start_volts, end_volts)"
-                )
-            out.append((float(seg[0]), float(seg[1]), float(seg[2])))
-        return cls(tuple(out))
-
-    @property
-    def duration_s(self) -> float:
-        ends: tuple[float, ...] = object.__getattribute__(self, "_ends")
-        return ends[-1]
-
-    @property
-    def max_abs_volts(self) -> float:
-        return max(max(abs(a), abs(b)) for _, a, b in self.segments)
-
-    def volts_at(self, t_s: float) -> float:
-        """The command at ``t_s`` seconds after the run started (0 V before 0 and after the end)."""
-        ends: tuple[float, ...] = object.__getattribute__(self, "_ends")
-        if t_s < 0.0 or t_s >= ends[-1]:
-            return 0.0
-        i = bisect.bisect_right(ends, t_s)
-        d, a, b = self.segments[i]
-        t0 = ends[i] - d
-        return a + (b - a) * ((t_s - t0) / d)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {"segments": self.segments}
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        object.__setattr__(self, "segments", tuple(state["segments"]))
-        self.__post_init__()
 
 
 @dataclass
@@ -190,7 +107,7 @@ class ResolvedRun:
 
     run_id: str
     spec: RunSpec
-    kind: RunKind
+    kind: RunKind[Any]
     config: LabConfig
     rate_hz: float
     duration_s: float

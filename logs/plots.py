@@ -8,22 +8,26 @@
 - ``sliding.png`` — ‖s‖ beside the Lemma 2.1 ultimate bound B (2.53), log scale;
 - ``lateness.png`` — histogram of tick lateness, with the half-period "late" threshold.
 
-``rerun=`` (a :class:`logs.replay.RerunResult` with overrides) adds the recomputed command to the
-volts plot.
+``rerun=`` (a :class:`labd.replay.RerunResult` with overrides, or anything with ``overrides`` and
+``records``) adds the recomputed command to the volts plot.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from labd.errors import LogError
 from logs.reader import RunLog, open_log
 
-if TYPE_CHECKING:
-    from logs.replay import RerunResult
+
+class RerunResult(Protocol):
+    """What the volts plot needs of a rerun (:class:`labd.replay.RerunResult`)."""
+
+    overrides: list[str]
+    records: np.ndarray
 
 _DPI = 110
 _SIZE = (10.0, 5.6)

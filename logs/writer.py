@@ -1,21 +1,15 @@
-"""The MCAP log writer: its own process, fed by a :class:`~logs.ring.TickRing`, never on the loop's thread.
+"""The MCAP log writer, parent side: start the writer process of one run and hold its handle.
 
 ``start_writer_process(path, ring_name, metadata=…, config=…, params=…)`` checks the path, starts
-``python -m logs.writer`` and returns once the file is open and its header, config and parameter set
-are on disk (so an unwritable path is a :class:`LogError` before the run arms). The writer then drains
-the ring every few milliseconds, encodes whole blocks of ticks (:mod:`logs.mcapfile`) and writes zstd
-chunks. ``WriterHandle.finish(summary)`` drains the rest, writes the summary as metadata and closes
-the file.
+``python -m logs.writer_process`` (:mod:`logs.writer_process`, never on the loop's thread) and returns
+once the file is open and its header, config and parameter set are on disk (so an unwritable path is a
+:class:`LogError` before the run arms). :meth:`WriterHandle.finish` hands over the summary; the
+writer drains the rest of the ring, writes the summary as metadata and closes the file.
 
-When the producer (the loop process) dies — kill -9 included — or the process that started the
-writer goes away, the writer drains everything already handed off, writes a summary with status
-``producer_died`` / ``abandoned`` and finishes a readable file, then removes the ring. When a write
-fails (disk full, file size limit, I/O error) the writer publishes ``WRITER_FAILED`` in the ring header
-(the loop checks it every tick and faults), cuts the file back to its last complete chunk (readable
-after ``labd logs recover``), keeps draining the ring so the producer never overflows, and reports the
-error to :meth:`WriterHandle.finish`.
+What the writer does when the producer dies, the parent goes away or a write fails is described in
+:mod:`logs.writer_process`; the parent sees it as a :class:`WriterResult` status or a :class:`LogError`.
 
-Protocol with the parent: one JSON line per message on the child's stdin (``start``, ``finish``,
+Protocol with the child: one JSON line per message on the child's stdin (``start``, ``finish``,
 ``abort``) and stdout (``ready``, ``error``, ``done``).
 """
 
@@ -26,30 +20,23 @@ import json
 import os
 import select
 import shutil
-import signal
 import subprocess
 import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import metadata
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-from labd import __version__
 from labd.config import LabConfig
 from labd.errors import LogError
-from logs.mcapfile import TICK_RECORD_SIZE, TickLogFile, json_metadata
-from logs.record import TICK_FIELD_NAMES
-from logs.ring import WRITER_DONE, WRITER_FAILED, WRITER_RUNNING, RingEvent, TickRing
+from logs.ring import TickRing
 
-#: the writer sleeps this long when the ring is empty (the ring holds seconds of ticks)
-POLL_S = 0.01
-#: a chunk is written at least this often, so a killed writer loses at most this much
-MAX_CHUNK_AGE_S = 0.5
-#: after the producer died, how long the writer waits for the parent's summary before finishing alone
-PARENT_GRACE_S = 10.0
+#: the child's module: ``python -m logs.writer_process``
+WRITER_MODULE = "logs.writer_process"
 #: refuse to start a log when less than this is free (plus the run's estimated size)
 MIN_FREE_BYTES = 32 * 1024 * 1024
 #: a generous estimate of the compressed bytes one tick takes on disk
@@ -200,7 +187,7 @@ class WriterHandle:
     def _send(self, msg: dict[str, Any]) -> None:
         assert self._proc.stdin is not None
         try:
-            self._proc.stdin.write(json.dumps(msg, default=_json_default).encode() + b"\n")
+            self._proc.stdin.write(json.dumps(msg, default=json_default).encode() + b"\n")
             self._proc.stdin.flush()
         except (BrokenPipeError, OSError) as err:
             raise LogError(f"the log writer (pid {self.pid}) is gone: {err}") from err
@@ -314,16 +301,12 @@ def start_writer_process(
         "chunk_size_bytes": chunk_size,
         "start_unix_ns": time.time_ns() if start_unix_ns is None else int(start_unix_ns),
     }
-    env = dict(os.environ)
-    # the child must import the same labd as the parent, installed or not
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     try:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "logs.writer"],
+            [sys.executable, "-m", WRITER_MODULE],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
-            env=env,
+            env=_child_env(),
             close_fds=True,
             start_new_session=False,
         )
@@ -339,202 +322,26 @@ def start_writer_process(
     return handle
 
 
-# ------------------------------------------------------------------------------------------------
-# the child process
+def _child_env() -> dict[str, str]:
+    """The writer's environment: the parent's, plus the source tree only when labd is not installed.
 
-
-class _WriterProcess:
-    def __init__(self, start: dict[str, Any]) -> None:
-        self.path = Path(start["path"])
-        self.ring = TickRing.attach(start["ring"])
-        self.file = TickLogFile(
-            self.path,
-            chunk_size_bytes=int(start["chunk_size_bytes"]),
-            start_unix_ns=int(start["start_unix_ns"]),
-        )
-        self.failed: str | None = None
-        self.pending_events: list[RingEvent] = []
-        self.ticks_seen = 0  # ticks popped from the ring (written, or discarded after a failure)
-        self.block = max(64, self.file.chunk_size_bytes // TICK_RECORD_SIZE)  # a chunk's worth
-        labd_meta = {
-            "labd_version": __version__,
-            "tick_schema": "labd.Tick",
-            "tick_fields": ",".join(TICK_FIELD_NAMES),
-            "run_start_unix_ns": str(start["start_unix_ns"]),
-            **start["metadata"],
-        }
-        config = start.get("config") or {}
-        params = start.get("params")
-        self.file.add_metadata("labd", labd_meta)
-        self.file.add_metadata("config", json_metadata(config))
-        self.file.add_attachment("config.json", "application/json", json.dumps(config, indent=2).encode())
-        if params is not None:
-            self.file.add_metadata("params", json_metadata(params))
-            self.file.add_attachment("params.json", "application/json", json.dumps(params, indent=2).encode())
-        self.ring.set_writer_state(WRITER_RUNNING, 0)
-
-    def drain_once(self) -> int:
-        """Move what the ring holds into the file; returns the number of ticks popped."""
-        # ticks first: an event pushed meanwhile lies beyond this block and waits for the next one
-        block = self.ring.pop(self.block)
-        self.pending_events.extend(self.ring.pop_events())
-        n = len(block)
-        if self.failed is None:
-            try:
-                self._write(block)
-                if self.file.chunk_age_s > MAX_CHUNK_AGE_S:
-                    self.file.flush_chunk()
-            except OSError as err:
-                self._fail(err)
-        self.ticks_seen += n
-        return n
-
-    def _write(self, block: np.ndarray) -> None:
-        first = self.ticks_seen
-        end = first + len(block)
-        i = 0
-        while self.pending_events and self.pending_events[0].tick <= end:
-            ev = self.pending_events.pop(0)
-            cut = max(0, min(len(block), ev.tick - first))
-            if cut > i:
-                self.file.add_ticks(block[i:cut])
-                i = cut
-            self.file.add_event(ev.kind, ev.payload, tick=ev.tick, t_ns=ev.t_ns, wall_ns=ev.wall_ns)
-        if i < len(block):
-            self.file.add_ticks(block[i:])
-        self.ring.set_writer_state(WRITER_RUNNING, self.file.ticks_written)
-
-    def _fail(self, err: OSError) -> None:
-        what = "the disk is full" if err.errno == 28 else (err.strerror or str(err))
-        self.failed = (
-            f"writing the log {self.path} failed: {what} (errno {err.errno}); "
-            f"{self.file.ticks_written} ticks were handed to the file; the complete chunks before the "
-            f"failure are kept — run `labd logs recover {self.path}`"
-        )
-        self.ring.set_writer_state(WRITER_FAILED, self.file.ticks_written)
-        self.file.close_unfinished()
-        _say({"event": "error", "message": self.failed})
-
-    def drain_all(self) -> None:
-        while self.drain_once():
-            pass
-        # events after the last tick
-        if self.failed is None:
-            try:
-                self._write(self.ring.pop(0))
-                for ev in self.pending_events:
-                    self.file.add_event(ev.kind, ev.payload, tick=ev.tick, t_ns=ev.t_ns, wall_ns=ev.wall_ns)
-                self.pending_events.clear()
-            except OSError as err:
-                self._fail(err)
-
-    def finish(self, summary: dict[str, Any], status: str) -> None:
-        self.drain_all()
-        summary = dict(summary)
-        summary["ticks_logged"] = self.file.ticks_written
-        summary.setdefault("log_status", status)
-        if self.ring.events_dropped:
-            summary["events_dropped"] = self.ring.events_dropped
-        stats = None
-        if self.failed is None:
-            try:
-                stats = self.file.finish(json_metadata(summary))
-            except OSError as err:
-                self._fail(err)
-        self.ring.set_writer_state(
-            WRITER_DONE if self.failed is None else WRITER_FAILED, self.file.ticks_written
-        )
-        _say(
-            {
-                "event": "done",
-                "status": "failed" if self.failed else status,
-                "error": self.failed,
-                "ticks_logged": self.file.ticks_written,
-                "events_logged": self.file.events_written,
-                "events_dropped": self.ring.events_dropped,
-                "chunks": stats.chunks if stats else 0,
-                "bytes": stats.bytes if stats else self.file.last_good_offset,
-                "summary": summary,
-            }
-        )
-
-    def run(self, fd: int, buf: bytes) -> None:
-        stop = {"flag": False}
-
-        def on_term(signum: int, frame: object) -> None:
-            stop["flag"] = True
-
-        signal.signal(signal.SIGTERM, on_term)
-        producer_dead_at: float | None = None
-        while True:
-            if stop["flag"]:
-                self.finish({"status": "aborted", "reason": "the log writer was terminated"}, "aborted")
-                return
-            ready, _, _ = select.select([fd], [], [], 0.0 if producer_dead_at is None else 0.05)
-            if ready:
-                data = os.read(fd, 1 << 20)
-                if not data:  # the parent went away without finishing
-                    self._finish_orphaned()
-                    return
-                buf += data
-                while b"\n" in buf:
-                    line, buf = buf.split(b"\n", 1)
-                    msg = json.loads(line)
-                    status = "ok" if producer_dead_at is None else "producer_died"
-                    if msg.get("cmd") == "finish":
-                        self.finish(msg.get("summary") or {}, status)
-                        return
-                    if msg.get("cmd") == "abort":
-                        reason = "aborted by the run manager"
-                        self.finish({"status": "aborted", "reason": reason}, "aborted")
-                        return
-            if producer_dead_at is not None:
-                # the producer is gone and everything it handed off is written; give the parent (the
-                # run manager) time to send its own summary, which says more than ours can
-                if time.monotonic() - producer_dead_at > PARENT_GRACE_S:
-                    self._finish_orphaned()
-                    return
-                continue
-            if self.drain_once() >= self.block:
-                continue  # a backlog: keep going without sleeping
-            if not self.ring.producer_alive():
-                self.drain_all()
-                if self.failed is None:
-                    try:
-                        self.file.flush_chunk()  # on disk now, whatever happens next
-                    except OSError as err:
-                        self._fail(err)
-                producer_dead_at = time.monotonic()
-                continue
-            time.sleep(POLL_S)
-
-    def _finish_orphaned(self) -> None:
-        producer_dead = not self.ring.producer_alive()
-        status = "producer_died" if producer_dead else "abandoned"
-        reason = (
-            f"the loop process (pid {self.ring.producer_pid}) died; everything it handed off was written"
-            if producer_dead
-            else "the process that started the writer went away without finishing the run"
-        )
-        self.finish({"status": status, "reason": reason, "ticks": self.ring.produced}, status)
-        # whoever created the ring may be gone too; removing the name is harmless to processes that
-        # still map it (a live producer keeps its mapping) and unlink is idempotent
-        self.ring.unlink()
+    An installed labd (a wheel, or ``pip install -e``) is importable by ``sys.executable`` as it is;
+    only an uninstalled checkout needs its root on the child's path.
+    """
+    env = dict(os.environ)
+    try:
+        metadata.distribution("labd")
+    except metadata.PackageNotFoundError:
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
 
 
 def _meta_str(value: Any) -> str:
-    return value if isinstance(value, str) else json.dumps(value, default=_json_default)
+    return value if isinstance(value, str) else json.dumps(value, default=json_default)
 
 
-def _say(msg: dict[str, Any]) -> None:
-    try:
-        sys.stdout.write(json.dumps(msg, default=_json_default) + "\n")
-        sys.stdout.flush()
-    except (BrokenPipeError, OSError):
-        pass  # the parent is gone; the file is what matters
-
-
-def _json_default(obj: object) -> Any:
+def json_default(obj: object) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):
@@ -544,46 +351,3 @@ def _json_default(obj: object) -> Any:
     if hasattr(obj, "value"):
         return obj.value
     return str(obj)
-
-
-def _stay_out_of_the_loops_way(config: dict[str, Any]) -> None:
-    """The writer must never compete with the loop: ordinary scheduling, lower priority, other CPUs.
-
-    A child inherits its parent's CPU affinity and scheduling policy, so a writer started by a
-    SCHED_FIFO loop pinned to CPU n would otherwise run at real-time priority on that same CPU.
-    """
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError):
-        os.nice(5)
-    loop_cpu = (config.get("loop") or {}).get("cpu")
-    with contextlib.suppress(OSError, AttributeError, TypeError):
-        cpus = set(range(os.cpu_count() or 1))
-        others = cpus - {int(loop_cpu)} if loop_cpu is not None else cpus
-        os.sched_setaffinity(0, others or cpus)
-
-
-def _main() -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the run manager, which finishes us
-    fd = sys.stdin.fileno()
-    buf = b""
-    while b"\n" not in buf:
-        data = os.read(fd, 1 << 20)
-        if not data:
-            return 1
-        buf += data
-    line, buf = buf.split(b"\n", 1)
-    start = json.loads(line)
-    _stay_out_of_the_loops_way(start.get("config") or {})
-    try:
-        proc = _WriterProcess(start)
-    except (OSError, LogError, ValueError) as err:
-        _say({"event": "fatal", "message": f"cannot write the log {start.get('path')}: {err}"})
-        return 1
-    _say({"event": "ready"})
-    proc.run(fd, buf)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(_main())

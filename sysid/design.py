@@ -1,7 +1,7 @@
 """Test designs as data: the step series and the friction ramps, validated before anything moves.
 
-Each design turns into one open-loop :class:`labd.runs.VoltageProfile` (one logged run): a lead-in at
-0 V, then each step (or ramp) followed by a rest at 0 V so the cart stops before the next one.
+Each design turns into one open-loop :class:`controllers.profile.VoltageProfile` (one logged run): a
+lead-in at 0 V, then each step (or ramp) followed by a rest at 0 V so the cart stops before the next one.
 """
 
 from __future__ import annotations

@@ -1,16 +1,16 @@
 """On-blocks data straight from the simulator, tick by tick, without the loop process.
 
 For benchmarks and quick studies: the same read → write sequence and zero-order hold as the loop, but
-no log. Real runs go through :mod:`sysid.acquire` (the loop, logged to MCAP).
+no log. Real runs go through :mod:`labd.runkinds.sysid` (the loop, logged to MCAP).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controllers.profile import VoltageProfile
 from hw.base import StatusFlags
 from labd.config import LabConfig
-from labd.runs import VoltageProfile
 from logs.record import TICK_DTYPE
 from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData
 from sysid.design import FrictionTestDesign, StepTestDesign

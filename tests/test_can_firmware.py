@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from hw.base import StatusFlags
 from hw.can import protocol as proto
-from hw.can.emulator import DaqEmulator
+from hw.can.firmware import DaqEmulator
 from labd.config import load_config
 
 IDS = proto.FrameIds()

@@ -19,7 +19,7 @@ import pytest
 from hw.base import StatusFlags
 from hw.can import protocol as proto
 from hw.can.backend import CanBackend
-from hw.can.emulator import EmulatorProcess, private_udp_link, set_args
+from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from hw.registry import open_backend
 from labd.config import LabConfig, load_config
 from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError

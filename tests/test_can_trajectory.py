@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from hw.can.emulator import EmulatorProcess, private_udp_link, set_args
+from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from logs.reader import open_log
 
 DURATION_S = 10.0

@@ -13,7 +13,7 @@ from hw.sim import SimBackend
 from labd.config import load_config
 from labd.errors import ConfigError, LogError
 from labd.loop import Pacing, RunRefused, choose_pacing
-from labd.rig import run_in_process
+from labd.loopproc import run_in_process
 from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_run
 from logs.reader import open_log
 

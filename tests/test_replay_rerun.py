@@ -16,9 +16,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labd.cli import main as labd_main
+from labd.replay import rerun
 from logs.reader import open_log
 from logs.record import CONTROL_FIELDS, TICK_FIELD_NAMES
-from logs.replay import rerun
 
 DURATION_S = 3.0
 RATE_HZ = 400.0

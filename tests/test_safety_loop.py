@@ -18,7 +18,7 @@ from hw.sim import SimBackend
 from labd.config import LabConfig, load_config
 from labd.errors import ControllerFault
 from labd.loop import Ctl, LoopControl, execute_run
-from labd.rig import open_run_log, run_in_process
+from labd.loopproc import open_run_log, run_in_process
 from labd.runs import RunSpec, RunState, VoltageProfile, resolve_run
 from labd.safety import FaultCode, SafetyMonitor
 from logs.reader import open_log
@@ -115,7 +115,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
     run = resolve_run(cfg, RunSpec(duration_s=2.0, realtime=False, out=tmp_path / "run.mcap"))
     bk = SimBackend(run.config)
     ring, writer = open_run_log(run, backend_name="sim")
-    from labd.rig import _ActiveRun, _close_run_log
+    from labd.loopproc import ActiveRun, close_run_log
 
     try:
         outcome = execute_run(
@@ -124,7 +124,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
         applied_after = bk.applied_volts
     finally:
         bk.close()
-    result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
+    result = close_run_log(ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
     log = open_log(result.log_path)
     return result, log.ticks(), log.events(), applied_after
 
@@ -320,7 +320,7 @@ def test_pendulum_limit_only_in_balancing_runs() -> None:
 
 @pytest.mark.realtime
 def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: Path) -> None:
-    from labd.rig import _ActiveRun, _close_run_log
+    from labd.loopproc import ActiveRun, close_run_log
     from logs.recover import recover_log
 
     cfg = load_config(overrides=[*FAST, "loop.ring_seconds=1.0"])
@@ -344,7 +344,7 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
     assert ring.produced < ring.consumed + ring.capacity and outcome.ticks == ring.produced
     written_by_writer = ring.consumed
     assert applied_after == 0.0
-    result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
+    result = close_run_log(ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
     assert result.summary["ticks_logged"] is None and "log_error" in result.summary
     recovered = recover_log(tmp_path / "w.mcap", tmp_path / "w-recovered.mcap")
     ticks = open_log(tmp_path / "w-recovered.mcap").ticks()

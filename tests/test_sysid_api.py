@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 from api_support import LiveServer, lab_config, start_server, wait_run_finished
 
-from sysid.api_kind import fit_after_run
+from labd.runkinds.sysid import fit_after_run
 
 TRUE_A2_KG = 2.35
 TRUE_A3_NS_PER_M = 7.3

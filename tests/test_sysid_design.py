@@ -15,7 +15,7 @@ from hw.base import Backend, Clock, Sample, StatusFlags
 from labd.cli import main
 from labd.config import load_config
 from labd.errors import ConfigError
-from sysid.acquire import plan_test
+from labd.runkinds.sysid import plan_test
 from sysid.design import FrictionTestDesign, StepTestDesign
 
 

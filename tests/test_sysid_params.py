@@ -14,9 +14,9 @@ import pytest
 from labd.cli import main
 from labd.config import load_config
 from labd.errors import ConfigError
+from labd.runkinds.sysid import plan_test, run_test
 from labd.runs import RunSpec, VoltageProfile, resolve_run
 from logs.reader import open_log
-from sysid.acquire import plan_test, run_test
 from sysid.design import StepTestDesign
 from sysid.paramsets import dumps_toml, list_sets, use_set, write_set
 

@@ -19,9 +19,9 @@ from labd.api.errors import install_error_handlers
 from labd.api.notify import Notifier
 from labd.api.routes import live, rig, safety
 from labd.api.routes.runs import build_runs_router
-from labd.api.run_kinds import load_run_kinds
 from labd.config import LabConfig
 from labd.errors import LabError
+from labd.runkinds import load_run_kinds
 
 log = logging.getLogger("labd.api")
 

@@ -1,7 +1,7 @@
 """The daemon's run manager facade: the rig process, the run history, faults, and the loop watchdog.
 
 The API never touches the backend or the loop: it asks :class:`Daemon`, which asks the rig process
-(:class:`labd.rig.RigProcess`). A monitor thread (not the event loop, so slow HTTP work cannot delay
+(:class:`labd.loopproc.LoopProcess`). A monitor thread (not the event loop, so slow HTTP work cannot delay
 it) looks at the rig every :data:`MONITOR_PERIOD_S`: it notices a dead loop process, brings run
 records up to date, stops the active run on SIGTERM, and feeds the systemd watchdog while healthy.
 """
@@ -21,13 +21,13 @@ from typing import TYPE_CHECKING, Any
 
 from labd import __version__
 from labd.api.notify import Notifier
-from labd.api.run_kinds import RunContext, RunKind, RunRequestBase
 from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
+from labd.runkinds import RunContext, RunKind, RunRequestBase
 from labd.runs import RunSpec, RunState
 
 if TYPE_CHECKING:
-    from labd.rig import RigProcess, RigStatus
+    from labd.loopproc import LoopProcess, LoopStatus
 
 log = logging.getLogger("labd.daemon")
 
@@ -83,17 +83,17 @@ class RunRecord:
         return self.log_path is not None and self.state.finished and self.log_path.is_file()
 
 
-RigFactory = Callable[[LabConfig], "RigProcess"]
+RigFactory = Callable[[LabConfig], "LoopProcess"]
 
 
-def default_rig_factory(config: LabConfig) -> RigProcess:
-    from labd.rig import RigProcess
+def default_rig_factory(config: LabConfig) -> LoopProcess:
+    from labd.loopproc import LoopProcess
 
-    return RigProcess(config)
+    return LoopProcess(config)
 
 
 def format_fault(fault: dict[str, Any]) -> str:
-    """``estop: e-stop requested (t = 1.234 s)`` from a RigStatus fault dict."""
+    """``estop: e-stop requested (t = 1.234 s)`` from a LoopStatus fault dict."""
     name = fault.get("name", "fault")
     message = fault.get("message", "")
     t_s = fault.get("t_s")
@@ -118,7 +118,7 @@ class Daemon:
         self.notifier = notifier or Notifier(address="")
         self._lock = threading.RLock()  # guards the history (short holds only)
         self._submit_lock = threading.Lock()  # one submit/reset at a time (may take a while)
-        self._rig: RigProcess | None = None
+        self._rig: LoopProcess | None = None
         self._runs: OrderedDict[str, RunRecord] = OrderedDict()
         self._active: str | None = None
         self._fault_counts: Counter[str] = Counter()  # latched faults by name, since start-up
@@ -209,7 +209,7 @@ class Daemon:
         self.estop_executor.shutdown(wait=True)
 
     @property
-    def rig(self) -> RigProcess:
+    def rig(self) -> LoopProcess:
         rig = self._rig
         if rig is None:
             raise HardwareError("the rig is not open (the daemon is starting or stopping)")
@@ -228,7 +228,7 @@ class Daemon:
 
     def submit(self, request: RunRequestBase) -> RunRecord:
         """Validate (ConfigError: 422) and start a run (RunConflict: 409); returns once it is armed."""
-        from labd.rig import RigBusyError
+        from labd.loopproc import LoopBusyError
 
         if self.shutting_down:
             raise RunConflict("the daemon is shutting down")
@@ -242,7 +242,7 @@ class Daemon:
             spec: RunSpec = kind.to_spec(request, self.context())
             try:
                 run_id = rig.submit(spec)
-            except (RigBusyError, SafetyFault) as err:
+            except (LoopBusyError, SafetyFault) as err:
                 raise RunConflict(str(err)) from err
             except LifecycleError as err:
                 raise RunConflict(f"the rig cannot start a run: {err}") from err
@@ -263,7 +263,7 @@ class Daemon:
         self._refresh(rig)
         return record
 
-    def _check_can_start(self, rig: RigProcess) -> None:
+    def _check_can_start(self, rig: LoopProcess) -> None:
         if not rig.alive:
             raise RunConflict("the loop process is not running; POST /reset restarts it")
         faults = self.faults()
@@ -317,7 +317,7 @@ class Daemon:
             return None
         return rig.live()
 
-    def status(self) -> RigStatus:
+    def status(self) -> LoopStatus:
         self._refresh(self._rig)
         return self.rig.status()
 
@@ -327,7 +327,7 @@ class Daemon:
 
         Waits up to :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write.
         """
-        from labd.rig import zero_through_fresh_handle
+        from labd.loopproc import zero_through_fresh_handle
 
         rig = self.rig
         t_call_ns = time.monotonic_ns()
@@ -340,7 +340,7 @@ class Daemon:
 
     def reset(self) -> list[str]:
         """Clear latched faults (restarting a dead loop process); 409 unless at rest and disarmed."""
-        from labd.rig import RigBusyError
+        from labd.loopproc import LoopBusyError
 
         with self._submit_lock:
             rig = self.rig
@@ -355,7 +355,7 @@ class Daemon:
                 rig.start()
             try:
                 rig.reset()
-            except (RigBusyError, SafetyFault, LifecycleError) as err:
+            except (LoopBusyError, SafetyFault, LifecycleError) as err:
                 raise RunConflict(str(err)) from err
             with self._lock:
                 self._daemon_faults.clear()
@@ -403,7 +403,7 @@ class Daemon:
                 self._last_watchdog = now
         return alive
 
-    def _count_faults(self, rig: RigProcess) -> None:
+    def _count_faults(self, rig: LoopProcess) -> None:
         names = {str(f.get("name", "fault")) for f in self.fault_dicts()}
         with self._lock:
             for name in names - self._seen_faults:
@@ -416,7 +416,7 @@ class Daemon:
         api_ok = time.monotonic() - self.api_alive_at < 5.0
         return rig is not None and rig.alive and api_ok
 
-    def _on_loop_death(self, rig: RigProcess) -> None:
+    def _on_loop_death(self, rig: LoopProcess) -> None:
         self.death_noticed_at = time.monotonic()
         self.loop_deaths += 1
         if self.active_run is None:
@@ -433,11 +433,11 @@ class Daemon:
         log.error("the loop process (pid %s) died: run failed, 0 V through a fresh handle", rig.pid)
         self.notifier.status("loop process died; restarting it; fault latched until POST /reset")
 
-    def _on_rig_death(self, rig: RigProcess) -> None:
+    def _on_rig_death(self, rig: LoopProcess) -> None:
         """The rig's watcher has written 0 V and settled the dead run: restart the loop process."""
         self._restart_needed.set()
 
-    def _restart_rig(self, rig: RigProcess) -> None:
+    def _restart_rig(self, rig: LoopProcess) -> None:
         self._restart_needed.clear()
         try:
             rig.start()  # a fresh loop process holding the backend disarmed at 0 V; faults stay latched
@@ -459,7 +459,7 @@ class Daemon:
             self._refresh(rig)
         self._shutdown_done.set()
 
-    def _refresh(self, rig: RigProcess | None) -> None:
+    def _refresh(self, rig: LoopProcess | None) -> None:
         """Bring the active run's record up to date with the rig (cheap: shared words and a dict)."""
         if rig is None:
             return

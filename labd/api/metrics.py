@@ -52,7 +52,7 @@ class _Writer:
 
 def render_metrics(daemon: Daemon) -> str:
     """All of labd's metrics as Prometheus text."""
-    from labd.rig import histogram_quantile
+    from labd.loopproc import histogram_quantile
 
     out = _Writer()
     rig = daemon.rig

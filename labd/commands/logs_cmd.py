@@ -100,7 +100,7 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _print_summary(con: Console, log: Any) -> None:
-    from logs.replay import run_summary_rows
+    from labd.replay import run_summary_rows
 
     rows = run_summary_rows(log)
     if not rows:

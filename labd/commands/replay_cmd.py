@@ -43,8 +43,9 @@ def register(sub: Any) -> None:
 
 
 def _replay(args: argparse.Namespace) -> int:
+    from labd.replay import rerun
+    from logs.export import write_csv
     from logs.reader import open_log
-    from logs.replay import rerun, write_csv
 
     log = open_log(args.log)
     ticks = log.ticks()

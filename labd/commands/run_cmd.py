@@ -1,7 +1,7 @@
 """``labd run trajectory``: one trajectory run on the configured rig, with a progress bar and a summary.
 
 Fast runs (simulated clock) execute the loop in this process: nothing competes with it here, and it
-saves starting the loop process (≈1 s). Real-time runs start a one-shot :class:`~labd.rig.RigProcess`,
+saves starting the loop process (≈1 s). Real-time runs start a one-shot :class:`~labd.loopproc.LoopProcess`,
 so the loop has a process of its own while this one draws the progress bar.
 """
 
@@ -109,7 +109,7 @@ def _expected_wall_s(duration_s: float, fast: bool) -> float:
 
 
 def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool) -> RunResult:
-    from labd.rig import run_in_process
+    from labd.loopproc import run_in_process
 
     control = LoopControl()
     with _progress(control, n_ticks, progress):
@@ -119,9 +119,9 @@ def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progr
 def _run_in_rig_process(
     config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool
 ) -> RunResult:
-    from labd.rig import RigProcess
+    from labd.loopproc import LoopProcess
 
-    rig = RigProcess(config, backend_name)
+    rig = LoopProcess(config, backend_name)
     rig.start()
     try:
         run_id = rig.submit(spec)

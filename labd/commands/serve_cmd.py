@@ -6,14 +6,15 @@ import argparse
 import os
 import shutil
 import sys
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from labd.cli_common import add_config_args, config_from_args
 from labd.errors import ConfigError
 
-#: the unit file shipped in the source tree
-UNIT_FILE = Path(__file__).resolve().parents[2] / "packaging" / "labd.service"
+#: the systemd unit, shipped as package data (``labd/packaging/labd.service``)
+UNIT_FILE = Path(str(resources.files("labd") / "packaging" / "labd.service"))
 
 
 def register(sub: Any) -> None:

@@ -142,7 +142,7 @@ def _friction(args: argparse.Namespace) -> int:
 
 
 def _run_and_fit(args: argparse.Namespace, config: LabConfig, design: Any) -> int:
-    from sysid.acquire import plan_test, run_test
+    from labd.runkinds.sysid import plan_test, run_test
     from sysid.data import STEP_KIND, OnBlocksData
     from sysid.identify import identify_drive, identify_friction
 

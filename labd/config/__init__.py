@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import tomllib
 from collections.abc import Mapping, Sequence
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -79,8 +80,12 @@ class LabConfig(Section):
 
 
 def config_dir() -> Path:
-    """The directory of the shipped configs (``configs/`` of the source tree)."""
-    return Path(__file__).resolve().parents[2] / "configs"
+    """The directory of the shipped configs: package data of :mod:`labd` (``labd/configs/``).
+
+    Found through :mod:`importlib.resources`, so an installed labd finds them wherever it runs; in a
+    checkout the top-level ``configs`` is a link to the same directory.
+    """
+    return Path(str(resources.files("labd") / "configs"))
 
 
 def default_config_path() -> Path:

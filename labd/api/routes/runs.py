@@ -11,8 +11,8 @@ from pydantic import Field
 
 from labd.api.daemon import RunRecord
 from labd.api.deps import DaemonDep, ReadAccess, WriteAccess
-from labd.api.run_kinds import RunKind
 from labd.api.schemas import ErrorBody, RunCreated, RunInfo, RunList, RunStopped
+from labd.runkinds import RunKind
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorBody, "description": "no bearer token"},

@@ -1,4 +1,4 @@
-"""The ``trajectory`` run kind of ``POST /runs``: closed-loop tracking of a desired cart trajectory."""
+"""The ``trajectory`` run kind: closed-loop tracking of a desired cart trajectory (and its request body)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from labd.api.run_kinds import RunContext, RunRequestBase, register_run_kind
 from labd.config import TrajectoryConfig
 from labd.errors import ConfigError
+from labd.runkinds.registry import RunContext, RunRequestBase, register_run_kind
 from labd.runs import RunSpec, resolve_run
 
 OverrideValue = float | int | bool | str | list[float] | list[list[float]]
@@ -91,4 +91,10 @@ def _check_controllers(config: Any) -> None:
         raise ConfigError(f"controller: {err}") from err
 
 
-register_run_kind(TrajectoryRunRequest, trajectory_to_spec)
+register_run_kind(
+    TrajectoryRunRequest,
+    trajectory_to_spec,
+    open_loop=False,
+    balancing=True,
+    description="closed-loop tracking",
+)

@@ -13,22 +13,22 @@ import pytest
 
 from labd.config import load_config
 from labd.errors import ConfigError, LifecycleError
-from labd.rig import RigBusyError, RigProcess
+from labd.loopproc import LoopBusyError, LoopProcess
 from labd.runs import RunSpec, RunState
 from labd.safety import FaultCode
 from logs.reader import open_log
 
 
 @pytest.fixture(scope="module")
-def rig() -> Iterator[RigProcess]:
-    r = RigProcess(load_config()).start()
+def rig() -> Iterator[LoopProcess]:
+    r = LoopProcess(load_config()).start()
     try:
         yield r
     finally:
         r.close()
 
 
-def _wait_ticks(rig: RigProcess, n: int, timeout: float = 10.0) -> None:
+def _wait_ticks(rig: LoopProcess, n: int, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while rig.live()["ticks"] < n:
         assert time.monotonic() < deadline, "the run did not reach the tick count in time"
@@ -36,7 +36,7 @@ def _wait_ticks(rig: RigProcess, n: int, timeout: float = 10.0) -> None:
 
 
 @pytest.mark.realtime
-def test_realtime_5s_at_1khz_has_no_fault(rig: RigProcess, tmp_path: Path) -> None:
+def test_realtime_5s_at_1khz_has_no_fault(rig: LoopProcess, tmp_path: Path) -> None:
     run_id = rig.submit(RunSpec(duration_s=5.0, rate_hz=1000.0, realtime=True, out=tmp_path / "rt.mcap"))
     _wait_ticks(rig, 500)
     st = rig.status()
@@ -54,7 +54,7 @@ def test_realtime_5s_at_1khz_has_no_fault(rig: RigProcess, tmp_path: Path) -> No
     assert not rig.status().armed
 
 
-def test_estop_latches_until_reset(rig: RigProcess, tmp_path: Path) -> None:
+def test_estop_latches_until_reset(rig: LoopProcess, tmp_path: Path) -> None:
     run_id = rig.submit(RunSpec(duration_s=5.0, rate_hz=400.0, realtime=True, out=tmp_path / "e.mcap"))
     _wait_ticks(rig, 100)
     latency = rig.estop(wait_s=2.0)
@@ -66,7 +66,7 @@ def test_estop_latches_until_reset(rig: RigProcess, tmp_path: Path) -> None:
     assert ticks["fault"][-1] == FaultCode.ESTOP and ticks["volts_applied"][-1] == 0.0
     assert np.all(ticks["fault"][:-1] == 0)
     assert [f["name"] for f in rig.status().faults] == ["estop"]
-    with pytest.raises(RigBusyError, match="fault is latched"):
+    with pytest.raises(LoopBusyError, match="fault is latched"):
         rig.submit(RunSpec(duration_s=1.0))
     rig.reset()
     assert rig.status().faults == []
@@ -74,11 +74,11 @@ def test_estop_latches_until_reset(rig: RigProcess, tmp_path: Path) -> None:
     assert rig.wait(run_id, timeout=10).state is RunState.DONE
 
 
-def test_busy_while_a_run_is_active_and_stop_ramps_to_zero(rig: RigProcess, tmp_path: Path) -> None:
+def test_busy_while_a_run_is_active_and_stop_ramps_to_zero(rig: LoopProcess, tmp_path: Path) -> None:
     run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=400.0, realtime=True, out=tmp_path / "s.mcap"))
-    with pytest.raises(RigBusyError, match="is active"):
+    with pytest.raises(LoopBusyError, match="is active"):
         rig.submit(RunSpec(duration_s=1.0))
-    with pytest.raises(RigBusyError):
+    with pytest.raises(LoopBusyError):
         rig.reset()
     _wait_ticks(rig, 200)
     result = rig.stop_run(run_id, wait_s=10)
@@ -92,7 +92,7 @@ def test_busy_while_a_run_is_active_and_stop_ramps_to_zero(rig: RigProcess, tmp_
     assert np.all(ramp <= envelope + 1e-12) and ramp[-1] == 0.0
 
 
-def test_bad_requests_are_refused_with_nothing_moving(rig: RigProcess, tmp_path: Path) -> None:
+def test_bad_requests_are_refused_with_nothing_moving(rig: LoopProcess, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="duration_s"):
         rig.submit(RunSpec(duration_s=-1.0))
     # a plant integrated at a 20 ns step costs ~2500 steps per 20 kHz tick: far more than 50 µs
@@ -107,7 +107,7 @@ def test_bad_requests_are_refused_with_nothing_moving(rig: RigProcess, tmp_path:
     assert st.run_id is None and not st.armed and st.faults == []
 
 
-def test_reset_after_a_travel_fault(rig: RigProcess, tmp_path: Path) -> None:
+def test_reset_after_a_travel_fault(rig: LoopProcess, tmp_path: Path) -> None:
     from labd.runs import VoltageProfile
 
     push = RunSpec(
@@ -120,7 +120,7 @@ def test_reset_after_a_travel_fault(rig: RigProcess, tmp_path: Path) -> None:
     result = rig.wait(rig.submit(push), timeout=20)
     assert result.state is RunState.FAILED and result.summary["faults"][0]["name"] == "travel_limit"
     assert [f["name"] for f in rig.status().faults] == ["travel_limit"]
-    with pytest.raises(RigBusyError, match="travel_limit"):
+    with pytest.raises(LoopBusyError, match="travel_limit"):
         rig.submit(RunSpec(duration_s=1.0))
     rig.reset()  # the cart coasts to rest under friction (simulated time passes while it is checked)
     assert rig.status().faults == []
@@ -129,7 +129,7 @@ def test_reset_after_a_travel_fault(rig: RigProcess, tmp_path: Path) -> None:
 
 
 def test_sigterm_mid_run_leaves_zero_volts(tmp_path: Path) -> None:
-    with RigProcess(load_config()) as rig:
+    with LoopProcess(load_config()) as rig:
         run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=400.0, realtime=True, out=tmp_path / "t.mcap"))
         _wait_ticks(rig, 200)
         assert rig.pid is not None
@@ -149,7 +149,7 @@ def test_sigterm_mid_run_leaves_zero_volts(tmp_path: Path) -> None:
 
 def test_kill_9_of_the_loop_process_leaves_a_readable_log(tmp_path: Path) -> None:
     deaths: list[float] = []
-    rig = RigProcess(load_config(), on_death=lambda r: deaths.append(time.monotonic()))
+    rig = LoopProcess(load_config(), on_death=lambda r: deaths.append(time.monotonic()))
     rig.start()
     try:
         run_id = rig.submit(RunSpec(duration_s=10.0, rate_hz=1000.0, realtime=True, out=tmp_path / "k.mcap"))
@@ -180,11 +180,11 @@ OWNER_SCRIPT = """
 import sys, time
 from pathlib import Path
 from labd.config import load_config
-from labd.rig import RigProcess
+from labd.loopproc import LoopProcess
 from labd.runs import RunSpec
 
 if __name__ == "__main__":
-    rig = RigProcess(load_config()).start()
+    rig = LoopProcess(load_config()).start()
     rig.submit(RunSpec(duration_s=30.0, rate_hz=400.0, realtime=True, out=Path(sys.argv[1])))
     print(rig.pid, flush=True)
     time.sleep(60)
@@ -240,7 +240,7 @@ def _pid_alive(pid: int) -> bool:
 def test_a_backend_that_cannot_open_is_a_clear_error_at_start() -> None:
     from labd.errors import BackendNotFoundError
 
-    rig = RigProcess(load_config(), "warp-drive")
+    rig = LoopProcess(load_config(), "warp-drive")
     with pytest.raises(BackendNotFoundError, match="unknown backend 'warp-drive'"):
         rig.start()
     assert not rig.alive

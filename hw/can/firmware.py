@@ -1,4 +1,4 @@
-"""The DAQ emulator: the simulated cart behind a real python-can bus, behaving like the board's firmware.
+"""The DAQ emulator's firmware: the simulated cart behind a real python-can bus, as the board behaves.
 
 It runs on its own clock (absolute host deadlines) in its own process. Every tick it applies the held
 output, advances the simulated plant one period (``hw.sim.SimBackend`` on its simulated clock), and
@@ -13,19 +13,16 @@ would:
   arm bit 0 → 1 edge;
 - HOST_CONFIG disarms (0 V) and clears a latched fault, sets the tick period, watchdog window and
   on-blocks mode and restarts the simulated plant at ``sim.initial``; HOST_PING is answered at once.
+
+``labd daq-emulator`` runs it; ``python -m hw.can.firmware`` is the same command without the rest of the
+CLI's imports. :mod:`hw.can.harness` starts it as a child process for tests and the bench.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
-import os
-import select
 import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -39,7 +36,7 @@ from hw.base import Backend, StatusFlags
 from hw.can import protocol as proto
 from hw.can.backend import frame_ids, open_bus
 from labd.config import LabConfig
-from labd.errors import ConfigError, HardwareError, LabError, LabTimeoutError
+from labd.errors import ConfigError
 
 MAX_RATE_HZ = 20000.0
 NOTES_PER_S = 20
@@ -424,121 +421,7 @@ def run_emulator(config: LabConfig, *, out: TextIO = sys.stdout, log: TextIO = s
     return stats
 
 
-class EmulatorProcess:
-    """``labd daq-emulator`` in a child process (tests, the bench): started, ready, stopped, counted.
-
-    Use as a context manager; :meth:`stop` sends SIGTERM and returns the emulator's counters.
-    """
-
-    def __init__(self, args: list[str], *, ready_timeout_s: float = 60.0, via_cli: bool = False) -> None:
-        # lives as long as the child; closed by stop() / kill()
-        self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8")  # noqa: SIM115
-        self._log_text = ""
-        # via_cli: through ``labd`` (which imports every command); else the same command alone
-        entry = ("labd.cli", "daq-emulator") if via_cli else ("hw.can.emulator",)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", *entry, *args],
-            stdout=subprocess.PIPE,
-            stderr=self._stderr,
-            stdin=subprocess.DEVNULL,
-            text=True,
-        )
-        self.stats: dict[str, Any] | None = None
-        try:
-            self.ready = self._read_json(ready_timeout_s)
-        except BaseException:
-            self.kill()
-            raise
-        if self.ready.get("event") != "ready":
-            self.kill()
-            raise HardwareError(f"daq-emulator did not start: {self.ready} {self.log()}")
-        self.channel: str = self.ready["channel"]
-
-    def _read_json(self, timeout_s: float) -> dict[str, Any]:
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
-        if not ready:
-            raise LabTimeoutError(f"daq-emulator said nothing within {timeout_s} s: {self.log()}")
-        line = self.proc.stdout.readline()
-        if not line:
-            self.proc.wait(5)
-            raise HardwareError(f"daq-emulator exited ({self.proc.returncode}): {self.log()}")
-        result: dict[str, Any] = json.loads(line)
-        return result
-
-    def log(self) -> str:
-        """What the emulator wrote on stderr so far."""
-        if self._stderr.closed:
-            return self._log_text
-        self._stderr.flush()
-        self._stderr.seek(0)
-        self._log_text = self._stderr.read()
-        return self._log_text
-
-    def stop(self, timeout_s: float = 10.0) -> dict[str, Any]:
-        """SIGTERM, wait, and the counters the emulator printed on its way out."""
-        if self.stats is not None:
-            return self.stats
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = self.proc.communicate(timeout=timeout_s)
-        except BaseException:
-            self.kill()
-            raise
-        lines = [json.loads(x) for x in out.splitlines() if x.strip()]
-        stopped = [x for x in lines if x.get("event") == "stopped"]
-        if not stopped:
-            code = self.proc.returncode
-            raise HardwareError(f"daq-emulator ended without its counters ({code}): {self.log()}")
-        self.stats = stopped[-1]
-        self.log()
-        self._stderr.close()
-        return self.stats
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(10)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        self.log()
-        self._stderr.close()
-
-    def __enter__(self) -> EmulatorProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.stats is None:
-            try:
-                self.stop()
-            except (LabError, OSError, ValueError):
-                self.kill()
-
-
-_link_counter = itertools.count()
-
-
-def private_udp_link() -> list[str]:
-    """``--set`` overrides for a udp_multicast link no other process is on (a fresh group and port).
-
-    For tests and the bench: sockets bound to one port hear every group joined on it, so the port is
-    a free one the kernel hands out, and the group is unique to this process and call as well.
-    """
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("", 0))
-        port = s.getsockname()[1]
-    n = next(_link_counter)
-    group = f"239.74.{os.getpid() % 250 + 1}.{n % 250 + 1}"
-    return ["can.interface=udp_multicast", f'can.channel="{group}"', f"can.options.port={port}"]
-
-
-def set_args(overrides: list[str]) -> list[str]:
-    """Overrides as ``--set`` command-line arguments."""
-    return [arg for item in overrides for arg in ("--set", item)]
-
-
 if __name__ == "__main__":
-    from labd.commands.daq_cmd import main
+    from hw.can.firmware_cli import main
 
     sys.exit(main())

@@ -1,5 +1,8 @@
 """Offline replay: put a logged run back through the same observer and controller code.
 
+The application's side of a log (:mod:`logs` reads and writes the format): the run kinds say which
+ticks the law ran on, and the run summary's keys come from :mod:`labd.runs`.
+
 :func:`rerun` builds a fresh :class:`~controllers.pipeline.ControlPipeline` from the config the run
 logged (plus optional ``--set`` overrides) and feeds it, tick by tick, exactly what the loop fed the
 live one: the logged raw encoder counts, the previous tick's applied volts (``prev_applied_volts``)
@@ -12,20 +15,19 @@ commands.
 
 from __future__ import annotations
 
-import csv
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from labd.config import LabConfig, apply_override, validate_config
-from labd.errors import ControllerFault, LogError
-from labd.runs import RUN_KINDS, SUMMARY_KEYS
+from labd.errors import ConfigError, ControllerFault, LogError
+from labd.runkinds import run_kind
+from labd.runs import SUMMARY_KEYS
 from logs.reader import RunLog
-from logs.record import CONTROL_FIELDS, TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS
+from logs.record import CONTROL_FIELDS, TICK_DTYPE
 
 #: CONTROL_FIELDS the observer step fills (compared on every tick, even where the law did not run)
 OBSERVER_FIELDS: tuple[str, ...] = (
@@ -205,8 +207,10 @@ def _compare(
 
 
 def _is_open_loop(kind: str) -> bool:
-    run_kind = RUN_KINDS.get(kind)
-    return run_kind is not None and run_kind.open_loop
+    try:
+        return run_kind(kind).open_loop
+    except ConfigError:  # a kind this labd does not know: its ticks are compared as closed-loop ones
+        return False
 
 
 def _bool_or_none(text: str | None) -> bool | None:
@@ -226,24 +230,6 @@ def _deep_copy(obj: Any) -> Any:
     if isinstance(obj, list):
         return [_deep_copy(v) for v in obj]
     return obj
-
-
-def write_csv(ticks: np.ndarray, path: str | Path) -> Path:
-    """Every /tick field as CSV: one header row of field names, exact (round-trip) numbers."""
-    p = Path(path)
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        with open(p, "w", newline="", encoding="utf-8") as f:
-            w = csv.writer(f)
-            w.writerow(TICK_FIELD_NAMES)
-            cols = []
-            for name, kind in TICK_FIELDS:
-                col = ticks[name]
-                cols.append(col.tolist() if kind == "i8" else [repr(v) for v in col.tolist()])
-            w.writerows(zip(*cols, strict=True))
-    except OSError as err:
-        raise LogError(f"cannot write {p}: {err.strerror or err}") from err
-    return p
 
 
 def run_summary_rows(log: RunLog) -> list[tuple[str, str]]:
@@ -266,5 +252,4 @@ __all__ = [
     "logged_config",
     "rerun",
     "run_summary_rows",
-    "write_csv",
 ]

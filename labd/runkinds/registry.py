@@ -1,6 +1,6 @@
-"""The run kinds ``POST /runs`` accepts: one pydantic request model + one function that makes a RunSpec.
+"""The one registry of run kinds: what the loop needs of a kind, and how ``POST /runs`` accepts it.
 
-Adding a kind (the system-identification step test, say) is two things in its own module::
+A kind is registered once, with everything about it::
 
     class StepRunRequest(RunRequestBase):
         kind: Literal["sysid_step"]
@@ -8,13 +8,15 @@ Adding a kind (the system-identification step test, say) is two things in its ow
 
     def step_to_spec(request: StepRunRequest, ctx: RunContext) -> RunSpec: ...
 
-    register_run_kind(StepRunRequest, step_to_spec)
+    register_run_kind(StepRunRequest, step_to_spec, open_loop=True, balancing=False)
 
-and the module's name appended to :data:`RUN_KIND_MODULES`. ``register_run_kind(..., after_run=fn)``
-adds work on the finished log (``fn(config, kind, log_path) -> dict``, e.g. a fit), shown as the run's
-``analysis``. ``POST /runs`` is a union discriminated
-on ``kind`` over every registered model; ``to_spec`` raises :class:`~labd.errors.ConfigError`
-(or a subclass) naming the field and the limit, which the API answers with 422 before anything moves.
+in its own module, whose name is appended to :data:`RUN_KIND_MODULES`. ``open_loop``: the command comes
+from :attr:`RunSpec.profile`, not from the control law; ``balancing``: the pendulum is held upright, so
+the pendulum angle limit applies. ``after_run=fn`` adds work on the finished log
+(``fn(config, kind, log_path) -> dict``, e.g. a fit), shown as the run's ``analysis``. ``POST /runs`` is
+a union discriminated on ``kind`` over every registered request model; ``to_spec`` raises
+:class:`~labd.errors.ConfigError` (or a subclass) naming the field and the limit, which the API answers
+with 422 before anything moves.
 """
 
 from __future__ import annotations
@@ -33,10 +35,10 @@ from labd.errors import ConfigError
 if TYPE_CHECKING:
     from labd.runs import RunSpec
 
-#: modules that register run kinds when imported (``labd.api.create_app`` imports them)
+#: modules that register run kinds when imported (:func:`load_run_kinds` imports them)
 RUN_KIND_MODULES: list[str] = [
-    "labd.api.trajectory_kind",
-    "sysid.api_kind",  # sysid_step, friction_ramp (fit afterwards: sysid.api_kind.fit_after_run)
+    "labd.runkinds.trajectory",  # trajectory
+    "labd.runkinds.sysid",  # sysid_step, friction_ramp (fit afterwards: labd.runkinds.sysid.fit_after_run)
 ]
 
 #: config sections a request's ``overrides`` may change; the rig, the safety limits, the log
@@ -98,19 +100,35 @@ AfterRun = Callable[[LabConfig, str, Path], dict[str, Any]]
 
 @dataclass(frozen=True)
 class RunKind(Generic[M]):
+    """A kind of run: what the loop does with it, and the request body that asks for it."""
+
     name: str
+    open_loop: bool  # the command comes from RunSpec.profile, not from the control law
+    balancing: bool  # the pendulum is held upright: the pendulum angle limit applies
     request_model: type[M]
     to_spec: Callable[[M, RunContext], RunSpec]
     after_run: AfterRun | None = None
+    description: str = ""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # by name: a resolved run crosses to the loop process without its request model and functions
+        return (run_kind, (self.name,))
 
 
 _KINDS: dict[str, RunKind[Any]] = {}
+_loaded = False
 
 
 def register_run_kind(
-    model: type[M], to_spec: Callable[[M, RunContext], RunSpec], *, after_run: AfterRun | None = None
-) -> None:
-    """Make ``POST /runs`` accept ``model`` (its ``kind: Literal["name"]`` field picks it).
+    model: type[M],
+    to_spec: Callable[[M, RunContext], RunSpec],
+    *,
+    open_loop: bool,
+    balancing: bool,
+    after_run: AfterRun | None = None,
+    description: str = "",
+) -> RunKind[M]:
+    """Register a kind; ``model``'s ``kind: Literal["name"]`` field names it. Returns the kind.
 
     ``after_run``, if given, is called (in a worker thread of the daemon) once a run of this kind has
     ended ``done`` with its log closed; what it returns becomes the run's ``analysis``.
@@ -123,14 +141,29 @@ def register_run_kind(
     existing = _KINDS.get(name)
     if existing is not None and existing.request_model is not model:
         raise ValueError(f"run kind {name!r} is already registered by {existing.request_model.__name__}")
-    _KINDS[name] = RunKind(name, model, to_spec, after_run)
+    text = description or (model.__doc__ or "")
+    kind = RunKind(name, open_loop, balancing, model, to_spec, after_run, text)
+    _KINDS[name] = kind
+    return kind
 
 
 def load_run_kinds() -> dict[str, RunKind[Any]]:
-    """Import :data:`RUN_KIND_MODULES` and return the registered kinds by name."""
-    for module in RUN_KIND_MODULES:
-        importlib.import_module(module)
+    """Import :data:`RUN_KIND_MODULES` (once) and return every registered kind by name."""
+    global _loaded
+    if not _loaded:
+        for module in RUN_KIND_MODULES:
+            importlib.import_module(module)
+        _loaded = True
     return dict(_KINDS)
+
+
+def run_kind(name: str) -> RunKind[Any]:
+    """The kind called ``name``; a ConfigError naming the known ones otherwise."""
+    kinds = load_run_kinds()
+    try:
+        return kinds[name]
+    except KeyError:
+        raise ConfigError(f"unknown run kind {name!r}; known: {', '.join(sorted(kinds))}") from None
 
 
 def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
