@@ -67,7 +67,7 @@ OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
 
 
 def friction_study(cfg: LabConfig) -> list[Row]:
-    """Seven encoder zero offsets, 60 s at 400 Hz each: median/max RMS and failures (DESIGN §4)."""
+    """Seven encoder zero offsets, 60 s at 400 Hz each: median/max RMS and failures (docs/thesis.md)."""
     rows = []
     cases = [
         ("DLA robust, poles −30…−36", "dla", [FAST_POLES]),

@@ -1,4 +1,4 @@
-"""Anti-stiction: a friction feed-forward in volts keyed on the observer's velocity estimate (DESIGN §4).
+"""Anti-stiction: a friction feed-forward in volts keyed on the observer's velocity estimate (docs/thesis.md).
 
     V_ff = sign(v̂)·[F_c + (F_s − F_c)·exp(−(v̂/v_s)²)] / A4,    0 when |v̂| ≤ dead band,
 

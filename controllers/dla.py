@@ -11,7 +11,7 @@ Each :meth:`DlaLaw.step`:
 
 1. P = K_D M⁻¹ (2.8);
 2. the first matching equation (2.19) `P X + XᵀPᵀ = −β(K_D − K_Df)`, X = −C̄_D + [F_1m; 0], solved for
-   all of F_1m and the unactuated block of C̄_D (the choice that reproduces the appendix, DESIGN §3);
+   all of F_1m and the unactuated block of C̄_D (the choice that reproduces the appendix, docs/thesis.md);
 3. K̇_D = P(C − C̄_D) + (C − C̄_D)ᵀPᵀ + β(K_D − K_Df) (2.20, with C'_D = −C̄_D);
 4. F₂ = F_2m s with F_2m = −α₁P₁ᵀ (2.22)–(2.23); K_v = α₁P₁P₁ᵀ + sym(P(C_D + K̄_D)), K̄_D = γM (2.25);
 5. G cancelled (2.28); u₂ from the stabiliser; q̈_d of the unspecified coordinates from the lower rows

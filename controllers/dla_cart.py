@@ -6,14 +6,14 @@ gain b (A4 for a DAQ-volt input, 1 for the Chapter 3 force input), so the comman
 units and F₂ = −α₁P₁ᵀs is taken with P = K_D(M/b)⁻¹. Per tick, with e = q − q_d:
 
 1. P = K_D M⁻¹ (2.8); the first matching equation (2.19) solved for F_1m = (f_a, f_b) and the
-   unactuated entry c̄ of C̄_D (the appendix's choice, DESIGN §3);
+   unactuated entry c̄ of C̄_D (the appendix's choice, docs/thesis.md);
 2. K̇_D from (2.20) with C'_D = −C̄_D; F₂ from (2.22)–(2.23); G cancelled (2.28);
 3. u₂ from (5.32), θ̈_d from the lower row of (2.2), u₁ from (2.35);
 4. τ from the upper row of (2.2); Lemma 2.1 quantities c1, c2 = c4, c3, δ, B (2.53);
 5. (K_D, θ_d, θ̇_d) advanced by one explicit Euler step (the thesis) or RK4 with the state held.
 
 **Robust variant (labd's default, a change against the thesis).** (2.20) linearised at K_Df has a
-neutral direction; friction and observer error push K_D along it until it blows up (DESIGN §4). After
+neutral direction; friction and observer error push K_D along it until it blows up (docs/thesis.md). After
 each step the deviation K_D − K_Df is scaled back radially into a box of ±``kd_box_ratio``·|K_Df| per
 entry (ratios between entries kept) and further, if needed, so that det K_D ≥ ``kd_min_det_ratio`` ·
 det K_Df. ``variant = "thesis"`` runs (2.20) as printed and faults when K_D leaves

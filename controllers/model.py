@@ -78,7 +78,7 @@ class CartPendulumModel:
     """Model (5.26) in the form (2.1), with ``dynamics(t, x, u)`` for ``scipy.integrate.solve_ivp``.
 
     ``coriolis="appendix"`` adds the entry C[1,1] = m_p l² θ̇/3 that the appendix code's derivation
-    carries (DESIGN §3); it is not physical and exists only to compare term by term with the appendix.
+    carries (docs/thesis.md); it is not physical and exists only to compare term by term with the appendix.
     """
 
     n = 2

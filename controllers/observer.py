@@ -7,7 +7,7 @@ tick period (zero-order hold), and a *current* estimator is built on it: with me
 
 so the estimation error evolves as e ← (A_d − L C A_d) e, whose eigenvalues are placed at
 z = exp(p T) for the configured continuous poles p. u is the voltage the *frictionless* model should
-see: the applied voltage minus the friction feed-forward (DESIGN §4; fed the full voltage, every
+see: the applied voltage minus the friction feed-forward (docs/thesis.md; fed the full voltage, every
 variant studied diverged). The update runs on plain floats.
 """
 

@@ -7,7 +7,7 @@ tick, so the same inputs give bit-identical records (``labd replay --rerun`` rel
 
 Per tick the loop calls ``observe(cart_counts, pendulum_counts, prev_applied_volts)`` and then
 ``control(t_s) -> volts_cmd``. The observer is driven by the previous tick's applied voltage minus
-the previous tick's feed-forward (DESIGN §4); the command is the law plus the feed-forward, unclamped
+the previous tick's feed-forward (docs/thesis.md); the command is the law plus the feed-forward, unclamped
 (the loop clamps). Any singularity, non-finite value or runaway raises ControllerFault.
 """
 

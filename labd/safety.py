@@ -1,4 +1,4 @@
-"""In-loop safety (DESIGN §5): checks that latch a fault and put 0 V on the amplifier in the same tick.
+"""In-loop safety (docs/loop.md): checks that latch a fault and put 0 V on the amplifier in the same tick.
 
 The loop calls, every tick: :meth:`SafetyMonitor.check_sample` on the raw sample (stale, out of
 sequence, backend fault flags), :meth:`SafetyMonitor.check_state` on the measured/estimated state

@@ -1,4 +1,4 @@
-"""Friction identification on blocks: slow ramps 0 → ±peak → 0 in each direction (DESIGN §4).
+"""Friction identification on blocks: slow ramps 0 → ±peak → 0 in each direction (docs/sysid.md).
 
 Breakaway (static) level: the force A4·V at which a cart at rest starts to move — on blocks nothing
 else pushes it, so the holding force is the motor's. Sliding (Coulomb) level per direction: a fit of

@@ -1,4 +1,4 @@
-"""The appendix's DLA sub.vi code (thesis Appendix 1), transcribed with the OCR repairs of DESIGN §3.
+"""The appendix's DLA sub.vi code (thesis Appendix 1), transcribed with the OCR repairs of docs/thesis.md.
 
 Repairs: ``AA`` → ``A4``; ``6*kd2/1*ct`` → ``6*kd2/l*ct``; ``mp*1``, ``g*1`` → ``mp*l``, ``g*l``; in u2
 ``(dx-dxd+lambda2*dx)xd))`` → ``(dx-dxd+lambda1*(x-xd))``; ``thetathetad`` → ``theta-thetad`` and

@@ -1,5 +1,5 @@
 """Bus physics: frame lengths against a bit-level classic CAN frame builder (real CRC-15, real
-stuffing), DESIGN §1's figures, and the docs' table being the function's output."""
+stuffing), the 111–135 bits of docs/can.md, and the docs' table being the function's output."""
 
 from __future__ import annotations
 

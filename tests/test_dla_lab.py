@@ -10,7 +10,7 @@ import pytest
 from controllers.closed_loop import simulate
 from labd.config import load_config
 
-FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # DESIGN §4: what the robust variant needs under friction
+FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # what the robust variant needs (docs/thesis.md)
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2
 # seven encoder zero-offset pairs (fractions of a count on the cart and pendulum grids)
 OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
@@ -59,7 +59,7 @@ def test_robust_dla_survives_seven_friction_runs_with_median_rms_at_most_6_mm() 
 
 @pytest.mark.slow
 def test_thesis_law_runaway_is_faulted_before_the_cart_moves_a_few_cm() -> None:
-    """The appendix variant with (2.20) as printed: K_D runs away along its neutral direction (DESIGN §4);
+    """The appendix variant with (2.20) as printed: K_D runs away along its neutral direction (thesis.md);
     the fault comes while the cart is still on its path, and the robust default survives the same run."""
     faulted = 0
     for cart_off, pend_off in OFFSETS:

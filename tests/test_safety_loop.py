@@ -1,4 +1,4 @@
-"""Every in-loop safety check latches a fault and writes 0 V in the same tick (DESIGN §5).
+"""Every in-loop safety check latches a fault and writes 0 V in the same tick (docs/loop.md, Safety).
 
 Runs are real: the simulator (or a small Backend subclass of it that really produces bad data) in
 the real loop, logging through the real ring and writer; the log is read back.

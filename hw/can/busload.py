@@ -3,7 +3,7 @@
 Counts follow ISO 11898-1 for base-format (11-bit id) data frames. Classic CAN: SOF, id, RTR, IDE, r0,
 DLC, data and the 15-bit CRC are bit-stuffed (worst case one stuff bit per 4 bits after the first 5),
 then CRC delimiter, ACK slot and delimiter, EOF and the 3-bit intermission are not. An 8-byte frame is
-111–135 bits (DESIGN §1). CAN FD with bit-rate switch: SOF … BRS and the tail from the CRC delimiter
+111–135 bits (docs/can.md). CAN FD with bit-rate switch: SOF … BRS and the tail from the CRC delimiter
 on go at the nominal rate; ESI, DLC, data, the stuff count and the 17/21-bit CRC at the data rate,
 with fixed stuff bits in the CRC field.
 

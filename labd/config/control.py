@@ -24,14 +24,14 @@ class DlaParams(Section):
     )
     beta: float = q(-100.0, "1/s: β of (2.19), negative", lt=0)
     coriolis: Literal["physical", "appendix"] = q(
-        "physical", "'physical' (5.26) or 'appendix' (extra C[1,1] = m_p l² θ̇/3, DESIGN §3)"
+        "physical", "'physical' (5.26) or 'appendix' (extra C[1,1] = m_p l² θ̇/3, docs/thesis.md)"
     )
     integrator: Literal["euler", "rk4"] = q(
         "euler", "controller-state integrator: 'euler' as the thesis, 'rk4' with the state held per tick"
     )
     variant: Literal["robust", "thesis"] = q(
         "robust",
-        "'robust': K_D − K_Df scaled radially into a box plus a det guard (DESIGN §4, docs/controllers.md);"
+        "'robust': K_D − K_Df scaled radially into a box plus a det guard (docs/controllers.md);"
         " 'thesis': (2.20) as printed",
     )
     kd_box_ratio: float = q(0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0)
@@ -112,9 +112,9 @@ class ObserverConfig(Section):
 
 
 class AntistictionConfig(Section):
-    """Friction feed-forward keyed on the observer's velocity estimate (DESIGN §4)."""
+    """Friction feed-forward keyed on the observer's velocity estimate (docs/thesis.md)."""
 
-    source: str = q("assumed (DESIGN §4) until a friction test runs", "text")
+    source: str = q("assumed (docs/thesis.md) until a friction test runs", "text")
     enabled: bool = q(True, "bool")
     coulomb_pos_n: float = q(2.5, "newtons", ge=0)
     coulomb_neg_n: float = q(3.0, "newtons", ge=0)

@@ -28,7 +28,7 @@ class LoopConfig(Section):
 
 
 class SafetyConfig(Section):
-    """Latched safety limits (DESIGN §5)."""
+    """Latched safety limits (docs/loop.md, Safety)."""
 
     max_volts: float = q(10.0, "volts (DAQ range clamp)", gt=0)
     slew_v_per_s: float = q(4000.0, "V/s", gt=0)

@@ -13,14 +13,14 @@ from labd.config.rig import PlantParams
 class FrictionParams(Section):
     """Drive friction acting on the cart coordinate: Coulomb, breakaway (static) and Stribeck.
 
-    Defaults are assumed values (DESIGN §4), not measurements: replace them with a friction test.
+    Defaults are assumed values (docs/thesis.md), not measurements: replace them with a friction test.
     Viscous friction is the plant's A3. Sliding: F(v) = sign(v)[F_c + (F_s − F_c)exp(−(v/v_s)²)].
     Sticking (Karnopp): a resting cart stays put while the force needed to hold it — drive force plus
     the swinging pendulum's reaction — is inside (−static_neg_n, static_pos_n); a sliding cart sticks
     when its speed falls to ``stick_band_mps`` (or through zero) with that force below breakaway.
     """
 
-    source: str = q("assumed (DESIGN §4 simulation study)", "text")
+    source: str = q("assumed (docs/thesis.md friction study)", "text")
     enabled: bool = q(True, "bool")
     coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0)
     coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0)
