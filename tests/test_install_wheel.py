@@ -100,3 +100,10 @@ def test_a_wheel_install_runs_from_an_empty_directory(tmp_path: Path) -> None:
     unit = _run([labd, "install-service", "--dry-run"], empty).stdout
     assert "ExecStart=" in unit
     assert sorted(p.name for p in empty.iterdir()) == ["runs"]  # nothing else written where it ran
+
+
+def test_the_writer_process_gets_no_source_tree_on_its_path_when_labd_is_installed() -> None:
+    from logs.writer import _child_env
+
+    env = _child_env()
+    assert env.get("PYTHONPATH") == os.environ.get("PYTHONPATH")  # labd is installed here (editable)
