@@ -63,7 +63,9 @@ def test_the_shipped_configs_live_in_one_place() -> None:
 def test_a_wheel_install_runs_from_an_empty_directory(tmp_path: Path) -> None:
     src = _copy_source(tmp_path / "src")
     dist = tmp_path / "dist"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(dist), str(src)], tmp_path)
+    # the build backend of this venv (the dev extras have it): no index needed, and no isolated env to set up
+    build = ["wheel", "--no-deps", "--no-build-isolation", "--quiet", "-w", str(dist), str(src)]
+    _run([sys.executable, "-m", "pip", *build], tmp_path)
     (wheel,) = dist.glob("labd-*.whl")
     with zipfile.ZipFile(wheel) as zf:
         names = set(zf.namelist())
