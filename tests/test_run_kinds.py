@@ -12,7 +12,7 @@ import pytest
 from labd.config import load_config
 from labd.errors import ConfigError
 from labd.loopproc import messages as msg
-from labd.runkinds import RunContext, RunRequestBase, load_run_kinds, register_run_kind, run_kind
+from labd.runkinds import RunContext, RunRequestBase, load_run_kinds, register_run_kind, registry, run_kind
 from labd.runs import RunSpec, resolve_run
 
 
@@ -71,3 +71,27 @@ def test_messages_are_frozen_records() -> None:
     refused = pickle.loads(pickle.dumps(msg.Refused("run-1", ConfigError("rate_hz: too fast"))))
     assert refused.run_id == "run-1" and isinstance(refused.error, ConfigError)
     assert str(refused.error) == "rate_hz: too fast"
+
+
+def test_a_kind_registered_only_in_the_owner_reaches_the_loop_process_with_its_loop_facts() -> None:
+    import subprocess
+    import sys
+
+    class SweepRequest(RunRequestBase):
+        kind: Literal["owner_only_sweep"]
+
+    def to_spec(request: SweepRequest, ctx: RunContext) -> RunSpec:
+        return RunSpec(kind="owner_only_sweep")
+
+    kind = register_run_kind(SweepRequest, to_spec, open_loop=True, balancing=False, description="a sweep")
+    try:
+        data = pickle.dumps(kind)
+    finally:
+        registry._KINDS.pop("owner_only_sweep")  # the other tests' daemons see the shipped kinds only
+    # a fresh interpreter (as the spawned loop process is) never saw this registration
+    code = (
+        "import pickle, sys; k = pickle.loads(sys.stdin.buffer.read()); "
+        "print(k.name, k.open_loop, k.balancing, k.description)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], input=data, capture_output=True, check=True)
+    assert out.stdout.decode().split() == ["owner_only_sweep", "True", "False", "a", "sweep"]

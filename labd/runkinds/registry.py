@@ -111,8 +111,9 @@ class RunKind(Generic[M]):
     description: str = ""
 
     def __reduce__(self) -> tuple[Any, ...]:
-        # by name: a resolved run crosses to the loop process without its request model and functions
-        return (run_kind, (self.name,))
+        # a resolved run crosses to the loop process with what the loop needs of its kind, not the
+        # request model and functions (which may live in a module that process never imports)
+        return (_revive, (self.name, self.open_loop, self.balancing, self.description))
 
 
 _KINDS: dict[str, RunKind[Any]] = {}
@@ -164,6 +165,18 @@ def run_kind(name: str) -> RunKind[Any]:
         return kinds[name]
     except KeyError:
         raise ConfigError(f"unknown run kind {name!r}; known: {', '.join(sorted(kinds))}") from None
+
+
+def _revive(name: str, open_loop: bool, balancing: bool, description: str) -> RunKind[Any]:
+    """The registered kind of that name, or (registered only where the run was resolved) its loop facts."""
+    known = load_run_kinds().get(name)
+    if known is not None and (known.open_loop, known.balancing) == (open_loop, balancing):
+        return known
+    return RunKind(name, open_loop, balancing, RunRequestBase, _not_here, None, description)
+
+
+def _not_here(request: RunRequestBase, ctx: RunContext) -> RunSpec:
+    raise ConfigError("this run kind was registered in another process: submit its requests there")
 
 
 def _set_dotted(raw: dict[str, Any], key: str, value: Any) -> None:
