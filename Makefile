@@ -20,6 +20,7 @@ run: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 # Debian's chromium for the dashboard's browser test: installed when missing and this user can (root and
 # apt-get); quiet and idempotent. Without it the browser test is skipped and says why.

@@ -2,7 +2,7 @@
 
 Comparison: DLA (robust default, with and without anti-stiction), the thesis-exact DLA, the appendix's
 linear feedback and LQR, at 400 Hz and 5 kHz, 60 s of the lab trajectory, friction on, observer and
-encoder quantisation in the loop (``controllers.closed_loop.simulate``). Compute time: median and p99
+encoder quantisation in the loop (``labd.simulate.simulate``). Compute time: median and p99
 of one call, measured in a tight loop with ``time.perf_counter_ns`` (noisy on a shared machine).
 """
 
@@ -67,7 +67,7 @@ OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
 
 
 def friction_study(cfg: LabConfig) -> list[Row]:
-    """Seven encoder zero offsets, 60 s at 400 Hz each: median/max RMS and failures (DESIGN §4)."""
+    """Seven encoder zero offsets, 60 s at 400 Hz each: median/max RMS and failures (docs/thesis.md)."""
     rows = []
     cases = [
         ("DLA robust, poles −30…−36", "dla", [FAST_POLES]),

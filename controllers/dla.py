@@ -21,7 +21,7 @@ Each :meth:`DlaLaw.step`:
 
 1. P = K_D M⁻¹ (2.8);
 2. the first matching equation (2.19) `P X + XᵀPᵀ = −β(K_D − K_Df)`, X = −C̄_D + [F_1m; 0], solved for
-   F_1m and the unactuated block of C̄_D (the choice that reproduces the appendix, docs/controllers.md):
+   F_1m and the unactuated block of C̄_D (the choice that reproduces the appendix, docs/thesis.md):
    n(n+1)/2 equations in m·n + (n−m)(n−m+1)/2 unknowns, exactly determined for m = 1 and solved in
    the minimum-norm sense for m ≥ 2 (the residual is reported);
 3. K̇_D = P(C − C̄_D) + (C − C̄_D)ᵀPᵀ + β(K_D − K_Df) (2.20, with C'_D = −C̄_D);

@@ -7,7 +7,7 @@ inputs give bit-identical records (``labd replay --rerun`` relies on it).
 
 Per tick the loop calls ``observe(counts, prev_applied)`` and then ``control(t_s) -> commands``. The
 observer is driven by the previous tick's applied commands minus the previous tick's feed-forward (the
-frictionless model must not see the friction compensation: docs/controllers.md); the commands are the
+frictionless model must not see the friction compensation: docs/thesis.md); the commands are the
 law plus the feed-forward, unclamped (the loop clamps). Any singularity, non-finite value or runaway
 raises ControllerFault. Parts are built by the application from the config (``labd.assembly``).
 """

@@ -9,12 +9,12 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from api_support import LiveServer, lab_config, read_sse, start_server, wait_run_finished
-from cart_schema import TICK_FIELDS
+from cart_schema import CART_SCHEMA, TICK_FIELDS
 
 from labd.config import load_config
 from labd.dashboard.scope import live_fields
 from logs.reader import open_log
-from logs.replay import rerun
+from labd.replay import rerun
 from logs.ring import TickRing
 
 
@@ -23,7 +23,7 @@ def _tick(k: int) -> list[float | int]:
 
 
 def test_ring_reads_do_not_consume_and_never_return_overwritten_ticks() -> None:
-    with TickRing.create(64) as ring:
+    with TickRing.create(64, CART_SCHEMA) as ring:
         assert len(ring.latest(5)) == 0 and ring.since(0, 10)[1] == 0
         for k in range(40):
             ring.push(_tick(k))

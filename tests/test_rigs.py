@@ -13,10 +13,10 @@ import pytest
 from labd.assembly import rig_model, schema_for
 from labd.config import config_dir, load_config
 from labd.errors import ConfigError
-from labd.rig import run_in_process
+from labd.loopproc import run_in_process
 from labd.runs import RunSpec, RunState
 from logs.reader import open_log
-from logs.replay import rerun
+from labd.replay import rerun
 from rigs.base import Axis, AxisKind, Input, check_rig
 from rigs.cart import IdealCartRig, LabCartRig
 from rigs.registry import available_rigs, rig_class

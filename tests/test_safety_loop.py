@@ -1,4 +1,4 @@
-"""Every in-loop safety check latches a fault and writes 0 V in the same tick (DESIGN §5).
+"""Every in-loop safety check latches a fault and writes 0 V in the same tick (docs/loop.md, Safety).
 
 Runs are real: the simulator (or a small Backend subclass of it that really produces bad data) in
 the real loop, logging through the real ring and writer; the log is read back.
@@ -18,7 +18,7 @@ from hw.sim import SimBackend
 from labd.config import LabConfig, load_config
 from labd.errors import ControllerFault
 from labd.loop import Ctl, LoopControl, execute_run
-from labd.rig import open_run_log, run_in_process
+from labd.loopproc import open_run_log, run_in_process
 from labd.runs import RunSpec, RunState, VoltageProfile, resolve_run
 from labd.safety import FaultCode, SafetyMonitor
 from logs.reader import open_log
@@ -118,7 +118,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
     run = resolve_run(cfg, RunSpec(duration_s=2.0, realtime=False, out=tmp_path / "run.mcap"))
     bk = SimBackend(run.config)
     ring, writer = open_run_log(run, backend_name="sim")
-    from labd.rig import _ActiveRun, _close_run_log
+    from labd.loopproc import ActiveRun, close_run_log
 
     try:
         outcome = execute_run(
@@ -127,7 +127,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
         applied_after = bk.applied_volts
     finally:
         bk.close()
-    result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
+    result = close_run_log(ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
     log = open_log(result.log_path)
     return result, log.ticks(), log.events(), applied_after
 
@@ -332,7 +332,7 @@ def _cart_monitor(cfg: LabConfig, *, balancing: bool) -> SafetyMonitor:
 
 @pytest.mark.realtime
 def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: Path) -> None:
-    from labd.rig import _ActiveRun, _close_run_log
+    from labd.loopproc import ActiveRun, close_run_log
     from logs.recover import recover_log
 
     cfg = load_config(overrides=[*FAST, "loop.ring_seconds=1.0"])
@@ -356,7 +356,7 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
     assert ring.produced < ring.consumed + ring.capacity and outcome.ticks == ring.produced
     written_by_writer = ring.consumed
     assert applied_after == 0.0
-    result = _close_run_log(_ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
+    result = close_run_log(ActiveRun(run, ring, writer), dict(outcome.summary), outcome.state)
     assert result.summary["ticks_logged"] is None and "log_error" in result.summary
     recovered = recover_log(tmp_path / "w.mcap", tmp_path / "w-recovered.mcap")
     ticks = open_log(tmp_path / "w-recovered.mcap").ticks()

@@ -2,7 +2,7 @@
 
 Plots are drawn once per run from its MCAP log (``logs.plots.write_run_plots``) into
 ``<log.dir>/plots/<run_id>/``. A replay puts the log back through the observer and the law with
-``section.key=value`` changes (``labd replay --rerun --set …``, ``logs.replay.rerun``) and draws the
+``section.key=value`` changes (``labd replay --rerun --set …``, ``labd.replay.rerun``) and draws the
 difference plot: the logged command against the recomputed one, and their difference. Both run in a
 worker thread, one at a time (matplotlib's pyplot is not thread-safe), and a replay is cut off after
 :data:`REPLAY_LIMIT_S`.
@@ -59,7 +59,7 @@ def run_plots(log_path: Path, out_dir: Path) -> list[Path]:
             write_run_plots(log_path, out_dir)
             done.touch()
     own = sorted(p for p in out_dir.glob("*.png") if not p.name.startswith("replay-"))
-    fit_dir = log_path.with_name(f"{log_path.stem}-plots")  # sysid.api_kind writes its fit plots there
+    fit_dir = log_path.with_name(f"{log_path.stem}-plots")  # the sysid run kinds write their fit plots there
     fits = sorted(fit_dir.glob("*.png")) if fit_dir.is_dir() else []
     return own + fits
 
@@ -92,7 +92,7 @@ def override_items(changes: Mapping[str, Any]) -> list[str]:
 def replay(log_path: Path, changes: Mapping[str, Any], out_dir: Path) -> dict[str, Any]:
     """Rerun the log with ``changes``; the rerun's figures and the difference plot's path."""
     from logs.reader import open_log
-    from logs.replay import logged_config, rerun
+    from labd.replay import logged_config, rerun
 
     items = override_items(changes)
     if not _replay_lock.acquire(blocking=False):

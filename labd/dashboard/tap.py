@@ -15,7 +15,7 @@ import numpy as np
 from labd.errors import LogError
 from logs.ring import TickRing
 
-#: where the active run's ring is: () -> (run id, ring name) or None (``RigProcess.active_ring``)
+#: where the active run's ring is: () -> (run id, ring name) or None (``LoopProcess.active_ring``)
 RingSource = Callable[[], "tuple[str, str] | None"]
 
 

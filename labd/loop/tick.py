@@ -7,7 +7,7 @@ sample → :meth:`ControlPipeline.observe` (counts → x, θ → observer) → d
 log ring. Every exit path — the end of the run, a fault, a stop request, an exception, SIGTERM or
 SIGINT — leaves 0 V written (``try/finally`` around the ticks, then ``backend.disarm()``).
 
-:func:`execute_run` runs one resolved run in the calling process; :mod:`labd.rig` calls it inside the
+:func:`execute_run` runs one resolved run in the calling process; :mod:`labd.loopproc` calls it inside the
 rig's own process, ``labd run trajectory --fast`` may call it in the command's own process."""
 
 from __future__ import annotations
