@@ -313,21 +313,18 @@ class DlaLaw:
                 basis[col, i, j] -= 1.0
                 if i != j:
                     basis[col, j, i] -= 1.0
-        self._basis = basis
+        self._eq_rows = np.array([i for i, _ in self._eqs], dtype=np.intp)
+        self._eq_cols = np.array([j for _, j in self._eqs], dtype=np.intp)
         # sym(P X_k) is linear in P: the (2.19) matrix is one product with vec(P) per tick
         n_eq, n_unk = len(self._eqs), len(unknowns)
         lin = np.zeros((n_eq, n_unk, n * n))
         for col in range(n_unk):
-            for r_i, (i, j) in enumerate(self._eqs):
-                for l_ in range(n * n):
-                    pe = np.zeros(n * n)
-                    pe[l_] = 1.0
-                    pm = pe.reshape(n, n)
-                    lin[r_i, col, l_] = (pm @ basis[col] + basis[col].T @ pm.T)[i, j]
+            for k, unit in enumerate(np.eye(n * n)):
+                pm = unit.reshape(n, n)
+                sym = pm @ basis[col] + basis[col].T @ pm.T
+                lin[:, col, k] = sym[self._eq_rows, self._eq_cols]
         self._lin = lin.reshape(n_eq * n_unk, n * n)
         self._shape_a = (n_eq, n_unk)
-        self._eq_rows = np.array([i for i, _ in self._eqs], dtype=np.intp)
-        self._eq_cols = np.array([j for _, j in self._eqs], dtype=np.intp)
         self._n_f = m * n
         self._c_rows = np.array([i for kind, i, _ in unknowns if kind == "c"], dtype=np.intp)
         self._c_cols = np.array([j for kind, _, j in unknowns if kind == "c"], dtype=np.intp)
