@@ -303,7 +303,9 @@ class RigModel(ABC):
     def plots(self) -> list[PlotSpec]:
         """The overview plot's panels (default: each axis against its desired history, and the inputs)."""
         out = [PlotSpec(ax.label, (ax.position_field, ax.desired_fields[0]), ax.unit) for ax in self.axes]
-        out.append(PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit))
+        out.append(
+            PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit)
+        )
         return out
 
     @property
