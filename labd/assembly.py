@@ -58,9 +58,11 @@ def build_pipeline(
     rig = rig_model(config)
     period_s = 1.0 / config.loop.rate_hz
     kind = controller if controller is not None else config.controller.kind
-    law = rig.build_law(kind, config.controller, period_s)
+    trajectory = rig.trajectory(
+        config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
+    )
+    law = rig.build_law(kind, config.controller, period_s, trajectory)
     observer = rig.build_observer(config.observer.poles, period_s)
-    trajectory = rig.trajectory(config.trajectory, config.rig.limits, config.safety.max_volts, base_dir)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(

@@ -158,6 +158,10 @@ class RigLimits:
     inputs: dict[str, float] = field(default_factory=dict)  # |u| bound per input name, input units
 
 
+class NoLimits(Section):
+    """``[rig.limits]`` of a rig whose limits live in its plant block: nothing to set here."""
+
+
 class RigModel(ABC):
     """An n-DOF, m-input underactuated mechanical system (2.1) with everything labd needs to run it.
 
@@ -190,7 +194,7 @@ class RigModel(ABC):
     #: (grid offsets, noise) are generated from the axes and sensors unless the rig gives its own
     plant_model: ClassVar[type[Section]]
     sensors_model: ClassVar[type[Section]]
-    limits_model: ClassVar[type[Section]]
+    limits_model: ClassVar[type[Section]] = NoLimits
     sensors_key: ClassVar[str] = "sensors"
     initial_model: ClassVar[type[Section] | None] = None
     sim_sensors_model: ClassVar[type[Section] | None] = None
@@ -359,14 +363,20 @@ class RigModel(ABC):
             self.axis_index(name)  # a limit on an axis the rig does not have is an error
         return [AxisSafety(name, float(lim)) for name, lim in safety.limits.items()]
 
-    @abstractmethod
-    def limits(self, limits: Section, max_input: float) -> RigLimits:
-        """The per-axis and per-input limits from the rig's ``[rig.limits]`` and the input clamp."""
+    def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
+        """The per-axis and per-input limits (from ``[rig.limits]``, or the plant block, and the clamp)."""
+        return RigLimits()
 
     @abstractmethod
-    def trajectory(self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None) -> Any:
+    def trajectory(
+        self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None, duration_s: float = 60.0
+    ) -> Any:
         """The configured desired history of the specified axes (a ``controllers.pipeline.AxesTrajectory``),
         refused with a TrajectoryError naming the limit when the rig cannot follow it."""
+
+    def initial_desired(self, trajectory: Any) -> tuple[list[float] | None, list[float] | None]:
+        """(q_d, q̇_d) of the unspecified axes at t = 0 (default: 0, at rest)."""
+        return None, None
 
     def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
         """The state observer (a ``controllers.pipeline.Observer``): Luenberger on :meth:`linearized`."""
@@ -375,11 +385,39 @@ class RigModel(ABC):
         a, b = self.linearized()
         return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
 
-    def build_law(self, kind: str, controller: Any, period_s: float) -> Any:
-        """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block."""
+    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
+        """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
+
+        ``dla`` is the generic law (controllers.dla) with the eigenvalue-band K_D guard; the desired
+        history of the unspecified axes starts at :meth:`initial_desired`.
+        """
+        from controllers.base import ControlLayout
         from controllers.linear import LqrStateFeedback, StateFeedback
         from labd.errors import ConfigError
 
+        if kind == "dla":
+            from controllers.dla import DlaLaw
+            from controllers.dla_controller import DlaController
+
+            d = controller.dla
+            q0, dq0 = self.initial_desired(trajectory)
+            law = DlaLaw(
+                self,
+                kdf=d.kdf,
+                lam=d.lambda_,
+                gamma=d.gamma,
+                alpha1=d.alpha1,
+                beta=d.beta,
+                integrator=d.integrator,
+                variant=d.variant,
+                kd_guard="band",
+                kd_fault_ratio=d.kd_fault_ratio,
+                singularity_margin=d.singularity_margin,
+                bound_theta=d.bound_theta,
+                initial_q_d=q0,
+                initial_dq_d=dq0,
+            )
+            return DlaController(law, ControlLayout(self.n, self.m))
         if kind == "linear":
             return StateFeedback(np.asarray([controller.linear.gains]), self.specified_indices)
         if kind == "lqr":

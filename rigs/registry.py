@@ -18,6 +18,8 @@ ENTRY_POINT_GROUP = "labd.rigs"
 BUILTIN_RIGS: dict[str, str] = {
     "lab-cart": "rigs.cart:LabCartRig",
     "ideal-cart": "rigs.cart:IdealCartRig",
+    "ball-beam": "rigs.ball_beam:BallBeamRig",
+    "rolling-wheel": "rigs.rolling_wheel:RollingWheelRig",
 }
 
 

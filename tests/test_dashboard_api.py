@@ -13,8 +13,8 @@ from cart_schema import CART_SCHEMA, TICK_FIELDS
 
 from labd.config import load_config
 from labd.dashboard.scope import live_fields
-from logs.reader import open_log
 from labd.replay import rerun
+from logs.reader import open_log
 from logs.ring import TickRing
 
 

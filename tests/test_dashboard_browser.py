@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from dashboard_support import CHROMIUM_ARGS, Served, chromium_path, labd_serve
 
-from logs.reader import open_log
 from labd.replay import rerun
+from logs.reader import open_log
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 

@@ -14,9 +14,9 @@ from labd.assembly import rig_model, schema_for
 from labd.config import config_dir, load_config
 from labd.errors import ConfigError
 from labd.loopproc import run_in_process
+from labd.replay import rerun
 from labd.runs import RunSpec, RunState
 from logs.reader import open_log
-from labd.replay import rerun
 from rigs.base import Axis, AxisKind, Input, check_rig
 from rigs.cart import IdealCartRig, LabCartRig
 from rigs.registry import available_rigs, rig_class

@@ -35,7 +35,10 @@ def register(sub: Any) -> None:
     )
     add_config_args(traj)
     traj.add_argument("--backend", metavar="NAME", help="hardware backend (default: the config's)")
-    traj.add_argument("--controller", choices=("dla", "linear", "lqr"), help="control law")
+    traj.add_argument(
+        "--controller", choices=("dla", "linear", "lqr", "feedforward"),
+        help="control law (feedforward: the rolling wheel's inverse-dynamics torques, no feedback)",
+    )
     traj.add_argument("--no-antistiction", action="store_true", help="switch the friction feed-forward off")
     traj.add_argument("--duration", type=float, metavar="S", help="run length, s (default: loop.duration_s)")
     traj.add_argument("--rate", type=float, metavar="HZ", help="tick rate, Hz (default: loop.rate_hz)")
@@ -198,7 +201,9 @@ SUMMARY_ROWS: tuple[tuple[str, str], ...] = (
     ("duration_s", "duration (s)"),
     ("pacing", "pacing"),
     ("rms_tracking_error_m", "RMS tracking error (m)"),
-    ("max_abs_tracking_error_m", "max |x − x_d| (m)"),
+    ("max_abs_tracking_error_m", "max tracking error (m)"),
+    ("rms_tracking_error_rad", "RMS tracking error (rad)"),
+    ("max_abs_tracking_error_rad", "max tracking error (rad)"),
     ("max_abs_pendulum_rad", "max |θ| (rad)"),
     ("max_abs_volts", "max |V| applied"),
     ("late_ticks", "late ticks (> ½ period)"),

@@ -14,7 +14,7 @@ class DlaParams(Section):
 
     source: str = q("thesis Table 5.2 and appendix", "text")
     kdf: list[list[float]] = q([[40.0, -50.0], [-50.0, 75.0]], "K_Df, symmetric positive definite")
-    gamma: float = q(0.5, "1/s: K̄_D = γM (2.25); the appendix calls it alpha", gt=0)
+    gamma: float = q(0.5, "1/s: K̄_D = γM (2.25); the appendix calls it alpha", ge=0)
     alpha1: float = q(1.0, "α₁ of (2.23)", ge=0)
     lambda_: list[float] = Field(
         [0.85, 1.7],

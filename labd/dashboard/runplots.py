@@ -91,8 +91,8 @@ def override_items(changes: Mapping[str, Any]) -> list[str]:
 
 def replay(log_path: Path, changes: Mapping[str, Any], out_dir: Path) -> dict[str, Any]:
     """Rerun the log with ``changes``; the rerun's figures and the difference plot's path."""
-    from logs.reader import open_log
     from labd.replay import logged_config, rerun
+    from logs.reader import open_log
 
     items = override_items(changes)
     if not _replay_lock.acquire(blocking=False):

@@ -523,9 +523,15 @@ class _RunLoop:
             "planned_duration_s": run.duration_s,
             "pacing": self.pacing.value,
             "tracking_axes": list(rig.tracking_axes),
-            "rms_tracking_error_m": math.sqrt(self.sum_sq_err / n_err) if closed and n_err else None,
-            "max_abs_tracking_error_m": self.max_abs_err if closed and n else None,
         }
+        # the tracking error in the tracked axes' unit: metres for the carts and the ball, radians for
+        # angles (the cart's keys stay; they are None for a rig that tracks angles)
+        linear = all(rig.axes[rig.axis_index(a)].kind.units[0] == "m" for a in rig.tracking_axes)
+        unit = "m" if linear else "rad"
+        out[f"rms_tracking_error_{unit}"] = math.sqrt(self.sum_sq_err / n_err) if closed and n_err else None
+        out[f"max_abs_tracking_error_{unit}"] = self.max_abs_err if closed and n else None
+        if not linear:
+            out["rms_tracking_error_m"] = out["max_abs_tracking_error_m"] = None
         out.update(rig.summary_maxima(self.max_abs_q if n else None, self.max_abs_cmd))
         out.update(
             {

@@ -16,10 +16,11 @@ from the lower (r) row of (2.2), solved for θ̈_d (M[r, θ] = −7/5 m R_o ≠ 
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from hw.encoders import SensorScale
 from labd.config._base import Section, q
 from rigs.base import (
     Axis,
@@ -81,7 +82,7 @@ class BallBeamRig(RigModel):
     desired_mode = "acceleration"
     trajectories = ("ball-cosine",)
     plant_model: ClassVar[type[Section]] = BallBeamPlant
-    sensor_model: ClassVar[type[Section]] = BallBeamSensors
+    sensors_model: ClassVar[type[Section]] = BallBeamSensors
 
     def __init__(self, plant: BallBeamPlant | None = None) -> None:
         p = plant if plant is not None else BallBeamPlant()
@@ -162,7 +163,26 @@ class BallBeamRig(RigModel):
         return np.array([val])
 
     # --- description -------------------------------------------------------------------------------
-    def limits(self) -> RigLimits:
+    def sensor_scales(self, sensors: Section) -> list[SensorScale]:
+        """The beam's encoder, and the ball's 12-bit analog channel (codes clip at the beam's ends)."""
+        assert isinstance(sensors, BallBeamSensors)
+        return [
+            SensorScale(sensors.beam_counts_per_rev / (2.0 * math.pi), sensors.beam_zero_counts),
+            SensorScale(sensors.ball_counts_per_m, sensors.ball_zero_counts, full_scale_counts=4095),
+        ]
+
+    def trajectory(
+        self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None, duration_s: float = 60.0
+    ) -> Any:
+        """(3.4) from ``[trajectory]``: r_d = amplitude_m (1 − cos ω t) + offset_m; refused off the beam."""
+        from controllers.trajectory import SingleAxis
+        from rigs.ball_beam.trajectory import BallCosineTrajectory, validate_ball_trajectory
+
+        traj = BallCosineTrajectory(cfg.amplitude_m, cfg.omega_radps, cfg.offset_m)
+        validate_ball_trajectory(traj, self.p)
+        return SingleAxis(traj)
+
+    def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         p = self.p
         return RigLimits(
             axes={

@@ -181,7 +181,7 @@ class LabCartRig(RigModel):
     def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
         return LuenbergerObserver(self.model, poles, period_s)
 
-    def build_law(self, kind: str, controller: Any, period_s: float) -> Any:
+    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
         """The cart's fast laws: closed-form DLA, the appendix's linear feedback, LQR (tested equal to
         the generic ones)."""
         if kind == "dla":
@@ -190,9 +190,11 @@ class LabCartRig(RigModel):
             return LinearFeedback(controller.linear.gains)
         if kind == "lqr":
             return LqrFeedback(self.model, controller.lqr.q_diag, controller.lqr.r, period_s)
-        return super().build_law(kind, controller, period_s)
+        return super().build_law(kind, controller, period_s, trajectory)
 
-    def trajectory(self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None) -> Any:
+    def trajectory(
+        self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None, duration_s: float = 60.0
+    ) -> Any:
         assert isinstance(limits, LimitParams)
         traj = trajectory_from_config(cfg, base_dir)
         validate_trajectory(traj, limits)
@@ -212,8 +214,8 @@ class LabCartRig(RigModel):
             f"max_abs_{self.inputs[0].name}": max_abs_u[0],
         }
 
-    def limits(self, limits: Section, max_input: float) -> RigLimits:
-        assert isinstance(limits, LimitParams)
+    def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
+        assert isinstance(limits, LimitParams) and max_input is not None
         return RigLimits(
             axes={"x": AxisLimit(limits.travel_m, limits.max_velocity_mps, limits.max_acceleration_mps2)},
             inputs={self.inputs[0].name: max_input},

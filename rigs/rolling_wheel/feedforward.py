@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import numpy as np
+
+from controllers.base import Controller, Desired
+from labd.errors import ConfigError
 from rigs.base import FloatArray
 from rigs.rolling_wheel.model import RollingWheelRig
 from rigs.rolling_wheel.path import FigureEightPath
@@ -32,3 +38,26 @@ class WheelFeedForward:
             + (rig.coriolis_matrix(q, dq) + rig.damping_matrix()) @ dq
             + rig.gravity_vector(q)
         )
+
+
+class FeedForwardController(Controller):
+    """The feed-forward as a control law: the path's torques at the desired state, whatever the wheel does."""
+
+    name = "feedforward"
+
+    def __init__(self, rig: RollingWheelRig, path: FigureEightPath) -> None:
+        if rig.desired_mode != "none":
+            raise ConfigError(
+                "controller.kind: 'feedforward' needs θ_d from inverse dynamics "
+                '(rig.plant.theta_desired = "inverse-dynamics"), not from the law'
+            )
+        self.ff = WheelFeedForward(rig, path)
+
+    def reset(self) -> None:
+        """No state: the torques follow from the desired history alone."""
+
+    def update(
+        self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
+    ) -> list[float]:
+        tau = self.ff.inverse_dynamics(np.asarray(desired[0]), np.asarray(desired[1]), np.asarray(desired[2]))
+        return [float(tau[0]), float(tau[1])]

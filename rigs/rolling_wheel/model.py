@@ -33,6 +33,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from hw.encoders import SensorScale
 from labd.config._base import Section, q
 from rigs.base import (
     Axis,
@@ -107,7 +108,8 @@ class RollingWheelRig(RigModel):
     desired_mode: ClassVar[Literal["acceleration", "velocity", "none"]] = "none"
     trajectories = ("figure-eight",)
     plant_model: ClassVar[type[Section]] = RollingWheelPlant
-    sensor_model: ClassVar[type[Section]] = RollingWheelSensors
+    sensors_model: ClassVar[type[Section]] = RollingWheelSensors
+    controllers = ("dla", "feedforward", "linear", "lqr")
 
     def __new__(cls, plant: RollingWheelPlant | None = None) -> Any:
         # the config's theta_desired picks the scheme (see the module docstring)
@@ -207,7 +209,54 @@ class RollingWheelRig(RigModel):
         return np.array([-self.lower_row(q, dq, q_d, dq_d, ddq_d, lam, gamma)])
 
     # --- description -------------------------------------------------------------------------------
-    def limits(self) -> RigLimits:
+    def sensor_scales(self, sensors: Section) -> list[SensorScale]:
+        assert isinstance(sensors, RollingWheelSensors)
+        k = sensors.counts_per_rev / (2.0 * math.pi)
+        return [
+            SensorScale(k, sensors.psi_zero_counts),
+            SensorScale(k, sensors.theta_zero_counts),
+            SensorScale(k, sensors.phi_zero_counts),
+        ]
+
+    def trajectory(
+        self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None, duration_s: float = 60.0
+    ) -> Any:
+        """The figure eight (4.6)–(4.7) of ``[trajectory]`` (radius_m, omega_radps) over the run's length,
+        refused where it tilts or spins the wheel beyond its limits."""
+        from labd.errors import TrajectoryError
+        from rigs.rolling_wheel.path import FigureEightPath
+
+        path = FigureEightPath(cfg.radius_m, cfg.omega_radps, self.p.wheel_radius_m, duration_s + 0.5)
+        pk = path.peaks()
+        p = self.p
+        if pk.position_m > p.max_tilt_rad:
+            raise TrajectoryError(
+                f"trajectory {path.description} tilts the wheel to |θ_d| = {pk.position_m:.4g} rad, beyond "
+                f"max_tilt_rad {p.max_tilt_rad:g} rad (it falls over)"
+            )
+        if pk.velocity_mps > p.max_rolling_rate_radps:
+            raise TrajectoryError(
+                f"trajectory {path.description} needs |ψ̇_d| = {pk.velocity_mps:.4g} rad/s, above "
+                f"max_rolling_rate_radps {p.max_rolling_rate_radps:g} rad/s"
+            )
+        return WheelPath(path, self.specified_indices)
+
+    def initial_desired(self, trajectory: Any) -> tuple[list[float] | None, list[float] | None]:
+        """Scheme 2 starts θ_d on the path (θ_d(0), θ̇_d(0)); scheme 1 has no unspecified axis."""
+        if self.desired_mode != "velocity" or trajectory is None:
+            return None, None
+        q_d0, dq_d0, _ = trajectory.path.sample(0.0)
+        return [float(q_d0[1])], [float(dq_d0[1])]
+
+    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
+        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback."""
+        if kind == "feedforward":
+            from rigs.rolling_wheel.feedforward import FeedForwardController
+
+            return FeedForwardController(self, trajectory.path)
+        return super().build_law(kind, controller, period_s, trajectory)
+
+    def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         p = self.p
         return RigLimits(
             axes={
@@ -230,6 +279,20 @@ class RollingWheelRig(RigModel):
             Parameter("max rolling rate", p.max_rolling_rate_radps, "rad/s", src),
             Parameter("max torque", p.max_torque_nm, "N·m", src),
         ]
+
+
+class WheelPath:
+    """The figure eight as the pipeline's desired history of the rig's specified axes."""
+
+    def __init__(self, path: Any, specified: tuple[int, ...]) -> None:
+        self.path = path
+        self.specified = list(specified)
+        self.description = path.description
+
+    def sample(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        q, dq, ddq = self.path.sample(t_s)
+        s = self.specified
+        return q[s].tolist(), dq[s].tolist(), ddq[s].tolist()
 
 
 class RollingWheelThetaLawRig(RollingWheelRig):

@@ -1,0 +1,106 @@
+"""The ball and beam (Chapter 3) and the rolling wheel (Chapter 4) through the product: configs, the loop,
+the simulator, MCAP logs, replay — and what the thesis reports, from the runs' own logs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labd.config import config_dir, load_config
+from labd.errors import ConfigError, TrajectoryError
+from labd.loopproc import run_in_process
+from labd.replay import rerun
+from labd.runs import RunSpec, RunState
+from logs.reader import open_log
+
+BALL = config_dir() / "ball-beam.toml"
+WHEEL = config_dir() / "rolling-wheel.toml"
+PUSH = 'sim.disturbances=[{axis="psi", start_s=1.0, end_s=1.5, value=1.0}]'
+
+
+def _run(tmp_path: Path, cfg_path: Path, name: str, *overrides: str, **spec: object) -> np.ndarray:
+    cfg = load_config(cfg_path, overrides=list(overrides))
+    result = run_in_process(cfg, RunSpec(realtime=False, out=tmp_path / f"{name}.mcap", **spec))  # type: ignore[arg-type]
+    assert result.state is RunState.DONE, result.summary.get("faults")
+    return open_log(tmp_path / f"{name}.mcap").ticks()
+
+
+@pytest.mark.slow
+def test_ball_and_beam_reproduces_table_3_4_from_its_own_log(tmp_path: Path) -> None:
+    ticks = _run(tmp_path, BALL, "ball")
+    assert len(ticks) == 60000 and ticks.dtype.names is not None and "torque_nm_applied" in ticks.dtype.names
+    i = int(np.argmax(ticks["bound_delta"]))
+    assert ticks["bound_delta"][i] == pytest.approx(0.3917, rel=5e-3)
+    assert 0.005 < ticks["t_ns"][i] * 1e-9 < 0.05  # δ peaks just after the start
+    assert ticks["bound_c1"][0] == pytest.approx(3.9618, rel=5e-3)
+    assert ticks["bound_c2"][i] == pytest.approx(607.0432, rel=1e-3)
+    assert ticks["bound_c3"].min() == pytest.approx(4.1617, rel=0.01)
+    err = ticks["r_m"] - ticks["r_d_m"]
+    assert float(np.sqrt(np.mean(err**2))) < 1e-4  # the ball tracks to under 0.1 mm RMS
+    assert np.max(np.abs(ticks["theta_rad"])) < 5e-3  # the beam stays within a few mrad
+    assert rerun(open_log(tmp_path / "ball.mcap")).exact
+
+
+def test_ball_and_beam_with_its_sensors_and_the_observer(tmp_path: Path) -> None:
+    """The encoder and the 12-bit analog channel through the Luenberger observer, 20 s."""
+    ticks = _run(tmp_path, BALL, "ball-sensors", "sim.exact_states=false", duration_s=20.0)
+    err = ticks["r_m"] - ticks["r_d_m"]
+    assert float(np.sqrt(np.mean(err**2))) < 2e-3
+    assert np.all(ticks["ball_counts"] >= 0) and np.all(ticks["ball_counts"] <= 4095)
+    assert np.any(ticks["r_hat_m"] != ticks["r_m"])  # the observer, not the exact state
+
+
+def test_a_ball_path_off_the_beam_is_refused_naming_the_limit() -> None:
+    cfg = load_config(BALL, overrides=["trajectory.amplitude_m=0.3"])
+    from labd.assembly import build_pipeline
+
+    with pytest.raises(TrajectoryError, match=r"beyond the beam's half length 0\.5 m"):
+        build_pipeline(cfg)
+
+
+def test_the_can_daq_refuses_rigs_it_does_not_carry() -> None:
+    from hw.can.backend import check_rig_fits
+
+    with pytest.raises(ConfigError, match=r"backend 'can': rig ball-beam has sensors \['encoder', 'analog'\]"):
+        check_rig_fits("ball-beam")
+    check_rig_fits("lab-cart")
+
+
+def _orientation_error_rad(ticks: np.ndarray) -> float:
+    return float(
+        max(np.abs(ticks[f"{a}_rad"][-1] - ticks[f"{a}_d_rad"][-1]) for a in ("psi", "theta", "phi"))
+    )
+
+
+@pytest.mark.slow
+def test_the_rolling_wheel_rejects_a_push_the_feed_forward_cannot(tmp_path: Path) -> None:
+    """Chapter 4: all three controllers track; with 1 N·m on ψ over 1.0–1.5 s the feed-forward leaves its
+    path for good while both DLA schemes bring the orientation back."""
+    scheme2 = 'rig.plant.theta_desired="law"'
+    runs = {
+        "feedforward": ("--", {"controller": "feedforward"}),
+        "dla": ("--", {"controller": "dla"}),
+        "dla-law": (scheme2, {"controller": "dla"}),
+    }
+    for name, (extra, spec) in runs.items():
+        overrides = [extra] if extra != "--" else []
+        calm = _run(tmp_path, WHEEL, f"{name}-calm", *overrides, **spec)
+        pushed = _run(tmp_path, WHEEL, f"{name}-push", *overrides, PUSH, **spec)
+        assert _orientation_error_rad(calm) < 0.02, name
+        if name == "feedforward":
+            assert _orientation_error_rad(pushed) > 1.0  # off the path for good
+        else:
+            assert _orientation_error_rad(pushed) < 0.02, name  # recovered
+            kd33 = pushed["kd33"]
+            assert kd33.max() > 5.0  # K_D moves far from K_Df (2) and stays positive definite
+    assert rerun(open_log(tmp_path / "dla-push.mcap")).exact
+
+
+def test_a_path_that_tilts_the_wheel_over_is_refused() -> None:
+    from labd.assembly import build_pipeline
+
+    cfg = load_config(WHEEL, overrides=["trajectory.omega_radps=1.5"])
+    with pytest.raises(TrajectoryError, match=r"max_tilt_rad 0\.5 rad \(it falls over\)|max_rolling_rate"):
+        build_pipeline(cfg)
