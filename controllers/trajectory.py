@@ -226,8 +226,11 @@ def trajectory_from_config(cfg: TrajectoryConfig, base_dir: Path | None = None) 
         return SmoothStepTrajectory(cfg.start_m, cfg.target_m, cfg.move_s, cfg.delay_s)
     if cfg.kind == "min_jerk":
         return MinimumJerkTrajectory(cfg.start_m, cfg.target_m, cfg.move_s, cfg.delay_s)
+    if cfg.points is not None:  # a table given as data (over the API: never a path a client chose)
+        table = np.asarray(cfg.points, dtype=float)
+        return TableTrajectory(table[:, 0], table[:, 1], description=f"table of {len(table)} points")
     if cfg.csv_path is None:
-        raise TrajectoryError("trajectory.kind = 'csv' needs trajectory.csv_path")
+        raise TrajectoryError("trajectory.kind = 'csv' needs trajectory.points or trajectory.csv_path")
     path = Path(cfg.csv_path)
     if not path.is_absolute() and base_dir is not None:
         path = base_dir / path

@@ -2,27 +2,38 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from labd.config._base import Section, q
+from labd.config._base import LARGE, MAX_RUN_S, Section, q
+
+# list entries carry their own bounds (finite, and far from overflow in the law's arithmetic)
+KdfEntry = Annotated[float, Field(ge=-1e6, le=1e6)]
+LambdaEntry = Annotated[float, Field(ge=-1e4, le=1e4)]
+PoleEntry = Annotated[float, Field(ge=-1e5, le=1e5)]
+GainEntry = Annotated[float, Field(ge=-LARGE, le=LARGE)]
+WeightEntry = Annotated[float, Field(ge=0, le=LARGE)]
+TableEntry = Annotated[float, Field(ge=-MAX_RUN_S, le=MAX_RUN_S)]  # t_s or x_m of a trajectory table
+
+#: rows a trajectory table may have (a 60 s run at 1 kHz is 60 000 ticks; a table is far coarser)
+MAX_TABLE_ROWS = 100_000
 
 
 class DlaParams(Section):
     """Direct Lyapunov Approach tracking law constants (Table 5.2 / appendix)."""
 
     source: str = q("thesis Table 5.2 and appendix", "text")
-    kdf: list[list[float]] = q([[40.0, -50.0], [-50.0, 75.0]], "K_Df, symmetric positive definite")
-    gamma: float = q(0.5, "1/s: K̄_D = γM (2.25); the appendix calls it alpha", gt=0)
-    alpha1: float = q(1.0, "α₁ of (2.23)", ge=0)
-    lambda_: list[float] = Field(
+    kdf: list[list[KdfEntry]] = q([[40.0, -50.0], [-50.0, 75.0]], "K_Df, symmetric positive definite")
+    gamma: float = q(0.5, "1/s: K̄_D = γM (2.25); the appendix calls it alpha", gt=0, le=1e4)
+    alpha1: float = q(1.0, "α₁ of (2.23)", ge=0, le=1e4)
+    lambda_: list[LambdaEntry] = Field(
         [0.85, 1.7],
         alias="lambda",
         description="1/s: diagonal of Λ (2.3)",
         json_schema_extra={"unit": "1/s"},
     )
-    beta: float = q(-100.0, "1/s: β of (2.19), negative", lt=0)
+    beta: float = q(-100.0, "1/s: β of (2.19), negative", lt=0, ge=-1e6)
     coriolis: Literal["physical", "appendix"] = q(
         "physical", "'physical' (5.26) or 'appendix' (extra C[1,1] = m_p l² θ̇/3, DESIGN §3)"
     )
@@ -34,10 +45,10 @@ class DlaParams(Section):
         "'robust': K_D − K_Df scaled radially into a box plus a det guard (DESIGN §4, docs/controllers.md);"
         " 'thesis': (2.20) as printed",
     )
-    kd_box_ratio: float = q(0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0)
+    kd_box_ratio: float = q(0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0, le=10)
     kd_min_det_ratio: float = q(0.5, "det(K_D) kept ≥ this × det(K_Df) (robust variant guard)", gt=0, lt=1)
     kd_fault_ratio: float = q(
-        1.0, "fault when an entry of K_D deviates from K_Df by more than this × |K_Df| (thesis variant)", gt=0
+        1.0, "fault when an entry of K_D deviates from K_Df by more than this × |K_Df| (thesis variant)", gt=0, le=100
     )
     singularity_margin: float = q(
         0.05, "fault when the (2.19) pivot's cancellation ratio falls below this (0…1)", gt=0, lt=1
@@ -64,7 +75,7 @@ class DlaParams(Section):
 class LinearParams(Section):
     """The appendix's linear state feedback, volts per unit of state."""
 
-    gains: list[float] = q(
+    gains: list[GainEntry] = q(
         [10.5502, 15.7776, -100.3822, -31.3320], "V per (m, m/s, rad, rad/s) of (x, ẋ, θ, θ̇)"
     )
 
@@ -72,8 +83,10 @@ class LinearParams(Section):
 class LqrParams(Section):
     """LQR designed on the model linearised about upright; state order (x, θ, ẋ, θ̇)."""
 
-    q_diag: list[float] = q([2500.0, 100.0, 0.0, 0.0], "weights on (x, θ, ẋ, θ̇)")
-    r: float = q(1.0, "weight on volts²", gt=0)
+    q_diag: list[WeightEntry] = q(
+        [2500.0, 100.0, 0.0, 0.0], "weights on (x, θ, ẋ, θ̇)"
+    )
+    r: float = q(1.0, "weight on volts²", gt=0, le=LARGE)
 
 
 class ControllerConfig(Section):
@@ -84,8 +97,9 @@ class ControllerConfig(Section):
         2.0,
         "fault when |law command| exceeds this × safety.max_volts for runaway_s (runaway detection)",
         gt=1,
+        le=100,
     )
-    runaway_s: float = q(0.02, "seconds the law command may stay beyond the runaway limit", ge=0)
+    runaway_s: float = q(0.02, "seconds the law command may stay beyond the runaway limit", ge=0, le=10)
     dla: DlaParams = DlaParams()
     linear: LinearParams = LinearParams()
     lqr: LqrParams = LqrParams()
@@ -94,7 +108,9 @@ class ControllerConfig(Section):
 class ObserverConfig(Section):
     """Luenberger observer on the model linearised about upright."""
 
-    poles: list[float] = q([-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0")
+    poles: list[PoleEntry] = q(
+        [-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0"
+    )
     use_estimated_positions: bool = q(
         False, "bool: feed the law the observer's x̂, θ̂ instead of the measured x, θ"
     )
@@ -116,13 +132,13 @@ class AntistictionConfig(Section):
 
     source: str = q("assumed (DESIGN §4) until a friction test runs", "text")
     enabled: bool = q(True, "bool")
-    coulomb_pos_n: float = q(2.5, "newtons", ge=0)
-    coulomb_neg_n: float = q(3.0, "newtons", ge=0)
-    static_pos_n: float = q(4.0, "newtons", ge=0)
-    static_neg_n: float = q(4.5, "newtons", ge=0)
-    stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
+    coulomb_pos_n: float = q(2.5, "newtons", ge=0, le=1e4)
+    coulomb_neg_n: float = q(3.0, "newtons", ge=0, le=1e4)
+    static_pos_n: float = q(4.0, "newtons", ge=0, le=1e4)
+    static_neg_n: float = q(4.5, "newtons", ge=0, le=1e4)
+    stribeck_velocity_mps: float = q(0.01, "m/s", gt=0, le=10)
     deadband_mps: float = q(
-        0.0005, "m/s: no feed-forward while |v̂| ≤ this (0.5 mm/s; 3 mm/s hunted twice as far)", ge=0
+        0.0005, "m/s: no feed-forward while |v̂| ≤ this (0.5 mm/s; 3 mm/s hunted twice as far)", ge=0, le=10
     )
 
 
@@ -130,10 +146,31 @@ class TrajectoryConfig(Section):
     """The desired cart trajectory."""
 
     kind: Literal["cosine", "smooth_step", "min_jerk", "csv"] = q("cosine", "trajectory shape")
-    amplitude_m: float = q(0.2, "m: a of x_d = a(1 - cos ωt)")
-    omega_radps: float = q(0.25, "rad/s: ω of x_d = a(1 - cos ωt)", gt=0)
-    start_m: float = q(0.0, "m (smooth_step, min_jerk)")
-    target_m: float = q(0.1, "m (smooth_step, min_jerk)")
-    move_s: float = q(2.0, "s (smooth_step, min_jerk)", gt=0)
-    delay_s: float = q(0.0, "s before a move starts", ge=0)
-    csv_path: str | None = q(None, "path of a CSV with columns t_s,x_m (csv)")
+    amplitude_m: float = q(0.2, "m: a of x_d = a(1 - cos ωt)", ge=-10, le=10)
+    omega_radps: float = q(0.25, "rad/s: ω of x_d = a(1 - cos ωt)", gt=0, le=1000)
+    start_m: float = q(0.0, "m (smooth_step, min_jerk)", ge=-10, le=10)
+    target_m: float = q(0.1, "m (smooth_step, min_jerk)", ge=-10, le=10)
+    move_s: float = q(2.0, "s (smooth_step, min_jerk)", gt=0, le=MAX_RUN_S)
+    delay_s: float = q(0.0, "s before a move starts", ge=0, le=MAX_RUN_S)
+    csv_path: str | None = q(
+        None, "path of a CSV with columns t_s,x_m (csv; a local file, never settable over the API)"
+    )
+    points: list[list[TableEntry]] | None = q(
+        None, f"rows of (t_s, x_m) for kind 'csv' given as data instead of a file (at most {MAX_TABLE_ROWS})"
+    )
+
+    @model_validator(mode="after")
+    def _table_rows(self) -> TrajectoryConfig:
+        rows = self.points
+        if rows is None:
+            return self
+        if self.csv_path is not None:
+            raise ValueError("give trajectory.points or trajectory.csv_path, not both")
+        if not 2 <= len(rows) <= MAX_TABLE_ROWS:
+            raise ValueError(f"trajectory.points needs 2 … {MAX_TABLE_ROWS} rows of (t_s, x_m), got {len(rows)}")
+        for i, row in enumerate(rows):
+            if len(row) != 2:
+                raise ValueError(f"trajectory.points row {i}: needs two numbers (t_s, x_m), got {len(row)}")
+            if i and not row[0] > rows[i - 1][0]:
+                raise ValueError(f"trajectory.points row {i}: t_s = {row[0]:g} s does not increase")
+        return self

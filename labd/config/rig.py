@@ -13,15 +13,15 @@ class PlantParams(Section):
     """Parameters of model (5.26); also used for the simulator's *true* plant (``sim.plant``)."""
 
     source: str = q("thesis appendix (DLA sub.vi code)", "text: where these numbers come from")
-    pendulum_mass_kg: float = q(0.4802, "kg", gt=0)  # m_p
-    pendulum_length_m: float = q(0.8509, "m", gt=0)  # l
-    gravity_mps2: float = q(9.80093, "m/s^2", gt=0)  # g
-    a1_kg: float = q(10.1206, "kg", ge=0)  # A1: translating mass m_p + m_c + m_m + 4 m_w (Table 5.1)
-    a2_kg: float = q(2.8188, "kg", ge=0)  # A2 (5.29): drive inertia reflected to the cart
-    a3_ns_per_m: float = q(6.4777, "N*s/m", ge=0)  # A3 (5.30): viscous + back-EMF damping
-    a4_n_per_v: float = q(4.9695, "N/V", gt=0)  # A4 (5.31) times the amplifier gain (per DAQ volt)
+    pendulum_mass_kg: float = q(0.4802, "kg", gt=0, le=100)  # m_p
+    pendulum_length_m: float = q(0.8509, "m", gt=0, le=10)  # l
+    gravity_mps2: float = q(9.80093, "m/s^2", gt=0, le=100)  # g
+    a1_kg: float = q(10.1206, "kg", ge=0, le=1000)  # A1: translating mass m_p + m_c + m_m + 4 m_w (Table 5.1)
+    a2_kg: float = q(2.8188, "kg", ge=0, le=1000)  # A2 (5.29): drive inertia reflected to the cart
+    a3_ns_per_m: float = q(6.4777, "N*s/m", ge=0, le=1e4)  # A3 (5.30): viscous + back-EMF damping
+    a4_n_per_v: float = q(4.9695, "N/V", gt=0, le=1000)  # A4 (5.31) times the amplifier gain (per DAQ volt)
     pendulum_inertia_kgm2: float | None = q(
-        None, "kg*m^2 about the pivot; default m_p*l^2/3 (5.3)", gt=0
+        None, "kg*m^2 about the pivot; default m_p*l^2/3 (5.3)", gt=0, le=1000
     )
     input: Literal["voltage", "force"] = q(
         "voltage", "'voltage': u is DAQ volts (A4 maps to N); 'force': u is newtons (Chapter 3)"
@@ -37,18 +37,18 @@ class PlantParams(Section):
 class EncoderParams(Section):
     """Quadrature encoders: resolution and the count that means zero (upright, centre of travel)."""
 
-    cart_counts_per_m: float = q(20000.0, "counts/m", gt=0)
-    pendulum_counts_per_rev: int = q(4096, "counts/rev", gt=0)
-    cart_zero_counts: int = q(0, "counts at cart position 0")
-    pendulum_zero_counts: int = q(0, "counts at pendulum upright")
+    cart_counts_per_m: float = q(20000.0, "counts/m", gt=0, le=1e9)
+    pendulum_counts_per_rev: int = q(4096, "counts/rev", gt=0, le=2**31 - 1)
+    cart_zero_counts: int = q(0, "counts at cart position 0", ge=-(2**31), le=2**31 - 1)
+    pendulum_zero_counts: int = q(0, "counts at pendulum upright", ge=-(2**31), le=2**31 - 1)
 
 
 class LimitParams(Section):
     """Motion limits a trajectory must respect (checked before anything moves)."""
 
-    travel_m: float = q(0.45, "m either side of the centre", gt=0)
-    max_velocity_mps: float = q(1.0, "m/s", gt=0)
-    max_acceleration_mps2: float = q(5.0, "m/s^2", gt=0)
+    travel_m: float = q(0.45, "m either side of the centre", gt=0, le=10)
+    max_velocity_mps: float = q(1.0, "m/s", gt=0, le=100)
+    max_acceleration_mps2: float = q(5.0, "m/s^2", gt=0, le=1000)
 
 
 class RigConfig(Section):

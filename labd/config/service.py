@@ -19,7 +19,7 @@ class ApiConfig(Section):
     cors_origins: list[str] = q([], "browser origins allowed by CORS; empty = CORS off")
     live_rate_hz: float = q(50.0, "Hz: decimation of the live stream", gt=0, le=200)
     watchdog: bool = q(True, "bool: ping systemd's watchdog while the loop and the API are healthy")
-    max_runs_listed: int = q(200, "runs kept in the daemon's history", ge=1)
+    max_runs_listed: int = q(200, "runs kept in the daemon's history", ge=1, le=100_000)
 
     @field_validator("host")
     @classmethod

@@ -22,12 +22,12 @@ class FrictionParams(Section):
 
     source: str = q("assumed (DESIGN §4 simulation study)", "text")
     enabled: bool = q(True, "bool")
-    coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0)
-    coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0)
-    static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0)
-    static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0)
-    stribeck_velocity_mps: float = q(0.01, "m/s", gt=0)
-    stick_band_mps: float = q(1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0)
+    coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0, le=1e4)
+    coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0, le=1e4)
+    static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0, le=1e4)
+    static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0, le=1e4)
+    stribeck_velocity_mps: float = q(0.01, "m/s", gt=0, le=10)
+    stick_band_mps: float = q(1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0, le=1)
 
     @model_validator(mode="after")
     def _static_above_coulomb(self) -> FrictionParams:
@@ -45,14 +45,14 @@ class FrictionParams(Section):
 class AmplifierParams(Section):
     """Voltage amplifier between the DAQ and the motor (Advanced Motion Control 25A8K, gain 3)."""
 
-    gain: float = q(3.0, "V/V", gt=0)
-    max_output_v: float = q(28.0, "volts at the motor (30 V supply less headroom; assumed)", gt=0)
+    gain: float = q(3.0, "V/V", gt=0, le=100)
+    max_output_v: float = q(28.0, "volts at the motor (30 V supply less headroom; assumed)", gt=0, le=1000)
 
 
 class DaqParams(Section):
     """DAQ analogue output: range and DAC resolution."""
 
-    range_v: float = q(10.0, "volts, symmetric", gt=0)
+    range_v: float = q(10.0, "volts, symmetric", gt=0, le=100)
     dac_bits: int = q(12, "bits", ge=1, le=24)
 
 
@@ -63,19 +63,19 @@ class SimEncoderParams(Section):
     reads n, as a quadrature counter does; an offset of 0.5 rounds to the nearest count instead.
     """
 
-    cart_offset_counts: float = q(0.0, "counts (fractional offset of the cart grid)")
-    pendulum_offset_counts: float = q(0.0, "counts (fractional offset of the pendulum grid)")
-    noise_counts_std: float = q(0.0, "counts, standard deviation of added sensor noise", ge=0)
-    seed: int = q(0, "integer seed for the noise")
+    cart_offset_counts: float = q(0.0, "counts (fractional offset of the cart grid)", ge=-1, le=1)
+    pendulum_offset_counts: float = q(0.0, "counts (fractional offset of the pendulum grid)", ge=-1, le=1)
+    noise_counts_std: float = q(0.0, "counts, standard deviation of added sensor noise", ge=0, le=1e6)
+    seed: int = q(0, "integer seed for the noise (0 … 2³² − 1)", ge=0, le=2**32 - 1)
 
 
 class InitialState(Section):
     """State of the simulated plant when it is configured."""
 
-    cart_position_m: float = q(0.0, "m")
-    pendulum_angle_rad: float = q(0.0, "rad from upright")
-    cart_velocity_mps: float = q(0.0, "m/s")
-    pendulum_rate_radps: float = q(0.0, "rad/s")
+    cart_position_m: float = q(0.0, "m", ge=-10, le=10)
+    pendulum_angle_rad: float = q(0.0, "rad from upright", ge=-100, le=100)
+    cart_velocity_mps: float = q(0.0, "m/s", ge=-100, le=100)
+    pendulum_rate_radps: float = q(0.0, "rad/s", ge=-1000, le=1000)
 
 
 class SimConfig(Section):

@@ -13,10 +13,15 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from pydantic import Field
 
 from labd.config._base import Section, q
 from labd.errors import ConfigError
+
+#: a step of the series, DAQ volts (bounded like safety.max_volts)
+StepVolts = Annotated[float, Field(ge=-100, le=100)]
 
 if TYPE_CHECKING:
     from labd.config import LabConfig
@@ -44,28 +49,28 @@ _SIM_TARGETS: dict[str, dict[str, str]] = {
 class StepTestConfig(Section):
     """Defaults of ``labd sysid step``: voltage steps on blocks, thesis (5.27)–(5.28)."""
 
-    volts: list[float] = q(
+    volts: list[StepVolts] = q(
         [1.0, 2.0, 3.0, 4.0],
         "DAQ volts; ×3 at the motor, i.e. the thesis's 3, 6, 9 and 12 V steps",
     )
     directions: Literal["both", "forward", "backward"] = q(
         "both", "'both' runs each step forward then backward (identifies friction per direction)"
     )
-    duration_each_s: float = q(3.0, "s per step (≥ ~5·A2/A3 to reach steady state)", gt=0)
-    rest_s: float = q(2.0, "s at 0 V after each step (the cart must stop)", gt=0)
-    lead_in_s: float = q(0.5, "s at 0 V before the first step", gt=0)
-    repeat: int = q(1, "times the series runs", ge=1)
-    steady_window_s: float = q(0.5, "s at the end of each step taken as steady state", gt=0)
+    duration_each_s: float = q(3.0, "s per step (≥ ~5·A2/A3 to reach steady state)", gt=0, le=3600)
+    rest_s: float = q(2.0, "s at 0 V after each step (the cart must stop)", gt=0, le=3600)
+    lead_in_s: float = q(0.5, "s at 0 V before the first step", gt=0, le=3600)
+    repeat: int = q(1, "times the series runs", ge=1, le=1000)
+    steady_window_s: float = q(0.5, "s at the end of each step taken as steady state", gt=0, le=3600)
     steady_tolerance: float = q(0.01, "relative velocity change allowed across the steady window", gt=0, lt=1)
 
 
 class FrictionTestConfig(Section):
     """Defaults of ``labd sysid friction``: slow ramps up and down in each direction, on blocks."""
 
-    peak_volts: float = q(2.0, "DAQ volts at the top of each ramp", gt=0)
-    ramp_s: float = q(8.0, "s from 0 V to the peak (and again back down)", gt=0)
-    rest_s: float = q(2.0, "s at 0 V between ramps", gt=0)
-    repeat: int = q(1, "times each direction is ramped", ge=1)
+    peak_volts: float = q(2.0, "DAQ volts at the top of each ramp", gt=0, le=100)
+    ramp_s: float = q(8.0, "s from 0 V to the peak (and again back down)", gt=0, le=3600)
+    rest_s: float = q(2.0, "s at 0 V between ramps", gt=0, le=3600)
+    repeat: int = q(1, "times each direction is ramped", ge=1, le=1000)
 
 
 class SysidConfig(Section):
