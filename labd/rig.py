@@ -163,10 +163,10 @@ class RigProcess:
                     err = msg[1]
                     raise err if isinstance(err, LabError) else HardwareError(str(err))
             elif self._proc.sentinel in ready:
-                code = self._proc.exitcode
+                how = describe_exit(self._proc)
                 self._kill()
                 self._lifecycle = "stopped"
-                raise HardwareError(f"the rig process exited while opening the backend (exit code {code})")
+                raise HardwareError(f"the rig process exited while opening the backend ({how})")
         with self._lock:
             self._lifecycle = "ready"
             self._stop_watcher.clear()
@@ -314,6 +314,10 @@ class RigProcess:
                 return None
             time.sleep(0.0002)
         return None
+
+    def estop_done_ns(self) -> int:
+        """CLOCK_MONOTONIC (ns) of the loop's 0 V write after the latest e-stop request (0: not yet)."""
+        return int(self._control[Ctl.ESTOP_DONE_NS])
 
     def reset(self, timeout: float = 10.0) -> None:
         """Clear latched faults — only when no run is active, the rig is disarmed and the cart at rest."""
@@ -499,7 +503,7 @@ class RigProcess:
             self._lifecycle = "closed" if expected else "dead"
             self._reply_cv.notify_all()
         if active is not None:
-            self._finish_dead_run(active, f"the loop process died (exit code {self._proc.exitcode})")
+            self._finish_dead_run(active, f"the loop process died ({describe_exit(self._proc)})")
         if not expected:
             for fn in list(self._death_callbacks):
                 with contextlib.suppress(Exception):
@@ -680,6 +684,22 @@ def finish_writer(writer: WriterHandle, ring: TickRing, summary: dict[str, Any])
         ) from err
     summary["log_note"] = "the writer finished the log by itself"
     return collected.ticks_logged
+
+
+def describe_exit(proc: Any) -> str:
+    """``killed by SIGKILL`` or ``exit code 3`` for a process that has ended (reaped first: its sentinel
+    can fire before ``exitcode`` is known, which read as "exit code None")."""
+    with contextlib.suppress(Exception):
+        proc.join(timeout=1.0)
+    code = proc.exitcode
+    if code is None:
+        return "exit status unknown"
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
 
 
 def zero_through_fresh_handle(config: LabConfig, backend_name: str) -> bool:

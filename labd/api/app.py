@@ -7,6 +7,7 @@ import contextlib
 import logging
 import time
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -16,6 +17,7 @@ from labd import __version__
 from labd.api.daemon import Daemon, RigFactory, default_rig_factory
 from labd.api.deps import Access, WriteGate
 from labd.api.errors import install_error_handlers
+from labd.api.guard import RequestGuard
 from labd.api.notify import Notifier
 from labd.api.routes import live, rig, safety
 from labd.api.routes.runs import build_runs_router
@@ -79,7 +81,8 @@ def create_app(
     app.state.config = config
     app.state.started = False
     install_error_handlers(app, set(kinds))
-    app.include_router(build_runs_router(kinds))
+    runs_router, body_schemas = build_runs_router(kinds)
+    app.include_router(runs_router)
     app.include_router(safety.router)
     app.include_router(rig.router)
     app.include_router(live.router)
@@ -91,7 +94,33 @@ def create_app(
             allow_methods=["GET", "POST"],
             allow_headers=["Authorization", "Content-Type"],
         )
+
+    def estop_now() -> None:
+        daemon: Daemon | None = getattr(app.state, "daemon", None)
+        if daemon is not None:
+            daemon.estop_request()
+
+    # outermost: stamps arrival, latches an e-stop at once, caps bodies before anything reads them
+    app.add_middleware(
+        RequestGuard, max_body_bytes=config.api.max_body_bytes, token=token, estop_now=estop_now
+    )
+    _add_schemas(app, body_schemas)
     return app
+
+
+def _add_schemas(app: FastAPI, schemas: dict[str, Any]) -> None:
+    """OpenAPI components for the request models of the hand-documented ``POST /runs`` body."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = generate()
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, definition in schemas.items():
+                components.setdefault(name, definition)
+        return app.openapi_schema or generate()
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 async def _heartbeat(daemon: Daemon) -> None:

@@ -48,7 +48,7 @@ ESTOP_CONFIRM_S = 0.1
 @dataclass(frozen=True)
 class EstopOutcome:
     faults: list[str]
-    latency_s: float | None  # request → 0 V written; None if not confirmed in ESTOP_CONFIRM_S
+    latency_s: float | None  # request arrival → 0 V written; None if not confirmed in ESTOP_CONFIRM_S
     zero_volts_monotonic_ns: int | None
 
 
@@ -322,21 +322,39 @@ class Daemon:
         return self.rig.status()
 
     # --- safety ----------------------------------------------------------------------------------
-    def estop(self) -> EstopOutcome:
+    def estop_request(self) -> None:
+        """Latch the e-stop now (shared-memory words and a signal to the loop: microseconds).
+
+        Called on the event loop at the request's arrival (labd.api.guard), before it is routed.
+        """
+        rig = self._rig
+        if rig is not None:
+            rig.estop(wait_s=0.0)
+
+    def estop(self, *, arrived_ns: int | None = None, requested: bool = False) -> EstopOutcome:
         """0 V on the next tick, latched, in any state (with no run, and with a dead loop process).
 
-        Waits up to :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write.
+        ``requested``: :meth:`estop_request` has already run for this request. Waits up to
+        :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write; the latency counts from
+        ``arrived_ns`` (the request's arrival, ``time.monotonic_ns()``) when given.
         """
         from labd.rig import zero_through_fresh_handle
 
         rig = self.rig
         t_call_ns = time.monotonic_ns()
-        latency_s = rig.estop(wait_s=ESTOP_CONFIRM_S)
+        if not requested:
+            rig.estop(wait_s=0.0)
+        deadline = t_call_ns + round(ESTOP_CONFIRM_S * 1e9)
+        done_ns = rig.estop_done_ns()
+        while not done_ns and rig.alive and time.monotonic_ns() < deadline:
+            time.sleep(0.0002)
+            done_ns = rig.estop_done_ns()
         if not rig.alive:
             zero_through_fresh_handle(self.config, rig.backend_name)
         self._refresh(rig)
-        done_ns = None if latency_s is None else t_call_ns + round(latency_s * 1e9)
-        return EstopOutcome(self.faults(), latency_s, done_ns)
+        start_ns = arrived_ns if arrived_ns is not None else t_call_ns
+        latency_s = max(0.0, (done_ns - start_ns) * 1e-9) if done_ns else None
+        return EstopOutcome(self.faults(), latency_s, done_ns or None)
 
     def reset(self) -> list[str]:
         """Clear latched faults (restarting a dead loop process); 409 unless at rest and disarmed."""

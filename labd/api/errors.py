@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from typing import Any
@@ -12,16 +13,24 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from labd.api.bodies import short_errors
 from labd.api.daemon import RunConflict, RunNotFound
 from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, LogError, SafetyFault
 
 log = logging.getLogger("labd.api")
 
 
+class SafeJSONResponse(JSONResponse):
+    """JSON with every non-ASCII character escaped: text holding a lone surrogate still encodes."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
+
+
 def _body(
     message: str, detail: Any = None, code: int = 400, headers: dict[str, str] | None = None
 ) -> JSONResponse:
-    return JSONResponse(
+    return SafeJSONResponse(
         {"message": message, "detail": _json_safe(jsonable_encoder(detail))},
         status_code=code,
         headers=headers,
@@ -51,12 +60,8 @@ def describe_validation_errors(errors: list[Any]) -> str:
         msg = e.get("msg", "invalid")
         if e.get("type") == "extra_forbidden":
             msg = "unknown field"
-        got = e.get("input")
-        tail = (
-            ""
-            if e.get("type") in ("missing", "extra_forbidden") or isinstance(got, dict)
-            else f" (got {got!r})"
-        )
+        got = e.get("got")
+        tail = "" if e.get("type") in ("missing", "extra_forbidden") or got is None else f" (got {got})"
         parts.append(f"{where}: {msg}{tail}")
     return "; ".join(parts) or "invalid request"
 
@@ -70,6 +75,8 @@ def install_error_handlers(app: FastAPI, kind_names: set[str]) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = list(exc.errors())
+        if any("input" in e for e in errors):  # FastAPI's own (path, query): drop the echoed input
+            errors = short_errors(errors)
         return _body(describe_validation_errors(errors), errors, status.HTTP_422_UNPROCESSABLE_CONTENT)
 
     @app.exception_handler(StarletteHTTPException)

@@ -43,11 +43,18 @@ RUN_KIND_MODULES: list[str] = [
 #: directory, the backend and the API itself are the daemon's own config and stay as configured
 OVERRIDABLE_SECTIONS: frozenset[str] = frozenset({"controller", "observer", "antistiction", "trajectory"})
 
+#: keys of those sections a request may not set: a request never names a file on the daemon's host
+#: (a trajectory table comes as data, ``trajectory.points``, or by name from ``api.trajectory_dir``)
+CLIENT_FORBIDDEN_KEYS: dict[str, str] = {
+    "trajectory.csv_path": "a run request cannot name a file: send trajectory.points, or trajectory.table "
+    "(the name of a table in the daemon's api.trajectory_dir)",
+}
+
 
 class RunRequestBase(BaseModel):
     """Base of every run request body: unknown fields are errors (422 naming the field)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,8 @@ class RunContext:
                     f"{field}.{key}: section {section!r} cannot be changed by a run request "
                     f"(allowed: {', '.join(sorted(OVERRIDABLE_SECTIONS))})"
                 )
+            if key in CLIENT_FORBIDDEN_KEYS:
+                raise ConfigError(f"{field}.{key}: {CLIENT_FORBIDDEN_KEYS[key]}")
             try:
                 _set_dotted(raw, key, value)
             except ConfigError as err:

@@ -3,27 +3,58 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from labd.api.run_kinds import RunContext, RunRequestBase, register_run_kind
+from labd.api.trajectory_table import TABLE_NAME, check_rows, read_named_table
 from labd.config import TrajectoryConfig
+from labd.config._base import MAX_RUN_S
+from labd.config.control import MAX_TABLE_ROWS
 from labd.errors import ConfigError
 from labd.runs import RunSpec, resolve_run
 
 OverrideValue = float | int | bool | str | list[float] | list[list[float]]
 
 
+#: config fields a request does not take as they are: a path (never from a client), and the table,
+#: which comes as ``points`` or ``table`` below
+_NOT_FROM_REQUESTS = frozenset({"csv_path", "points"})
+
+TableValue = Annotated[float, Field(ge=-MAX_RUN_S, le=MAX_RUN_S)]
+TablePoint = Annotated[list[TableValue], Field(min_length=2, max_length=2)]  # [t_s, x_m]
+
+
 def _partial(model: type[BaseModel], name: str) -> type[BaseModel]:
     """A request model with every field of a config section optional (None = the daemon's value)."""
     fields: dict[str, Any] = {}
     for key, info in model.model_fields.items():
+        if key in _NOT_FROM_REQUESTS:
+            continue
         annotation: Any = Annotated[info.annotation, *info.metadata] if info.metadata else info.annotation
         fields[key] = (annotation | None, Field(None, description=info.description, alias=info.alias))
+    fields["points"] = (
+        list[TablePoint] | None,
+        Field(
+            None,
+            min_length=2,
+            max_length=MAX_TABLE_ROWS,
+            description="kind 'csv': the table as data, rows of [t_s, x_m] (<= api.max_trajectory_points)",
+        ),
+    )
+    fields["table"] = (
+        str | None,
+        Field(
+            None,
+            pattern=TABLE_NAME.pattern,
+            description="kind 'csv': the name of a table NAME.csv in the daemon's api.trajectory_dir",
+        ),
+    )
     return create_model(
         name,
-        __config__=ConfigDict(extra="forbid", allow_inf_nan=False, populate_by_name=True),
+        __config__=ConfigDict(extra="forbid", allow_inf_nan=False, strict=True, populate_by_name=True),
         __doc__=f"Any subset of the [{name}] config block; omitted fields keep the daemon's values.",
         **fields,
     )
@@ -56,8 +87,21 @@ class TrajectoryRunRequest(RunRequestBase):
 def trajectory_to_spec(request: TrajectoryRunRequest, ctx: RunContext) -> RunSpec:
     """Validate against the daemon's config and the controllers, and make the RunSpec."""
     overrides: dict[str, Any] = dict(request.overrides)
+    limit = ctx.config.api.max_trajectory_points
+    if isinstance(overrides.get("trajectory.points"), list):
+        check_rows(overrides["trajectory.points"], limit, field="overrides.trajectory.points")
     if request.trajectory is not None:
-        for key, value in request.trajectory.model_dump(exclude_none=True).items():
+        fields = request.trajectory.model_dump(exclude_none=True)
+        table, points = fields.pop("table", None), fields.pop("points", None)
+        if table is not None and points is not None:
+            raise ConfigError("trajectory: give points or table, not both")
+        if table is not None:
+            points = read_named_table(Path(ctx.config.api.trajectory_dir), table, limit)
+        if points is not None:
+            check_rows(points, limit)
+            fields["points"] = points
+            fields.setdefault("kind", "csv")
+        for key, value in fields.items():
             overrides[f"trajectory.{key}"] = value
     ctx.config_with(overrides)  # names the bad key (overrides.section.key) before anything else
     if request.rate_hz is not None:

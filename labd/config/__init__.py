@@ -161,11 +161,11 @@ def format_errors(err: ValidationError, model: type[BaseModel]) -> list[str]:
             "less_than": "< {lt}",
         }.get(kind)
         if bound is not None:
-            text = f"{value!r} is not {bound.format(**{k: _num(v) for k, v in ctx.items()})}"
+            text = f"{_shown(value)} is not {bound.format(**{k: _num(v) for k, v in ctx.items()})}"
         elif kind in {"value_error", "assertion_error"}:
             text = str(ctx.get("error", e["msg"]))
         else:
-            text = f"{value!r}: {e['msg'][0].lower()}{e['msg'][1:]}"
+            text = f"{_shown(value)}: {e['msg'][0].lower()}{e['msg'][1:]}"
         out.append(f"{loc}: {text}" + (f" ({unit})" if unit else ""))
     return out
 
@@ -186,6 +186,12 @@ def _unit_at(model: type[BaseModel], loc: tuple[Any, ...]) -> str | None:
         unit = extra.get("unit") if isinstance(extra, dict) else None  # type: ignore[assignment]
         current = field.annotation
     return unit
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """A bad value as the message shows it: its repr, cut short (an error never echoes a whole input)."""
+    text = repr(value).encode("utf-8", "backslashreplace").decode("utf-8")
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 def _num(v: Any) -> Any:

@@ -45,10 +45,15 @@ class DlaParams(Section):
         "'robust': K_D − K_Df scaled radially into a box plus a det guard (DESIGN §4, docs/controllers.md);"
         " 'thesis': (2.20) as printed",
     )
-    kd_box_ratio: float = q(0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0, le=10)
+    kd_box_ratio: float = q(
+        0.1, "fraction of |K_Df| each entry of K_D may deviate (robust variant)", gt=0, le=10
+    )
     kd_min_det_ratio: float = q(0.5, "det(K_D) kept ≥ this × det(K_Df) (robust variant guard)", gt=0, lt=1)
     kd_fault_ratio: float = q(
-        1.0, "fault when an entry of K_D deviates from K_Df by more than this × |K_Df| (thesis variant)", gt=0, le=100
+        1.0,
+        "fault when an entry of K_D deviates from K_Df by more than this × |K_Df| (thesis variant)",
+        gt=0,
+        le=100,
     )
     singularity_margin: float = q(
         0.05, "fault when the (2.19) pivot's cancellation ratio falls below this (0…1)", gt=0, lt=1
@@ -156,7 +161,7 @@ class TrajectoryConfig(Section):
         None, "path of a CSV with columns t_s,x_m (csv; a local file, never settable over the API)"
     )
     points: list[list[TableEntry]] | None = q(
-        None, f"rows of (t_s, x_m) for kind 'csv' given as data instead of a file (at most {MAX_TABLE_ROWS})"
+        None, f"rows of (t_s, x_m) for kind 'csv' given as data (at most {MAX_TABLE_ROWS}; before csv_path)"
     )
 
     @model_validator(mode="after")
@@ -164,10 +169,10 @@ class TrajectoryConfig(Section):
         rows = self.points
         if rows is None:
             return self
-        if self.csv_path is not None:
-            raise ValueError("give trajectory.points or trajectory.csv_path, not both")
         if not 2 <= len(rows) <= MAX_TABLE_ROWS:
-            raise ValueError(f"trajectory.points needs 2 … {MAX_TABLE_ROWS} rows of (t_s, x_m), got {len(rows)}")
+            raise ValueError(
+                f"trajectory.points needs 2 … {MAX_TABLE_ROWS} rows of (t_s, x_m), got {len(rows)}"
+            )
         for i, row in enumerate(rows):
             if len(row) != 2:
                 raise ValueError(f"trajectory.points row {i}: needs two numbers (t_s, x_m), got {len(row)}")

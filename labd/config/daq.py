@@ -50,7 +50,9 @@ class CanConfig(Section):
     watchdog_ticks: int = q(
         3, "ticks without a valid command before the DAQ zeroes and latches", ge=1, le=255
     )
-    handshake_timeout_s: float = q(1.0, "seconds to wait for the DAQ's answer to a configuration frame", gt=0, le=60)
+    handshake_timeout_s: float = q(
+        1.0, "seconds to wait for the DAQ's answer to a configuration frame", gt=0, le=60
+    )
     heartbeat_hz: int = q(10, "Hz, DAQ_STATUS rate (0 = off)", ge=0, le=255)
     max_bus_load: float = q(
         0.7, "fraction of the bus the tick's two frames may use (sets the backend's max rate)", gt=0, le=1

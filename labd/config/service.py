@@ -20,6 +20,17 @@ class ApiConfig(Section):
     live_rate_hz: float = q(50.0, "Hz: decimation of the live stream", gt=0, le=200)
     watchdog: bool = q(True, "bool: ping systemd's watchdog while the loop and the API are healthy")
     max_runs_listed: int = q(200, "runs kept in the daemon's history", ge=1, le=100_000)
+    # 64 KiB decodes and validates in ~1 ms: a flood of maximum-size bodies cannot hold up /estop
+    # (bench/api.py measures it); a longer trajectory table goes in trajectory_dir and is named
+    max_body_bytes: int = q(
+        65536, "bytes: largest request body (413 beyond; never buffered past it)", ge=1024, le=64 * 2**20
+    )
+    trajectory_dir: str = q(
+        "trajectories", "directory of trajectory tables (NAME.csv, columns t_s,x_m) a run request may name"
+    )
+    max_trajectory_points: int = q(
+        10000, "rows a trajectory table may have (uploaded or named)", ge=2, le=100_000
+    )
 
     @field_validator("host")
     @classmethod

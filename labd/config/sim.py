@@ -27,7 +27,9 @@ class FrictionParams(Section):
     static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0, le=1e4)
     static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0, le=1e4)
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0, le=10)
-    stick_band_mps: float = q(1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0, le=1)
+    stick_band_mps: float = q(
+        1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0, le=1
+    )
 
     @model_validator(mode="after")
     def _static_above_coulomb(self) -> FrictionParams:

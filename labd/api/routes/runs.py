@@ -5,10 +5,12 @@
 
 from typing import Annotated, Any, Union
 
-from fastapi import APIRouter, Body, HTTPException, Response, status
+from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.responses import FileResponse
-from pydantic import Field
+from pydantic import Field, TypeAdapter
+from starlette.concurrency import run_in_threadpool
 
+from labd.api.bodies import parse_body
 from labd.api.daemon import RunRecord
 from labd.api.deps import DaemonDep, ReadAccess, WriteAccess
 from labd.api.run_kinds import RunKind
@@ -38,15 +40,23 @@ def run_info(record: RunRecord) -> RunInfo:
     )
 
 
-def build_runs_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
-    """The /runs router; ``POST /runs`` takes a union of the registered kinds, discriminated on ``kind``."""
+def build_runs_router(kinds: dict[str, RunKind[Any]]) -> tuple[APIRouter, dict[str, Any]]:
+    """The /runs router; ``POST /runs`` takes a union of the registered kinds, discriminated on ``kind``.
+
+    Also returns the JSON-schema definitions of the request models, for the app's OpenAPI components.
+    """
     models = tuple(k.request_model for k in kinds.values())
     if not models:
         raise RuntimeError("no run kinds registered")
     request_type: Any = (
         models[0] if len(models) == 1 else Annotated[Union[models], Field(discriminator="kind")]  # noqa: UP007
     )
+    # the body is decoded and validated in a worker thread (labd.api.bodies), not by FastAPI on the
+    # event loop: so its schema is given to OpenAPI by hand, with the models it refers to
+    adapter: TypeAdapter[Any] = TypeAdapter(request_type)
+    body_schema = adapter.json_schema(ref_template="#/components/schemas/{model}")
     router = APIRouter(prefix="/runs", tags=["runs"])
+    schema_defs: dict[str, Any] = body_schema.pop("$defs", {})
 
     @router.post(
         "",
@@ -59,9 +69,13 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
             422: {"model": ErrorBody, "description": "bad request: the field and its limit are named"},
         },
         summary="Start a run",
+        openapi_extra={
+            "requestBody": {"required": True, "content": {"application/json": {"schema": body_schema}}}
+        },
     )
-    def start_run(daemon: DaemonDep, request: Annotated[request_type, Body()]) -> RunCreated:
-        record = daemon.submit(request)
+    async def start_run(daemon: DaemonDep, request: Request) -> RunCreated:
+        raw = await request.body()  # already read, and capped, by labd.api.guard
+        record = await run_in_threadpool(lambda: daemon.submit(parse_body(raw, adapter)))
         return RunCreated(
             run_id=record.run_id,
             state=record.state.value,
@@ -120,7 +134,7 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
         record = daemon.stop(run_id)
         return RunStopped(run_id=record.run_id, state=record.state.value)
 
-    return router
+    return router, schema_defs
 
 
 def _jsonable(value: Any) -> Any:

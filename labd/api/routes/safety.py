@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
 from labd.api.deps import DaemonDep, WriteAccess
+from labd.api.guard import ARRIVED_NS, ESTOP_REQUESTED
 from labd.api.schemas import Ack, ErrorBody, EstopAck
 
 router = APIRouter(tags=["safety"])
@@ -21,10 +23,16 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
 @router.post(
     "/estop", response_model=EstopAck, dependencies=[WriteAccess], responses=_ERRORS, summary="E-stop"
 )
-async def estop(daemon: DaemonDep) -> EstopAck:
+async def estop(daemon: DaemonDep, request: Request) -> EstopAck:
     """0 V on the next tick in any state; the fault latches until ``POST /reset``."""
+    # the e-stop itself was latched at arrival (labd.api.guard); here the loop's confirmation is awaited,
     # on the daemon's own e-stop threads, not the shared pool that slow requests may have filled
-    out = await asyncio.get_running_loop().run_in_executor(daemon.estop_executor, daemon.estop)
+    call = functools.partial(
+        daemon.estop,
+        arrived_ns=request.scope.get(ARRIVED_NS),
+        requested=bool(request.scope.get(ESTOP_REQUESTED)),
+    )
+    out = await asyncio.get_running_loop().run_in_executor(daemon.estop_executor, call)
     return EstopAck(
         ok=True,
         message="e-stop latched: 0 V; POST /reset when the rig is at rest",
