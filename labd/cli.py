@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from labd import __version__
 from labd.errors import LabError
@@ -24,8 +25,15 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with labd's error style: one line on stderr, exit status 2 (no usage block)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"labd: error: {self.prog.removeprefix('labd ')}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="labd", description="Hardware-in-the-loop lab service for the inverted pendulum cart."
     )
     parser.add_argument("--version", action="version", version=f"labd {__version__}")
@@ -44,11 +52,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except LabError as err:
-        print(f"labd: error: {err}", file=sys.stderr)
+        print(f"labd: error: {_one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("labd: interrupted", file=sys.stderr)
         return 130
+    except OSError as err:  # a file or device the command was pointed at
+        print(f"labd: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+    except Exception as err:  # never a traceback: validation should have named the key (a bug if not)
+        print(f"labd: error: unexpected {type(err).__name__}: {_one_line(err)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 if __name__ == "__main__":

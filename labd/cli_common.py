@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from labd.config import LabConfig, load_config
+from labd.errors import ConfigError
 
 
 def add_config_args(parser: argparse.ArgumentParser) -> None:
@@ -23,3 +24,16 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> LabConfig:
     """The validated config named by a command's ``--config`` and ``--set`` arguments."""
     return load_config(args.config, args.overrides)
+
+
+def check_controllers(config: LabConfig) -> None:
+    """Build the control pipeline (law, observer, trajectory within limits) as a run would, so that a
+    config whose numbers are each in range but together unusable fails here with a one-line message."""
+    from controllers.pipeline import ControlPipeline
+
+    try:
+        ControlPipeline.from_config(config)
+    except ConfigError:
+        raise
+    except (ValueError, ArithmeticError) as err:  # numpy's LinAlgError is a ValueError
+        raise ConfigError(f"controller: {' '.join(str(err).split())}") from err

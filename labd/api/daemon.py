@@ -17,7 +17,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from labd import __version__
 from labd.api.notify import Notifier
@@ -60,6 +60,10 @@ class RunNotFound(LabError, LookupError):
     """No run with that id (404)."""
 
 
+#: what a run's log file is (see RunRecord.log_state)
+LogState = Literal["complete", "recovered", "truncated", "missing", "pending"]
+
+
 @dataclass
 class RunRecord:
     """What the daemon remembers about one run."""
@@ -77,10 +81,31 @@ class RunRecord:
     summary: dict[str, Any] = field(default_factory=dict)
     analysis: dict[str, Any] | None = None  # the kind's after_run result (None: none, or pending)
     analysis_pending: bool = False
+    log_unreadable: bool = False  # found at start-up but it would not open (truncated, not labd's)
+
+    @property
+    def log_state(self) -> LogState:
+        """``complete`` (the writer finished it), ``recovered`` (rebuilt by ``labd logs recover``),
+        ``truncated`` (its writer failed or died: the file lacks ticks or its index), ``missing``, or
+        ``pending`` while the run is still going."""
+        if not self.state.finished:
+            return "pending"
+        if self.log_path is None or not self.log_path.is_file():
+            return "missing"
+        summary = self.summary
+        if summary.get("log_status") == "recovered" or summary.get("status") == "recovered":
+            return "recovered"
+        if self.log_unreadable or summary.get("log_error"):
+            return "truncated"
+        ticks, logged = summary.get("ticks"), summary.get("ticks_logged")
+        if "ticks_logged" in summary and (logged is None or (isinstance(ticks, int) and logged < ticks)):
+            return "truncated"
+        return "complete"
 
     @property
     def log_available(self) -> bool:
-        return self.log_path is not None and self.state.finished and self.log_path.is_file()
+        """The log is complete: every tick, the summary and the index, as the writer finished it."""
+        return self.log_state == "complete"
 
 
 RigFactory = Callable[[LabConfig], "RigProcess"]
@@ -164,6 +189,9 @@ class Daemon:
                 error = None
             except (LabError, OSError, ValueError) as err:
                 meta, summary, error = {}, {}, str(err)
+                unreadable = True
+            else:
+                unreadable = False
             status = str(summary.get("status", "failed"))
             state = RunState(status) if status in {s.value for s in RunState} else RunState.FAILED
             mtime = path.stat().st_mtime
@@ -180,6 +208,7 @@ class Daemon:
                 ended_at=mtime,
                 error=error,
                 summary=dict(summary),
+                log_unreadable=unreadable,
             )
             if state is not RunState.DONE and record.error is None:
                 faults = [f for f in summary.get("faults") or [] if isinstance(f, dict)]

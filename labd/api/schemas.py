@@ -23,7 +23,13 @@ class RunInfo(BaseModel):
     ended_at: float | None = Field(None, description="Unix time (s) the run ended")
     duration_s: float = Field(description="requested duration (s)")
     rate_hz: float = Field(description="loop rate (Hz)")
-    log_available: bool = Field(description="GET /runs/{run_id}/log returns the MCAP file")
+    log_available: bool = Field(
+        description="the log is complete (every tick, summary, index) and GET /runs/{run_id}/log returns it"
+    )
+    log_state: Literal["complete", "recovered", "truncated", "missing", "pending"] = Field(
+        description="complete | recovered (rebuilt by `labd logs recover`) | truncated (the writer failed "
+        "or died; GET …/log still returns what is on disk) | missing | pending (run not ended)"
+    )
     error: str | None = Field(None, description="why the run failed or was aborted")
     summary: dict[str, Any] = Field(default_factory=dict, description="the run's summary once it ended")
     request: dict[str, Any] = Field(default_factory=dict, description="the request body as accepted")

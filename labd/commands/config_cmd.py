@@ -6,7 +6,7 @@ import argparse
 import json
 from typing import Any
 
-from labd.cli_common import add_config_args, config_from_args
+from labd.cli_common import add_config_args, check_controllers, config_from_args
 
 
 def register(sub: Any) -> None:
@@ -29,7 +29,8 @@ def _show(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
-    print(f"config {cfg.name!r} is valid (backend {cfg.backend!r})")
+    check_controllers(cfg)
+    print(f"config {cfg.name!r} is valid (backend {cfg.backend!r}; the controllers build from it)")
     return 0
 
 

@@ -144,7 +144,10 @@ def apply_parameter_sets(config: LabConfig, overrides: Sequence[str] = ()) -> La
         if not name:
             updates[f"params.{side}_applied"] = NO_SET
             continue
-        data = read_set(params_dir, name)
+        try:
+            data = read_set(params_dir, name)
+        except ConfigError as err:
+            raise ConfigError(f"params.{side}: {err}") from err
         for table, keys in targets.items():
             values = data.get(table, {})
             for key, target in keys.items():

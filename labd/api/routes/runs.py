@@ -32,6 +32,7 @@ def run_info(record: RunRecord) -> RunInfo:
         duration_s=record.duration_s,
         rate_hz=record.rate_hz,
         log_available=record.log_available,
+        log_state=record.log_state,
         error=record.error,
         summary=_jsonable(record.summary),
         request=record.request,
@@ -114,13 +115,17 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> tuple[APIRouter, dict[s
     )
     def get_log(daemon: DaemonDep, run_id: str) -> Response:
         record = daemon.run(run_id)
-        if not record.log_available or record.log_path is None:
+        state = record.log_state
+        if state in ("pending", "missing") or record.log_path is None:
             raise HTTPException(
                 status.HTTP_404_NOT_FOUND,
-                detail=f"run {run_id} has no finished log yet (state {record.state.value})",
+                detail=f"run {run_id} has no finished log (run {record.state.value}, log {state})",
             )
         return FileResponse(
-            record.log_path, media_type="application/octet-stream", filename=record.log_path.name
+            record.log_path,
+            media_type="application/octet-stream",
+            filename=record.log_path.name,
+            headers={"X-Labd-Log-State": state},  # truncated: `labd logs recover` rebuilds what survives
         )
 
     @router.post(
