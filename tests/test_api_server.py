@@ -328,6 +328,7 @@ def test_killed_loop_process_is_detected_and_handled(server: LiveServer, tmp_pat
     with server.client() as c:
         run = wait_run_finished(c, run_id)
         assert run["state"] == "failed" and "loop" in (run["error"] or "")
+        assert "killed by SIGKILL" in run["error"], run["error"]
         noticed = server.daemon.death_noticed_at
         assert noticed is not None and noticed - t_kill < 0.1  # detected within 100 ms
         assert rig.death_detected_at is not None and rig.death_detected_at - t_kill < 0.1

@@ -163,6 +163,7 @@ def test_kill_9_of_the_loop_process_leaves_a_readable_log(tmp_path: Path) -> Non
         assert deaths and not rig.alive
         assert result.state is RunState.FAILED
         assert result.summary["faults"][0]["name"] == "loop_died"
+        assert "killed by SIGKILL" in result.summary["stop_reason"]  # not "exit code None"
         assert [f["name"] for f in rig.status().faults] == ["loop_died"]
         log = open_log(result.log_path)
         ticks = log.ticks()
