@@ -29,6 +29,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
 CAP = 16384  # api.max_body_bytes of this server (small, so the tests send little)
 MAX_POINTS = 50  # api.max_trajectory_points of this server
+TOO_MANY = [[i * 0.1, 0.0] for i in range(MAX_POINTS + 1)]
 SECRET = "s3cret-root-hash:$6$abcdefgh$XYZ"
 
 
@@ -191,7 +192,7 @@ def test_a_client_cannot_name_a_file(server: LiveServer, tmp_path: Path) -> None
     secret.write_text(f"{SECRET}\n")
     with server.client() as c:
         for body in (
-            {"kind": "trajectory", "overrides": {"trajectory.csv_path": str(secret), "trajectory.kind": "csv"}},
+            {"kind": "trajectory", "overrides": {"trajectory.csv_path": str(secret)}},
             {"kind": "trajectory", "overrides": {"trajectory.csv_path": "/dev/zero"}},
             {"kind": "trajectory", "trajectory": {"kind": "csv", "csv_path": str(secret)}},
             {"kind": "trajectory", "trajectory": {"kind": "csv", "table": "../shadow"}},
@@ -263,8 +264,8 @@ def test_a_table_as_data_or_by_name_is_the_desired_trajectory(
 @pytest.mark.parametrize(
     "body",
     [
-        {"kind": "trajectory", "trajectory": {"points": [[i * 0.1, 0.0] for i in range(MAX_POINTS + 1)]}},
-        {"kind": "trajectory", "overrides": {"trajectory.points": [[i * 0.1, 0.0] for i in range(MAX_POINTS + 1)]}},
+        {"kind": "trajectory", "trajectory": {"points": TOO_MANY}},
+        {"kind": "trajectory", "overrides": {"trajectory.points": TOO_MANY}},
         {"kind": "trajectory", "trajectory": {"table": "long"}},
     ],
     ids=["points", "override", "table"],
@@ -308,7 +309,8 @@ def test_estop_latency_counts_from_arrival_under_a_flood(server: LiveServer) -> 
         assert ack["zero_volts_confirmed"], ack
         done_ns = ack["zero_volts_monotonic_ns"]
         arrived_ns = done_ns - ack["latency_ms"] * 1e6
-        assert t_sent <= arrived_ns + 2e5 and done_ns <= t_back  # arrival after sending; 0 V before the answer
+        # counted from arrival: after the client sent it, and the 0 V before the answer came back
+        assert t_sent <= arrived_ns + 2e5 and done_ns <= t_back
         run = wait_run_finished(c, run_id)
         assert run["state"] in ("failed", "aborted") and "estop" in (run["error"] or "")
         assert c.post("/reset").status_code == 200
