@@ -6,6 +6,9 @@ own loop process, paced by the host clock.
 - e-stop latency: ``POST /estop`` sent (client clock) → 0 V written by the loop. The write time is
   the loop's own record of the 0 V write (CLOCK_MONOTONIC, the same clock as the client's), returned
   in the e-stop answer; the tick log is checked to show 0 V from the tick that saw the e-stop on.
+  Measured with the API idle, and while two clients flood ``POST /runs`` with bodies of exactly
+  ``api.max_body_bytes`` (a table of numbers, decoded and validated in full, then refused with 409).
+  The daemon's own figure (request arrival → 0 V, ``latency_ms``) is given beside the client's.
 - loop lateness p99 at 1 kHz for a run with an idle API, and for a run while a client thread sends
   ``API_RATE_HZ`` requests per second (GET /rig, /runs, /metrics and refused POST /runs).
 """
@@ -13,6 +16,7 @@ own loop process, paced by the host clock.
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import tempfile
@@ -75,44 +79,111 @@ def _wait(c: httpx.Client, run_id: str) -> dict[str, Any]:
         time.sleep(0.02)
 
 
-def _estop_rows(srv: _Server, tmp: Path) -> list[Row]:
-    latencies_us: list[float] = []
-    in_daemon_us: list[float] = []
-    zero_from_fault_tick = True
+def flood_body(max_bytes: int) -> bytes:
+    """The worst body a client may send: valid JSON of exactly ``max_bytes``, a table of numbers to
+    decode and validate in full (a run is active, so it is refused with 409 only after that)."""
+    head, tail = b'{"kind": "trajectory", "trajectory": {"kind": "csv", "points": [', b"]}}"
+    rows: list[bytes] = []
+    size = len(head) + len(tail)
+    k = 0
+    while True:
+        row = f"[{k * 0.001:.3f}, {0.1 * math.sin(k * 1e-3):.9f}]".encode()
+        if size + len(row) + 2 > max_bytes:
+            break
+        rows.append(row)
+        size += len(row) + 2
+        k += 1
+    body = head + b", ".join(rows) + tail
+    return body + b" " * (max_bytes - len(body))  # JSON allows trailing white space
+
+
+def _flood(srv: _Server, body: bytes, stop: threading.Event, counts: dict[str, int]) -> None:
     with srv.client() as c:
-        for _ in range(ESTOPS):
-            r = c.post("/runs", json={"kind": "trajectory", "duration_s": 5.0, "rate_hz": RATE_HZ})
-            r.raise_for_status()
-            run_id = r.json()["run_id"]
-            time.sleep(0.15)
-            t_sent = time.monotonic_ns()
-            ack = c.post("/estop").json()
-            if ack["zero_volts_monotonic_ns"] is not None:
-                latencies_us.append((ack["zero_volts_monotonic_ns"] - t_sent) / 1e3)
-                in_daemon_us.append(ack["latency_ms"] * 1e3)
-            _wait(c, run_id)
-            log = c.get(f"/runs/{run_id}/log")
-            path = tmp / "estop.mcap"
-            path.write_bytes(log.content)
-            ticks = open_log(path).ticks()
-            k = np.flatnonzero(ticks["fault"] != 0)
-            zero_from_fault_tick &= bool(k.size) and bool(np.all(ticks["volts_applied"][k[0] :] == 0.0))
-            c.post("/reset").raise_for_status()
-    if not latencies_us:
-        return [Row("api", "e-stop latency (HTTP)", "not confirmed", "", "the loop never confirmed 0 V")]
-    lat = np.array(latencies_us)
-    inside = np.array(in_daemon_us)
-    return [
-        Row(
-            "api",
-            "e-stop latency p50 / p99 (POST /estop sent → 0 V written, 1 kHz run)",
-            f"{np.percentile(lat, 50) / 1e3:.2f} / {np.percentile(lat, 99) / 1e3:.2f} ms",
-            "< 1 tick after the daemon has it",
-            f"{lat.size} e-stops; of which in the daemon (received → 0 V) p50 "
-            f"{np.percentile(inside, 50):.0f} µs, p99 {np.percentile(inside, 99):.0f} µs; "
-            f"tick log 0 V from the fault tick on: {'yes' if zero_from_fault_tick else 'NO'}",
-        )
+        while not stop.is_set():
+            r = c.post("/runs", content=body, headers={"Content-Type": "application/json"})
+            counts[str(r.status_code)] = counts.get(str(r.status_code), 0) + 1
+
+
+def _estops(srv: _Server, tmp: Path, *, flood: bool) -> tuple[dict[str, np.ndarray], bool, dict[str, int]]:
+    """ESTOPS e-stops of a 1 kHz run: client (sent → 0 V, sent → answer) and loop (arrival → 0 V)."""
+    sent_to_zero: list[float] = []
+    arrival_to_zero: list[float] = []
+    round_trip: list[float] = []
+    zero_from_fault_tick = True
+    stop = threading.Event()
+    counts: dict[str, int] = {}
+    body = flood_body(srv.app.state.config.api.max_body_bytes)
+    flooders = [
+        threading.Thread(target=_flood, args=(srv, body, stop, counts), daemon=True) for _ in range(2)
     ]
+    with srv.client() as c:
+        if flood:
+            for th in flooders:
+                th.start()
+        try:
+            for _ in range(ESTOPS):
+                r = c.post("/runs", json={"kind": "trajectory", "duration_s": 5.0, "rate_hz": RATE_HZ})
+                r.raise_for_status()
+                run_id = r.json()["run_id"]
+                time.sleep(0.15)
+                t_sent = time.monotonic_ns()
+                ack = c.post("/estop").json()
+                t_back = time.monotonic_ns()
+                if ack["zero_volts_monotonic_ns"] is not None:
+                    sent_to_zero.append((ack["zero_volts_monotonic_ns"] - t_sent) / 1e3)
+                    arrival_to_zero.append(ack["latency_ms"] * 1e3)
+                    round_trip.append((t_back - t_sent) / 1e3)
+                _wait(c, run_id)
+                log = c.get(f"/runs/{run_id}/log")
+                path = tmp / "estop.mcap"
+                path.write_bytes(log.content)
+                ticks = open_log(path).ticks()
+                k = np.flatnonzero(ticks["fault"] != 0)
+                zero_from_fault_tick &= bool(k.size) and bool(np.all(ticks["volts_applied"][k[0] :] == 0.0))
+                c.post("/reset").raise_for_status()
+        finally:
+            stop.set()
+            for th in flooders:
+                if th.is_alive():
+                    th.join(30)
+    figures = {
+        "sent": np.array(sent_to_zero),
+        "arrival": np.array(arrival_to_zero),
+        "rtt": np.array(round_trip),
+    }
+    return figures, zero_from_fault_tick, counts
+
+
+def _pp(values_us: np.ndarray) -> str:
+    return f"{np.percentile(values_us, 50) / 1e3:.2f} / {np.percentile(values_us, 99) / 1e3:.2f} ms"
+
+
+def _estop_rows(srv: _Server, tmp: Path) -> list[Row]:
+    idle, idle_ok, _ = _estops(srv, tmp, flood=False)
+    busy, busy_ok, counts = _estops(srv, tmp, flood=True)
+    if not idle["sent"].size or not busy["sent"].size:
+        return [Row("api", "e-stop latency (HTTP)", "not confirmed", "", "the loop never confirmed 0 V")]
+    max_bytes = srv.app.state.config.api.max_body_bytes
+    ratio = np.percentile(busy["sent"], 99) / np.percentile(idle["sent"], 99)
+    codes = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()))
+    rows = []
+    for name, fig, ok, note in (
+        ("API idle", idle, idle_ok, ""),
+        (f"2 clients flooding {max_bytes // 1024} KiB bodies", busy, busy_ok, f"flood answers {codes}; "),
+    ):
+        rows.append(
+            Row(
+                "api",
+                f"e-stop p50 / p99, {name} (client: POST /estop sent → 0 V written, 1 kHz run)",
+                _pp(fig["sent"]),
+                "< 1 tick after the daemon has it" if name == "API idle" else "p99 ≤ 5 × idle",
+                f"{note}{fig['sent'].size} e-stops; loop (arrival → 0 V) {_pp(fig['arrival'])}; "
+                f"HTTP round trip {_pp(fig['rtt'])}; tick log 0 V from the fault tick on: "
+                f"{'yes' if ok else 'NO'}",
+            )
+        )
+    rows.append(Row("api", "e-stop p99 under the flood / idle", f"{ratio:.1f} ×", "≤ 5 ×", "client figures"))
+    return rows
 
 
 def _hammer(srv: _Server, stop: threading.Event, counts: dict[str, int]) -> None:
