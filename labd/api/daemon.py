@@ -1,9 +1,9 @@
-"""The daemon's run manager facade: the rig process, the run history, faults, and the loop watchdog.
+"""The daemon's run manager: one rig, one run at a time, the e-stop, faults and reset.
 
 The API never touches the backend or the loop: it asks :class:`Daemon`, which asks the rig process
-(:class:`labd.rig.RigProcess`). A monitor thread (not the event loop, so slow HTTP work cannot delay
-it) looks at the rig every :data:`MONITOR_PERIOD_S`: it notices a dead loop process, brings run
-records up to date, stops the active run on SIGTERM, and feeds the systemd watchdog while healthy.
+(:class:`labd.rig.RigProcess`). What it remembers about runs is :mod:`labd.api.history`; the thread
+that watches the loop process (deaths, restarts, SIGTERM, the systemd watchdog) is
+:mod:`labd.api.supervisor`.
 """
 
 from __future__ import annotations
@@ -15,13 +15,15 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 from labd import __version__
+from labd.api.history import RunRecord, format_fault, load_history
 from labd.api.notify import Notifier
 from labd.api.run_kinds import RunContext, RunKind, RunRequestBase
+from labd.api.supervisor import Supervisor
 from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
 from labd.runs import RunSpec, RunState
@@ -30,12 +32,6 @@ if TYPE_CHECKING:
     from labd.rig import RigProcess, RigStatus
 
 log = logging.getLogger("labd.daemon")
-
-#: how often the monitor thread looks at the loop process
-MONITOR_PERIOD_S = 0.01
-
-#: seconds between attempts to restart a loop process that would not start
-RESTART_RETRY_S = 5.0
 
 #: how long a SIGTERM waits for the active run to ramp to 0 V and close its log
 SHUTDOWN_STOP_S = 10.0
@@ -60,54 +56,6 @@ class RunNotFound(LabError, LookupError):
     """No run with that id (404)."""
 
 
-#: what a run's log file is (see RunRecord.log_state)
-LogState = Literal["complete", "recovered", "truncated", "missing", "pending"]
-
-
-@dataclass
-class RunRecord:
-    """What the daemon remembers about one run."""
-
-    run_id: str
-    kind: str
-    state: RunState
-    created_at: float
-    duration_s: float
-    rate_hz: float
-    request: dict[str, Any]
-    log_path: Path | None = None
-    ended_at: float | None = None
-    error: str | None = None
-    summary: dict[str, Any] = field(default_factory=dict)
-    analysis: dict[str, Any] | None = None  # the kind's after_run result (None: none, or pending)
-    analysis_pending: bool = False
-    log_unreadable: bool = False  # found at start-up but it would not open (truncated, not labd's)
-
-    @property
-    def log_state(self) -> LogState:
-        """``complete`` (the writer finished it), ``recovered`` (rebuilt by ``labd logs recover``),
-        ``truncated`` (its writer failed or died: the file lacks ticks or its index), ``missing``, or
-        ``pending`` while the run is still going."""
-        if not self.state.finished:
-            return "pending"
-        if self.log_path is None or not self.log_path.is_file():
-            return "missing"
-        summary = self.summary
-        if summary.get("log_status") == "recovered" or summary.get("status") == "recovered":
-            return "recovered"
-        if self.log_unreadable or summary.get("log_error"):
-            return "truncated"
-        ticks, logged = summary.get("ticks"), summary.get("ticks_logged")
-        if "ticks_logged" in summary and (logged is None or (isinstance(ticks, int) and logged < ticks)):
-            return "truncated"
-        return "complete"
-
-    @property
-    def log_available(self) -> bool:
-        """The log is complete: every tick, the summary and the index, as the writer finished it."""
-        return self.log_state == "complete"
-
-
 RigFactory = Callable[[LabConfig], "RigProcess"]
 
 
@@ -115,15 +63,6 @@ def default_rig_factory(config: LabConfig) -> RigProcess:
     from labd.rig import RigProcess
 
     return RigProcess(config)
-
-
-def format_fault(fault: dict[str, Any]) -> str:
-    """``estop: e-stop requested (t = 1.234 s)`` from a RigStatus fault dict."""
-    name = fault.get("name", "fault")
-    message = fault.get("message", "")
-    t_s = fault.get("t_s")
-    when = f" (t = {t_s:.3f} s)" if isinstance(t_s, float) and t_s > 0 else ""
-    return f"{name}: {message}{when}" if message else f"{name}{when}"
 
 
 class Daemon:
@@ -152,12 +91,8 @@ class Daemon:
         self._stop = threading.Event()
         self._shutdown_requested = threading.Event()
         self._shutdown_done = threading.Event()
-        self._restart_needed = threading.Event()
-        self._monitor: threading.Thread | None = None
         self._started_at = time.time()
-        self._last_watchdog = 0.0
-        self.loop_deaths = 0
-        self.death_noticed_at: float | None = None  # time.monotonic() the monitor saw the death
+        self.supervisor = Supervisor(self)
         self.api_alive_at = time.monotonic()  # bumped by the event loop's heartbeat task
         # e-stops get their own threads: they never queue behind slow requests in the shared pool
         self.estop_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="labd-estop")
@@ -167,52 +102,14 @@ class Daemon:
         """Open the rig (its own process; backend disarmed at 0 V) and start the monitor."""
         self.load_history()
         rig = self._rig_factory(self.config)
-        rig.add_death_callback(self._on_rig_death)
+        rig.add_death_callback(self.supervisor.on_rig_death)
         rig.start()
         self._rig = rig
-        self._monitor = threading.Thread(target=self._monitor_loop, name="labd-monitor", daemon=True)
-        self._monitor.start()
+        self.supervisor.start()
 
     def load_history(self) -> None:
         """Runs logged before this daemon started (newest ``api.max_runs_listed`` logs of ``log.dir``)."""
-        from logs.reader import open_log
-
-        log_dir = Path(self.config.log.dir)
-        try:
-            paths = sorted(log_dir.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
-        except OSError:
-            return
-        for path in paths[-self.config.api.max_runs_listed :]:
-            try:
-                run_log = open_log(path)
-                meta, summary = run_log.run_metadata, run_log.summary
-                error = None
-            except (LabError, OSError, ValueError) as err:
-                meta, summary, error = {}, {}, str(err)
-                unreadable = True
-            else:
-                unreadable = False
-            status = str(summary.get("status", "failed"))
-            state = RunState(status) if status in {s.value for s in RunState} else RunState.FAILED
-            mtime = path.stat().st_mtime
-            start_ns = meta.get("run_start_unix_ns", "")
-            record = RunRecord(
-                run_id=str(meta.get("run_id", path.stem)),
-                kind=str(meta.get("kind", "unknown")),
-                state=state if state.finished else RunState.FAILED,
-                created_at=int(start_ns) / 1e9 if start_ns.isdigit() else mtime,
-                duration_s=_float(summary.get("planned_duration_s", meta.get("duration_s")), 0.0),
-                rate_hz=_float(summary.get("rate_hz", meta.get("rate_hz")), 0.0),
-                request={},
-                log_path=path,
-                ended_at=mtime,
-                error=error,
-                summary=dict(summary),
-                log_unreadable=unreadable,
-            )
-            if state is not RunState.DONE and record.error is None:
-                faults = [f for f in summary.get("faults") or [] if isinstance(f, dict)]
-                record.error = "; ".join(format_fault(f) for f in faults) or summary.get("stop_reason")
+        for record in load_history(Path(self.config.log.dir), self.config.api.max_runs_listed):
             self._runs[record.run_id] = record
 
     def request_shutdown(self) -> None:
@@ -228,9 +125,7 @@ class Daemon:
         self._shutdown_requested.set()
         self._stop_active_run_for_shutdown()
         self._stop.set()
-        if self._monitor is not None:
-            self._monitor.join(timeout=SHUTDOWN_STOP_S)
-            self._monitor = None
+        self.supervisor.join(timeout=SHUTDOWN_STOP_S)
         rig, self._rig = self._rig, None
         if rig is not None:
             rig.close()
@@ -395,7 +290,7 @@ class Daemon:
             active = self.active_run
             if active is not None:
                 raise RunConflict(f"run {active.run_id} is still {active.state.value}")
-            if self._restart_needed.is_set() or rig.status().lifecycle == "starting":
+            if self.supervisor.restart_needed.is_set() or rig.status().lifecycle == "starting":
                 raise RunConflict("the loop process is restarting; reset again in a moment")
             if not rig.alive:
                 log.warning("reset: restarting the loop process")
@@ -418,83 +313,41 @@ class Daemon:
     def faults(self) -> list[str]:
         return [format_fault(f) for f in self.fault_dicts()]
 
-    # --- monitor ---------------------------------------------------------------------------------
-    def _monitor_loop(self) -> None:
-        was_alive = True
-        while not self._stop.wait(MONITOR_PERIOD_S):
-            try:
-                was_alive = self._monitor_tick(was_alive)
-            except Exception:  # the monitor must outlive any surprise: it guards the loop process
-                log.exception("monitor: unexpected error (continuing)")
+    # --- for the supervisor ------------------------------------------------------------------------
+    def latch_daemon_fault(self, fault: dict[str, Any]) -> None:
+        """A fault the daemon latches itself (a loop death while idle); cleared by :meth:`reset`."""
+        with self._lock:
+            self._daemon_faults.append(fault)
 
-    def _monitor_tick(self, was_alive: bool) -> bool:
-        rig = self._rig
-        if rig is None:
-            return was_alive
-        alive = rig.alive
-        if was_alive and not alive and not self._stop.is_set():
-            self._on_loop_death(rig)
-        if self._restart_needed.is_set() and not self.shutting_down:
-            self._restart_rig(rig)
-            alive = rig.alive
-        if self._shutdown_requested.is_set() and not self._shutdown_done.is_set():
-            self._stop_active_run_for_shutdown()
-        with contextlib.suppress(LabError, OSError):
-            self._refresh(rig)
-            self._count_faults(rig)
-        interval = self.notifier.watchdog_interval_s
-        if interval is not None and self.config.api.watchdog:
-            now = time.monotonic()
-            if now - self._last_watchdog >= interval and self.healthy():
-                self.notifier.watchdog()
-                self._last_watchdog = now
-        return alive
-
-    def _count_faults(self, rig: RigProcess) -> None:
+    def count_faults(self) -> None:
+        """Count each newly latched fault once (``labd_faults_total``)."""
         names = {str(f.get("name", "fault")) for f in self.fault_dicts()}
         with self._lock:
             for name in names - self._seen_faults:
                 self._fault_counts[name] += 1
             self._seen_faults = names
 
+    def shutdown_pending(self) -> bool:
+        """SIGTERM asked for a stop the supervisor has not carried out yet."""
+        return self._shutdown_requested.is_set() and not self._shutdown_done.is_set()
+
     def healthy(self) -> bool:
-        """The loop process is alive and the API's event loop beat within the last few seconds."""
-        rig = self._rig
-        api_ok = time.monotonic() - self.api_alive_at < 5.0
-        return rig is not None and rig.alive and api_ok
+        return self.supervisor.healthy()
 
-    def _on_loop_death(self, rig: RigProcess) -> None:
-        self.death_noticed_at = time.monotonic()
-        self.loop_deaths += 1
-        if self.active_run is None:
-            # the rig latches loop_died for a run it loses; a death while idle latches here
-            with self._lock:
-                self._daemon_faults.append(
-                    {
-                        "code": 13,
-                        "name": "loop_died",
-                        "t_s": 0.0,
-                        "message": "the loop process died while idle",
-                    }
-                )
-        log.error("the loop process (pid %s) died: run failed, 0 V through a fresh handle", rig.pid)
-        self.notifier.status("loop process died; restarting it; fault latched until POST /reset")
+    @property
+    def loop_deaths(self) -> int:
+        return self.supervisor.loop_deaths
 
-    def _on_rig_death(self, rig: RigProcess) -> None:
-        """The rig's watcher has written 0 V and settled the dead run: restart the loop process."""
-        self._restart_needed.set()
+    @property
+    def death_noticed_at(self) -> float | None:
+        """time.monotonic() the supervisor saw the loop process die."""
+        return self.supervisor.death_noticed_at
 
-    def _restart_rig(self, rig: RigProcess) -> None:
-        self._restart_needed.clear()
-        try:
-            rig.start()  # a fresh loop process holding the backend disarmed at 0 V; faults stay latched
-        except (LabError, OSError) as err:
-            log.error("could not restart the loop process: %s (the watchdog stops; systemd restarts)", err)
-            self._restart_needed.set()
-            self._stop.wait(RESTART_RETRY_S)
-            return
-        log.info("loop process restarted (pid %s); POST /reset clears the latched fault", rig.pid)
-        self.notifier.status(f"loop process restarted (pid {rig.pid}); fault latched until POST /reset")
+    def stop_active_run_for_shutdown(self) -> None:
+        self._stop_active_run_for_shutdown()
+
+    def refresh(self) -> None:
+        self._refresh(self._rig)
 
     def _stop_active_run_for_shutdown(self) -> None:
         rig = self._rig
@@ -570,13 +423,6 @@ class Daemon:
     def fault_counts(self) -> Counter[str]:
         with self._lock:
             return Counter(self._fault_counts)
-
-
-def _float(value: Any, default: float) -> float:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return default
 
 
 def _duration(spec: RunSpec, config: LabConfig) -> float:

@@ -8,8 +8,8 @@ from typing import Any
 from fastapi import APIRouter
 from fastapi.responses import PlainTextResponse
 
-from labd.api.daemon import format_fault
 from labd.api.deps import DaemonDep, ReadAccess
+from labd.api.history import format_fault
 from labd.api.metrics import CONTENT_TYPE, render_metrics
 from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, RigSampleSI
 

@@ -11,8 +11,8 @@ from pydantic import Field, TypeAdapter
 from starlette.concurrency import run_in_threadpool
 
 from labd.api.bodies import parse_body
-from labd.api.daemon import RunRecord
 from labd.api.deps import DaemonDep, ReadAccess, WriteAccess
+from labd.api.history import RunRecord
 from labd.api.run_kinds import RunKind
 from labd.api.schemas import ErrorBody, RunCreated, RunInfo, RunList, RunStopped
 

@@ -1,0 +1,117 @@
+"""The daemon's run history: what it remembers about each run, and the runs logged before it started."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from labd.errors import LabError
+from labd.runs import RunState
+
+#: what a run's log file is (see RunRecord.log_state)
+LogState = Literal["complete", "recovered", "truncated", "missing", "pending"]
+
+
+@dataclass
+class RunRecord:
+    """What the daemon remembers about one run."""
+
+    run_id: str
+    kind: str
+    state: RunState
+    created_at: float
+    duration_s: float
+    rate_hz: float
+    request: dict[str, Any]
+    log_path: Path | None = None
+    ended_at: float | None = None
+    error: str | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    analysis: dict[str, Any] | None = None  # the kind's after_run result (None: none, or pending)
+    analysis_pending: bool = False
+    log_unreadable: bool = False  # found at start-up but it would not open (truncated, not labd's)
+
+    @property
+    def log_state(self) -> LogState:
+        """``complete`` (the writer finished it), ``recovered`` (rebuilt by ``labd logs recover``),
+        ``truncated`` (its writer failed or died: the file lacks ticks or its index), ``missing``, or
+        ``pending`` while the run is still going."""
+        if not self.state.finished:
+            return "pending"
+        if self.log_path is None or not self.log_path.is_file():
+            return "missing"
+        summary = self.summary
+        if summary.get("log_status") == "recovered" or summary.get("status") == "recovered":
+            return "recovered"
+        if self.log_unreadable or summary.get("log_error"):
+            return "truncated"
+        ticks, logged = summary.get("ticks"), summary.get("ticks_logged")
+        if "ticks_logged" in summary and (logged is None or (isinstance(ticks, int) and logged < ticks)):
+            return "truncated"
+        return "complete"
+
+    @property
+    def log_available(self) -> bool:
+        """The log is complete: every tick, the summary and the index, as the writer finished it."""
+        return self.log_state == "complete"
+
+
+def format_fault(fault: dict[str, Any]) -> str:
+    """``estop: e-stop requested (t = 1.234 s)`` from a RigStatus fault dict."""
+    name = fault.get("name", "fault")
+    message = fault.get("message", "")
+    t_s = fault.get("t_s")
+    when = f" (t = {t_s:.3f} s)" if isinstance(t_s, float) and t_s > 0 else ""
+    return f"{name}: {message}{when}" if message else f"{name}{when}"
+
+
+def load_history(log_dir: Path, max_runs: int) -> list[RunRecord]:
+    """Runs logged before this daemon started: the newest ``max_runs`` logs of ``log_dir``, oldest first."""
+    from logs.reader import open_log
+
+    records: list[RunRecord] = []
+    try:
+        paths = sorted(log_dir.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
+    except OSError:
+        return records
+    for path in paths[-max_runs:]:
+        try:
+            run_log = open_log(path)
+            meta, summary = run_log.run_metadata, run_log.summary
+            error = None
+        except (LabError, OSError, ValueError) as err:
+            meta, summary, error = {}, {}, str(err)
+            unreadable = True
+        else:
+            unreadable = False
+        status = str(summary.get("status", "failed"))
+        state = RunState(status) if status in {s.value for s in RunState} else RunState.FAILED
+        mtime = path.stat().st_mtime
+        start_ns = meta.get("run_start_unix_ns", "")
+        record = RunRecord(
+            run_id=str(meta.get("run_id", path.stem)),
+            kind=str(meta.get("kind", "unknown")),
+            state=state if state.finished else RunState.FAILED,
+            created_at=int(start_ns) / 1e9 if start_ns.isdigit() else mtime,
+            duration_s=_float(summary.get("planned_duration_s", meta.get("duration_s")), 0.0),
+            rate_hz=_float(summary.get("rate_hz", meta.get("rate_hz")), 0.0),
+            request={},
+            log_path=path,
+            ended_at=mtime,
+            error=error,
+            summary=dict(summary),
+            log_unreadable=unreadable,
+        )
+        if state is not RunState.DONE and record.error is None:
+            faults = [f for f in summary.get("faults") or [] if isinstance(f, dict)]
+            record.error = "; ".join(format_fault(f) for f in faults) or summary.get("stop_reason")
+        records.append(record)
+    return records
+
+
+def _float(value: Any, default: float) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return default
