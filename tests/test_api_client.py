@@ -98,3 +98,20 @@ def test_bad_requests_and_bad_tokens_are_clear_errors(env: LiveServer, capsys: p
         active = c.get("/rig").json()["active_run"]
         if active:
             wait_run_finished(c, active)
+
+
+def test_a_local_table_is_uploaded_as_points(
+    env: LiveServer, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    table = tmp_path / "move.csv"
+    table.write_text("t_s,x_m\n0,0\n0.3,0.01\n0.6,0.02\n")
+    code, out, _ = _run(capsys, "runs", "start", "--points", str(table), "--duration", "0.5", "--wait",
+                        "--json")  # fmt: skip
+    assert code == 0, out
+    run = json.loads(out[out.index("{") :])
+    assert run["state"] == "done"
+    assert run["request"]["trajectory"] == {"kind": "csv", "points": [[0.0, 0.0], [0.3, 0.01], [0.6, 0.02]]}
+    code, _, err = _run(capsys, "runs", "start", "--points", str(tmp_path / "nope.csv"))
+    assert code == 2 and err.startswith("labd: error: --points") and len(err.strip().splitlines()) == 1
+    code, _, err = _run(capsys, "runs", "start", "--body", "{not json")
+    assert code == 2 and "--body: not valid JSON" in err

@@ -107,6 +107,15 @@ def test_a_declared_body_over_the_cap_is_413_before_it_is_sent(server: LiveServe
     assert "api.max_body_bytes" in message and str(CAP) in message
 
 
+def test_without_a_token_a_large_body_is_refused_unread(server: LiveServer) -> None:
+    head = (
+        f"POST /runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {50 * 2**20}\r\n\r\n"
+    ).encode()
+    status, _, elapsed = _raw_post(server, head)
+    assert status == 401 and elapsed < 5.0  # the token check, before the cap and before any read
+
+
 def test_a_chunked_body_over_the_cap_is_413_and_not_echoed(server: LiveServer) -> None:
     def chunks() -> Iterator[bytes]:
         yield b'{"kind": "trajectory", "label": "'

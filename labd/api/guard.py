@@ -3,10 +3,11 @@
 Every HTTP request is stamped with its arrival (``CLOCK_MONOTONIC`` ns, :data:`ARRIVED_NS`) before
 anything else runs, so ``latency_ms`` of ``POST /estop`` counts from there.
 
-Bodies are capped at ``api.max_body_bytes``: a ``Content-Length`` above the cap is answered 413 before a
-byte of the body is read; a body without one (chunked) is read until it passes the cap and then
-refused the same way. The app sees the body already read (at most the cap is ever held), so no handler
-can be made to buffer more.
+Bodies of authorised requests are capped at ``api.max_body_bytes`` (an unauthorised one is refused by
+:class:`labd.api.deps.WriteGate` before its body is read): a ``Content-Length`` above the cap is
+answered 413 before a byte of the body is read; a body without one (chunked) is read until it passes
+the cap and then refused the same way. The app sees the body already read (at most the cap is ever
+held), so no handler can be made to buffer more.
 
 ``POST /estop`` with a valid token latches the e-stop here, at arrival, before routing and before the
 request waits for anything; the route then only waits for the loop's confirmation and answers.
@@ -56,15 +57,18 @@ class RequestGuard:
             await self.app(scope, receive, send)
             return
         scope[ARRIVED_NS] = time.monotonic_ns()
-        if scope["method"] == "POST" and scope["path"] == "/estop" and self._authorised(scope):
+        if scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            await self.app(scope, receive, send)
+            return
+        if not self._authorised(scope):  # refused inside (401/403) without a byte of the body read
+            await self.app(scope, receive, send)
+            return
+        if scope["method"] == "POST" and scope["path"] == "/estop":
             try:
                 self.estop_now()  # shared-memory words and a signal: microseconds, on this thread
                 scope[ESTOP_REQUESTED] = True
             except Exception:  # the route tries again (and reports why) through the daemon
                 log.exception("e-stop at arrival failed; the route retries")
-        if scope["method"] in ("GET", "HEAD", "OPTIONS", "DELETE"):
-            await self.app(scope, receive, send)
-            return
         declared = _content_length(scope)
         if declared is not None and declared > self.max_body_bytes:
             await self._too_large(send, declared)

@@ -118,6 +118,11 @@ def register(sub: Any) -> None:
     start.add_argument(
         "--override", action="append", default=[], metavar="SECTION.KEY=VALUE", help="run config override"
     )
+    start.add_argument(
+        "--points",
+        metavar="FILE.csv",
+        help="a local trajectory table (columns t_s,x_m), sent as data: trajectory.kind = csv",
+    )
     start.add_argument("--body", help="the whole request body as JSON (other options are merged into it)")
     start.add_argument("--fast", action="store_true", help="simulated rig only: not paced by the host clock")
     start.add_argument(
@@ -189,7 +194,10 @@ def _key_values(items: list[str], what: str) -> dict[str, Any]:
 
 
 def build_start_body(args: argparse.Namespace) -> dict[str, Any]:
-    body: dict[str, Any] = json.loads(args.body) if args.body else {}
+    try:
+        body: dict[str, Any] = json.loads(args.body) if args.body else {}
+    except ValueError as err:
+        raise ConfigError(f"--body: not valid JSON ({err})") from None
     if not isinstance(body, dict):
         raise ConfigError("--body must be a JSON object")
     body.setdefault("kind", args.kind)
@@ -201,6 +209,16 @@ def build_start_body(args: argparse.Namespace) -> dict[str, Any]:
         body.setdefault("trajectory", {}).update(_key_values(args.traj, "--traj"))
     if args.override:
         body.setdefault("overrides", {}).update(_key_values(args.override, "--override"))
+    if getattr(args, "points", None):
+        from labd.api.trajectory_table import parse_table
+        from labd.config.control import MAX_TABLE_ROWS
+
+        try:
+            data = Path(args.points).read_bytes()
+        except OSError as err:
+            raise ConfigError(f"--points: cannot read {args.points}: {err.strerror}") from None
+        rows = parse_table(data, f"--points {args.points}", MAX_TABLE_ROWS)
+        body.setdefault("trajectory", {}).update({"kind": "csv", "points": rows})
     if args.fast:
         body["realtime"] = False
     return body
