@@ -689,9 +689,11 @@ def finish_writer(writer: WriterHandle, ring: TickRing, summary: dict[str, Any])
 def describe_exit(proc: Any) -> str:
     """``killed by SIGKILL`` or ``exit code 3`` for a process that has ended (reaped first: its sentinel
     can fire before ``exitcode`` is known, which read as "exit code None")."""
-    with contextlib.suppress(Exception):
-        proc.join(timeout=1.0)
     code = proc.exitcode
+    if code is None:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=1.0)
+        code = proc.exitcode
     if code is None:
         return "exit status unknown"
     if code < 0:

@@ -16,8 +16,8 @@ class PlantParams(Section):
     pendulum_mass_kg: float = q(0.4802, "kg", gt=0, le=100)  # m_p
     pendulum_length_m: float = q(0.8509, "m", gt=0, le=10)  # l
     gravity_mps2: float = q(9.80093, "m/s^2", gt=0, le=100)  # g
-    a1_kg: float = q(10.1206, "kg", ge=0, le=1000)  # A1: translating mass m_p + m_c + m_m + 4 m_w (Table 5.1)
-    a2_kg: float = q(2.8188, "kg", ge=0, le=1000)  # A2 (5.29): drive inertia reflected to the cart
+    a1_kg: float = q(10.1206, "kg", ge=0, le=1e12)  # A1: translating mass m_p + m_c + m_m + 4 m_w (Table 5.1)
+    a2_kg: float = q(2.8188, "kg", ge=0, le=1e12)  # A2 (5.29): drive inertia reflected to the cart
     a3_ns_per_m: float = q(6.4777, "N*s/m", ge=0, le=1e4)  # A3 (5.30): viscous + back-EMF damping
     a4_n_per_v: float = q(4.9695, "N/V", gt=0, le=1000)  # A4 (5.31) times the amplifier gain (per DAQ volt)
     pendulum_inertia_kgm2: float | None = q(

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import model_validator
 
-from labd.config._base import Section, q
+from labd.config._base import LARGE, Section, q
 from labd.config.rig import PlantParams
 
 
@@ -22,10 +22,10 @@ class FrictionParams(Section):
 
     source: str = q("assumed (DESIGN §4 simulation study)", "text")
     enabled: bool = q(True, "bool")
-    coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0, le=1e4)
-    coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0, le=1e4)
-    static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0, le=1e4)
-    static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0, le=1e4)
+    coulomb_pos_n: float = q(2.5, "newtons, sliding forward", ge=0, le=LARGE)
+    coulomb_neg_n: float = q(3.0, "newtons, sliding backward", ge=0, le=LARGE)
+    static_pos_n: float = q(4.0, "newtons, breakaway forward", ge=0, le=LARGE)
+    static_neg_n: float = q(4.5, "newtons, breakaway backward", ge=0, le=LARGE)
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0, le=10)
     stick_band_mps: float = q(
         1e-4, "m/s: a cart slowing to this speed below breakaway force sticks", gt=0, le=1
