@@ -6,8 +6,8 @@ own loop process, paced by the host clock.
 - e-stop latency: ``POST /estop`` sent (client clock) → 0 V written by the loop. The write time is
   the loop's own record of the 0 V write (CLOCK_MONOTONIC, the same clock as the client's), returned
   in the e-stop answer; the tick log is checked to show 0 V from the tick that saw the e-stop on.
-  Measured with the API idle, and while two clients flood ``POST /runs`` with bodies of exactly
-  ``api.max_body_bytes`` (a table of numbers, decoded and validated in full, then refused with 409).
+  Measured with the API idle, and while two clients (own processes) flood ``POST /runs`` with bodies
+  of exactly ``api.max_body_bytes`` (a table of numbers, decoded and validated in full, then 409).
   The daemon's own figure (request arrival → 0 V, ``latency_ms``) is given beside the client's.
 - loop lateness p99 at 1 kHz for a run with an idle API, and for a run while a client thread sends
   ``API_RATE_HZ`` requests per second (GET /rig, /runs, /metrics and refused POST /runs).
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import os
 import socket
 import tempfile
@@ -97,11 +98,14 @@ def flood_body(max_bytes: int) -> bytes:
     return body + b" " * (max_bytes - len(body))  # JSON allows trailing white space
 
 
-def _flood(srv: _Server, body: bytes, stop: threading.Event, counts: dict[str, int]) -> None:
-    with srv.client() as c:
+def _flood(url: str, token: str, body: bytes, stop: Any, counts: Any) -> None:
+    """One flooding client, in its own process (as a real one would be: it does not share the
+    daemon's interpreter). ``counts``: shared [409s, 422s, others]."""
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as c:
         while not stop.is_set():
-            r = c.post("/runs", content=body, headers={"Content-Type": "application/json"})
-            counts[str(r.status_code)] = counts.get(str(r.status_code), 0) + 1
+            code = c.post("/runs", content=body, headers={"Content-Type": "application/json"}).status_code
+            with counts.get_lock():
+                counts[0 if code == 409 else 1 if code == 422 else 2] += 1
 
 
 def _estops(srv: _Server, tmp: Path, *, flood: bool) -> tuple[dict[str, np.ndarray], bool, dict[str, int]]:
@@ -110,16 +114,18 @@ def _estops(srv: _Server, tmp: Path, *, flood: bool) -> tuple[dict[str, np.ndarr
     arrival_to_zero: list[float] = []
     round_trip: list[float] = []
     zero_from_fault_tick = True
-    stop = threading.Event()
-    counts: dict[str, int] = {}
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    shared = ctx.Array("q", 3)
     body = flood_body(srv.app.state.config.api.max_body_bytes)
-    flooders = [
-        threading.Thread(target=_flood, args=(srv, body, stop, counts), daemon=True) for _ in range(2)
-    ]
+    args = (srv.url, srv.token, body, stop, shared)
+    flooders = [ctx.Process(target=_flood, args=args, daemon=True) for _ in range(2)]
     with srv.client() as c:
         if flood:
-            for th in flooders:
-                th.start()
+            for proc in flooders:
+                proc.start()
+            while sum(shared[:]) < 4:  # both clients are up and flooding
+                time.sleep(0.05)
         try:
             for _ in range(ESTOPS):
                 r = c.post("/runs", json={"kind": "trajectory", "duration_s": 5.0, "rate_hz": RATE_HZ})
@@ -143,9 +149,10 @@ def _estops(srv: _Server, tmp: Path, *, flood: bool) -> tuple[dict[str, np.ndarr
                 c.post("/reset").raise_for_status()
         finally:
             stop.set()
-            for th in flooders:
-                if th.is_alive():
-                    th.join(30)
+            for proc in flooders:
+                if proc.pid is not None:
+                    proc.join(30)
+    counts = {"409": shared[0], "422": shared[1], "other": shared[2]} if flood else {}
     figures = {
         "sent": np.array(sent_to_zero),
         "arrival": np.array(arrival_to_zero),
