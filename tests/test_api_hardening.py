@@ -116,6 +116,12 @@ def test_without_a_token_a_large_body_is_refused_unread(server: LiveServer) -> N
     assert status == 401 and elapsed < 5.0  # the token check, before the cap and before any read
 
 
+def test_an_estop_without_a_token_latches_nothing(server: LiveServer) -> None:
+    with server.client(token=False) as anonymous, server.client() as c:
+        assert anonymous.post("/estop").status_code == 401
+        assert c.get("/rig").json()["faults"] == []
+
+
 def test_a_chunked_body_over_the_cap_is_413_and_not_echoed(server: LiveServer) -> None:
     def chunks() -> Iterator[bytes]:
         yield b'{"kind": "trajectory", "label": "'
