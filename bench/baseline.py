@@ -30,9 +30,9 @@ from labd.config import load_config
 what, out_dir = sys.argv[1], Path(sys.argv[2])
 cfg = load_config(str(Path(sys.argv[3]) / "configs" / "lab-cart.toml"))
 try:
-    from labd.loopproc import run_in_process, RigProcess
+    from labd.loopproc import run_in_process, LoopProcess
 except ImportError:
-    from labd.rig import run_in_process, RigProcess
+    from labd.loopproc import run_in_process, LoopProcess
 from labd.runs import RunSpec
 if what == "fast":
     from logs.reader import open_log
@@ -57,7 +57,7 @@ elif what == "pipeline":
         best = min(best, float(np.median(s)) / 1e3)
     print(json.dumps({"p50_us": best}))
 elif what == "rt5k":
-    rig = RigProcess(cfg).start()
+    rig = LoopProcess(cfg).start()
     try:
         spec = RunSpec(duration_s=5.0, rate_hz=5000.0, realtime=True, out=out_dir / "rt.mcap")
         s = rig.wait(rig.submit(spec), timeout=120).summary

@@ -1,9 +1,9 @@
-"""The daemon's run manager facade: the rig process, the run history, faults, and the loop watchdog.
+"""The daemon's run manager: one rig, one run at a time, the e-stop, faults and reset.
 
 The API never touches the backend or the loop: it asks :class:`Daemon`, which asks the rig process
-(:class:`labd.loopproc.LoopProcess`). A monitor thread (not the event loop, so slow HTTP work cannot delay
-it) looks at the rig every :data:`MONITOR_PERIOD_S`: it notices a dead loop process, brings run
-records up to date, stops the active run on SIGTERM, and feeds the systemd watchdog while healthy.
+(:class:`labd.loopproc.LoopProcess`). What it remembers about runs is :mod:`labd.api.history`; the thread
+that watches the loop process (deaths, restarts, SIGTERM, the systemd watchdog) is
+:mod:`labd.api.supervisor`.
 """
 
 from __future__ import annotations
@@ -15,12 +15,15 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labd import __version__
+from labd.api.history import RunRecord, format_fault, load_history
 from labd.api.notify import Notifier
+from labd.runkinds import RunContext, RunKind, RunRequestBase
+from labd.api.supervisor import Supervisor
 from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
 from labd.runkinds import RunContext, RunKind, RunRequestBase
@@ -30,12 +33,6 @@ if TYPE_CHECKING:
     from labd.loopproc import LoopProcess, LoopStatus
 
 log = logging.getLogger("labd.daemon")
-
-#: how often the monitor thread looks at the loop process
-MONITOR_PERIOD_S = 0.01
-
-#: seconds between attempts to restart a loop process that would not start
-RESTART_RETRY_S = 5.0
 
 #: how long a SIGTERM waits for the active run to ramp to 0 V and close its log
 SHUTDOWN_STOP_S = 10.0
@@ -48,7 +45,7 @@ ESTOP_CONFIRM_S = 0.1
 @dataclass(frozen=True)
 class EstopOutcome:
     faults: list[str]
-    latency_s: float | None  # request → 0 V written; None if not confirmed in ESTOP_CONFIRM_S
+    latency_s: float | None  # request arrival → 0 V written; None if not confirmed in ESTOP_CONFIRM_S
     zero_volts_monotonic_ns: int | None
 
 
@@ -60,29 +57,6 @@ class RunNotFound(LabError, LookupError):
     """No run with that id (404)."""
 
 
-@dataclass
-class RunRecord:
-    """What the daemon remembers about one run."""
-
-    run_id: str
-    kind: str
-    state: RunState
-    created_at: float
-    duration_s: float
-    rate_hz: float
-    request: dict[str, Any]
-    log_path: Path | None = None
-    ended_at: float | None = None
-    error: str | None = None
-    summary: dict[str, Any] = field(default_factory=dict)
-    analysis: dict[str, Any] | None = None  # the kind's after_run result (None: none, or pending)
-    analysis_pending: bool = False
-
-    @property
-    def log_available(self) -> bool:
-        return self.log_path is not None and self.state.finished and self.log_path.is_file()
-
-
 RigFactory = Callable[[LabConfig], "LoopProcess"]
 
 
@@ -90,15 +64,6 @@ def default_rig_factory(config: LabConfig) -> LoopProcess:
     from labd.loopproc import LoopProcess
 
     return LoopProcess(config)
-
-
-def format_fault(fault: dict[str, Any]) -> str:
-    """``estop: e-stop requested (t = 1.234 s)`` from a LoopStatus fault dict."""
-    name = fault.get("name", "fault")
-    message = fault.get("message", "")
-    t_s = fault.get("t_s")
-    when = f" (t = {t_s:.3f} s)" if isinstance(t_s, float) and t_s > 0 else ""
-    return f"{name}: {message}{when}" if message else f"{name}{when}"
 
 
 class Daemon:
@@ -127,12 +92,8 @@ class Daemon:
         self._stop = threading.Event()
         self._shutdown_requested = threading.Event()
         self._shutdown_done = threading.Event()
-        self._restart_needed = threading.Event()
-        self._monitor: threading.Thread | None = None
         self._started_at = time.time()
-        self._last_watchdog = 0.0
-        self.loop_deaths = 0
-        self.death_noticed_at: float | None = None  # time.monotonic() the monitor saw the death
+        self.supervisor = Supervisor(self)
         self.api_alive_at = time.monotonic()  # bumped by the event loop's heartbeat task
         # e-stops get their own threads: they never queue behind slow requests in the shared pool
         self.estop_executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="labd-estop")
@@ -142,48 +103,14 @@ class Daemon:
         """Open the rig (its own process; backend disarmed at 0 V) and start the monitor."""
         self.load_history()
         rig = self._rig_factory(self.config)
-        rig.add_death_callback(self._on_rig_death)
+        rig.add_death_callback(self.supervisor.on_rig_death)
         rig.start()
         self._rig = rig
-        self._monitor = threading.Thread(target=self._monitor_loop, name="labd-monitor", daemon=True)
-        self._monitor.start()
+        self.supervisor.start()
 
     def load_history(self) -> None:
         """Runs logged before this daemon started (newest ``api.max_runs_listed`` logs of ``log.dir``)."""
-        from logs.reader import open_log
-
-        log_dir = Path(self.config.log.dir)
-        try:
-            paths = sorted(log_dir.glob("*.mcap"), key=lambda p: p.stat().st_mtime)
-        except OSError:
-            return
-        for path in paths[-self.config.api.max_runs_listed :]:
-            try:
-                run_log = open_log(path)
-                meta, summary = run_log.run_metadata, run_log.summary
-                error = None
-            except (LabError, OSError, ValueError) as err:
-                meta, summary, error = {}, {}, str(err)
-            status = str(summary.get("status", "failed"))
-            state = RunState(status) if status in {s.value for s in RunState} else RunState.FAILED
-            mtime = path.stat().st_mtime
-            start_ns = meta.get("run_start_unix_ns", "")
-            record = RunRecord(
-                run_id=str(meta.get("run_id", path.stem)),
-                kind=str(meta.get("kind", "unknown")),
-                state=state if state.finished else RunState.FAILED,
-                created_at=int(start_ns) / 1e9 if start_ns.isdigit() else mtime,
-                duration_s=_float(summary.get("planned_duration_s", meta.get("duration_s")), 0.0),
-                rate_hz=_float(summary.get("rate_hz", meta.get("rate_hz")), 0.0),
-                request={},
-                log_path=path,
-                ended_at=mtime,
-                error=error,
-                summary=dict(summary),
-            )
-            if state is not RunState.DONE and record.error is None:
-                faults = [f for f in summary.get("faults") or [] if isinstance(f, dict)]
-                record.error = "; ".join(format_fault(f) for f in faults) or summary.get("stop_reason")
+        for record in load_history(Path(self.config.log.dir), self.config.api.max_runs_listed):
             self._runs[record.run_id] = record
 
     def request_shutdown(self) -> None:
@@ -199,9 +126,7 @@ class Daemon:
         self._shutdown_requested.set()
         self._stop_active_run_for_shutdown()
         self._stop.set()
-        if self._monitor is not None:
-            self._monitor.join(timeout=SHUTDOWN_STOP_S)
-            self._monitor = None
+        self.supervisor.join(timeout=SHUTDOWN_STOP_S)
         rig, self._rig = self._rig, None
         if rig is not None:
             rig.close()
@@ -322,21 +247,39 @@ class Daemon:
         return self.rig.status()
 
     # --- safety ----------------------------------------------------------------------------------
-    def estop(self) -> EstopOutcome:
+    def estop_request(self) -> None:
+        """Latch the e-stop now (shared-memory words and a signal to the loop: microseconds).
+
+        Called on the event loop at the request's arrival (labd.api.guard), before it is routed.
+        """
+        rig = self._rig
+        if rig is not None:
+            rig.estop(wait_s=0.0)
+
+    def estop(self, *, arrived_ns: int | None = None, requested: bool = False) -> EstopOutcome:
         """0 V on the next tick, latched, in any state (with no run, and with a dead loop process).
 
-        Waits up to :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write.
+        ``requested``: :meth:`estop_request` has already run for this request. Waits up to
+        :data:`ESTOP_CONFIRM_S` for the loop to confirm the 0 V write; the latency counts from
+        ``arrived_ns`` (the request's arrival, ``time.monotonic_ns()``) when given.
         """
         from labd.loopproc import zero_through_fresh_handle
 
         rig = self.rig
         t_call_ns = time.monotonic_ns()
-        latency_s = rig.estop(wait_s=ESTOP_CONFIRM_S)
+        if not requested:
+            rig.estop(wait_s=0.0)
+        deadline = t_call_ns + round(ESTOP_CONFIRM_S * 1e9)
+        done_ns = rig.estop_done_ns()
+        while not done_ns and rig.alive and time.monotonic_ns() < deadline:
+            time.sleep(0.0002)
+            done_ns = rig.estop_done_ns()
         if not rig.alive:
             zero_through_fresh_handle(self.config, rig.backend_name)
         self._refresh(rig)
-        done_ns = None if latency_s is None else t_call_ns + round(latency_s * 1e9)
-        return EstopOutcome(self.faults(), latency_s, done_ns)
+        start_ns = arrived_ns if arrived_ns is not None else t_call_ns
+        latency_s = max(0.0, (done_ns - start_ns) * 1e-9) if done_ns else None
+        return EstopOutcome(self.faults(), latency_s, done_ns or None)
 
     def reset(self) -> list[str]:
         """Clear latched faults (restarting a dead loop process); 409 unless at rest and disarmed."""
@@ -348,7 +291,7 @@ class Daemon:
             active = self.active_run
             if active is not None:
                 raise RunConflict(f"run {active.run_id} is still {active.state.value}")
-            if self._restart_needed.is_set() or rig.status().lifecycle == "starting":
+            if self.supervisor.restart_needed.is_set() or rig.status().lifecycle == "starting":
                 raise RunConflict("the loop process is restarting; reset again in a moment")
             if not rig.alive:
                 log.warning("reset: restarting the loop process")
@@ -371,83 +314,41 @@ class Daemon:
     def faults(self) -> list[str]:
         return [format_fault(f) for f in self.fault_dicts()]
 
-    # --- monitor ---------------------------------------------------------------------------------
-    def _monitor_loop(self) -> None:
-        was_alive = True
-        while not self._stop.wait(MONITOR_PERIOD_S):
-            try:
-                was_alive = self._monitor_tick(was_alive)
-            except Exception:  # the monitor must outlive any surprise: it guards the loop process
-                log.exception("monitor: unexpected error (continuing)")
+    # --- for the supervisor ------------------------------------------------------------------------
+    def latch_daemon_fault(self, fault: dict[str, Any]) -> None:
+        """A fault the daemon latches itself (a loop death while idle); cleared by :meth:`reset`."""
+        with self._lock:
+            self._daemon_faults.append(fault)
 
-    def _monitor_tick(self, was_alive: bool) -> bool:
-        rig = self._rig
-        if rig is None:
-            return was_alive
-        alive = rig.alive
-        if was_alive and not alive and not self._stop.is_set():
-            self._on_loop_death(rig)
-        if self._restart_needed.is_set() and not self.shutting_down:
-            self._restart_rig(rig)
-            alive = rig.alive
-        if self._shutdown_requested.is_set() and not self._shutdown_done.is_set():
-            self._stop_active_run_for_shutdown()
-        with contextlib.suppress(LabError, OSError):
-            self._refresh(rig)
-            self._count_faults(rig)
-        interval = self.notifier.watchdog_interval_s
-        if interval is not None and self.config.api.watchdog:
-            now = time.monotonic()
-            if now - self._last_watchdog >= interval and self.healthy():
-                self.notifier.watchdog()
-                self._last_watchdog = now
-        return alive
-
-    def _count_faults(self, rig: LoopProcess) -> None:
+    def count_faults(self) -> None:
+        """Count each newly latched fault once (``labd_faults_total``)."""
         names = {str(f.get("name", "fault")) for f in self.fault_dicts()}
         with self._lock:
             for name in names - self._seen_faults:
                 self._fault_counts[name] += 1
             self._seen_faults = names
 
+    def shutdown_pending(self) -> bool:
+        """SIGTERM asked for a stop the supervisor has not carried out yet."""
+        return self._shutdown_requested.is_set() and not self._shutdown_done.is_set()
+
     def healthy(self) -> bool:
-        """The loop process is alive and the API's event loop beat within the last few seconds."""
-        rig = self._rig
-        api_ok = time.monotonic() - self.api_alive_at < 5.0
-        return rig is not None and rig.alive and api_ok
+        return self.supervisor.healthy()
 
-    def _on_loop_death(self, rig: LoopProcess) -> None:
-        self.death_noticed_at = time.monotonic()
-        self.loop_deaths += 1
-        if self.active_run is None:
-            # the rig latches loop_died for a run it loses; a death while idle latches here
-            with self._lock:
-                self._daemon_faults.append(
-                    {
-                        "code": 13,
-                        "name": "loop_died",
-                        "t_s": 0.0,
-                        "message": "the loop process died while idle",
-                    }
-                )
-        log.error("the loop process (pid %s) died: run failed, 0 V through a fresh handle", rig.pid)
-        self.notifier.status("loop process died; restarting it; fault latched until POST /reset")
+    @property
+    def loop_deaths(self) -> int:
+        return self.supervisor.loop_deaths
 
-    def _on_rig_death(self, rig: LoopProcess) -> None:
-        """The rig's watcher has written 0 V and settled the dead run: restart the loop process."""
-        self._restart_needed.set()
+    @property
+    def death_noticed_at(self) -> float | None:
+        """time.monotonic() the supervisor saw the loop process die."""
+        return self.supervisor.death_noticed_at
 
-    def _restart_rig(self, rig: LoopProcess) -> None:
-        self._restart_needed.clear()
-        try:
-            rig.start()  # a fresh loop process holding the backend disarmed at 0 V; faults stay latched
-        except (LabError, OSError) as err:
-            log.error("could not restart the loop process: %s (the watchdog stops; systemd restarts)", err)
-            self._restart_needed.set()
-            self._stop.wait(RESTART_RETRY_S)
-            return
-        log.info("loop process restarted (pid %s); POST /reset clears the latched fault", rig.pid)
-        self.notifier.status(f"loop process restarted (pid {rig.pid}); fault latched until POST /reset")
+    def stop_active_run_for_shutdown(self) -> None:
+        self._stop_active_run_for_shutdown()
+
+    def refresh(self) -> None:
+        self._refresh(self._rig)
 
     def _stop_active_run_for_shutdown(self) -> None:
         rig = self._rig
@@ -523,13 +424,6 @@ class Daemon:
     def fault_counts(self) -> Counter[str]:
         with self._lock:
             return Counter(self._fault_counts)
-
-
-def _float(value: Any, default: float) -> float:
-    try:
-        return float(value)
-    except (TypeError, ValueError):
-        return default
 
 
 def _duration(spec: RunSpec, config: LabConfig) -> float:
