@@ -29,10 +29,10 @@ def config_from_args(args: argparse.Namespace) -> LabConfig:
 def check_controllers(config: LabConfig) -> None:
     """Build the control pipeline (law, observer, trajectory within limits) as a run would, so that a
     config whose numbers are each in range but together unusable fails here with a one-line message."""
-    from controllers.pipeline import ControlPipeline
+    from labd.assembly import build_pipeline
 
     try:
-        ControlPipeline.from_config(config)
+        build_pipeline(config)
     except ConfigError:
         raise
     except (ValueError, ArithmeticError) as err:  # numpy's LinAlgError is a ValueError

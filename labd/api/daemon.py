@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING, Any
 from labd import __version__
 from labd.api.history import RunRecord, format_fault, load_history
 from labd.api.notify import Notifier
-from labd.runkinds import RunContext, RunKind, RunRequestBase
 from labd.api.supervisor import Supervisor
 from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault

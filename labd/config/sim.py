@@ -7,7 +7,6 @@ from typing import Any, Literal
 from pydantic import model_validator
 
 from labd.config._base import LARGE, Section, q
-from labd.config.rig import PlantParams
 
 
 class FrictionParams(Section):

@@ -35,6 +35,9 @@ from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
 from logs.ring import TickRing
 
+#: consecutive one-period-spaced late DAQ samples after which the lateness floor follows the DAQ's grid
+REANCHOR_SAMPLES = 4
+
 
 @dataclass
 class LoopOutcome:
@@ -132,6 +135,7 @@ class _RunLoop:
         self.max_abs_q = [0.0] * rig.n
         self.max_abs_cmd = [0.0] * rig.m
         self.overrun_events = 0
+        self.daq_gap_ticks = 0
 
     # the hot loop: locals for everything touched per tick
     def run(self) -> None:
@@ -239,6 +243,13 @@ class _RunLoop:
         ramp_left = 0
         ramp_volts = [0.0] * n_in
         min_offset = 1 << 62
+        # DAQ pacing: samples arriving one period apart but all late against the floor mean the DAQ's
+        # grid moved (a gap); after REANCHOR_SAMPLES of them the floor follows, and the gap counts once
+        shifted = 0
+        shifted_min = 1 << 62
+        prev_read = 0
+        gap_ticks = 0
+        spacing_lo, spacing_hi = 0.75 * period_ns, 1.25 * period_ns
         max_lateness = 0
         t0 = perf() + 2 * period_ns if host else perf()
         deadline = t0
@@ -299,6 +310,20 @@ class _RunLoop:
                 if offset < min_offset:
                     min_offset = offset
                 lateness = offset - min_offset
+                if lateness > half_period_ns and spacing_lo <= t_read - prev_read <= spacing_hi:
+                    shifted += 1
+                    if offset < shifted_min:
+                        shifted_min = offset
+                    if shifted >= REANCHOR_SAMPLES:
+                        gap_ticks += round((shifted_min - min_offset) / period_ns)
+                        shift_us = (shifted_min - min_offset) / 1000
+                        ring.push_event("daq_gap", {"t_s": t_s, "shift_us": shift_us})
+                        min_offset = shifted_min
+                        lateness = offset - min_offset
+                        shifted, shifted_min = 0, 1 << 62
+                else:
+                    shifted, shifted_min = 0, 1 << 62
+                prev_read = t_read
             else:
                 lateness = 0
             status = int(sample.status)
@@ -476,6 +501,7 @@ class _RunLoop:
             deadline += period_ns
         self.ticks = k
         self.late_ticks = late_ticks
+        self.daq_gap_ticks = gap_ticks
         self.sum_sq_err = sum_sq_err
         self.max_abs_err = max_abs_err
         words[Ctl.TICKS] = k
@@ -536,6 +562,7 @@ class _RunLoop:
         out.update(
             {
                 "late_ticks": self.late_ticks,
+            "daq_gap_ticks": self.daq_gap_ticks,
                 "overrun_warnings": self.overrun_events,
                 "lateness_p50_us": pct(lat, 50),
                 "lateness_p99_us": pct(lat, 99),
