@@ -31,8 +31,8 @@ what, out_dir = sys.argv[1], Path(sys.argv[2])
 cfg = load_config(str(Path(sys.argv[3]) / "configs" / "lab-cart.toml"))
 try:
     from labd.loopproc import run_in_process, LoopProcess
-except ImportError:
-    from labd.loopproc import run_in_process, LoopProcess
+except ImportError:  # the previous revision's name for the loop's process
+    from labd.rig import run_in_process, RigProcess as LoopProcess
 from labd.runs import RunSpec
 if what == "fast":
     from logs.reader import open_log

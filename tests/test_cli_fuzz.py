@@ -21,17 +21,24 @@ from pydantic import BaseModel
 from labd.cli import main
 from labd.config import LabConfig, load_config
 from labd.errors import ConfigError
+from rigs.registry import rig_class
 
 pytestmark = pytest.mark.slow
+
+
+#: the blocks the rig model owns (validated by its own models): the default rig's, the lab cart
+RIG_SECTIONS = rig_class("lab-cart").config_sections()
 
 
 def _leaves(model: type[BaseModel], prefix: str = "") -> Iterator[tuple[str, Any]]:
     for name, field in model.model_fields.items():
         key = f"{prefix}{field.alias or name}"
         annotation = field.annotation
+        if key in RIG_SECTIONS:
+            annotation = RIG_SECTIONS[key]
         if isinstance(annotation, type) and issubclass(annotation, BaseModel):
             yield from _leaves(annotation, key + ".")
-        else:
+        elif key != "rig.sensors":  # the lab cart has no such block (its sensors are rig.encoders)
             yield key, annotation
 
 

@@ -127,7 +127,7 @@ def test_an_out_of_range_value_shows_the_apis_error_next_to_the_field(page: Page
     expect(page.locator('[data-error-for="rate_hz"]')).to_contain_text("above what the")
     expect(page.locator("#run-form-error")).to_contain_text("HTTP 422")
     _shot(page, shots, "04-run-form-error")
-    assert page.evaluate("() => labd.loopproc.active_run") is None  # nothing started
+    assert page.evaluate("() => labd.rig.active_run") is None  # nothing started
 
 
 def test_a_run_from_the_form_streams_live_and_the_estop_latches_zero_volts(
@@ -153,7 +153,7 @@ def test_a_run_from_the_form_streams_live_and_the_estop_latches_zero_volts(
     assert 0.0 < x_d <= 0.2 + 1e-9  # x_d = a(1 - cos ωt) with a = 0.1 m, live
     _shot(page, shots, "05-scope")
 
-    run_id = page.evaluate("() => labd.loopproc.active_run")
+    run_id = page.evaluate("() => labd.rig.active_run")
     page.click("#estop")
     expect(page.locator("#state-badge")).to_contain_text("FAULTED")
     page.click("#tabs a[data-page=rig]")

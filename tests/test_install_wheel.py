@@ -54,7 +54,7 @@ def test_the_shipped_configs_live_in_one_place() -> None:
     link = ROOT / "configs"
     assert link.is_symlink() and link.resolve() == config_dir().resolve()
     names = sorted(p.name for p in config_dir().glob("*.toml"))
-    assert names == ["chapter3-cart.toml", "lab-cart.toml"]
+    assert names == ["ball-beam.toml", "chapter3-cart.toml", "lab-cart.toml", "rolling-wheel.toml"]
     # the relative path from a checkout reads the same file as the packaged one
     assert load_config(link / "lab-cart.toml") == load_config()
 

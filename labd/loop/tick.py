@@ -507,8 +507,12 @@ class _RunLoop:
         words[Ctl.TICKS] = k
         words[Ctl.LATE_TICKS] = late_ticks
         words[Ctl.LATENESS_MAX_NS] = max_lateness
-        for w, i in live:  # the last tick's values, whatever the publishing rate
-            words[w] = row[i]
+        if k:  # the last tick's values, whatever the publishing rate (under the seqlock, with its time)
+            words[LIVE_SEQ] += 1.0
+            words[W_T_S] = row[I_T] * 1e-9
+            for w, i in live:
+                words[w] = row[i]
+            words[LIVE_SEQ] += 1.0
 
     def _wait_for_writer(self, t_s: float) -> None:
         """Fast mode only: the loop outruns the writer, so let it catch up (nothing is real-time)."""
