@@ -21,6 +21,8 @@ COMMAND_MODULES: list[str] = [
     "labd.commands.logs_cmd",
     "labd.commands.replay_cmd",
     "labd.commands.sim_demo",
+    "labd.commands.sweep_cmd",
+    "labd.commands.tune_cmd",
 ]
 
 

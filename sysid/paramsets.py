@@ -97,8 +97,13 @@ def write_set(
     provenance: Mapping[str, Any],
     name: str | None = None,
     notes: Sequence[str] = (),
+    tables: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> Path:
-    """Write a new set (never overwriting one) and return its path."""
+    """Write a new set (never overwriting one) and return its path.
+
+    ``tables`` adds value tables beside ``[plant]``/``[friction]``: a controller set (``labd tune``) has
+    ``[dla]``, ``[observer]`` and ``[antistiction]`` (see :mod:`labd.config.sysid`).
+    """
     directory.mkdir(parents=True, exist_ok=True)
     name = check_name(name) if name else next_name(directory, kind)
     path = set_path(directory, name)
@@ -118,6 +123,8 @@ def write_set(
         doc["plant"] = dict(plant)
     if friction:
         doc["friction"] = dict(friction)
+    for table, values in (tables or {}).items():
+        doc[table] = dict(values)
     doc["fit"] = dict(fit)
     doc["provenance"] = dict(provenance)
     text = (

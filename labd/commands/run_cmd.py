@@ -67,21 +67,14 @@ def _run_trajectory(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     backend_name = args.backend or config.backend
     spec = _spec_from_args(args)
-    resolved = resolve_run(config, spec)  # every ConfigError before anything starts
+    resolve_run(config, spec)  # every ConfigError before anything starts
     if args.plots:
         plots_dir = Path(args.plots)
         try:
             plots_dir.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise ConfigError(f"--plots {plots_dir}: cannot create the directory: {err}") from err
-    fast = _runs_fast(config, backend_name, spec)
-    show_progress = not args.json and sys.stderr.isatty() and _expected_wall_s(resolved.duration_s, fast) > (
-        PROGRESS_MIN_S
-    )
-    if fast:
-        result = _run_here(config, spec, backend_name, resolved.n_ticks, show_progress)
-    else:
-        result = _run_in_rig_process(config, spec, backend_name, resolved.n_ticks, show_progress)
+    result = run_trajectory(config, spec, backend_name, progress=not args.json and sys.stderr.isatty())
     plots: list[str] = []
     if args.plots and result.log_path is not None and result.log_path.exists():
         plots = _write_plots(result.log_path, Path(args.plots))
@@ -93,6 +86,23 @@ def _run_trajectory(args: argparse.Namespace) -> int:
     else:
         _print_summary(summary)
     return 0 if result.state is RunState.DONE else 1
+
+
+def run_trajectory(
+    config: Any, spec: RunSpec, backend_name: str | None = None, *, progress: bool = False
+) -> RunResult:
+    """One run, as ``labd run trajectory`` makes it: fast runs here, real-time ones in a rig process.
+
+    The log (MCAP) and the summary come back in the result. Study trials (:mod:`labd.studies`) call
+    this too, so a trial and the command give the same numbers. ``progress`` allows the bar (stderr).
+    """
+    name = backend_name or config.backend
+    resolved = resolve_run(config, spec)
+    fast = _runs_fast(config, name, spec)
+    show = progress and _expected_wall_s(resolved.duration_s, fast) > PROGRESS_MIN_S
+    if fast:
+        return _run_here(config, spec, name, resolved.n_ticks, show)
+    return _run_in_rig_process(config, spec, name, resolved.n_ticks, show)
 
 
 def _runs_fast(config: Any, backend_name: str, spec: RunSpec) -> bool:

@@ -32,6 +32,10 @@ _RIG_TARGETS: dict[str, dict[str, str]] = {
     "friction": {
         k: f"antistiction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
     },
+    # a controller set (`labd tune`, docs/sweeps.md): the DLA constants, observer poles, dead band
+    "dla": {k: f"controller.dla.{k}" for k in ("lambda", "kdf", "gamma", "alpha1", "beta")},
+    "observer": {"poles": "observer.poles"},
+    "antistiction": {"deadband_mps": "antistiction.deadband_mps"},
 }
 _SIM_TARGETS: dict[str, dict[str, str]] = {
     "plant": {k: f"sim.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
@@ -146,10 +150,12 @@ def apply_parameter_sets(config: LabConfig, overrides: Sequence[str] = ()) -> La
                 if key in values and target not in explicit:
                     updates[target] = values[key]
         source_key = "rig.plant.source" if side == "rig" else "sim.plant.source"
-        if source_key not in explicit:
+        if source_key not in explicit and ("plant" in data or "friction" in data):
             updates[source_key] = f"parameter set {name} ({set_path(params_dir, name)})"
         if "friction" in data and side == "rig" and "antistiction.source" not in explicit:
             updates["antistiction.source"] = f"parameter set {name}"
+        if "dla" in data and side == "rig" and "controller.dla.source" not in explicit:
+            updates["controller.dla.source"] = f"parameter set {name}"
         if "friction" in data and side == "sim" and "sim.friction.source" not in explicit:
             updates["sim.friction.source"] = f"parameter set {name}"
         updates[f"params.{side}_applied"] = name

@@ -1,0 +1,98 @@
+"""The distributed engine: Dask distributed (docs/sweeps.md says why it, not Ray).
+
+:class:`TrialCluster` either starts a local cluster (worker processes on this machine, one thread each,
+started and stopped with the study) or connects to an existing scheduler (``--address``). Trials run
+through :func:`labd.studies.trial.run_trial`; a worker that dies takes its trial with it: the scheduler
+does not retry it (``allowed-failures = 0``), the trial is recorded as failed.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from types import TracebackType
+from typing import Any
+
+from labd.errors import ConfigError
+
+
+class TrialCluster:
+    """A Dask client on a local cluster of ``workers`` processes, or on the scheduler at ``address``."""
+
+    def __init__(self, workers: int = 2, address: str | None = None) -> None:
+        self.workers = workers
+        self.address = address
+        self._cluster: Any = None
+        self._client: Any = None
+
+    def __enter__(self) -> TrialCluster:
+        import dask
+        from distributed import Client, LocalCluster
+
+        # a trial whose worker died is failed, never resubmitted (a fault must not loop forever)
+        dask.config.set({"distributed.scheduler.allowed-failures": 0})
+        try:
+            if self.address:
+                self._client = Client(self.address, timeout=10)
+            else:
+                self._cluster = LocalCluster(
+                    n_workers=self.workers,
+                    threads_per_worker=1,  # a trial is one busy loop: one per core
+                    processes=True,
+                    dashboard_address=None,
+                    silence_logs=logging.ERROR,
+                    memory_limit=0,  # a trial needs ~100 MB; no spilling or pausing
+                )
+                self._client = Client(self._cluster)
+        except OSError as err:
+            self.close()
+            where = self.address or "a local cluster"
+            raise ConfigError(f"--address {where}: cannot reach the scheduler: {err}") from None
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    @property
+    def n_workers(self) -> int:
+        info = self._client.scheduler_info(n_workers=-1)
+        return len(info.get("workers", {}))
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any], keys: Iterable[str]) -> list[Any]:
+        """Submit every item; returns the futures (in order)."""
+        return [
+            self._client.submit(fn, item, key=key, pure=False) for item, key in zip(items, keys, strict=True)
+        ]
+
+    def as_completed(self, futures: list[Any]) -> Iterator[tuple[Any, Any, BaseException | None]]:
+        """(future, result, None) or (future, None, error) as each finishes."""
+        from distributed import as_completed
+
+        for fut in as_completed(futures):
+            if fut.status == "finished":
+                yield fut, fut.result(), None
+            elif fut.status == "cancelled":
+                continue
+            else:
+                yield fut, None, fut.exception()
+
+    def cancel(self, futures: list[Any]) -> None:
+        if self._client is not None and futures:
+            self._client.cancel(futures, force=True)
+
+    def close(self) -> None:
+        if self._client is not None:
+            try:
+                self._client.close(timeout=10)
+            finally:
+                self._client = None
+        if self._cluster is not None:
+            try:
+                self._cluster.close(timeout=20)
+            finally:
+                self._cluster = None
