@@ -20,6 +20,7 @@ MODULES: list[str] = [
     "bench.controllers",
     "bench.api",
     "bench.can",
+    "bench.sweeps",
 ]
 
 

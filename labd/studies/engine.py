@@ -9,11 +9,26 @@ does not retry it (``allowed-failures = 0``), the trial is recorded as failed.
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from types import TracebackType
 from typing import Any
 
 from labd.errors import ConfigError
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class TrialCluster:
@@ -35,14 +50,20 @@ class TrialCluster:
             if self.address:
                 self._client = Client(self.address, timeout=10)
             else:
-                self._cluster = LocalCluster(
-                    n_workers=self.workers,
-                    threads_per_worker=1,  # a trial is one busy loop: one per core
-                    processes=True,
-                    dashboard_address=None,
-                    silence_logs=logging.ERROR,
-                    memory_limit=0,  # a trial needs ~100 MB; no spilling or pausing
-                )
+                # Ctrl-C goes to the whole foreground process group. The workers (and the trials' log
+                # writers) are started with SIGINT ignored — an ignored signal stays ignored across
+                # exec — so only this process sees it and stops the study in order.
+                with _sigint_ignored():
+                    self._cluster = LocalCluster(
+                        n_workers=self.workers,
+                        threads_per_worker=1,  # a trial is one busy loop: one per core
+                        processes=True,
+                        host="127.0.0.1",
+                        dashboard_address=None,
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},  # its HTTP routes: any port
+                        silence_logs=logging.ERROR,
+                        memory_limit=0,  # a trial needs ~100 MB; no spilling or pausing
+                    )
                 self._client = Client(self._cluster)
         except OSError as err:
             self.close()

@@ -1,5 +1,5 @@
 """The results table: one row per trial (``trial``, the varied keys, the metrics, ``status``, ``fault``,
-``log``, ``wall_s``) as CSV, and as Parquet beside it when pyarrow is installed.
+``log``, ``wall_s``, ``worker``) as CSV, and as Parquet beside it when pyarrow is installed.
 
 Rows are appended to ``results.csv`` as trials finish (a study stopped half-way keeps what it did);
 the finished table is rewritten in trial order.
@@ -15,7 +15,7 @@ from typing import Any
 
 RESULTS_CSV = "results.csv"
 RESULTS_PARQUET = "results.parquet"
-TAIL_COLUMNS = ("status", "fault", "log", "wall_s")
+TAIL_COLUMNS = ("status", "fault", "log", "wall_s", "worker")
 
 
 def columns(varied: Sequence[str], metrics: Sequence[str]) -> list[str]:

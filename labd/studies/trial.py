@@ -9,6 +9,8 @@ same numbers.
 
 from __future__ import annotations
 
+import os
+import socket
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -127,11 +129,15 @@ def run_trial(trial: Trial) -> dict[str, Any]:
         )
         result = run_trajectory(config, spec, "sim")
     except LabError as err:
-        row.update(status=FAILED, fault=str(err), log="", wall_s=time.perf_counter() - t0)
+        row.update(status=FAILED, fault=str(err), log="", wall_s=time.perf_counter() - t0, worker=_worker())
         return row
     except Exception as err:  # a trial must not stop the study: record what went wrong
         row.update(
-            status=FAILED, fault=f"{type(err).__name__}: {err}", log="", wall_s=time.perf_counter() - t0
+            status=FAILED,
+            fault=f"{type(err).__name__}: {err}",
+            log="",
+            wall_s=time.perf_counter() - t0,
+            worker=_worker(),
         )
         return row
     summary = result.summary
@@ -141,7 +147,13 @@ def run_trial(trial: Trial) -> dict[str, Any]:
     row["fault"] = fault_text(summary) if row["status"] == FAILED else ""
     row["log"] = str(result.log_path) if result.log_path is not None else ""
     row["wall_s"] = time.perf_counter() - t0
+    row["worker"] = _worker()
     return row
+
+
+def _worker() -> str:
+    """Which process ran the trial: ``host:pid``."""
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 def fault_text(summary: Mapping[str, Any]) -> str:

@@ -1,0 +1,331 @@
+"""``labd sweep`` and ``labd tune`` on a real local Dask cluster of two worker processes.
+
+The studies run as the command does (a subprocess, as a lab would type it), so the cluster, its
+workers and the trials' log writers are real processes. Their tables are checked against direct runs
+of ``labd run trajectory`` with the same overrides: the numbers must be identical.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from labd.cli import main
+from labd.config import load_config
+from sysid.paramsets import use_set
+
+LABD = [sys.executable, "-m", "labd.cli"]
+METRICS = ("rms_tracking_error_m", "max_abs_tracking_error_m", "max_abs_pendulum_rad", "max_abs_volts")
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _labd(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*LABD, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def _spec(path: Path, body: str) -> Path:
+    path.write_text(body, encoding="utf-8")
+    return path
+
+
+def _direct_run(
+    capsys: pytest.CaptureFixture[str], tmp: Path, name: str, overrides: list[str], duration_s: float
+) -> dict[str, Any]:
+    """``labd run trajectory`` with the same overrides, in fast mode: its summary."""
+    sets = [a for o in overrides for a in ("--set", o)]
+    out = tmp / f"{name}.mcap"
+    capsys.readouterr()
+    rc = main(
+        ["run", "trajectory", *sets, "--duration", str(duration_s), "--fast", "--out", str(out), "--json"]
+    )
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    summary: dict[str, Any] = json.loads(captured.out.strip().splitlines()[-1])
+    return summary
+
+
+SWEEP = """
+[study]
+name = "t8"
+duration_s = 2.0
+metrics = ["rms_tracking_error_m", "max_abs_tracking_error_m", "max_abs_pendulum_rad", "max_abs_volts"]
+workers = 2
+
+[grid]
+"sim.encoders.cart_offset_counts" = [0.0, 0.25, 0.5, 0.75]
+"controller.dla.lambda[0]" = [0.85, 1.5]
+"""
+
+
+@pytest.mark.slow
+def test_sweep_on_two_workers_matches_direct_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    spec = _spec(tmp_path / "t8.toml", SWEEP)
+    out = tmp_path / "study"
+    done = _labd("sweep", str(spec), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert "Traceback" not in done.stderr
+    rows = _rows(out / "results.csv")
+    assert list(rows[0]) == [
+        "trial", "sim.encoders.cart_offset_counts", "controller.dla.lambda[0]", *METRICS,
+        "status", "fault", "log", "wall_s", "worker",
+    ]  # fmt: skip
+    assert [int(r["trial"]) for r in rows] == list(range(8))
+    assert all(r["status"] == "ok" and r["fault"] == "" for r in rows)
+    # two worker processes, neither of them this test's nor the command's
+    assert len({r["worker"] for r in rows}) == 2
+    for r in rows:
+        assert Path(r["log"]).is_file() and Path(r["log"]).stat().st_size > 0
+    assert (out / "plots" / "failure_map.png").is_file()
+    assert (out / "plots" / "rms_tracking_error_m__vs__controller.dla.lambda_0_.png").is_file()
+    # the grid is what the rows say: offsets × Λ₁₁, in order
+    assert [
+        (float(r["sim.encoders.cart_offset_counts"]), float(r["controller.dla.lambda[0]"])) for r in rows
+    ] == [(o, lam) for o in (0.0, 0.25, 0.5, 0.75) for lam in (0.85, 1.5)]
+    # Λ₁₁ changes the tracking (the override reached the law), the offset changes the counts
+    assert float(rows[0]["rms_tracking_error_m"]) != float(rows[1]["rms_tracking_error_m"])
+    # a trial on a worker and `labd run trajectory` with the same overrides: the same numbers
+    for i in (1, 6):
+        r = rows[i]
+        overrides = [
+            f"sim.encoders.cart_offset_counts={r['sim.encoders.cart_offset_counts']}",
+            f"controller.dla.lambda=[{r['controller.dla.lambda[0]']}, 1.7]",
+        ]
+        direct = _direct_run(capsys, tmp_path, f"direct{i}", overrides, 2.0)
+        assert direct["status"] == "done"
+        for m in METRICS:
+            assert float(r[m]) == direct[m], (i, m)
+    # an existing study directory is refused without --resume, before any trial
+    capsys.readouterr()
+    assert main(["sweep", str(spec), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "exists and is not empty" in err and "--resume" in err
+
+
+@pytest.mark.slow
+def test_sweep_resume_after_ctrl_c_redoes_nothing(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path / "r.toml",
+        """
+[study]
+name = "resume"
+duration_s = 3.0
+workers = 2
+[zip]
+"sim.encoders.cart_offset_counts" = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
+""",
+    )
+    out = tmp_path / "study"
+    proc = subprocess.Popen(
+        [*LABD, "sweep", str(spec), "--out", str(out), "--no-plots"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group: the SIGINT below is a terminal's Ctrl-C
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if (out / "results.csv").exists() and len(_rows(out / "results.csv")) >= 3:
+                break
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err
+    first = _rows(out / "results.csv")
+    assert 3 <= len(first) < 10
+    kept = {r["trial"]: (r, Path(r["log"]).stat().st_mtime_ns) for r in first}
+    _wait_group_gone(proc.pid)
+
+    done = _labd("sweep", str(spec), "--out", str(out), "--resume", "--no-plots")
+    assert done.returncode == 0, done.stderr
+    rows = _rows(out / "results.csv")
+    assert [int(r["trial"]) for r in rows] == list(range(10))
+    assert all(r["status"] == "ok" for r in rows)
+    for r in rows:
+        if r["trial"] in kept:
+            before, mtime = kept[r["trial"]]
+            assert r == before  # the same row: not run again
+            assert Path(r["log"]).stat().st_mtime_ns == mtime
+    assert f"{10 - len(kept)} run now" in done.stdout
+    # a resumed study must be the same study
+    spec.write_text(spec.read_text().replace("duration_s = 3.0", "duration_s = 4.0"))
+    changed = _labd("sweep", str(spec), "--out", str(out), "--resume")
+    assert changed.returncode == 2 and "differs" in changed.stderr
+
+
+def _wait_group_gone(pgid: int) -> None:
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    pytest.fail(f"processes of the interrupted study (group {pgid}) are still alive")
+
+
+@pytest.mark.slow
+def test_faulting_trial_is_recorded_and_the_study_goes_on(tmp_path: Path) -> None:
+    spec = _spec(
+        tmp_path / "f.toml",
+        """
+[study]
+name = "faults"
+duration_s = 1.0
+metrics = ["rms_tracking_error_m", "max_abs_pendulum_rad"]
+workers = 2
+[zip]
+"sim.initial.pendulum_angle_rad" = [0.0, 0.7]
+""",
+    )
+    out = tmp_path / "study"
+    done = _labd("sweep", str(spec), "--out", str(out), "--no-plots")
+    assert done.returncode == 0, done.stderr
+    ok, bad = _rows(out / "results.csv")
+    assert ok["status"] == "ok"
+    # 0.7 rad is beyond safety.pendulum_limit_rad (0.6): the run faults on its first tick
+    assert bad["status"] == "failed" and "pendulum" in bad["fault"]
+    assert "1 failed" in done.stdout
+
+
+TUNE = """
+[study]
+name = "tiny"
+duration_s = 2.0
+workers = 2
+[tune]
+trials = 3
+seed = 5
+batch = 3
+[tune.space]
+"controller.dla.gamma" = { uniform = [0.3, 1.5] }
+"observer.poles" = { scale = [0.7, 1.4] }
+[tune.baselines.thesis]
+"observer.poles" = [-10.0, -11.0, -12.0, -13.0]
+[scenarios.grid]
+"sim.encoders.cart_offset_counts" = [0.0, 0.5]
+[holdout.zip]
+"sim.encoders.cart_offset_counts" = [0.25]
+"sim.friction.static_pos_n" = [4.8]
+"""
+
+
+@pytest.mark.slow
+def test_tiny_tune_writes_a_parameter_set_that_params_use_applies(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    spec = _spec(tmp_path / "tune.toml", TUNE)
+    out = tmp_path / "tune"
+    params = tmp_path / "params"
+    done = _labd("tune", str(spec), "--out", str(out), "--params-dir", str(params))
+    assert done.returncode == 0, done.stderr
+    cands = _rows(out / "candidates.csv")
+    assert len(cands) == 3
+    rows = _rows(out / "results.csv")
+    assert len(rows) == 3 * 2 + 2 * 1  # candidates × scenarios, then the thesis and the winner held out
+    best = min((c for c in cands if c["feasible"] == "True"), key=lambda c: float(c["score"]))
+    mine = [r for r in rows if r["candidate"] == f"c{int(best['trial']):03d}"]
+    assert len(mine) == 2
+    # the score is the mean RMS tracking error over the scenarios the search saw
+    assert float(best["score"]) == pytest.approx(
+        sum(float(r["rms_tracking_error_m"]) for r in mine) / 2, rel=1e-12
+    )
+    report = {r["constants"]: r for r in _rows(out / "report.csv")}
+    assert set(report) == {"thesis", "tuned"}
+    # the parameter set: kind controller, the winner's constants, provenance
+    (set_file,) = params.glob("controller-v*.toml")
+    import tomllib
+
+    pset = tomllib.loads(set_file.read_text())
+    assert pset["set"]["kind"] == "controller"
+    assert pset["dla"]["gamma"] == pytest.approx(float(best["controller.dla.gamma"]), rel=1e-15)
+    base_poles = [-30.0, -32.0, -34.0, -36.0]
+    factor = float(best["observer.poles"])
+    assert pset["observer"]["poles"] == pytest.approx([p * factor for p in base_poles], rel=1e-12)
+    assert pset["provenance"]["study"] == "tiny" and pset["provenance"]["scenarios"] == 2
+    assert pset["fit"]["score"] == pytest.approx(float(best["score"]), rel=1e-12)
+    # `labd params use` makes the controller run with it: the held-out run of the winner, repeated
+    use_set(params, set_file.stem)
+    config = load_config(overrides=[f"params.dir={params}"])
+    assert config.controller.dla.gamma == pset["dla"]["gamma"]
+    assert config.params.rig_applied == set_file.stem
+    held = next(r for r in rows if r["candidate"] == "tuned")
+    direct = _direct_run(
+        capsys,
+        tmp_path,
+        "tuned",
+        [f"params.dir={params}", "sim.encoders.cart_offset_counts=0.25", "sim.friction.static_pos_n=4.8"],
+        2.0,
+    )
+    assert direct["rms_tracking_error_m"] == float(held["rms_tracking_error_m"])
+    assert float(report["tuned"]["mean_rms_tracking_error_m"]) == float(held["rms_tracking_error_m"])
+
+
+# --- refused before any trial, with one line ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("body", "says"),
+    [
+        (
+            '[study]\nname = "x"\ncolour = "red"\n[grid]\n"controller.dla.gamma" = [1.0]\n',
+            "study.colour: unknown key",
+        ),
+        ('[study]\nname = "x"\n[grids]\n"controller.dla.gamma" = [1.0]\n', "grids: unknown key"),
+        ('[study]\nname = "x"\n[grid]\n"controller.dla.gama" = [1.0]\n', "controller.dla.gama: no such key"),
+        ('[study]\nname = "x"\n[grid]\n"sim.friction" = [1.0]\n', "sim.friction: is a section"),
+        ('[study]\nname = "x"\n[fixed]\n"loop.rate_hz" = 500.0\n', "empty search space"),
+        ('[study]\nname = "x"\n[grid]\n"controller.dla.gamma" = []\n', "controller.dla.gamma: empty list"),
+        ('[study]\nname = "x"\n[grid]\n"controller.dla.gamma" = [0.5, -1.0]\n', "controller.dla.gamma"),
+        (
+            '[study]\nname = "x"\n[random]\nsamples = 2\n[random.draw]\n'
+            '"controller.dla.beta" = { uniform = [1, 1] }\n',
+            "low < high",
+        ),
+        ('[study]\nname = "x"\nmetrics = ["speed"]\n[grid]\n"controller.dla.gamma" = [1.0]\n', "'speed'"),
+        ('[study]\nname = "x"\n[grid]\n"controller.dla.lambda[2]" = [1.0]\n', "index 2 is out of range"),
+    ],
+)
+def test_bad_sweep_specs_are_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], body: str, says: str
+) -> None:
+    spec = _spec(tmp_path / "bad.toml", body)
+    out = tmp_path / "study"
+    assert main(["sweep", str(spec), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("labd: error: ") and err.count("\n") == 1, err
+    assert says in err
+    assert not (out / "results.csv").exists()
+
+
+def test_bad_tune_specs_are_refused_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = _spec(tmp_path / "e.toml", '[study]\nname = "x"\n[tune]\ntrials = 2\n[tune.space]\n')
+    assert main(["tune", str(empty), "--out", str(tmp_path / "o1")]) == 2
+    assert "empty search space" in capsys.readouterr().err
+    refused = _spec(
+        tmp_path / "r.toml",
+        '[study]\nname = "x"\n[tune]\ntrials = 2\n[tune.space]\n'
+        '"controller.dla.beta" = { uniform = [-50.0, 5.0] }\n',
+    )
+    assert main(["tune", str(refused), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "tune.space.controller.dla.beta: 5.0 is refused" in err and err.count("\n") == 1
+    assert not (tmp_path / "o2").exists()
