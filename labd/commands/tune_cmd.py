@@ -56,7 +56,7 @@ def _tune(args: argparse.Namespace) -> int:
             table.add_column(col)
         for row in result.report:
             table.add_row(*(f"{v:.6g}" if isinstance(v, float) else str(v) for v in row.values()))
-        Console().print(table)
+        Console(width=120).print(table)
     if result.parameter_set is not None:
         print(f"parameter set: {result.parameter_set}")
         print(f"use it: labd params use {result.parameter_set.stem}")

@@ -45,7 +45,14 @@ class TrialCluster:
         from distributed import Client, LocalCluster
 
         # a trial whose worker died is failed, never resubmitted (a fault must not loop forever)
-        dask.config.set({"distributed.scheduler.allowed-failures": 0})
+        dask.config.set(
+            {
+                "distributed.scheduler.allowed-failures": 0,
+                # the workers' statistical profiler samples every thread's stack every 10 ms: a cost
+                # to a trial that is one busy Python loop, for a dashboard nobody is looking at
+                "distributed.worker.profile.enabled": False,
+            }
+        )
         try:
             if self.address:
                 self._client = Client(self.address, timeout=10)
