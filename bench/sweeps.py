@@ -8,6 +8,7 @@ cache load, which a long study pays once per worker.
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -53,21 +54,28 @@ def _on_cluster(workers: int, logs: Path) -> tuple[float, float]:
     return startup, wall
 
 
+def _plain_loop(logs: Path) -> float:
+    t0 = time.perf_counter()
+    for trial in _trials(logs, N_TRIALS):
+        row = run_trial(trial)
+        if row["status"] != "ok":
+            raise RuntimeError(f"a benchmark trial failed: {row['fault']}")
+    return time.perf_counter() - t0
+
+
 def run() -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="labd-bench-sweeps-") as tmp:
         logs = Path(tmp)
         run_trial(_trials(logs / "warm", 1, 2000)[0])  # this process's imports and numba cache
-        t0 = time.perf_counter()
-        for trial in _trials(logs / "loop", N_TRIALS):
-            row = run_trial(trial)
-            if row["status"] != "ok":
-                raise RuntimeError(f"a benchmark trial failed: {row['fault']}")
-        loop_wall = time.perf_counter() - t0
+        load = os.getloadavg()[0]
+        # the plain loop before and after the clusters, the faster taken: the machine's load drifts
+        loop_a = _plain_loop(logs / "loop-a")
         start1, wall1 = _on_cluster(1, logs)
         start2, wall2 = _on_cluster(2, logs)
+        loop_wall = min(loop_a, _plain_loop(logs / "loop-b"))
     per_min = {name: N_TRIALS / w * 60.0 for name, w in (("loop", loop_wall), ("1", wall1), ("2", wall2))}
     overhead_ms = (wall1 - loop_wall) / N_TRIALS * 1e3
-    what = f"{N_TRIALS} trials of {DURATION_S:g} s simulated, 400 Hz, MCAP log each"
+    what = f"{N_TRIALS} trials of {DURATION_S:g} s simulated, 400 Hz, MCAP log each; load {load:.1f}"
     return [
         Row(AREA, "plain loop in one process", f"{per_min['loop']:.1f} trials/min", note=what),
         Row(AREA, "Dask local cluster, 1 worker", f"{per_min['1']:.1f} trials/min"),
