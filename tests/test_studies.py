@@ -121,7 +121,7 @@ def test_sweep_resume_after_ctrl_c_redoes_nothing(tmp_path: Path) -> None:
         """
 [study]
 name = "resume"
-duration_s = 3.0
+duration_s = 2.0
 workers = 2
 [zip]
 "sim.encoders.cart_offset_counts" = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]
@@ -166,7 +166,7 @@ workers = 2
             assert Path(r["log"]).stat().st_mtime_ns == mtime
     assert f"{10 - len(kept)} run now" in done.stdout
     # a resumed study must be the same study
-    spec.write_text(spec.read_text().replace("duration_s = 3.0", "duration_s = 4.0"))
+    spec.write_text(spec.read_text().replace("duration_s = 2.0", "duration_s = 4.0"))
     changed = _labd("sweep", str(spec), "--out", str(out), "--resume")
     assert changed.returncode == 2 and "differs" in changed.stderr
 
