@@ -49,7 +49,7 @@ def write_study_plots(
                     ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=7)
             ax.set_xlabel(key)
             ax.set_ylabel(metric)
-            ax.set_title(f"{metric} vs {key} ({len(pts)} trials that ran to their end)")
+            ax.set_title(f"{len(pts)} trials that ran to their end", fontsize=9)
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             path = out_dir / f"{_safe(metric)}__vs__{_safe(key)}.png"
