@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -65,6 +65,13 @@ def prepare_out_dir(out: Path, spec_text: str, *, resume: bool) -> None:
         marker.write_text(spec_text, encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"--out {out}: cannot write the study directory: {err.strerror or err}") from None
+
+
+def forget_new_out_dir(out: Path) -> None:
+    """Remove a study directory that holds nothing but its ``study.toml`` (the cluster never started)."""
+    if out.is_dir() and [p.name for p in out.iterdir()] == [STUDY_FILE]:
+        (out / STUDY_FILE).unlink()
+        out.rmdir()
 
 
 def failed_row(trial: Trial, err: BaseException) -> dict[str, Any]:
@@ -168,10 +175,14 @@ def run_sweep(
     todo = [t for t in trials if t.index not in known]
     completed = True
     if todo:
-        with (
-            TrialCluster(workers or study.workers, address) as cluster,
-            trial_progress(len(trials), len(rows), progress) as advance,
-        ):
+        cluster = TrialCluster(workers or study.workers, address)
+        try:
+            cluster.__enter__()
+        except BaseException:
+            if not resume:
+                forget_new_out_dir(out_dir)
+            raise
+        with closing(cluster), trial_progress(len(trials), len(rows), progress) as advance:
             writer = ResultsWriter(out_dir / RESULTS_CSV, cols)
 
             def on_row(row: dict[str, Any]) -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from labd.errors import ConfigError
 from labd.studies.engine import TrialCluster
 from labd.studies.space import Distribution, Space, overrides_for
 from labd.studies.spec import TuneSpec, base_config_path, load_tune, spec_digest
-from labd.studies.sweep import prepare_out_dir, run_trials, trial_progress
+from labd.studies.sweep import forget_new_out_dir, prepare_out_dir, run_trials, trial_progress
 from labd.studies.table import RESULTS_CSV, ResultsWriter, columns, write_table
 from labd.studies.trial import FAILED, Trial, build_trials
 
@@ -225,11 +226,16 @@ def run_tune(
     # the constraint (failed scenarios, feasible at 0) is set on each trial before it is told
     sampler = optuna.samplers.TPESampler(seed=tune.seed, n_startup_trials=min(10, max(1, tune.trials // 3)))
     opt = optuna.create_study(direction="minimize", sampler=sampler, study_name=study.name)
+    cluster = TrialCluster(workers or study.workers, address)
     try:
-        with (
-            TrialCluster(workers or study.workers, address) as cluster,
-            trial_progress(total, 0, progress, what="tune") as advance,
-        ):
+        cluster.__enter__()
+    except BaseException:
+        writer.close()
+        (out_dir / RESULTS_CSV).unlink(missing_ok=True)
+        forget_new_out_dir(out_dir)
+        raise
+    try:
+        with closing(cluster), trial_progress(total, 0, progress, what="tune") as advance:
             ev = _Evaluator(spec, config_path, logs_dir, cluster, writer, all_rows)
             batch = tune.batch or (workers or study.workers)
             while len(candidates) < tune.trials and not interrupted:
