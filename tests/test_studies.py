@@ -329,3 +329,53 @@ def test_bad_tune_specs_are_refused_with_one_line(tmp_path: Path, capsys: pytest
     err = capsys.readouterr().err
     assert "tune.space.controller.dla.beta: 5.0 is refused" in err and err.count("\n") == 1
     assert not (tmp_path / "o2").exists()
+
+
+@pytest.mark.slow
+def test_address_sends_the_study_to_an_existing_cluster(tmp_path: Path) -> None:
+    """A scheduler and two workers started apart from labd (``dask scheduler`` / ``dask worker``)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    dask = str(Path(sys.executable).with_name("dask"))
+    scheduler = subprocess.Popen(
+        [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    worker = subprocess.Popen(
+        [dask, "worker", address, "--nthreads", "1", "--nworkers", "2", "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        spec = _spec(
+            tmp_path / "a.toml",
+            '[study]\nname = "addr"\nduration_s = 1.0\n[zip]\n'
+            '"sim.encoders.cart_offset_counts" = [0.0, 0.5]\n',
+        )
+        done = _labd("sweep", str(spec), "--out", str(tmp_path / "study"), "--address", address, "--no-plots")
+        assert done.returncode == 0, done.stderr
+        rows = _rows(tmp_path / "study" / "results.csv")
+        assert [r["status"] for r in rows] == ["ok", "ok"]
+        # the trials ran in the worker processes of the `dask worker` started above, not in labd's own
+        for r in rows:
+            pid = r["worker"].rsplit(":", 1)[1]
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            assert int(stat[stat.rindex(")") + 2 :].split()[1]) == worker.pid
+    finally:
+        for proc in (worker, scheduler):
+            proc.terminate()
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    # an address nobody answers: one line, and no study directory left behind
+    dead = _labd("sweep", str(spec), "--out", str(tmp_path / "nobody"), "--address", address)
+    assert dead.returncode == 2 and "cannot reach the scheduler" in dead.stderr
+    assert dead.stderr.count("\n") == 1
+    assert not (tmp_path / "nobody").exists()
