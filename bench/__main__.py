@@ -22,6 +22,7 @@ MODULES: list[str] = [
     "bench.dashboard",
     "bench.can",
     "bench.baseline",
+    "bench.sweeps",
 ]
 
 
