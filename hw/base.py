@@ -147,7 +147,7 @@ class Backend(ABC):
         """
         if self._state is not Lifecycle.ARMED:
             raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
-        self._write(command if isinstance(command, (list, tuple)) else (command,))  # type: ignore[arg-type]
+        self._write(command if isinstance(command, (list, tuple)) else (command,))
 
     def pop_events(self) -> list[tuple[str, dict[str, Any]]]:
         """Events seen since the last call (bad frames, DAQ status changes) for the run's ``/events``.

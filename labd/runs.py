@@ -104,6 +104,21 @@ SUMMARY_KEYS: tuple[str, ...] = (
 )
 
 
+def summary_figures() -> tuple[str, ...]:
+    """Every figure a run summary can carry: :data:`SUMMARY_KEYS` plus each rig's own maxima (the cart's
+    ``max_abs_pendulum_rad``, ``max_abs_volts`` …), the angular tracking errors and the DAQ's gaps."""
+    from rigs.registry import available_rigs, rig_class
+
+    out = list(SUMMARY_KEYS) + ["rms_tracking_error_rad", "max_abs_tracking_error_rad", "daq_gap_ticks"]
+    for name in available_rigs():
+        cls = rig_class(name)
+        rig = cls(cls.plant_model())
+        for key in rig.summary_maxima([0.0] * rig.n, [0.0] * rig.m):
+            if key not in out:
+                out.append(key)
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class ResolvedRun:
     """A validated run: the spec, the run's own config (overrides applied) and what follows from them."""

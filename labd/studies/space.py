@@ -177,14 +177,19 @@ def split_key(key: str) -> tuple[str, tuple[int, ...]]:
     return base, tuple(int(i) for i in _INDEX_RE.findall(key))
 
 
-def check_key(key: str, where: str) -> None:
-    """Raise a one-line ConfigError unless ``key`` names a value of the config schema."""
+def check_key(key: str, where: str, rig: str = "lab-cart") -> None:
+    """Raise a one-line ConfigError unless ``key`` names a value of the config schema (the blocks the
+    rig owns, ``rig.plant``, ``sim.encoders`` …, by the rig's own models)."""
     from labd.config import LabConfig
+    from rigs.registry import rig_class
 
+    owned = rig_class(rig).config_sections()
     base, index = split_key(key)
     model: Any = LabConfig
     parts = base.split(".")
     for i, part in enumerate(parts):
+        if ".".join(parts[:i]) in owned:
+            model = owned[".".join(parts[:i])]
         if not (isinstance(model, type) and issubclass(model, BaseModel)):
             raise ConfigError(f"{where}: {key}: {'.'.join(parts[:i])} is a value, not a section")
         field = model.model_fields.get(part)

@@ -30,18 +30,17 @@ class StudyBlock(Strict):
     config: str = "lab-cart.toml"  # a shipped config's file name, or a path (relative to the spec)
     duration_s: float | None = Field(None, gt=0)  # simulated seconds per trial (default: loop.duration_s)
     rate_hz: float | None = Field(None, gt=0)
-    controller: Literal["dla", "linear", "lqr"] | None = None
+    controller: Literal["dla", "linear", "lqr", "feedforward"] | None = None
     metrics: list[str] = Field(default_factory=lambda: list(DEFAULT_METRICS), min_length=1)
     logs: str | None = None  # directory for the trials' MCAP logs (default: <out>/logs); shared storage
     workers: int = Field(2, ge=1)  # workers of the local cluster (--workers overrides)
 
     @model_validator(mode="after")
     def _metrics(self) -> StudyBlock:
-        from labd.runs import SUMMARY_KEYS
-
+        figures = _summary_keys()
         for m in self.metrics:
-            if m not in SUMMARY_KEYS or m in _NOT_METRICS:
-                known = ", ".join(k for k in SUMMARY_KEYS if k not in _NOT_METRICS)
+            if m not in figures or m in _NOT_METRICS:
+                known = ", ".join(k for k in figures if k not in _NOT_METRICS)
                 raise ValueError(f"metric {m!r} is not a run summary figure (known: {known})")
         return self
 
@@ -157,9 +156,9 @@ def load_tune(path: str | Path) -> tuple[TuneSpec, str]:
 
 
 def _summary_keys() -> tuple[str, ...]:
-    from labd.runs import SUMMARY_KEYS
+    from labd.runs import summary_figures
 
-    return SUMMARY_KEYS
+    return summary_figures()
 
 
 def _validate(model: Any, raw: dict[str, Any], path: Path) -> Any:
