@@ -109,7 +109,7 @@ def summary_figures() -> tuple[str, ...]:
     ``max_abs_pendulum_rad``, ``max_abs_volts`` …), the angular tracking errors and the DAQ's gaps."""
     from rigs.registry import available_rigs, rig_class
 
-    out = list(SUMMARY_KEYS) + ["rms_tracking_error_rad", "max_abs_tracking_error_rad", "daq_gap_ticks"]
+    out = [*SUMMARY_KEYS, "rms_tracking_error_rad", "max_abs_tracking_error_rad", "daq_gap_ticks"]
     for name in available_rigs():
         cls = rig_class(name)
         rig = cls(cls.plant_model())
