@@ -84,16 +84,19 @@ class SimBackend(Backend):
     def __init__(self, config: LabConfig, plant: Any | None = None) -> None:
         super().__init__(config)
         sim = config.sim
-        plant = _true_plant(config, plant)
-        self.plant = plant
-        self.n_inputs = plant.m
-        self._n = plant.n
-        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
-        self._internal_step_s = sim.internal_step_s
-        self._delay_ticks = sim.transport_delay_ticks
-        self._exact = sim.exact_states
+        plant = self._set_plant(config, plant)
         self._params = CartPendulumParams.from_config(sim.plant)
         self.model = CartPendulumModel(self._params)
+        for d in sim.disturbances:
+            if d.axis != "x":
+                raise ConfigError(
+                    f"sim.disturbances: axis {d.axis!r}: the cart's simulator takes a force on its cart "
+                    "row only (axis 'x', newtons)"
+                )
+        # (start ns, end ns, newtons) on the cart row
+        self._pushes = [
+            (round(d.start_s * 1e9), round(d.end_s * 1e9), d.value) for d in sim.disturbances
+        ]
         self.encoder_scale = EncoderScale.from_config(config.rig.encoders)
         self._force_input = plant.inputs[0].unit != "V"
         coupling = self._params.half_ml**2
@@ -163,6 +166,19 @@ class SimBackend(Backend):
         self._configure(self.period_s, sim.on_blocks)
         self.on_blocks = sim.on_blocks
 
+    def _set_plant(self, config: LabConfig, plant: Any | None) -> Any:
+        """The parts every simulated rig shares: the true plant, its clock, step, delay, state mode."""
+        sim = config.sim
+        plant = _true_plant(config, plant)
+        self.plant = plant
+        self.n_inputs = plant.m
+        self._n = plant.n
+        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
+        self._internal_step_s = sim.internal_step_s
+        self._delay_ticks = sim.transport_delay_ticks
+        self._exact = sim.exact_states
+        return plant
+
     # --- Backend interface -------------------------------------------------------------------------
     @property
     def clock(self) -> Clock:
@@ -223,6 +239,8 @@ class SimBackend(Backend):
             if self._first_read:
                 self._first_read = False
             else:
+                if self._pushes:
+                    self._apply_disturbance(round(self._k * self._period_ns_exact))
                 self._mode = _plant.advance(self._y, self._p, self._mode, self.period_s, self._n_sub)
                 self._k += 1
                 if self._pending is not None:
@@ -303,10 +321,17 @@ class SimBackend(Backend):
             self._set_output(*out)
         self._advance_ns(t_ns)
 
+    def _apply_disturbance(self, t_ns: int) -> None:
+        """``sim.disturbances`` on the cart row at t_ns (held over the step that starts there)."""
+        d = sum(v for start, end, v in self._pushes if start <= t_ns < end)
+        self._p[_plant.P_FORCE] = self._applied_force_n + self._external_force_n + d
+
     def _advance_ns(self, t_ns: int) -> None:
         dt_ns = t_ns - self._plant_ns
         if dt_ns <= 0:
             return
+        if self._pushes:
+            self._apply_disturbance(self._plant_ns)
         dt_s = dt_ns * 1e-9
         n = max(1, math.ceil(dt_s / self._internal_step_s - 1e-9))
         self._mode = _plant.advance(self._y, self._p, self._mode, dt_s, n)

@@ -32,19 +32,10 @@ class RigSimBackend(SimBackend):
     supports_on_blocks = False
 
     def __init__(self, config: LabConfig, plant: Any | None = None) -> None:
-        from hw.sim import _true_plant
-
         super(SimBackend, self).__init__(config)  # the Backend part only: the cart's set-up is not ours
         sim = config.sim
-        plant = _true_plant(config, plant)
-        self.plant = plant
+        plant = self._set_plant(config, plant)
         self.model = plant
-        self.n_inputs = plant.m
-        self._n = plant.n
-        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
-        self._internal_step_s = sim.internal_step_s
-        self._delay_ticks = sim.transport_delay_ticks
-        self._exact = sim.exact_states
         self._gen = RigidPlant(plant, sim.friction)
         self._y = np.zeros(2 * plant.n)
         self._volts_input = plant.inputs[0].unit == "V"

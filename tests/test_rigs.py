@@ -235,3 +235,26 @@ def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
     assert abs(a.counts[0] - b.counts[0]) <= 1
     fast.close()
     generic.close()
+
+
+def test_a_disturbance_on_the_carts_simulator_is_the_force_of_5_27() -> None:
+    """``sim.disturbances`` on the lab cart, on blocks (5.27): A2 ẍ + A3 ẋ = F, so ẋ after a 0.2 s push of
+    F newtons is (F/A3)(1 − e^(−A3·0.2/A2)); and the cart's kernel refuses a torque on the pendulum."""
+    import math
+
+    from hw.sim import SimBackend
+
+    push = 'sim.disturbances=[{axis="x", start_s=0.0, end_s=0.2, value=5.0}]'
+    cfg = load_config(overrides=["sim.friction.enabled=false", push])
+    p = cfg.sim.plant
+    with SimBackend(cfg) as bk:
+        bk.configure(period_s=1e-3, on_blocks=True)
+        bk.arm()
+        for _ in range(201):
+            bk.read()
+            bk.write(0.0)
+        expected = 5.0 / p.a3_ns_per_m * (1.0 - math.exp(-p.a3_ns_per_m * 0.2 / p.a2_kg))
+        assert bk.true_state[2] == pytest.approx(expected, rel=1e-6)
+    bad = load_config(overrides=['sim.disturbances=[{axis="theta", start_s=0.0, end_s=0.2, value=1.0}]'])
+    with pytest.raises(ConfigError, match=r"sim\.disturbances: axis .theta.: the cart.s simulator"):
+        SimBackend(bad)
