@@ -212,7 +212,8 @@ class _RunLoop:
         I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = (
             idx(k) for k in ("lateness_ns", "read_ns", "observe_ns", "control_ns", "write_ns", "log_ns")
         )
-        R_Q, R_DQ, R_QD = layout.position, layout.rate_estimate, layout.desired
+        R_Q, R_QD = layout.position, layout.desired
+        q_slice, dq_slice = slice(0, n_axes), slice(n_axes + 1, 3 * n_axes, 2)  # controllers.base layout
         R_ERR = [(R_Q[i], R_QD[i]) for i in (rig.axis_index(a) for a in rig.tracking_axes)]
         # live words: (word, record index) for the owner's live field names this rig has
         live = self.control.live_slots(schema)
@@ -353,7 +354,7 @@ class _RunLoop:
             else:  # a simulator in exact-state mode: the law sees the plant's true state
                 observe_state(sample.state[:n_axes], sample.state[n_axes:])
             if not code:
-                code = check_state([record[i] for i in R_Q], [record[i] for i in R_DQ], t_s)
+                code = check_state(record[q_slice], record[dq_slice], t_s)
             t_obs = perf()
             # --- control -----------------------------------------------------------------------
             if open_loop:
@@ -473,11 +474,15 @@ class _RunLoop:
                     sum_sq_err += err_q * err_q
                     if abs(err_q) > max_abs_err:
                         max_abs_err = abs(err_q)
-            for i in range(n_axes):
-                v = abs(record[R_Q[i]])
-                if v > max_q[i]:
-                    max_q[i] = v
-            for j in range(n_in):
+            i = 0
+            for v in record[q_slice]:
+                if v > max_q[i] or -v > max_q[i]:
+                    max_q[i] = abs(v)
+                i += 1
+            v = applied[0]
+            if v > max_cmd[0] or -v > max_cmd[0]:
+                max_cmd[0] = abs(v)
+            for j in range(1, n_in):
                 v = abs(applied[j])
                 if v > max_cmd[j]:
                     max_cmd[j] = v
