@@ -474,11 +474,9 @@ class _RunLoop:
                     sum_sq_err += err_q * err_q
                     if abs(err_q) > max_abs_err:
                         max_abs_err = abs(err_q)
-            i = 0
-            for v in record[q_slice]:
+            for i, v in enumerate(record[q_slice]):
                 if v > max_q[i] or -v > max_q[i]:
                     max_q[i] = abs(v)
-                i += 1
             v = applied[0]
             if v > max_cmd[0] or -v > max_cmd[0]:
                 max_cmd[0] = abs(v)
