@@ -6,6 +6,7 @@ the ring has a tick, or when it cannot be mapped, from the loop's live words (t,
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from labd.api.daemon import Daemon
@@ -32,7 +33,9 @@ class LiveFrames:
         """``{"t_s": …, field: value, …}`` of the newest tick; None when no run is active."""
         records = self._tap.latest(1)
         if records is None or len(records) == 0:
-            return self._daemon.live()
+            words = self._daemon.live()
+            t_s = words.get("t_s") if words is not None else None
+            return words if isinstance(t_s, float) and math.isfinite(t_s) else None  # no tick yet
         tick = records[-1]
         names = tick.dtype.names or ()
         frame: dict[str, Any] = {"t_s": int(tick["t_ns"]) * 1e-9}

@@ -142,4 +142,8 @@ class LoopControl:
             w[i] = 0.0
         for i in range(len(LATENESS_BUCKETS_NS) + 1):
             w[Ctl.HIST + i] = 0.0
+        # no live values until this run's first tick (the last run's would read as this one's)
+        w[Ctl.LIVE_SEQ] += 1.0
+        w[Ctl.T_S] = math.nan
+        w[Ctl.LIVE_SEQ] += 1.0
         w[Ctl.ATTENTION] = 1.0 if w[Ctl.ESTOP] else 0.0
