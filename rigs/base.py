@@ -550,9 +550,6 @@ def vector_fields(stem: str, k: int) -> tuple[str, ...]:
     return (stem,) if k == 1 else tuple(f"{stem}_{i}" for i in range(1, k + 1))
 
 
-def as_array(values: Sequence[float]) -> FloatArray:
-    return np.asarray(values, dtype=np.float64)
-
 
 _GENERATED: dict[tuple[type[RigModel], str], type[Section]] = {}
 
