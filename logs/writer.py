@@ -32,7 +32,7 @@ from typing import IO, Any
 import numpy as np
 
 from labd.config import LabConfig
-from labd.errors import LogError
+from labd.errors import ConfigError, LogError
 from logs.ring import TickRing
 
 #: the child's module: ``python -m logs.writer_process``
@@ -83,7 +83,15 @@ def check_log_path(path: str | Path, *, expected_ticks: int = 0) -> Path:
         free = shutil.disk_usage(p.parent).free
     except OSError as err:
         raise LogError(f"cannot check free space for {p}: {err}") from err
-    need = MIN_FREE_BYTES + max(0, expected_ticks) * EST_BYTES_PER_TICK
+    run_bytes = max(0, expected_ticks) * EST_BYTES_PER_TICK
+    total = shutil.disk_usage(p.parent).total
+    if run_bytes + MIN_FREE_BYTES > total:
+        # the request itself is too long for this disk, however empty: a bad request, not a full disk
+        raise ConfigError(
+            f"duration_s: the run's log would need {run_bytes / 1e9:.3g} GB ({expected_ticks} ticks), more "
+            f"than the log disk holds ({total / 1e9:.3g} GB): shorten the run or lower rate_hz"
+        )
+    need = MIN_FREE_BYTES + run_bytes
     if free < need:
         raise LogError(
             f"not enough disk space for the log {p}: {free / 1e6:.1f} MB free, "

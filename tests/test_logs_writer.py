@@ -420,3 +420,14 @@ def test_the_writer_process_ignores_ctrl_c_and_finishes_on_sigterm(tmp_path: Pat
         ring.unlink()
     log = open_log(path)
     assert len(log.ticks()) == 300 and log.summary["status"] == "aborted"
+
+
+def test_a_run_too_long_for_the_disk_is_a_bad_request_not_a_full_disk(tmp_path: Path) -> None:
+    """A request whose log could never fit (a week at 20 kHz) is refused as the request's fault (422 over
+    the API), naming duration_s; only a disk that is really full is the rig's problem (503)."""
+    from labd.errors import ConfigError
+    from logs.writer import check_log_path
+
+    with pytest.raises(ConfigError, match=r"duration_s: the run.s log would need .* more than the log disk"):
+        check_log_path(tmp_path / "long.mcap", expected_ticks=7 * 24 * 3600 * 20000 * 1000)
+    assert check_log_path(tmp_path / "fine.mcap", expected_ticks=24000) == tmp_path / "fine.mcap"
