@@ -26,7 +26,7 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labd.cli import main as labd_main
-from labd.errors import LogError
+from labd.errors import ConfigError, LogError
 from logs.reader import open_log
 from logs.ring import TickRing
 from logs.writer import check_log_path, start_writer_process
@@ -159,7 +159,7 @@ def test_an_unwritable_path_is_refused_before_any_process_starts(tmp_path: Path)
         check_log_path(blocker / "run.mcap")
     with pytest.raises(LogError, match="is a directory"):
         check_log_path(tmp_path)
-    with pytest.raises(LogError, match="not enough disk space"):
+    with pytest.raises(ConfigError, match="more than the log disk holds"):  # the request's fault
         check_log_path(tmp_path / "huge.mcap", expected_ticks=10**15)
     ring = TickRing.create(64, CART_SCHEMA)
     try:
@@ -425,7 +425,6 @@ def test_the_writer_process_ignores_ctrl_c_and_finishes_on_sigterm(tmp_path: Pat
 def test_a_run_too_long_for_the_disk_is_a_bad_request_not_a_full_disk(tmp_path: Path) -> None:
     """A request whose log could never fit (a week at 20 kHz) is refused as the request's fault (422 over
     the API), naming duration_s; only a disk that is really full is the rig's problem (503)."""
-    from labd.errors import ConfigError
     from logs.writer import check_log_path
 
     with pytest.raises(ConfigError, match=r"duration_s: the run.s log would need .* more than the log disk"):
