@@ -13,6 +13,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from controllers.dla import CartStabiliser
 from controllers.dla_cart import CartDla
 from controllers.linear import LinearFeedback, LqrFeedback
 from controllers.model import CartPendulumModel, CartPendulumParams
@@ -117,19 +118,8 @@ class LabCartRig(RigModel):
         lam: FloatArray,
         gamma: float,
     ) -> FloatArray:
-        """(5.32): u₂ = ½m_p l cosθ(ẍ_d − λ₁ė₁) + ½m_p g l sinθ − ½γ m_p l cosθ s₁ + J(γ ė₂ + λ₂θ̇)."""
-        p = self.params
-        c, sn = math.cos(q[1]), math.sin(q[1])
-        de1 = dq[0] - dq_d[0]
-        s1 = de1 + lam[0] * (q[0] - q_d[0])
-        return np.array(
-            [
-                p.half_ml * c * (ddq_d[0] - lam[0] * de1)
-                + p.half_ml * p.gravity_mps2 * sn
-                - gamma * p.half_ml * c * s1
-                + p.pendulum_inertia_kgm2 * (gamma * (dq[1] - dq_d[1]) + lam[1] * dq[1])
-            ]
-        )
+        """(5.32), the cart's stabiliser (controllers.dla.CartStabiliser) with this call's Λ and γ."""
+        return CartStabiliser(self.params, (float(lam[0]), float(lam[1])), gamma).u2(q, dq, q_d, dq_d, ddq_d)
 
     def parameters(self) -> list[Parameter]:
         p = self.plant
