@@ -171,12 +171,28 @@ def compute_time(cfg: LabConfig, n: int = 20000) -> list[Row]:
         pipe.control(k[0] * period)
         k[0] += 1
 
+    dcfg = cfg.model_copy(deep=True)
+    dcfg.observer.kind = "disturbance-kalman"
+    dpipe = build_pipeline(dcfg)
+    dobs = dpipe.observer
+    dobs.step((0.0, 0.0), (0.0,))
+
+    def observe_d() -> None:
+        dobs.step((0.01, 0.002), (0.05,))
+
+    def tick_d() -> None:
+        dpipe.observe((200 + (k[0] & 1), 3), (0.05,))
+        dpipe.control(k[0] * period)
+        k[0] += 1
+
     rows = []
     for label, fn, count, target in (
         ("cart DLA law (fast)", cart, n, ""),
         ("generic DLA law (numpy)", gen, max(1000, n // 10), ""),
         ("observer update", observe, n, ""),
         ("pipeline observe + control (DLA + observer + ff)", tick, n, "≤ 25 µs median"),
+        ("disturbance-kalman observer update (numpy)", observe_d, n, ""),
+        ("pipeline observe + control (DLA + disturbance-kalman + ff)", tick_d, n, "≤ 25 µs median"),
     ):
         med, p99 = _timing(fn, count)
         rows.append(

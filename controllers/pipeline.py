@@ -8,8 +8,11 @@ inputs give bit-identical records (``labd replay --rerun`` relies on it).
 Per tick the loop calls ``observe(counts, prev_applied)`` and then ``control(t_s) -> commands``. The
 observer is driven by the previous tick's applied commands minus the previous tick's feed-forward (the
 frictionless model must not see the friction compensation: docs/thesis.md); the commands are the
-law plus the feed-forward, unclamped (the loop clamps). Any singularity, non-finite value or runaway
-raises ControllerFault. Parts are built by the application from the config (``labd.assembly``).
+law plus the feed-forward, unclamped (the loop clamps). An observer that estimates a lumped input
+disturbance d̂ (controllers.disturbance_observer) has it logged in the record's extra fields and, with
+``compensate_disturbance``, subtracted from the command clamped to ± ``disturbance_limit``
+(docs/observers.md). Any singularity, non-finite value or runaway raises ControllerFault. Parts are
+built by the application from the config (``labd.assembly``).
 """
 
 from __future__ import annotations
@@ -59,6 +62,8 @@ class ControlPipeline:
         use_estimated_positions: bool = False,
         runaway_limit: float = math.inf,
         runaway_ticks: int = 0,
+        compensate_disturbance: bool = False,
+        disturbance_limit: float = math.inf,
     ) -> None:
         self.layout = layout
         self.n, self.m = layout.n, layout.m
@@ -93,6 +98,15 @@ class ControlPipeline:
         self._sample = trajectory.sample
         self._update = law.update
         self._step = observer.step
+        # a disturbance observer's d̂ (one per input): logged in the first m extra fields
+        self._n_dist = int(getattr(observer, "n_disturbances", 0))
+        if self._n_dist and (self._n_dist != self.m or layout.n_extra < self.m):
+            raise ValueError(
+                f"a disturbance observer needs one estimate per input ({self.m}) and as many extra fields"
+            )
+        self._dist_i = lay.extra[: self._n_dist]
+        self._compensate = bool(compensate_disturbance) and self._n_dist > 0
+        self.disturbance_limit = disturbance_limit
         self.reset()
 
     @property
@@ -127,6 +141,9 @@ class ControlPipeline:
         rec[self._pos_slice] = q
         rec[self._est_slice] = est[:n]
         rec[self._rate_slice] = est[n:]
+        if self._n_dist:
+            for i, d in zip(self._dist_i, self.observer.disturbance, strict=True):  # type: ignore[attr-defined]
+                rec[i] = d
 
     def observe_state(self, q: Sequence[float], dq: Sequence[float]) -> None:
         """Exact-state mode (studies of the law alone): the state is taken as measured and estimated."""
@@ -170,6 +187,8 @@ class ControlPipeline:
             prev_ff[0] = v_ff
             rec[self._ff_i[0]] = v_ff
         law_i, cmd_i = self._law_i, self._cmd_i
+        if self._compensate:
+            return self._compensated(law, prev_ff)
         if self.m == 1:
             v = law[0]
             cmd = v + prev_ff[0]
@@ -181,5 +200,19 @@ class ControlPipeline:
             cmd = v + prev_ff[j]
             rec[law_i[j]] = v
             rec[cmd_i[j]] = cmd
+            out.append(cmd)
+        return out
+
+    def _compensated(self, law: Sequence[float], prev_ff: Sequence[float]) -> list[float]:
+        """commands = law + anti-stiction − d̂, the estimate clamped to ± disturbance_limit."""
+        rec = self.record
+        lim = self.disturbance_limit
+        out: list[float] = []
+        for j, v in enumerate(law):
+            d = rec[self._dist_i[j]]
+            d = lim if d > lim else -lim if d < -lim else d
+            cmd = v + prev_ff[j] - d
+            rec[self._law_i[j]] = v
+            rec[self._cmd_i[j]] = cmd
             out.append(cmd)
         return out

@@ -2,8 +2,9 @@
 
 This is the one place that reads the whole :class:`~labd.config.LabConfig` and hands each part its own
 section: the rig gets its plant, sensors and limits blocks, the law its ``[controller]`` block, the
-observer its poles, the anti-stiction its block. The loop, replay and the studies all build through
-here, so a run and its replay cannot be assembled differently.
+observer its block (Luenberger poles, or the disturbance observer's noise), the anti-stiction its
+block. The loop, replay and the studies all build through here, so a run and its replay cannot be
+assembled differently.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from labd.config import LabConfig
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
-from rigs.schema import tick_schema
+from rigs.schema import observer_fields, tick_schema
 
 CONTROLLER_KINDS = ("dla", "linear", "lqr", "feedforward")
 
@@ -43,8 +44,21 @@ def sensors_section(config: LabConfig) -> Any:
 
 
 def schema_for(config: LabConfig) -> TickSchema:
-    """The tick layout of runs of the configured rig."""
-    return tick_schema(rig_model(config))
+    """The tick layout of runs of the configured rig (with what its observer adds)."""
+    return run_schema(rig_model(config), config)
+
+
+def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
+    """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)."""
+    return tick_schema(rig, observer_fields(rig, config.observer.kind))
+
+
+def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
+    """The configured observer: the rig's Luenberger observer, or the disturbance-estimating one."""
+    obs = config.observer
+    if obs.kind == "disturbance-kalman":
+        return rig.build_disturbance_observer(obs.kalman, sensors_section(config), period_s)
+    return rig.build_observer(obs.poles, period_s)
 
 
 def build_pipeline(
@@ -62,11 +76,12 @@ def build_pipeline(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
     law = rig.build_law(kind, config.controller, period_s, trajectory)
-    observer = rig.build_observer(config.observer.poles, period_s)
+    observer = build_observer(config, rig, period_s)
+    extra = observer_fields(rig, config.observer.kind)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(
-        layout=ControlLayout(rig.n, rig.m),
+        layout=ControlLayout(rig.n, rig.m, len(extra)),
         law=law,
         observer=observer,
         trajectory=trajectory,
@@ -78,6 +93,8 @@ def build_pipeline(
         use_estimated_positions=config.observer.use_estimated_positions,
         runaway_limit=config.controller.runaway_factor * config.safety.max_volts,
         runaway_ticks=int(config.controller.runaway_s * config.loop.rate_hz),
+        compensate_disturbance=bool(extra) and config.observer.kalman.compensate,
+        disturbance_limit=config.observer.kalman.max_compensation,
     )
 
 
@@ -86,4 +103,5 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
     from labd.loop import live_fields
 
     rig = rig_model(config)
-    return live_fields(tick_schema(rig), ControlLayout(rig.n, rig.m))
+    extra = observer_fields(rig, config.observer.kind)
+    return live_fields(tick_schema(rig, extra), ControlLayout(rig.n, rig.m, len(extra)))

@@ -162,7 +162,7 @@ def rerun(
     for j, name in enumerate(names):
         if name in logged_names:
             out[name] = control_out[:done, j]
-    observer_fields = {names[i] for i in range(lay.rate_estimate[-1] + 1)}
+    observer_fields = {names[i] for i in (*range(lay.rate_estimate[-1] + 1), *lay.extra)}  # d̂: every tick
     compared = [nm for nm in names if nm in logged_names]
     field_diff, exact, first = _compare(ticks[:done], out, law[:done], compared, observer_fields)
     return RerunResult(

@@ -4,8 +4,8 @@
 
 - one plot per axis, named after its sensor (the cart's ``cart.png`` and ``pendulum.png``): measured,
   observer estimate and desired history; the tracking error below for the tracked axes;
-- one plot per input (the cart's ``volts.png``): the law's command, the anti-stiction feed-forward and
-  what was applied;
+- one plot per input (the cart's ``volts.png``): the law's command, the anti-stiction feed-forward,
+  what was applied and, when the disturbance observer ran, its estimate d̂ (``disturbance_v``);
 - ``sliding.png`` — ‖s‖ beside the Lemma 2.1 ultimate bound B (2.53), log scale;
 - ``lateness.png`` — histogram of tick lateness, with the half-period "late" threshold.
 
@@ -251,6 +251,15 @@ def _axis_figure(
     return fig
 
 
+def _disturbance_field(run: RunLog, stem: str) -> str | None:
+    """The disturbance observer's estimate for input ``stem`` (rigs/schema.py names), if it was logged."""
+    names = run.schema.control_fields
+    mine = [n for n in names if n == f"disturbance_{stem}"]
+    if not mine and len(run.schema.inputs) == 1:
+        mine = [n for n in names if n.startswith("disturbance_")]
+    return mine[0] if mine else None
+
+
 _INPUT_UNITS = {"volts": ("Motor voltage", "V"), "force_n": ("Force", "N")}
 
 
@@ -265,6 +274,9 @@ def _input_figure(
         ax.plot(
             t, ticks[f"{stem}_antistiction"], color="tab:orange", lw=0.9, label="anti-stiction feed-forward"
         )
+    dist = _disturbance_field(run, stem)
+    if dist is not None:
+        ax.plot(t, ticks[dist], color="tab:green", lw=0.9, label=f"disturbance estimate $\\hat d$ ({dist})")
     applied = ticks[f"{stem}_applied"]
     ax.plot(t, applied, color="black", lw=0.8, alpha=0.75, label="applied (after clamp/slew)")
     if rerun is not None and rerun.overrides and len(rerun.records):

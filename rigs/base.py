@@ -385,6 +385,26 @@ class RigModel(ABC):
         a, b = self.linearized()
         return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
 
+    def build_disturbance_observer(self, kalman: Any, sensors: Section, period_s: float) -> Any:
+        """The disturbance-estimating observer (controllers.disturbance_observer) on :meth:`linearized`:
+        a bias per input, the Kalman gain from the sensors' count sizes and ``[observer.kalman]``."""
+        from controllers.disturbance_observer import DisturbanceKalmanObserver
+        from rigs.schema import disturbance_fields
+
+        a, b = self.linearized()
+        names = [ax.estimate_fields[0] for ax in self.axes] + [ax.estimate_fields[1] for ax in self.axes]
+        return DisturbanceKalmanObserver(
+            a,
+            b,
+            self.measurement_matrix(),
+            [1.0 / abs(s.counts_per_unit) for s in self.sensor_scales(sensors)],
+            input_noise=kalman.input_noise,
+            acceleration_noise=kalman.acceleration_noise,
+            disturbance_walk=kalman.disturbance_walk,
+            period_s=period_s,
+            state_names=[*names, *disturbance_fields(self)],
+        )
+
     def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
         """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
 

@@ -40,6 +40,25 @@ def control_fields(rig: RigModel, extra: Sequence[str] = ()) -> tuple[str, ...]:
     return tuple(out)
 
 
+#: the lab's unit words in field names (volts → ``_v``; N·m → ``_nm``)
+_UNIT_STEMS = {"V": "v", "N": "n", "N·m": "nm"}
+
+
+def disturbance_fields(rig: RigModel) -> tuple[str, ...]:
+    """The disturbance observer's estimate per input, in its units: the cart's ``disturbance_v``, the
+    ideal cart's ``disturbance_n``; with several inputs ``disturbance_<input>`` (the rolling wheel's
+    ``disturbance_tau_psi_nm``)."""
+    if rig.m == 1:
+        u = rig.inputs[0]
+        return (f"disturbance_{_UNIT_STEMS.get(u.unit, u.name)}",)
+    return tuple(f"disturbance_{u.name}" for u in rig.inputs)
+
+
+def observer_fields(rig: RigModel, observer_kind: str) -> tuple[str, ...]:
+    """What the configured observer adds to the control block (nothing for the Luenberger observer)."""
+    return disturbance_fields(rig) if observer_kind == "disturbance-kalman" else ()
+
+
 def tick_schema(rig: RigModel, extra: Sequence[str] = ()) -> TickSchema:
     """The rig's tick layout, with ``extra`` float fields appended to the control block."""
     return build_schema(

@@ -121,9 +121,43 @@ class ControllerConfig(Section):
     lqr: LqrParams = LqrParams()
 
 
-class ObserverConfig(Section):
-    """Luenberger observer on the model linearised about upright."""
+class KalmanObserverParams(Section):
+    """The disturbance-estimating observer (``observer.kind = "disturbance-kalman"``, docs/observers.md).
 
+    Process noise in the input's own units (V on the lab cart, N on the ideal cart, N·m elsewhere),
+    the same for every input channel; the measurement noise is the sensors' quantisation.
+    """
+
+    source: str = q(
+        "chosen in simulation (docs/observers.md): friction reversals and model error on the lab cart",
+        "text",
+    )
+    input_noise: float = q(
+        0.05, "input units·√s: white noise entering with the input (model error)", gt=0, le=LARGE
+    )
+    acceleration_noise: float = q(
+        0.1,
+        "axis units/s²·√s (m or rad): white noise on each unactuated axis's acceleration (model error)",
+        gt=0,
+        le=LARGE,
+    )
+    disturbance_walk: float = q(
+        2.0, "input units/√s: random-walk intensity of the lumped input disturbance", gt=0, le=LARGE
+    )
+    compensate: bool = q(True, "bool: subtract the estimate from the command (false: estimate and log only)")
+    max_compensation: float = q(
+        2.0, "input units: the subtracted estimate is clamped to ± this", gt=0, le=LARGE
+    )
+
+
+class ObserverConfig(Section):
+    """The state observer: Luenberger (poles) or the disturbance-estimating Kalman filter."""
+
+    kind: Literal["luenberger", "disturbance-kalman"] = q(
+        "luenberger",
+        "'luenberger' (poles) or 'disturbance-kalman' (a bias state per input, steady-state Kalman gain)",
+    )
+    kalman: KalmanObserverParams = KalmanObserverParams()
     poles: list[PoleEntry] = q(
         [-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0"
     )

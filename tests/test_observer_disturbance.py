@@ -1,0 +1,163 @@
+"""The disturbance-estimating observer (controllers/disturbance_observer.py, docs/observers.md).
+
+Real closed loops on the simulator: a known constant push on the cart (``sim.disturbances``, newtons)
+must show up in d̂ as push / A4 volts on the lab cart and as the push itself in newtons on the ideal
+cart; compensating it must track far better than the Luenberger observer on the same run; a logged
+run must rerun bit for bit; bad settings are refused in one line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cart_schema import CONTROL_FIELDS
+
+from controllers.disturbance_observer import DisturbanceKalmanObserver
+from labd.assembly import build_observer, build_pipeline, rig_model, schema_for
+from labd.cli import main as labd_main
+from labd.config import config_dir, load_config
+from labd.errors import ConfigError
+from labd.replay import rerun
+from labd.simulate import ClosedLoopResult, simulate
+from logs.plots import _disturbance_field
+from logs.reader import open_log
+
+KALMAN = 'observer.kind="disturbance-kalman"'
+PUSH_N = 5.0  # a constant push on the cart from t = 1 s (N)
+PUSH = f"sim.disturbances=[{{axis='x',start_s=1.0,end_s=1000.0,value={PUSH_N}}}]"
+ONLY_PUSH = ["sim.friction.enabled=false", "antistiction.enabled=false", PUSH]
+
+
+@pytest.fixture(scope="module")
+def pushed() -> dict[str, ClosedLoopResult]:
+    """The lab cart, 8 s at 400 Hz, friction off, a 5 N push: Luenberger and disturbance observer."""
+    out = {}
+    for kind in ("luenberger", "disturbance-kalman"):
+        cfg = load_config(overrides=[*ONLY_PUSH, f'observer.kind="{kind}"'])
+        out[kind] = simulate(cfg, duration_s=8.0, rate_hz=400.0)
+    return out
+
+
+def _rms_mm(res: ClosedLoopResult) -> float:
+    return float(np.sqrt(np.mean(res.tracking_error_m**2)) * 1e3)
+
+
+def test_the_estimate_converges_to_the_push_in_volts(pushed: dict[str, ClosedLoopResult]) -> None:
+    res = pushed["disturbance-kalman"]
+    assert res.fault is None
+    a4 = load_config().rig.plant.a4_n_per_v
+    d = res.field("disturbance_v")
+    late = res.t_s >= 5.0
+    assert np.mean(d[late]) == pytest.approx(PUSH_N / a4, rel=0.03)  # 1.006 V
+    assert abs(np.mean(d[res.t_s < 0.9])) < 0.2  # before the push there is (almost) nothing to find
+    # the command carries −d̂: cmd − law − anti-stiction = −d̂ (within the clamp)
+    cmd, law = res.field("volts_cmd"), res.field("volts_law")
+    np.testing.assert_allclose((cmd - law)[late], -d[late], atol=1e-12)
+
+
+def test_compensating_it_tracks_far_better_than_luenberger(pushed: dict[str, ClosedLoopResult]) -> None:
+    lu, dk = _rms_mm(pushed["luenberger"]), _rms_mm(pushed["disturbance-kalman"])
+    assert "disturbance_v" not in pushed["luenberger"].control_fields
+    assert dk < 0.2 * lu, (dk, lu)  # measured: ≈ 5 mm against ≈ 90 mm
+
+
+def test_a_second_rig_the_ideal_cart_estimates_newtons() -> None:
+    cfg = load_config(
+        config_dir() / "chapter3-cart.toml",
+        overrides=["sim.exact_states=false", KALMAN, PUSH.replace(str(PUSH_N), "2.0")],
+    )
+    res = simulate(cfg, duration_s=5.0)
+    assert res.fault is None
+    d = res.field("disturbance_n")
+    assert np.mean(d[res.t_s >= 3.0]) == pytest.approx(2.0, rel=0.02)
+
+
+def test_ball_beam_gets_a_stable_kalman_design_in_newton_metres() -> None:
+    cfg = load_config(config_dir() / "ball-beam.toml", overrides=[KALMAN])
+    pipe = build_pipeline(cfg)
+    obs = pipe.observer
+    assert obs.n_disturbances == 1 and schema_for(cfg).control_fields[-1] == "disturbance_nm"
+    assert np.max(np.abs(np.linalg.eigvals(obs.error_matrix()))) < 1.0
+    # the design is the Riccati one: its gain reproduces P from the DARE
+    import scipy.linalg
+
+    p = scipy.linalg.solve_discrete_are(obs.a_d.T, obs.c.T, obs.q_d, obs.r)
+    np.testing.assert_allclose(obs.gain, p @ obs.c.T @ np.linalg.inv(obs.c @ p @ obs.c.T + obs.r))
+
+
+def test_luenberger_stays_the_default_and_its_schema_is_unchanged() -> None:
+    cfg = load_config()
+    assert cfg.observer.kind == "luenberger"
+    assert schema_for(cfg).control_fields == tuple(CONTROL_FIELDS)
+    kalman = schema_for(load_config(overrides=[KALMAN])).control_fields
+    assert kalman == (*CONTROL_FIELDS, "disturbance_v")
+
+
+@pytest.fixture(scope="module")
+def kalman_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dob") / "run.mcap"
+    with contextlib.redirect_stdout(io.StringIO()) as buf:
+        code = labd_main(
+            ["run", "trajectory", "--fast", "--duration", "2", "--set", KALMAN, "--out", str(out), "--json"]
+        )
+    assert code == 0
+    assert json.loads(buf.getvalue().strip().splitlines()[-1])["ticks"] == 800
+    return out
+
+
+def test_a_logged_run_reruns_bit_exact_and_logs_and_plots_the_estimate(kalman_log: Path) -> None:
+    log = open_log(kalman_log)
+    ticks = log.ticks()
+    assert "disturbance_v" in log.schema.control_fields
+    assert np.any(ticks["disturbance_v"] != 0)
+    res = rerun(log)
+    assert res.exact and res.max_abs_diff == 0.0
+    assert res.field_max_abs_diff["disturbance_v"] == 0.0
+    assert _disturbance_field(log, "volts") == "disturbance_v"
+    changed = rerun(log, ["observer.kalman.disturbance_walk=20.0"])  # the rerun really uses the block
+    assert not changed.exact
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [
+        ("observer.kalman.input_noise=0.0", "observer.kalman.input_noise: 0.0 is not > 0 (input units·√s"),
+        ("observer.kalman.disturbance_walk=-1.0", "observer.kalman.disturbance_walk: -1.0 is not > 0"),
+        ("observer.kalman.acceleration_noise=0.0", "observer.kalman.acceleration_noise: 0.0 is not > 0"),
+        ('observer.kind="kalman"', "observer.kind"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_line(override: str, words: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        load_config(overrides=[KALMAN, override])
+    text = str(err.value)
+    assert words in text and "\n" not in text
+
+
+def test_an_unobservable_augmented_system_is_refused_naming_the_mode() -> None:
+    """The cart seen through its pendulum encoder alone: its position (and the push) cannot be told apart."""
+    cfg = load_config(overrides=[KALMAN])
+    rig = rig_model(cfg)
+    a, b = rig.linearized()
+    with pytest.raises(ConfigError) as err:
+        DisturbanceKalmanObserver(
+            a,
+            b,
+            rig.measurement_matrix()[1:],
+            [2 * np.pi / 4096],
+            input_noise=0.05,
+            acceleration_noise=0.1,
+            disturbance_walk=2.0,
+            period_s=1 / 400,
+            state_names=["x_hat_m", "theta_hat_rad", "dx_hat_mps", "dtheta_hat_radps", "disturbance_v"],
+        )
+    text = str(err.value)
+    assert "unobservable" in text and "Hautus rank 4 < 5" in text and "s = 0 1/s" in text
+    assert "x_hat_m" in text and "\n" not in text
+    # the rig's own sensors see every augmented state
+    assert build_observer(cfg, rig, 1 / 400).n_disturbances == 1
