@@ -66,6 +66,20 @@ def test_compensating_it_tracks_far_better_than_luenberger(pushed: dict[str, Clo
     assert dk < 0.2 * lu, (dk, lu)  # measured: ≈ 5 mm against ≈ 90 mm
 
 
+def test_with_friction_the_estimate_is_the_coulomb_friction_in_volts() -> None:
+    """Friction on, no anti-stiction: while the cart slides (|ẋ| > 2 cm/s, past the Stribeck hump) the
+    lumped disturbance is −sign(ẋ)·F_c / A4 (the simulator's Coulomb levels, 2.5 N forward, 3.0 N back)."""
+    cfg = load_config(overrides=[KALMAN, "antistiction.enabled=false"])
+    res = simulate(cfg, duration_s=16.0, rate_hz=400.0)
+    assert res.fault is None
+    a4, fr = cfg.rig.plant.a4_n_per_v, cfg.sim.friction
+    v, d = res.true_state[:, 2], res.field("disturbance_v")
+    fwd, back = v > 0.02, v < -0.02
+    assert fwd.sum() > 1000 and back.sum() > 200
+    assert np.median(d[fwd]) == pytest.approx(-fr.coulomb_pos_n / a4, rel=0.05)  # −0.503 V
+    assert np.median(d[back]) == pytest.approx(fr.coulomb_neg_n / a4, rel=0.05)  # +0.604 V
+
+
 def test_a_second_rig_the_ideal_cart_estimates_newtons() -> None:
     cfg = load_config(
         config_dir() / "chapter3-cart.toml",
