@@ -136,7 +136,7 @@ class KalmanObserverParams(Section):
         0.05, "input units·√s: white noise entering with the input (model error)", gt=0, le=LARGE
     )
     acceleration_noise: float = q(
-        0.1,
+        0.03,
         "axis units/s²·√s (m or rad): white noise on each unactuated axis's acceleration (model error)",
         gt=0,
         le=LARGE,
