@@ -91,17 +91,20 @@ def test_a_second_rig_the_ideal_cart_estimates_newtons() -> None:
     assert np.mean(d[res.t_s >= 3.0]) == pytest.approx(2.0, rel=0.02)
 
 
-def test_ball_beam_gets_a_stable_kalman_design_in_newton_metres() -> None:
+def test_ball_beam_gets_the_kalman_design_python_control_computes_in_newton_metres() -> None:
     cfg = load_config(config_dir() / "ball-beam.toml", overrides=[KALMAN])
     pipe = build_pipeline(cfg)
     obs = pipe.observer
     assert obs.n_disturbances == 1 and schema_for(cfg).control_fields[-1] == "disturbance_nm"
     assert np.max(np.abs(np.linalg.eigvals(obs.error_matrix()))) < 1.0
-    # the design is the Riccati one: its gain reproduces P from the DARE
-    import scipy.linalg
+    # an independent design (python-control's dlqe, predictor form L_p = A_d L) gives the same filter
+    import control
 
-    p = scipy.linalg.solve_discrete_are(obs.a_d.T, obs.c.T, obs.q_d, obs.r)
-    np.testing.assert_allclose(obs.gain, p @ obs.c.T @ np.linalg.inv(obs.c @ p @ obs.c.T + obs.r))
+    gain_p, _, poles = control.dlqe(obs.a_d, np.eye(obs.a_d.shape[0]), obs.c, obs.q_d, obs.r)
+    np.testing.assert_allclose(np.asarray(gain_p), obs.a_d @ obs.gain, rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(obs.error_matrix())), np.sort_complex(poles), rtol=1e-9
+    )
 
 
 def test_luenberger_stays_the_default_and_its_schema_is_unchanged() -> None:
