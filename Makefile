@@ -32,8 +32,12 @@ browser:
 			|| echo "make: chromium could not be installed; the browser test will be skipped"; \
 	fi
 
+# Two phases: the CPU-bound tests spread over every core (pytest-xdist, a module per worker so module
+# fixtures are built once), then the tests paced by the host clock (`realtime`) alone, so that their
+# timing figures are not the other worker's load.
 test: lint browser
-	$(BIN)/pytest
+	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile
+	$(BIN)/pytest -m realtime
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -15,6 +15,8 @@ import pytest
 from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from logs.reader import open_log
 
+pytestmark = pytest.mark.realtime  # paced by the host clock: runs in make test's serial phase
+
 DURATION_S = 10.0
 RATE_HZ = 400.0
 # Both ends share a loaded 2-core machine in the tests: widen the watchdog and the receive timeout

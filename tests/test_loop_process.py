@@ -18,6 +18,8 @@ from labd.runs import RunSpec, RunState
 from labd.safety import FaultCode
 from logs.reader import open_log
 
+pytestmark = pytest.mark.realtime  # paced by the host clock: runs in make test's serial phase
+
 
 @pytest.fixture(scope="module")
 def rig() -> Iterator[LoopProcess]:
@@ -35,7 +37,6 @@ def _wait_ticks(rig: LoopProcess, n: int, timeout: float = 10.0) -> None:
         time.sleep(0.01)
 
 
-@pytest.mark.realtime
 def test_realtime_5s_at_1khz_has_no_fault(rig: LoopProcess, tmp_path: Path) -> None:
     run_id = rig.submit(RunSpec(duration_s=5.0, rate_hz=1000.0, realtime=True, out=tmp_path / "rt.mcap"))
     _wait_ticks(rig, 500)
