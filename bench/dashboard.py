@@ -5,6 +5,9 @@ A real ``labd serve`` (subprocess, loopback, ``--foxglove``) drives the simulate
 process paced by the host clock. Runs alternate idle / streamed (``PAIRS`` pairs) so that the shared
 machine's drifting load falls on both; the figure is the median p99 of each kind and their ratio, and
 the CPU the daemon process (not the loop's) spends per second of run, which is what the stream costs.
+Measured twice: with labd's default loop settings, and with a lab PC's real-time settings (the loop
+process pinned to a CPU of its own with SCHED_FIFO, docs/loop.md), under which the API process and the
+viewers cannot preempt the loop.
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ def _free_port() -> int:
 
 
 class _Serve:
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, sets: list[str]) -> None:
         new_token(tmp / "t")
         self.token = read_token(tmp / "t")
         port, self.fox_port = _free_port(), _free_port()
@@ -51,6 +54,8 @@ class _Serve:
             "--set", f"api.token_file={json.dumps(str(tmp / 't'))}",
             "--port", str(port), "--foxglove", str(self.fox_port),
         ]  # fmt: skip
+        for item in sets:
+            cmd += ["--set", item]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.monotonic() + 120
         while True:
@@ -145,37 +150,66 @@ def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, 
     return run["summary"], counts
 
 
-def run() -> list[Row]:
-    idle: list[float] = []
-    streamed: list[float] = []
-    cpu_idle: list[int] = []
-    cpu_streamed: list[int] = []
+#: the loop settings measured: labd's defaults, and a lab PC's real-time settings (docs/loop.md): the loop
+#: process pinned to the last CPU with SCHED_FIFO, so the API process and the viewers cannot preempt it
+SETTINGS: list[tuple[str, list[str]]] = [("default settings", [])]
+if (os.cpu_count() or 1) >= 2:
+    SETTINGS.append((
+        "loop pinned, SCHED_FIFO",
+        [f"loop.cpu={(os.cpu_count() or 2) - 1}", "loop.sched_fifo=true"],
+    ))
+
+
+def _pairs(sets: list[str]) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, int]]:
+    """Alternating idle / streamed runs on one server; a first run warms it up and is not counted."""
+    idle: list[dict[str, Any]] = []
+    streamed: list[dict[str, Any]] = []
     totals: dict[str, int] = {}
     with tempfile.TemporaryDirectory(prefix="labd-bench-dash-") as tmp:
-        srv = _Serve(Path(tmp))
+        srv = _Serve(Path(tmp), sets)
         try:
+            _one_run(srv, streamed=False)  # warm-up: first imports, first log file, page cache
             for _ in range(PAIRS):
                 quiet, quiet_counts = _one_run(srv, streamed=False)
                 busy, counts = _one_run(srv, streamed=True)
-                cpu_idle.append(quiet_counts["daemon_cpu_pct"])
-                cpu_streamed.append(counts.pop("daemon_cpu_pct"))
-                idle.append(float(quiet["lateness_p99_us"]))
-                streamed.append(float(busy["lateness_p99_us"]))
+                idle.append({**quiet, "daemon_cpu_pct": quiet_counts["daemon_cpu_pct"]})
+                streamed.append({**busy, "daemon_cpu_pct": counts.pop("daemon_cpu_pct")})
                 for k, v in counts.items():
                     totals[k] = totals.get(k, 0) + v
         finally:
             srv.close()
-    p_idle, p_streamed = statistics.median(idle), statistics.median(streamed)
-    ratio = p_streamed / p_idle if p_idle > 0 else float("nan")
-    per_run = f"{PAIRS} × {RUN_S:g} s runs each"
-    return [
-        Row("dashboard", "loop lateness p99 at 1 kHz, no viewer", f"{p_idle:.0f} µs", "",
-            f"median of {per_run}: " + ", ".join(f"{v:.0f}" for v in idle)),
-        Row("dashboard", "… with the page's /live stream and a Foxglove client", f"{p_streamed:.0f} µs",
-            "within 10 % of idle", ", ".join(f"{v:.0f}" for v in streamed)
-            + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks received"),
-        Row("dashboard", "ratio streamed / idle", f"{ratio:.2f}", "≤ 1.10", ""),
-        Row("dashboard", "daemon CPU during a 1 kHz run: no viewer / streamed",
-            f"{statistics.median(cpu_idle)} / {statistics.median(cpu_streamed)} %", "",
-            "% of one core, the API process only (the loop runs in its own process)"),
-    ]  # fmt: skip
+    return idle, streamed, totals
+
+
+#: below this a wake-up's lateness is the pacing loop's own granularity (a Python spin iteration reads the
+#: clock every 0.1–0.3 µs), not a disturbance: the ratio compares the p99s clipped to it
+RESOLUTION_US = 1.0
+
+
+def _median(runs: list[dict[str, Any]], key: str) -> float:
+    return statistics.median(float(r[key]) for r in runs)
+
+
+def run() -> list[Row]:
+    rows: list[Row] = []
+    per_run = f"{PAIRS} × {RUN_S:g} s runs each, after a warm-up run"
+    for label, sets in SETTINGS:
+        idle, streamed, totals = _pairs(sets)
+        p_idle, p_streamed = _median(idle, "lateness_p99_us"), _median(streamed, "lateness_p99_us")
+        ratio = max(p_streamed, RESOLUTION_US) / max(p_idle, RESOLUTION_US)
+        rows += [
+            Row("dashboard", f"{label}: loop lateness p99 at 1 kHz, no viewer", f"{p_idle:.2f} µs", "",
+                f"median of {per_run}: " + ", ".join(f"{r['lateness_p99_us']:.2f}" for r in idle)),
+            Row("dashboard", f"{label}: … with the page's /live stream and a Foxglove client",
+                f"{p_streamed:.2f} µs", "within 10 % of idle",
+                ", ".join(f"{r['lateness_p99_us']:.2f}" for r in streamed)
+                + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks"),
+            Row("dashboard", f"{label}: ratio streamed / idle (p99)", f"{ratio:.2f}", "≤ 1.10",
+                f"p99s below {RESOLUTION_US:g} µs count as {RESOLUTION_US:g} µs (the spin loop's granularity); "
+                f"p99.9 idle / streamed {_median(idle, 'lateness_p999_us'):.1f} / "
+                f"{_median(streamed, 'lateness_p999_us'):.1f} µs"),
+            Row("dashboard", f"{label}: daemon CPU during a 1 kHz run, no viewer / streamed",
+                f"{_median(idle, 'daemon_cpu_pct'):.0f} / {_median(streamed, 'daemon_cpu_pct'):.0f} %", "",
+                "% of one core, the API process only (the loop runs in its own process)"),
+        ]  # fmt: skip
+    return rows
