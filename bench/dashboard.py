@@ -205,7 +205,7 @@ def run() -> list[Row]:
                 ", ".join(f"{r['lateness_p99_us']:.2f}" for r in streamed)
                 + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks"),
             Row("dashboard", f"{label}: ratio streamed / idle (p99)", f"{ratio:.2f}", "≤ 1.10",
-                f"p99s below {RESOLUTION_US:g} µs count as {RESOLUTION_US:g} µs (the spin loop's granularity); "
+                f"p99s below {RESOLUTION_US:g} µs count as {RESOLUTION_US:g} µs (spin granularity); "
                 f"p99.9 idle / streamed {_median(idle, 'lateness_p999_us'):.1f} / "
                 f"{_median(streamed, 'lateness_p999_us'):.1f} µs"),
             Row("dashboard", f"{label}: daemon CPU during a 1 kHz run, no viewer / streamed",
