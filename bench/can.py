@@ -17,7 +17,7 @@ import numpy as np
 from bench.common import Row
 from hw.can.backend import CanBackend
 from hw.can.harness import EmulatorProcess, private_udp_link, set_args
-from labd.config import load_config
+from labd.config import LabConfig, backend_setup, load_config
 
 RATES_HZ = (400.0, 600.0, 800.0, 1000.0, 1500.0, 2000.0, 3000.0, 4000.0, 5000.0)
 SECONDS_PER_RATE = 3.0
@@ -43,11 +43,10 @@ def _wait_status(backend: CanBackend, seconds: float) -> None:
         backend.read()
 
 
-def _run_rate(backend: CanBackend, rate_hz: float) -> tuple[int, int]:
+def _run_rate(backend: CanBackend, config: LabConfig, rate_hz: float) -> tuple[int, int]:
     """(ticks, late ticks) of a DAQ-paced closed loop at ``rate_hz``."""
     from labd.assembly import build_pipeline
 
-    config = backend.config
     pipeline = build_pipeline(config)
     max_v = config.safety.max_volts
     backend.configure(period_s=1.0 / rate_hz)
@@ -75,7 +74,7 @@ def run() -> list[Row]:
     rows: list[Row] = []
     with EmulatorProcess(set_args(overrides)) as emulator:
         config = load_config(None, overrides)
-        backend = CanBackend(config)
+        backend = CanBackend.from_setup(backend_setup(config))
         try:
             # round trip while samples stream
             backend.configure(period_s=1 / 400)
@@ -89,7 +88,7 @@ def run() -> list[Row]:
                 if rate > backend.max_rate_hz:
                     break
                 try:
-                    ticks, late = _run_rate(backend, rate)
+                    ticks, late = _run_rate(backend, config, rate)
                 except Exception as err:  # a fault at this rate ends the search, and says why
                     results.append((rate, 0, -1))
                     rows.append(Row("can", f"loop at {rate:.0f} Hz", "failed", "", str(err)[:80]))

@@ -19,7 +19,7 @@ import time
 
 from bench.common import Row
 from hw.sim import SimBackend
-from labd.config import load_config
+from labd.config import backend_setup, load_config
 
 _REPEATS = 5
 
@@ -31,7 +31,7 @@ def _ticks_per_s(rate_hz: float, overrides: list[str], sim_seconds: float) -> tu
     neighbours, not the simulator; the CPU-time figure is the steadier of the two under load.
     """
     cfg = load_config(overrides=[f"sim.initial.pendulum_angle_rad={math.pi - 0.6}", *overrides])
-    sim = SimBackend(cfg)
+    sim = SimBackend.from_setup(backend_setup(cfg))
     n = round(sim_seconds * rate_hz)
     # 1.3 V (6.5 N) at 0.4 Hz: past breakaway both ways, so the cart sticks and slips every cycle
     volts = [1.3 * math.sin(2 * math.pi * 0.4 * k / rate_hz) for k in range(n)]
@@ -68,7 +68,7 @@ def _ticks_per_s(rate_hz: float, overrides: list[str], sim_seconds: float) -> tu
 def _kernel_ns_per_step() -> float:
     """The compiled kernel alone: 1 s ticks of 40000 steps each, friction on, no Python per step."""
     cfg = load_config(overrides=[f"sim.initial.pendulum_angle_rad={math.pi - 0.6}"])
-    sim = SimBackend(cfg)
+    sim = SimBackend.from_setup(backend_setup(cfg))
     best = math.inf
     for _ in range(_REPEATS):
         sim.configure(period_s=1.0)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from labd.config.control import AntistictionConfig
+from controllers.config import AntistictionConfig
 
 
 class FrictionFeedForward:

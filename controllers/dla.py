@@ -52,9 +52,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from controllers.config import DlaParams
 from controllers.dla_cart import radial_kd_scale
 from controllers.model import CartPendulumParams, FloatArray, MechanicalModel
-from labd.config.control import DlaParams
 from labd.errors import ConfigError, ControllerFault
 
 DesiredMode = Literal["acceleration", "velocity", "none"]

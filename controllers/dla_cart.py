@@ -45,8 +45,8 @@ from controllers.base import (
     I_U2,
     CartController,
 )
+from controllers.config import DlaParams
 from controllers.model import CartPendulumParams
-from labd.config.control import DlaParams
 from labd.errors import ControllerFault
 
 

@@ -15,7 +15,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from labd.config.rig import PlantParams
+from rigs.config import PlantParams
 
 FloatArray = NDArray[np.float64]
 

@@ -16,9 +16,9 @@ from typing import Protocol
 
 import numpy as np
 
-from labd.config.control import TrajectoryConfig
-from labd.config.rig import LimitParams
+from controllers.config import TrajectoryConfig
 from labd.errors import TrajectoryError
+from rigs.config import LimitParams
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,10 +14,12 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
-from labd.config import LabConfig
+from hw.can.config import CanConfig
+from hw.sim_config import SimConfig
 from labd.errors import ConfigError, LifecycleError
+from rigs.config import RigConfig
 
 
 class Lifecycle(enum.Enum):
@@ -61,18 +63,41 @@ class Sample:
     state: tuple[float, ...] | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class BackendSetup:
+    """What a backend may see of the configuration — never the whole of it (docs/architecture.md).
+
+    The application builds it (``labd.assembly.backend_setup``); :func:`hw.registry.open_backend` hands
+    it to the backend class's :meth:`Backend.from_setup`, which takes the parts that backend needs.
+    """
+
+    rig: RigConfig  # which rig model, and its plant, sensors and limits blocks (sizes, scales)
+    period_s: float  # the loop's tick period until configure() sets another, s
+    max_volts: float  # the safety clamp on every command (safety.max_volts; newtons on a force input)
+    sim: SimConfig  # the simulator's own section ([sim])
+    can: CanConfig  # the CAN/serial DAQ link's own section ([can])
+
+
 class Backend(ABC):
     """A rig behind a small, explicit lifecycle. Subclasses implement the ``_hooks``."""
 
     name: ClassVar[str]
     supports_on_blocks: ClassVar[bool] = False
 
-    def __init__(self, config: LabConfig) -> None:
-        self.config = config
+    def __init__(self, *, period_s: float) -> None:
         self._state = Lifecycle.CONFIGURED
-        self.period_s = 1.0 / config.loop.rate_hz
+        self.period_s = period_s
         self.on_blocks = False
         self.n_inputs = 1  # backends for rigs with more inputs set this
+
+    @classmethod
+    def from_setup(cls, setup: BackendSetup) -> Self:
+        """This backend made from what it may see of the config (what :func:`open_backend` calls).
+
+        The default passes the tick period only; a backend that needs its rig or its own section
+        overrides this and hands its constructor just those.
+        """
+        return cls(period_s=setup.period_s)
 
     # --- what the loop and the daemon call -------------------------------------------------------
     @property

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from labd.config.rig import EncoderParams
+from rigs.config import EncoderParams
 
 
 @dataclass(frozen=True, slots=True)

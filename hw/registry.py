@@ -13,8 +13,7 @@ from typing import TYPE_CHECKING
 from labd.errors import BackendNotFoundError, ConfigError
 
 if TYPE_CHECKING:
-    from hw.base import Backend
-    from labd.config import LabConfig
+    from hw.base import Backend, BackendSetup
 
 ENTRY_POINT_GROUP = "labd.backends"
 
@@ -53,6 +52,6 @@ def backend_class(name: str) -> type[Backend]:
     return cls
 
 
-def open_backend(name: str | None, config: LabConfig) -> Backend:
-    """Create the named backend (default: ``config.backend``) in the configured state."""
-    return backend_class(name or config.backend)(config)
+def open_backend(name: str, setup: BackendSetup) -> Backend:
+    """Create the named backend in the configured state from what a backend may see of the config."""
+    return backend_class(name).from_setup(setup)

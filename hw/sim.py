@@ -1,6 +1,6 @@
 """``sim``: the embedded default rig — the motor-chain cart of thesis Chapter 5 with static friction.
 
-The *true* plant is ``config.sim.plant`` (model (5.26)), deliberately separate from ``config.rig.plant``
+The *true* plant is ``sim.plant`` (model (5.26)), deliberately separate from ``rig.plant``
 (what the controllers believe), so model mismatch can be studied. Between the loop and the plant sit
 the rig's real signal chain:
 
@@ -10,8 +10,9 @@ the rig's real signal chain:
 
 Encoder counts are ``zero + floor(value·resolution + grid_offset [+ noise])``: a quadrature counter
 reports the last edge it passed, so a position inside count n reads n; ``grid_offset = 0.5`` turns
-that into round-to-nearest. Resolution and zero counts are the rig's (``config.rig.encoders``), grid
-offsets and noise the simulator's (``config.sim.encoders``).
+that into round-to-nearest. Resolution and zero counts are the rig's (``rig.encoders``), grid
+offsets and noise the simulator's (``sim.encoders``). The backend sees those two sections and the tick
+period, never the whole configuration.
 
 Clocks: ``simulated`` — the first read after :meth:`configure` returns the sample at t = 0 and each
 later read first advances the plant by exactly one period under the command in effect (zero-order
@@ -25,17 +26,18 @@ import collections
 import math
 import time
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from controllers.model import CartPendulumModel, CartPendulumParams
 from hw import _plant
-from hw.base import Backend, Clock, Lifecycle, Sample, StatusFlags
+from hw.base import Backend, BackendSetup, Clock, Lifecycle, Sample, StatusFlags
 from hw.encoders import EncoderScale
-from labd.config import LabConfig
+from hw.sim_config import SimConfig
 from labd.errors import ConfigError, HardwareError
+from rigs.config import RigConfig
 
 # StatusFlags(int) goes through enum machinery (~1 µs); a sample picks its flags from this table.
 _FLAGS: tuple[StatusFlags, ...] = tuple(StatusFlags(i) for i in range(256))
@@ -58,13 +60,13 @@ def warm_up_kernel() -> float:
     return _kernel_load_s
 
 
-def _true_plant(config: LabConfig, plant: Any | None) -> Any:
+def _true_plant(rig: RigConfig, sim: SimConfig, plant: Any | None) -> Any:
     """The simulated rig: the given model, else the configured rig with ``sim.plant``'s numbers."""
     if plant is not None:
         return plant
     from rigs.registry import rig_class
 
-    return rig_class(config.rig.model)(config.sim.plant)
+    return rig_class(rig.model)(sim.plant)
 
 
 class SimBackend(Backend):
@@ -73,18 +75,22 @@ class SimBackend(Backend):
     name: ClassVar[str] = "sim"
     supports_on_blocks: ClassVar[bool] = True
 
-    def __new__(cls, config: LabConfig, plant: Any | None = None, *args: Any) -> SimBackend:
+    def __new__(
+        cls, rig: RigConfig, sim: SimConfig, plant: Any | None = None, *args: Any, **kwargs: Any
+    ) -> SimBackend:
         """The carts run on their numba kernel; every other rig on :class:`hw.sim_rig.RigSimBackend`."""
-        if cls is SimBackend and getattr(_true_plant(config, plant), "sim_kernel", "") != "cart":
+        if cls is SimBackend and getattr(_true_plant(rig, sim, plant), "sim_kernel", "") != "cart":
             from hw.sim_rig import RigSimBackend
 
             return super().__new__(RigSimBackend)
         return super().__new__(cls)
 
-    def __init__(self, config: LabConfig, plant: Any | None = None) -> None:
-        super().__init__(config)
-        sim = config.sim
-        plant = self._set_plant(config, plant)
+    def __init__(self, rig: RigConfig, sim: SimConfig, plant: Any | None = None, *, period_s: float) -> None:
+        """The simulator of rig ``rig`` (its blocks say what the sensors are) with its own ``[sim]``
+        section; ``plant`` replaces the true plant built from ``sim.plant`` (a rig model instance).
+        """
+        super().__init__(period_s=period_s)
+        plant = self._set_plant(rig, sim, plant)
         self._params = CartPendulumParams.from_config(sim.plant)
         self.model = CartPendulumModel(self._params)
         for d in sim.disturbances:
@@ -97,7 +103,7 @@ class SimBackend(Backend):
         self._pushes = [
             (round(d.start_s * 1e9), round(d.end_s * 1e9), d.value) for d in sim.disturbances
         ]
-        self.encoder_scale = EncoderScale.from_config(config.rig.encoders)
+        self.encoder_scale = EncoderScale.from_config(rig.encoders)
         self._force_input = plant.inputs[0].unit != "V"
         coupling = self._params.half_ml**2
         inertia_product = self._params.cart_mass_kg * self._params.pendulum_inertia_kgm2
@@ -116,10 +122,10 @@ class SimBackend(Backend):
         self._a4_n_per_v = self._params.a4_n_per_v  # per DAQ volt (A4 includes the amplifier gain)
 
         # encoders
-        self._cart_counts_per_m = config.rig.encoders.cart_counts_per_m
-        self._pend_counts_per_rad = config.rig.encoders.pendulum_counts_per_rev / (2.0 * math.pi)
-        self._cart_zero = config.rig.encoders.cart_zero_counts
-        self._pend_zero = config.rig.encoders.pendulum_zero_counts
+        self._cart_counts_per_m = rig.encoders.cart_counts_per_m
+        self._pend_counts_per_rad = rig.encoders.pendulum_counts_per_rev / (2.0 * math.pi)
+        self._cart_zero = rig.encoders.cart_zero_counts
+        self._pend_zero = rig.encoders.pendulum_zero_counts
         self._cart_grid = sim.encoders.cart_offset_counts
         self._pend_grid = sim.encoders.pendulum_offset_counts
         self._noise_std = sim.encoders.noise_counts_std
@@ -166,10 +172,15 @@ class SimBackend(Backend):
         self._configure(self.period_s, sim.on_blocks)
         self.on_blocks = sim.on_blocks
 
-    def _set_plant(self, config: LabConfig, plant: Any | None) -> Any:
+    @classmethod
+    def from_setup(cls, setup: BackendSetup) -> Self:
+        return cls(setup.rig, setup.sim, period_s=setup.period_s)
+
+    def _set_plant(self, rig: RigConfig, sim: SimConfig, plant: Any | None) -> Any:
         """The parts every simulated rig shares: the true plant, its clock, step, delay, state mode."""
-        sim = config.sim
-        plant = _true_plant(config, plant)
+        self.rig = rig
+        self.sim = sim
+        plant = _true_plant(rig, sim, plant)
         self.plant = plant
         self.n_inputs = plant.m
         self._n = plant.n
@@ -189,7 +200,7 @@ class SimBackend(Backend):
 
         ``sim.on_blocks = true`` in the config selects on-blocks mode as well.
         """
-        super().configure(period_s=period_s, on_blocks=on_blocks or self.config.sim.on_blocks)
+        super().configure(period_s=period_s, on_blocks=on_blocks or self.sim.on_blocks)
 
     def _configure(self, period_s: float, on_blocks: bool) -> None:
         if not (math.isfinite(period_s) and period_s <= MAX_PERIOD_S):
@@ -204,7 +215,7 @@ class SimBackend(Backend):
         self._p[_plant.P_M11] = self._params.a2_kg if on_blocks else self._params.cart_mass_kg
         self._p[_plant.P_INV_M11] = 1.0 / self._p[_plant.P_M11]
         self._n_sub = max(1, math.ceil(period_s / self._internal_step_s - 1e-9))
-        init = self.config.sim.initial
+        init = self.sim.initial
         self._y[:] = (
             init.cart_position_m,
             init.pendulum_angle_rad,
@@ -212,7 +223,7 @@ class SimBackend(Backend):
             0.0 if on_blocks else init.pendulum_rate_radps,
         )
         self._mode = _plant.initial_mode(float(self._y[2]), self._friction_on)
-        self._rng = np.random.default_rng(self.config.sim.encoders.seed)
+        self._rng = np.random.default_rng(self.sim.encoders.seed)
         self._pending = None
         self._scheduled.clear()
         self._last_write_saturated = False

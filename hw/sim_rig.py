@@ -22,8 +22,9 @@ from numpy.typing import ArrayLike, NDArray
 from hw.base import Clock, Lifecycle, Sample
 from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
 from hw.sim import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
-from labd.config import LabConfig
+from hw.sim_config import SimConfig
 from labd.errors import ConfigError, HardwareError
+from rigs.config import RigConfig
 
 
 class RigSimBackend(SimBackend):
@@ -31,16 +32,16 @@ class RigSimBackend(SimBackend):
 
     supports_on_blocks = False
 
-    def __init__(self, config: LabConfig, plant: Any | None = None) -> None:
-        super(SimBackend, self).__init__(config)  # the Backend part only: the cart's set-up is not ours
-        sim = config.sim
-        plant = self._set_plant(config, plant)
+    def __init__(self, rig: RigConfig, sim: SimConfig, plant: Any | None = None, *, period_s: float) -> None:
+        # the Backend part only: the cart's set-up is not ours
+        super(SimBackend, self).__init__(period_s=period_s)
+        plant = self._set_plant(rig, sim, plant)
         self.model = plant
         self._gen = RigidPlant(plant, sim.friction)
         self._y = np.zeros(2 * plant.n)
         self._volts_input = plant.inputs[0].unit == "V"
         self._gain = float(plant.input_gain)
-        self._scales = plant.sensor_scales(getattr(config.rig, type(plant).sensors_key))
+        self._scales = plant.sensor_scales(getattr(rig, type(plant).sensors_key))
         self._sensor_axes = [plant.axis_index(s.axis) for s in plant.sensors]
         self._grids = [float(getattr(sim.encoders, f"{s.name}_offset_counts", 0.0)) for s in plant.sensors]
         self._noise_std = float(sim.encoders.noise_counts_std)
@@ -75,10 +76,10 @@ class RigSimBackend(SimBackend):
         if not (math.isfinite(period_s) and period_s <= MAX_PERIOD_S):
             raise ConfigError(f"sim: period_s {period_s!r} is not <= {MAX_PERIOD_S:g} (seconds)")
         self._n_sub = max(1, math.ceil(period_s / self._internal_step_s - 1e-9))
-        init = self.config.sim.initial
+        init = self.sim.initial
         self._y[:] = [float(v) for v in init.model_dump().values()]
         self._gen.reset_mode(self._y)
-        self._rng = np.random.default_rng(self.config.sim.encoders.seed)
+        self._rng = np.random.default_rng(self.sim.encoders.seed)
         self._pending_forces = None
         self._scheduled_forces.clear()
         self._last_write_saturated = False

@@ -18,7 +18,7 @@ import numpy as np
 from hw.base import Sample
 from hw.sim import SimBackend
 from labd.assembly import build_pipeline, true_plant
-from labd.config import LabConfig
+from labd.config import LabConfig, RigConfig, SimConfig
 from labd.errors import ConfigError
 from rigs.base import RigModel
 from rigs.registry import rig_class
@@ -178,7 +178,9 @@ def simulate(
     run = resolve_run(config, spec, run_id="simulate")
     pipe = build_pipeline(run.config)
     n = run.n_ticks
-    backend = _RecordingSim(run.config, true_plant(run.config), n)
+    backend = _RecordingSim(
+        run.config.rig, run.config.sim, true_plant(run.config), n, period_s=1.0 / run.config.loop.rate_hz
+    )
     ring = TickRing.create(n + 256, run.schema)
     try:
         ring.set_writer_state(WRITER_RUNNING, 0)  # this process holds every tick: nothing to write
@@ -217,8 +219,8 @@ def simulate(
 class _RecordingSim(SimBackend):
     """The simulator, keeping the plant's true state at each sample (what a study compares against)."""
 
-    def __init__(self, config: LabConfig, plant: RigModel, n: int) -> None:
-        super().__init__(config, plant)
+    def __init__(self, rig: RigConfig, sim: SimConfig, plant: RigModel, n: int, *, period_s: float) -> None:
+        super().__init__(rig, sim, plant, period_s=period_s)
         self.states = np.zeros((n, 2 * plant.n))
         self._i = 0
 

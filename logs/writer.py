@@ -27,11 +27,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import numpy as np
 
-from labd.config import LabConfig
 from labd.errors import ConfigError, LogError
 from logs.ring import TickRing
 
@@ -98,6 +97,12 @@ def check_log_path(path: str | Path, *, expected_ticks: int = 0) -> Path:
             f"{need / 1e6:.1f} MB needed (the disk is full or nearly so)"
         )
     return p
+
+
+class ConfigData(Protocol):
+    """A config that can give itself as plain data (the application's ``LabConfig``)."""
+
+    def to_toml_dict(self) -> dict[str, Any]: ...
 
 
 def default_params(config: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -279,7 +284,7 @@ def start_writer_process(
     ring: TickRing | str,
     *,
     metadata: Mapping[str, Any],
-    config: Mapping[str, Any] | LabConfig,
+    config: Mapping[str, Any] | ConfigData,
     params: Mapping[str, Any] | None = None,
     expected_ticks: int = 0,
     start_unix_ns: int | None = None,
@@ -289,12 +294,12 @@ def start_writer_process(
 
     ``ring``: the run's :class:`TickRing` (or its name); ``metadata``: run facts (run_id, kind,
     backend, rate_hz …; non-string values are stored as JSON) written as the ``labd`` metadata with the
-    labd version; ``config``: the full resolved config (a :class:`LabConfig` or its plain-data form);
+    labd version; ``config``: the full resolved config (``labd.config.LabConfig`` or its plain data);
     ``params``: the parameter set in use (default: the config's ``rig.plant``). Raises
     :class:`LogError` for an unwritable path or a full disk.
     """
     ring_name = ring.name if isinstance(ring, TickRing) else str(ring)
-    config_data: dict[str, Any] = config.to_toml_dict() if isinstance(config, LabConfig) else dict(config)
+    config_data: dict[str, Any] = dict(config) if isinstance(config, Mapping) else config.to_toml_dict()
     p = check_log_path(path, expected_ticks=expected_ticks)
     chunk_size = int(config_data.get("log", {}).get("chunk_size_bytes", 262144))
     if params is None:

@@ -31,8 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hw.encoders import SensorScale
-from labd.config._base import Section
 from labd.errors import ConfigError
+from labd.section import Section
 
 FloatArray = NDArray[np.float64]
 
@@ -575,7 +575,7 @@ def _generated_initial(cls: type[RigModel]) -> type[Section]:
     """``[sim.initial]`` for a rig: each axis's position and velocity, named like its tick fields."""
     from pydantic import create_model
 
-    from labd.config._base import q
+    from labd.section import q
 
     key = (cls, "initial")
     if key not in _GENERATED:
@@ -593,7 +593,7 @@ def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
     """``[sim.encoders]`` for a rig: each sensor's quantisation-grid offset, plus noise and its seed."""
     from pydantic import create_model
 
-    from labd.config._base import q
+    from labd.section import q
 
     key = (cls, "sensors")
     if key not in _GENERATED:

@@ -7,17 +7,52 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from controllers.config import AntistictionConfig
 from hw.base import StatusFlags
-from labd.config import LabConfig, validate_config
+from hw.sim_config import SimConfig
 from labd.errors import ConfigError, FitError, LabError
+from rigs.config import RigConfig
+from sysid.config import ParamsConfig, SysidConfig
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+class _Loop(Protocol):
+    @property
+    def rate_hz(self) -> float: ...
+
+
+class RunConfig(Protocol):
+    """What the fits read of the config a run ran with (the application's whole config is one)."""
+
+    @property
+    def backend(self) -> str: ...
+    @property
+    def rig(self) -> RigConfig: ...  # rig.plant: A4 and the model's constants; rig.encoders: the scale
+    @property
+    def sim(self) -> SimConfig: ...  # the simulated amplifier's supply limit
+    @property
+    def antistiction(self) -> AntistictionConfig: ...  # the breakaway levels a step fit carries over
+    @property
+    def sysid(self) -> SysidConfig: ...
+    @property
+    def params(self) -> ParamsConfig: ...  # which parameter sets the run ran with (provenance)
+    @property
+    def loop(self) -> _Loop: ...
+
+    def to_toml_dict(self) -> dict[str, Any]: ...  # the whole config as data (provenance)
+
+
+class ConfigReader(Protocol):
+    """Validates a run's config as read back from its log (``labd.config.validate_config``)."""
+
+    def __call__(self, raw: Mapping[str, Any], *, where: str = ...) -> RunConfig: ...
+
 
 #: run kinds whose logs hold on-blocks identification data
 STEP_KIND = "sysid_step"
@@ -33,7 +68,7 @@ class OnBlocksData:
     volts: FloatArray  # DAQ volts written after sample k, held until sample k+1
     saturated: BoolArray  # the command or the amplifier was clipped at this tick
     counts_per_m: float
-    config: LabConfig  # the config the run ran with (A4 comes from its rig.plant)
+    config: RunConfig  # the config the run ran with (A4 comes from its rig.plant)
     run_id: str = ""
     log_path: str = ""
     kind: str = ""
@@ -60,7 +95,7 @@ class OnBlocksData:
     def from_ticks(
         cls,
         ticks: np.ndarray,
-        config: LabConfig,
+        config: RunConfig,
         *,
         run_id: str = "",
         log_path: str = "",
@@ -98,8 +133,10 @@ class OnBlocksData:
         )
 
     @classmethod
-    def from_log(cls, path: str | Path) -> OnBlocksData:
-        """Read a run's MCAP log (through :func:`logs.reader.open_log`)."""
+    def from_log(cls, path: str | Path, read_config: ConfigReader) -> OnBlocksData:
+        """Read a run's MCAP log (through :func:`logs.reader.open_log`); ``read_config`` validates the
+        config the log records (the application's ``validate_config``).
+        """
         from logs.reader import open_log
 
         try:
@@ -112,7 +149,7 @@ class OnBlocksData:
         if not raw_config:
             raise FitError(f"{path}: the log records no config: not a labd run log")
         try:
-            config = validate_config(raw_config, where=f"{path} (the run's config)")
+            config = read_config(raw_config, where=f"{path} (the run's config)")
         except ConfigError as err:
             raise FitError(f"{path}: the run's config cannot be read back: {err}") from err
         return cls.from_ticks(

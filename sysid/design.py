@@ -11,20 +11,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from labd.config import LabConfig
-from labd.config.sysid import FrictionTestConfig, StepTestConfig
+from hw.sim_config import DaqParams
 from labd.errors import ConfigError
+from sysid.config import FrictionTestConfig, StepTestConfig
 
 Directions = Literal["both", "forward", "backward"]
 Segment = tuple[float, float, float]  # (duration_s, start_volts, end_volts)
 
 
-def daq_limit_v(config: LabConfig, backend: str | None = None) -> float:
-    """The largest |volts| a step may command: the safety clamp, and the simulated DAQ's range."""
-    limit = config.safety.max_volts
-    if (backend or config.backend) == "sim":
-        limit = min(limit, config.sim.daq.range_v)
-    return limit
+def daq_limit_v(max_volts: float, sim_daq: DaqParams | None = None) -> float:
+    """The largest |volts| a step may command: the safety clamp ``max_volts`` (``safety.max_volts``) and,
+    on the simulator, its DAQ's range (``sim.daq``).
+    """
+    return max_volts if sim_daq is None else min(max_volts, sim_daq.range_v)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.errors import FitError
-from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData
+from sysid.data import FRICTION_KIND, STEP_KIND, ConfigReader, OnBlocksData
 from sysid.fit import StepFitResult, fit_steps
 from sysid.friction import FrictionFit, fit_friction
 from sysid.paramsets import write_set
@@ -31,10 +31,10 @@ class Identification:
     friction_fit: FrictionFit | None = None
 
 
-def load_runs(paths: Sequence[str | Path]) -> list[OnBlocksData]:
+def load_runs(paths: Sequence[str | Path], read_config: ConfigReader) -> list[OnBlocksData]:
     if not paths:
         raise FitError("no logs given")
-    return [OnBlocksData.from_log(p) for p in paths]
+    return [OnBlocksData.from_log(p, read_config) for p in paths]
 
 
 def _provenance(runs: Sequence[OnBlocksData]) -> dict[str, Any]:
@@ -184,12 +184,16 @@ def identify_friction(
 def identify_logs(
     paths: Sequence[str | Path],
     *,
+    read_config: ConfigReader,
     params_dir: Path | None,
     plots_dir: Path | None = None,
     name: str | None = None,
 ) -> Identification:
-    """Refit existing logs (all step tests, or all friction tests) without moving anything."""
-    runs = load_runs(paths)
+    """Refit existing logs (all step tests, or all friction tests) without moving anything.
+
+    ``read_config`` validates each log's recorded config (the application's ``validate_config``).
+    """
+    runs = load_runs(paths, read_config)
     kinds = {r.kind or STEP_KIND for r in runs}
     if kinds == {FRICTION_KIND}:
         return identify_friction(runs, params_dir=params_dir, plots_dir=plots_dir, name=name)

@@ -1,7 +1,7 @@
 """Versioned parameter sets: TOML files with the fitted values and where they came from.
 
 A set has ``[set]`` (name, kind, version, date, labd version, method), ``[plant]`` and/or
-``[friction]`` (the values a config takes from it, see :mod:`labd.config.sysid`), ``[fit]`` (intervals,
+``[friction]`` (the values a config takes from it, see :mod:`sysid.config`), ``[fit]`` (intervals,
 residuals, per-step figures) and ``[provenance]`` (run ids, log files, backend, the config the runs ran
 with). Names are ``<kind>-v<NNN>``, numbered across the directory; a set is never overwritten.
 """
@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import Any
 
 from labd import __version__
-from labd.config import LabConfig
-from labd.config.sysid import CURRENT_FILE, read_current, read_set, set_path
 from labd.errors import ConfigError
+from sysid.config import CURRENT_FILE, ParamsConfig, read_current, read_set, set_path
 
 SCHEMA_VERSION = 1
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -38,8 +37,9 @@ class SetInfo:
     friction: dict[str, Any]
 
 
-def params_dir(config: LabConfig) -> Path:
-    return Path(config.params.dir)
+def params_dir(params: ParamsConfig) -> Path:
+    """The directory of parameter sets (``params.dir``)."""
+    return Path(params.dir)
 
 
 def list_sets(directory: Path) -> list[SetInfo]:
@@ -102,7 +102,7 @@ def write_set(
     """Write a new set (never overwriting one) and return its path.
 
     ``tables`` adds value tables beside ``[plant]``/``[friction]``: a controller set (``labd tune``) has
-    ``[dla]``, ``[observer]`` and ``[antistiction]`` (see :mod:`labd.config.sysid`).
+    ``[dla]``, ``[observer]`` and ``[antistiction]`` (see :mod:`sysid.config`).
     """
     directory.mkdir(parents=True, exist_ok=True)
     name = check_name(name) if name else next_name(directory, kind)

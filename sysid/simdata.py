@@ -10,12 +10,11 @@ import numpy as np
 
 from controllers.profile import VoltageProfile
 from hw.base import StatusFlags
-from labd.config import LabConfig
-from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData
+from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData, RunConfig
 from sysid.design import FrictionTestDesign, StepTestDesign
 
 
-def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesign) -> OnBlocksData:
+def acquire_direct(config: RunConfig, design: StepTestDesign | FrictionTestDesign) -> OnBlocksData:
     """Drive the simulator on blocks with a design's profile: read a sample, then write that tick's volts."""
     from hw.sim import SimBackend
 
@@ -27,7 +26,7 @@ def acquire_direct(config: LabConfig, design: StepTestDesign | FrictionTestDesig
     fields = [("t_ns", "i8"), ("seq", "i8"), ("cart_counts", "i8"), ("status", "i8"), ("volts_applied", "f8")]
     ticks = np.zeros(n, dtype=fields)
     saturated = int(StatusFlags.SATURATED)
-    backend = SimBackend(config)
+    backend = SimBackend(config.rig, config.sim, period_s=period)
     with backend:
         backend.configure(period_s=period, on_blocks=True)
         backend.arm()

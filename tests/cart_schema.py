@@ -1,8 +1,8 @@
 """The lab cart's tick layout, for tests that build or check records by hand."""
 
-from labd.config.rig import PlantParams
 from logs.tickcodec import message_size, schema_data
 from rigs.cart import LabCartRig
+from rigs.config import PlantParams
 from rigs.schema import tick_schema
 
 CART_SCHEMA = tick_schema(LabCartRig(PlantParams()))

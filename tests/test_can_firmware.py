@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hw.base import StatusFlags
 from hw.can import protocol as proto
 from hw.can.firmware import DaqEmulator
-from labd.config import load_config
+from labd.config import backend_setup, load_config
 
 IDS = proto.FrameIds()
 _channels = itertools.count()
@@ -50,7 +50,7 @@ class Node:
 def rig() -> Iterator[tuple[DaqEmulator, Node]]:
     channel = f"labd-firmware-{next(_channels)}"
     config = load_config(None, ["loop.rate_hz=400", "can.heartbeat_hz=0"])
-    emulator = DaqEmulator(config, can.Bus(interface="virtual", channel=channel))
+    emulator = DaqEmulator(backend_setup(config), can.Bus(interface="virtual", channel=channel))
     node = Node(channel)
     try:
         yield emulator, node
@@ -194,7 +194,9 @@ def test_the_emulated_cart_moves_under_a_command_as_the_simulator_does(rig: tupl
     from hw.sim import SimBackend
 
     emulator, node = rig
-    reference = SimBackend(emulator.plant.config)
+    plant = emulator.plant
+    assert isinstance(plant, SimBackend)
+    reference = SimBackend(plant.rig, plant.sim, period_s=emulator.period_s)
     reference.configure(period_s=emulator.period_s)
     reference.arm()
     expected = [reference.read()]

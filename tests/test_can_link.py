@@ -21,7 +21,7 @@ from hw.can import protocol as proto
 from hw.can.backend import CanBackend
 from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from hw.registry import open_backend
-from labd.config import LabConfig, load_config
+from labd.config import LabConfig, backend_setup, load_config
 from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
 
 IDS = proto.FrameIds()
@@ -89,17 +89,17 @@ def _send(bus: can.BusABC, frame_id: int, data: bytes | bytearray) -> None:
 def test_an_unknown_python_can_interface_is_a_config_error() -> None:
     cfg = load_config(None, ['can.interface="nosuchbus"'])
     with pytest.raises(ConfigError, match=r"can.interface: 'nosuchbus' is not a python-can interface.*slcan"):
-        open_backend("can", cfg)
+        open_backend("can", backend_setup(cfg))
 
 
 def test_an_unreachable_channel_is_a_clear_hardware_error() -> None:
     cfg = load_config(None, ['can.interface="slcan"', 'can.channel="/dev/no-such-adapter"'])
     with pytest.raises(HardwareError, match=r"cannot open slcan channel '/dev/no-such-adapter'"):
-        CanBackend(cfg)
+        CanBackend.from_setup(backend_setup(cfg))
 
 
 def test_no_daq_on_the_bus_fails_at_configure(link: list[str]) -> None:
-    with CanBackend(_config(link, "can.handshake_timeout_s=0.3")) as backend:
+    with CanBackend.from_setup(backend_setup(_config(link, "can.handshake_timeout_s=0.3"))) as backend:
         t0 = time.monotonic()
         with pytest.raises(LabTimeoutError, match="no DAQ answered the configuration frame"):
             backend.configure(period_s=PERIOD_S)
@@ -108,15 +108,15 @@ def test_no_daq_on_the_bus_fails_at_configure(link: list[str]) -> None:
 
 def test_safety_max_volts_beyond_the_frame_is_refused_before_the_bus_opens() -> None:
     with pytest.raises(ConfigError, match=r"safety.max_volts"):
-        CanBackend(load_config(None, ["safety.max_volts=40"]))
+        CanBackend.from_setup(backend_setup(load_config(None, ["safety.max_volts=40"])))
 
 
 def test_max_rate_comes_from_the_bus_physics(link: list[str]) -> None:
-    with CanBackend(_config(link)) as classic:
+    with CanBackend.from_setup(backend_setup(_config(link))) as classic:
         assert 2500 < classic.max_rate_hz < 2900  # 1 Mbit/s classic at 70 % load
         with pytest.raises(ConfigError, match="above what this backend can pace"):
             classic.configure(period_s=1 / 5000)
-    with CanBackend(_config(link, "can.fd=true", "can.data_bitrate=5000000")) as fd:
+    with CanBackend.from_setup(backend_setup(_config(link, "can.fd=true", "can.data_bitrate=5000000"))) as fd:
         assert fd.max_rate_hz > 5000
 
 
@@ -125,7 +125,7 @@ def test_the_watchdog_zeroes_and_latches_when_the_host_stops_sending(
     link: list[str], emulator: EmulatorProcess
 ) -> None:
     # 100 Hz: the default 3-tick window is 30 ms, which a loaded test machine can keep
-    with CanBackend(_config(link, "can.receive_timeout_min_s=0.25")) as backend:
+    with CanBackend.from_setup(backend_setup(_config(link, "can.receive_timeout_min_s=0.25"))) as backend:
         assert backend.cfg.watchdog_ticks == 3  # the default
         backend.configure(period_s=0.01)
         backend.arm()
@@ -160,7 +160,7 @@ def test_bad_crc_and_out_of_sequence_commands_never_move_the_cart(
 ) -> None:
     forged = 0
     seen_bad_frame = 0
-    with CanBackend(_config(link, *TOLERANT)) as backend, _raw_bus(link) as spy:
+    with CanBackend.from_setup(backend_setup(_config(link, *TOLERANT))) as backend, _raw_bus(link) as spy:
         backend.configure(period_s=PERIOD_S)
         backend.arm()
         seq, _ = _next_host_command(spy, None)  # arm(): a command with the arm bit clear
@@ -195,7 +195,7 @@ def test_bad_crc_and_out_of_sequence_commands_never_move_the_cart(
 
 def test_close_disarms_the_daq(link: list[str], emulator: EmulatorProcess) -> None:
     with _raw_bus(link) as spy:
-        backend = CanBackend(_config(link, *TOLERANT))
+        backend = CanBackend.from_setup(backend_setup(_config(link, *TOLERANT)))
         backend.configure(period_s=PERIOD_S)
         backend.arm()
         for _ in range(50):
@@ -218,7 +218,7 @@ def test_close_disarms_the_daq(link: list[str], emulator: EmulatorProcess) -> No
 
 # --- the host's faults ---------------------------------------------------------------------------
 def _armed(link: list[str], *extra: str, period_s: float = PERIOD_S) -> CanBackend:
-    backend = CanBackend(_config(link, *extra))
+    backend = CanBackend.from_setup(backend_setup(_config(link, *extra)))
     backend.configure(period_s=period_s)
     backend.arm()
     for _ in range(10):
@@ -328,7 +328,7 @@ def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
             assert line, f"can.logger did not start: {started}"
             started += line
         written = []
-        with CanBackend(_config(link, *TOLERANT)) as backend:
+        with CanBackend.from_setup(backend_setup(_config(link, *TOLERANT))) as backend:
             backend.configure(period_s=PERIOD_S)
             backend.arm()
             received = []
@@ -363,7 +363,7 @@ def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
 def test_can_fd_carries_the_same_frames_with_bit_rate_switch() -> None:
     link = [*private_udp_link(), "can.fd=true", "can.data_bitrate=5000000"]
     with EmulatorProcess(set_args(link)) as emulator, _raw_bus(link) as spy:
-        with CanBackend(_config(link, *TOLERANT)) as backend:
+        with CanBackend.from_setup(backend_setup(_config(link, *TOLERANT))) as backend:
             assert backend.max_rate_hz > 5000
             backend.configure(period_s=PERIOD_S)
             backend.arm()

@@ -13,14 +13,14 @@ from controllers.model import CartPendulumParams
 from controllers.pipeline import ControlPipeline
 from hw.sim import SimBackend
 from labd.assembly import build_pipeline
-from labd.config import load_config
+from labd.config import backend_setup, load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:
     """Drive the pipeline with a real SimBackend (with friction) and return every record."""
     cfg = load_config(overrides=list(cfg_overrides))
-    backend = SimBackend(cfg)
+    backend = SimBackend.from_setup(backend_setup(cfg))
     backend.configure(period_s=pipe.period_s)
     backend.arm()
     out = []
@@ -66,7 +66,7 @@ def test_replay_from_logged_inputs_reproduces_the_records() -> None:
     """What replay --rerun does: feed the logged counts and applied volts back in."""
     cfg = load_config()
     live = build_pipeline(cfg)
-    backend = SimBackend(cfg)
+    backend = SimBackend.from_setup(backend_setup(cfg))
     backend.configure(period_s=live.period_s)
     backend.arm()
     log = []

@@ -14,7 +14,7 @@ import pytest
 
 from hw.base import Lifecycle
 from hw.registry import open_backend
-from labd.config import load_config
+from labd.config import backend_setup, load_config
 
 pytestmark = [
     pytest.mark.hardware,
@@ -28,7 +28,7 @@ pytestmark = [
 def test_real_rig_streams_samples_in_sequence_and_holds_zero_volts() -> None:
     path = os.environ.get("LABD_HARDWARE_CONFIG")
     cfg = load_config(path, [] if path else ["backend=can"])
-    with open_backend(None, cfg) as rig:
+    with open_backend(cfg.backend, backend_setup(cfg)) as rig:
         rig.configure(period_s=1.0 / cfg.loop.rate_hz)
         samples = [rig.read() for _ in range(200)]
         seqs = [s.seq for s in samples]

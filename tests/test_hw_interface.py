@@ -13,7 +13,7 @@ import pytest
 from hw.base import Backend, Clock, Lifecycle, Sample, StatusFlags
 from hw.encoders import EncoderScale
 from hw.registry import available_backends, backend_class, open_backend
-from labd.config import LabConfig, load_config
+from labd.config import backend_setup, load_config
 from labd.errors import BackendNotFoundError, ConfigError, LabError, LifecycleError
 
 
@@ -22,8 +22,8 @@ class RecordingBackend(Backend):
 
     name = "recording"
 
-    def __init__(self, config: LabConfig) -> None:
-        super().__init__(config)
+    def __init__(self, *, period_s: float) -> None:
+        super().__init__(period_s=period_s)
         self.outputs: list[float] = []
         self.closed_count = 0
         self._seq = 0
@@ -49,7 +49,7 @@ class RecordingBackend(Backend):
 
 @pytest.fixture
 def backend() -> Iterator[RecordingBackend]:
-    b = RecordingBackend(load_config())
+    b = RecordingBackend.from_setup(backend_setup(load_config()))
     yield b
     b.close()
 
@@ -81,7 +81,7 @@ def test_close_is_idempotent_and_leaves_zero_volts(backend: RecordingBackend) ->
 
 
 def test_context_manager_leaves_zero_volts_on_an_exception() -> None:
-    b = RecordingBackend(load_config())
+    b = RecordingBackend.from_setup(backend_setup(load_config()))
     with pytest.raises(ZeroDivisionError), b:
         b.arm()
         b.write(4.0)
@@ -109,7 +109,7 @@ def test_unknown_backend_is_a_clear_error() -> None:
         backend_class("nope")
     assert isinstance(err.value, LookupError) and isinstance(err.value, LabError)
     with pytest.raises(BackendNotFoundError):
-        open_backend(None, load_config(overrides=["backend=nope"]))
+        open_backend("nope", backend_setup(load_config()))
 
 
 def test_third_party_backend_through_the_entry_point_group(
@@ -145,7 +145,7 @@ def test_third_party_backend_through_the_entry_point_group(
     (dist / "entry_points.txt").write_text("[labd.backends]\nthirdrig = thirdrig:ThirdRig\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     assert "thirdrig" in available_backends()
-    b = open_backend("thirdrig", load_config())
+    b = open_backend("thirdrig", backend_setup(load_config()))
     assert type(b).__name__ == "ThirdRig"
     b.close()
     (dist / "entry_points.txt").write_text("[labd.backends]\nbroken = thirdrig:Missing\n")

@@ -24,8 +24,8 @@ class StallingDaq(Backend):
 
     name = "stalling-daq"
 
-    def __init__(self, config: object, stall_at: int, stall_periods: int) -> None:
-        super().__init__(config)  # type: ignore[arg-type]
+    def __init__(self, *, period_s: float, stall_at: int, stall_periods: int) -> None:
+        super().__init__(period_s=period_s)
         self.stall_at, self.stall_periods = stall_at, stall_periods
         self._k = 0
         self._next = 0.0
@@ -64,7 +64,7 @@ def test_a_daq_stall_costs_its_ticks_once_and_the_lateness_floor_follows_the_gri
     run = resolve_run(
         cfg, RunSpec(duration_s=3.0, rate_hz=RATE_HZ, realtime=True, out=tmp_path / "daq.mcap")
     )
-    bk = StallingDaq(run.config, stall_at=400, stall_periods=3)
+    bk = StallingDaq(period_s=1 / run.config.loop.rate_hz, stall_at=400, stall_periods=3)
     ring, writer = open_run_log(run, backend_name=bk.name)
     try:
         outcome = execute_run(run, bk, ring, LoopControl())

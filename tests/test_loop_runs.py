@@ -11,7 +11,7 @@ import pytest
 from cart_schema import CART_SCHEMA
 
 from hw.sim import SimBackend
-from labd.config import load_config
+from labd.config import backend_setup, load_config
 from labd.errors import ConfigError, LogError
 from labd.loop import Pacing, RunRefused, choose_pacing
 from labd.loopproc import run_in_process
@@ -148,7 +148,7 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
 
     cfg = load_config()
     run = resolve_run(cfg, RunSpec(duration_s=1.0, rate_hz=5000.0, realtime=True, out=tmp_path / "r.mcap"))
-    bk = ArmCountingSim(run.config)
+    bk = ArmCountingSim.from_setup(backend_setup(run.config))
     ring = TickRing.create(4096, CART_SCHEMA)
     try:
         with pytest.raises(RunRefused, match=r"5000 Hz is impossible here: the period \(200 µs\) is shorter"):
@@ -168,7 +168,7 @@ def test_rate_above_the_backend_limit_is_refused(tmp_path: Path) -> None:
             return 2600.0
 
     cfg = load_config()
-    bk = SlowBus(cfg)
+    bk = SlowBus.from_setup(backend_setup(cfg))
     try:
         with pytest.raises(RunRefused, match=r"4000 Hz is above what backend 'sim' can pace \(2600 Hz\)"):
             run_in_process(cfg, RunSpec(duration_s=1.0, rate_hz=4000.0, out=tmp_path / "x.mcap"), backend=bk)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from labd.assembly import rig_model, schema_for
-from labd.config import config_dir, load_config
+from labd.config import backend_setup, config_dir, load_config
 from labd.errors import ConfigError
 from labd.loopproc import run_in_process
 from labd.replay import rerun
@@ -178,7 +178,8 @@ def test_exact_states_are_refused_on_a_backend_that_measures(tmp_path: Path) -> 
     run = resolve_run(cfg, RunSpec(duration_s=0.1, realtime=False, out=tmp_path / "x.mcap"))
     ring = TickRing.create(256, run.schema)
     try:
-        with Daq(run.config) as bk, pytest.raises(RunRefused, match=r"sim\.exact_states: only the simulator"):
+        refused = pytest.raises(RunRefused, match=r"sim\.exact_states: only the simulator")
+        with Daq.from_setup(backend_setup(run.config)) as bk, refused:
             execute_run(run, bk, ring, LoopControl())
     finally:
         ring.close()
@@ -220,8 +221,8 @@ def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
     class GenericCart(LabCartRig):
         sim_kernel = ""  # force the generic path
 
-    fast = SimBackend(cfg)
-    generic = SimBackend(cfg, GenericCart(cfg.sim.plant))
+    fast = SimBackend.from_setup(backend_setup(cfg))
+    generic = SimBackend(cfg.rig, cfg.sim, GenericCart(cfg.sim.plant), period_s=1 / cfg.loop.rate_hz)
     assert type(generic).__name__ == "RigSimBackend"
     for bk in (fast, generic):
         bk.configure(period_s=1e-3)
@@ -247,7 +248,7 @@ def test_a_disturbance_on_the_carts_simulator_is_the_force_of_5_27() -> None:
     push = 'sim.disturbances=[{axis="x", start_s=0.0, end_s=0.2, value=5.0}]'
     cfg = load_config(overrides=["sim.friction.enabled=false", push])
     p = cfg.sim.plant
-    with SimBackend(cfg) as bk:
+    with SimBackend.from_setup(backend_setup(cfg)) as bk:
         bk.configure(period_s=1e-3, on_blocks=True)
         bk.arm()
         for _ in range(201):
@@ -257,4 +258,4 @@ def test_a_disturbance_on_the_carts_simulator_is_the_force_of_5_27() -> None:
         assert bk.true_state[2] == pytest.approx(expected, rel=1e-6)
     bad = load_config(overrides=['sim.disturbances=[{axis="theta", start_s=0.0, end_s=0.2, value=1.0}]'])
     with pytest.raises(ConfigError, match=r"sim\.disturbances: axis .theta.: the cart.s simulator"):
-        SimBackend(bad)
+        SimBackend.from_setup(backend_setup(bad))

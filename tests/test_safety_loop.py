@@ -15,7 +15,7 @@ import pytest
 
 from hw.base import Sample, StatusFlags
 from hw.sim import SimBackend
-from labd.config import LabConfig, load_config
+from labd.config import LabConfig, backend_setup, load_config
 from labd.errors import ControllerFault
 from labd.loop import Ctl, LoopControl, execute_run
 from labd.loopproc import open_run_log, run_in_process
@@ -33,7 +33,7 @@ def _run(
     spec.out = tmp_path / "run.mcap"
     if spec.realtime is None:
         spec.realtime = False
-    bk = backend(cfg) if backend is not None else SimBackend(cfg)
+    bk = backend(cfg) if backend is not None else SimBackend.from_setup(backend_setup(cfg))
     try:
         result = run_in_process(cfg, spec, backend=bk)
         applied_after = bk.applied_volts if isinstance(bk, SimBackend) else None
@@ -116,7 +116,7 @@ def _run_with_pipeline(tmp_path: Path, mode: str) -> tuple[Any, np.ndarray, list
 
     cfg = load_config(overrides=FAST)
     run = resolve_run(cfg, RunSpec(duration_s=2.0, realtime=False, out=tmp_path / "run.mcap"))
-    bk = SimBackend(run.config)
+    bk = SimBackend.from_setup(backend_setup(run.config))
     ring, writer = open_run_log(run, backend_name="sim")
     from labd.loopproc import ActiveRun, close_run_log
 
@@ -217,7 +217,7 @@ class EstopAtSim(SimBackend):
 def test_estop_flag_gives_zero_volts_in_the_same_tick(tmp_path: Path) -> None:
     cfg = load_config(overrides=FAST)
     control = LoopControl()
-    bk = EstopAtSim(cfg)
+    bk = EstopAtSim.from_setup(backend_setup(cfg))
     bk.control = control
     try:
         result = run_in_process(
@@ -337,7 +337,7 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
 
     cfg = load_config(overrides=[*FAST, "loop.ring_seconds=1.0"])
     run = resolve_run(cfg, RunSpec(duration_s=5.0, rate_hz=2000.0, realtime=True, out=tmp_path / "w.mcap"))
-    bk = SimBackend(run.config)
+    bk = SimBackend.from_setup(backend_setup(run.config))
     ring, writer = open_run_log(run, backend_name="sim")
     try:
         import threading

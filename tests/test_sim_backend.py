@@ -15,14 +15,14 @@ from hw.base import Clock, Lifecycle, StatusFlags
 from hw.encoders import EncoderScale
 from hw.registry import open_backend
 from hw.sim import SimBackend
-from labd.config import config_dir, load_config
+from labd.config import backend_setup, config_dir, load_config
 from labd.errors import ConfigError, HardwareError, LifecycleError
 
 LSB = 20.0 / 4096  # ±10 V, 12 bits
 
 
 def make_sim(overrides: Sequence[str] = (), path: str | None = None) -> SimBackend:
-    return SimBackend(load_config(path, list(overrides)))
+    return SimBackend.from_setup(backend_setup(load_config(path, list(overrides))))
 
 
 def armed_sim(
@@ -36,7 +36,7 @@ def armed_sim(
 
 
 def test_registry_opens_the_simulator() -> None:
-    sim = open_backend("sim", load_config())
+    sim = open_backend("sim", backend_setup(load_config()))
     assert isinstance(sim, SimBackend)
     assert sim.name == "sim" and sim.supports_on_blocks
     assert sim.clock is Clock.SIMULATED
@@ -135,7 +135,7 @@ def test_encoder_quantisation_is_exact_against_integer_arithmetic() -> None:
     """Random positions placed a known fraction inside a count: the reading is that count, exactly."""
     sim = make_sim(["sim.encoders.pendulum_offset_counts=0.5"])  # pendulum rounds to nearest
     sim.configure(period_s=0.001)
-    scale = EncoderScale.from_config(sim.config.rig.encoders)
+    scale = EncoderScale.from_config(sim.rig.encoders)
     rng = np.random.default_rng(7)
     carts, pends = rng.integers(-9000, 9000, 200), rng.integers(-5000, 5000, 200)
     for n_cart, n_pend, frac in zip(carts, pends, rng.uniform(0.01, 0.99, 200), strict=True):
@@ -333,7 +333,7 @@ _DEFAULT_CONFIG = load_config()
 @given(st.floats(min_value=-1e6, max_value=1e6, allow_nan=False))
 def test_signal_chain_properties(volts: float) -> None:
     """For any command: the DAC's nearest code, clamped; saturation flagged exactly when clipped."""
-    sim = SimBackend(_DEFAULT_CONFIG)
+    sim = SimBackend.from_setup(backend_setup(_DEFAULT_CONFIG))
     sim.arm()
     sim.write(volts)
     top = 2047 * LSB

@@ -15,13 +15,13 @@ from scipy.integrate import solve_ivp
 from controllers.model import CartPendulumModel
 from hw.base import StatusFlags
 from hw.sim import SimBackend
-from labd.config import FrictionParams, load_config
+from labd.config import FrictionParams, backend_setup, load_config
 
 Array = NDArray[np.float64]
 
 
 def make_sim(overrides: Sequence[str] = ()) -> SimBackend:
-    return SimBackend(load_config(None, list(overrides)))
+    return SimBackend.from_setup(backend_setup(load_config(None, list(overrides))))
 
 
 def holding_force(model: CartPendulumModel, state: Array, drive_n: float) -> float:
@@ -308,7 +308,7 @@ def test_friction_run_converges_to_event_driven_solve_ivp_as_the_step_shrinks() 
         # the run really sticks and slips both ways, several times
         assert modes.count(0) >= 8 and modes.count(1) >= 8 and modes.count(-1) >= 8
         assert sum(a != b for a, b in itertools.pairwise(modes)) >= 8
-    f = sim.config.sim.friction
+    f = sim.sim.friction
     fr = Friction(f.coulomb_pos_n, f.coulomb_neg_n, f.static_pos_n, f.static_neg_n, f.stribeck_velocity_mps)
     ref = reference_run(sim.model, fr, runs[steps[0]][0], forces, period)
     errors = [float(np.max(np.abs(runs[h][:, [0, 2]] - ref[:, [0, 2]]))) for h in steps]

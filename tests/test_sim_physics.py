@@ -12,16 +12,16 @@ from scipy.integrate import solve_ivp
 from controllers.model import CartPendulumModel
 from hw.base import StatusFlags
 from hw.sim import SimBackend
-from labd.config import LabConfig, config_dir, load_config
+from labd.config import LabConfig, SimConfig, backend_setup, config_dir, load_config
 from labd.errors import ConfigError
 
 
 def make_sim(overrides: Sequence[str] = (), path: str | None = None) -> SimBackend:
-    return SimBackend(load_config(path, list(overrides)))
+    return SimBackend.from_setup(backend_setup(load_config(path, list(overrides))))
 
 
-def initial_state(cfg: LabConfig) -> np.ndarray:
-    i = cfg.sim.initial
+def initial_state(sim_cfg: SimConfig) -> np.ndarray:
+    i = sim_cfg.initial
     return np.array([i.cart_position_m, i.pendulum_angle_rad, i.cart_velocity_mps, i.pendulum_rate_radps])
 
 
@@ -115,15 +115,15 @@ def test_frictionless_motion_matches_solve_ivp_on_the_model(config_name: str) ->
     sim.configure(period_s=0.01)
     sim.arm()
     sim.read()
-    u = 1.5 if sim.config.sim.plant.input == "voltage" else 4.0
+    u = 1.5 if sim.sim.plant.input == "voltage" else 4.0
     sim.write(u)
     u_applied = sim.motor_force_n / sim.model.params.a4_n_per_v
     t, x = run_ticks(sim, 150)
-    model = CartPendulumModel.from_config(sim.config.sim.plant)
+    model = CartPendulumModel.from_config(sim.sim.plant)
     ref = solve_ivp(
         model.dynamics,
         (0.0, t[-1]),
-        initial_state(sim.config),
+        initial_state(sim.sim),
         args=(u_applied,),
         method="DOP853",
         t_eval=t,
@@ -177,7 +177,7 @@ def test_on_blocks_from_the_config_locks_the_pendulum() -> None:
 
 def test_true_plant_is_sim_plant_not_rig_plant() -> None:
     cfg: LabConfig = load_config(overrides=["sim.plant.a3_ns_per_m=13.0", "sim.friction.enabled=false"])
-    sim = SimBackend(cfg)
+    sim = SimBackend.from_setup(backend_setup(cfg))
     sim.configure(period_s=0.0025, on_blocks=True)
     sim.arm()
     sim.read()

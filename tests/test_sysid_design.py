@@ -26,9 +26,9 @@ class NoBlocksBackend(Backend):
     supports_on_blocks: ClassVar[bool] = False
     opened: ClassVar[int] = 0
 
-    def __init__(self, config: object) -> None:  # pragma: no cover - must never be opened here
+    def __init__(self, *, period_s: float) -> None:  # pragma: no cover - must never be opened here
         type(self).opened += 1
-        super().__init__(config)  # type: ignore[arg-type]
+        super().__init__(period_s=period_s)
 
     @property
     def clock(self) -> Clock:  # pragma: no cover

@@ -14,16 +14,16 @@ import itertools
 import math
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Self
 
 import can
 
-from hw.base import Backend, Clock, Sample, StatusFlags
+from hw.base import Backend, BackendSetup, Clock, Sample, StatusFlags
 from hw.can import busload
 from hw.can import protocol as proto
-from labd.config import LabConfig
-from labd.config.daq import CanConfig
+from hw.can.config import CanConfig
 from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
+from rigs.config import RigConfig
 
 _FAULT_NAMES = {int(c): c.name.lower() for c in proto.FaultCode}
 MAX_EVENTS = 1000
@@ -81,13 +81,16 @@ class CanBackend(Backend):
     name = "can"
     supports_on_blocks = True  # the board does not care; the emulator locks its simulated pendulum
 
-    def __init__(self, config: LabConfig) -> None:
-        super().__init__(config)
-        self.cfg = config.can
-        check_rig_fits(config.rig.model)
-        if config.safety.max_volts > proto.VOLTS_MAX:
+    def __init__(self, rig: RigConfig, can_config: CanConfig, *, period_s: float, max_volts: float) -> None:
+        """The link of ``can_config`` (``[can]``) to the DAQ of rig ``rig``; ``max_volts`` is the safety
+        clamp the command frame must be able to carry.
+        """
+        super().__init__(period_s=period_s)
+        self.cfg = can_config
+        check_rig_fits(rig.model)
+        if max_volts > proto.VOLTS_MAX:
             raise ConfigError(
-                f"safety.max_volts: {config.safety.max_volts} is beyond what the command frame carries "
+                f"safety.max_volts: {max_volts} is beyond what the command frame carries "
                 f"(±{proto.VOLTS_MAX} V)"
             )
         self.ids = frame_ids(self.cfg)
@@ -122,6 +125,10 @@ class CanBackend(Backend):
         #: the DAQ's last heartbeat, and host monotonic time (ns) of the last sample frame
         self.daq_status: proto.DaqStatus | None = None
         self.last_sample_rx_ns = 0
+
+    @classmethod
+    def from_setup(cls, setup: BackendSetup) -> Self:
+        return cls(setup.rig, setup.can, period_s=setup.period_s, max_volts=setup.max_volts)
 
     # --- Backend ---------------------------------------------------------------------------------
     @property

@@ -32,10 +32,10 @@ from typing import Any, TextIO
 
 import can
 
-from hw.base import Backend, StatusFlags
+from hw.base import Backend, BackendSetup, StatusFlags
 from hw.can import protocol as proto
 from hw.can.backend import frame_ids, open_bus
-from labd.config import LabConfig
+from hw.can.config import CanConfig
 from labd.errors import ConfigError
 
 MAX_RATE_HZ = 20000.0
@@ -67,14 +67,16 @@ class DaqEmulator:
 
     def __init__(
         self,
-        config: LabConfig,
+        setup: BackendSetup,
         bus: can.BusABC,
         *,
         plant: Backend | None = None,
         log: TextIO | None = None,
     ) -> None:
-        self.config = config
-        self.cfg = config.can
+        """The firmware on ``bus`` with the link of ``setup.can``; the plant is the simulator of
+        ``setup.rig`` with ``setup.sim`` (or ``plant``), ticking at ``setup.period_s`` until configured.
+        """
+        self.cfg = setup.can
         self.bus = bus
         self.ids = frame_ids(self.cfg)
         self._own_ids = self.ids.daq_to_host()
@@ -83,11 +85,11 @@ class DaqEmulator:
         if plant is None:
             from hw.sim import SimBackend
 
-            sim_config = config.model_copy(deep=True)
-            sim_config.sim.clock = "simulated"  # the emulator's loop is the clock
-            plant = SimBackend(sim_config)
+            sim_config = setup.sim.model_copy(deep=True)
+            sim_config.clock = "simulated"  # the emulator's loop is the clock
+            plant = SimBackend(setup.rig, sim_config, period_s=setup.period_s)
         self.plant = plant
-        self.period_s = 1.0 / config.loop.rate_hz
+        self.period_s = setup.period_s
         self.watchdog_ticks = self.cfg.watchdog_ticks
         self.heartbeat_hz = self.cfg.heartbeat_hz
         self.on_blocks = False
@@ -363,7 +365,7 @@ class DaqEmulator:
         print(f"daq-emulator: {text}", file=self.log, flush=True)
 
 
-def open_emulator_bus(config: LabConfig) -> tuple[can.BusABC, str]:
+def open_emulator_bus(cfg: CanConfig) -> tuple[can.BusABC, str]:
     """The emulator's end of the link, and the channel the host should open.
 
     ``interface = "slcan"`` makes the emulator the adapter: ``channel = "pty"`` creates a
@@ -371,7 +373,6 @@ def open_emulator_bus(config: LabConfig) -> tuple[can.BusABC, str]:
     the emulator opens itself (e.g. a null-modem cable to the lab PC). Other interfaces join the bus
     as a node.
     """
-    cfg = config.can
     if cfg.interface == "slcan":
         from hw.can.slcan_device import SlcanDeviceBus, open_pty
 
@@ -389,10 +390,10 @@ def open_emulator_bus(config: LabConfig) -> tuple[can.BusABC, str]:
     return open_bus(cfg, who="daq-emulator"), cfg.channel
 
 
-def run_emulator(config: LabConfig, *, out: TextIO = sys.stdout, log: TextIO = sys.stderr) -> EmulatorStats:
+def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO = sys.stderr) -> EmulatorStats:
     """Run until SIGINT/SIGTERM; print a ``ready`` JSON line first and the counters last."""
-    bus, channel = open_emulator_bus(config)
-    emulator = DaqEmulator(config, bus, log=log)
+    bus, channel = open_emulator_bus(setup.can)
+    emulator = DaqEmulator(setup, bus, log=log)
 
     def _stop(signum: int, frame: FrameType | None) -> None:
         emulator.stop()
@@ -404,7 +405,7 @@ def run_emulator(config: LabConfig, *, out: TextIO = sys.stdout, log: TextIO = s
         warm_up_kernel()  # compile or load the simulator's kernel before the first tick is due
         ready: dict[str, Any] = {
             "event": "ready",
-            "interface": config.can.interface,
+            "interface": setup.can.interface,
             "channel": channel,
             "rate_hz": 1.0 / emulator.period_s,
             "watchdog_ticks": emulator.watchdog_ticks,

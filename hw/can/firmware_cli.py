@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-from labd.config import load_config
 from labd.errors import LabError
 
 #: what ``labd daq-emulator --help`` says
@@ -58,8 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from hw.can.firmware import run_emulator  # python-can and the simulator: only when it runs
 
+    # an entry point, like `labd daq-emulator`: it reads the config file and hands the emulator its sections
+    from labd.config import backend_setup, load_config
+
     try:
-        run_emulator(load_config(args.config, emulator_overrides(args)))
+        run_emulator(backend_setup(load_config(args.config, emulator_overrides(args))))
     except LabError as err:
         print(f"daq-emulator: error: {err}", file=sys.stderr)
         return 2

@@ -210,8 +210,8 @@ def build_start_body(args: argparse.Namespace) -> dict[str, Any]:
     if args.override:
         body.setdefault("overrides", {}).update(_key_values(args.override, "--override"))
     if getattr(args, "points", None):
+        from controllers.config import MAX_TABLE_ROWS
         from labd.api.trajectory_table import parse_table
-        from labd.config.control import MAX_TABLE_ROWS
 
         try:
             data = Path(args.points).read_bytes()

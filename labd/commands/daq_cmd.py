@@ -24,7 +24,8 @@ def register(sub: Any) -> None:
 def _run(args: argparse.Namespace) -> int:
     from hw.can.firmware import run_emulator
     from hw.can.firmware_cli import emulator_overrides
+    from labd.config import backend_setup
 
     args.overrides = emulator_overrides(args)
-    run_emulator(config_from_args(args))
+    run_emulator(backend_setup(config_from_args(args)))
     return 0

@@ -119,7 +119,7 @@ def _sim(config: LabConfig, overrides: dict[str, Any]) -> SimBackend:
         for part in parents:
             node = getattr(node, part)
         setattr(node, last, value)
-    return SimBackend(cfg)
+    return SimBackend(cfg.rig, cfg.sim, period_s=1.0 / cfg.loop.rate_hz)
 
 
 def _on_blocks_step(config: LabConfig, volts: float, friction: bool, traces: Traces) -> StepFigures:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.cli_common import add_config_args, config_from_args
-from labd.config import LabConfig, load_config
+from labd.config import LabConfig, load_config, validate_config
 from labd.errors import FitError
 
 
@@ -153,7 +153,7 @@ def _run_and_fit(args: argparse.Namespace, config: LabConfig, design: Any) -> in
     result = run_test(config, plan, progress=_progress_printer(plan, design))
     assert result.log_path is not None
     log_path = Path(result.log_path)
-    data = OnBlocksData.from_log(log_path)
+    data = OnBlocksData.from_log(log_path, validate_config)
     plots_dir = (
         None if (args.no_plots or not config.sysid.plots) else log_path.with_name(f"{log_path.stem}-plots")
     )
@@ -241,7 +241,9 @@ def _fit(args: argparse.Namespace) -> int:
         plots_dir = Path(args.out) if args.out else first.with_name(f"{first.stem}-plots")
     params_dir = None if args.no_write else Path(config.params.dir)
     try:
-        ident = identify_logs(args.logs, params_dir=params_dir, plots_dir=plots_dir, name=args.name)
+        ident = identify_logs(
+            args.logs, read_config=validate_config, params_dir=params_dir, plots_dir=plots_dir, name=args.name
+        )
     except FitError as err:
         raise FitError(f"{err} — no parameter set was written") from err
     _report(args, ident, {"logs": [str(p) for p in args.logs], **ident.summary})
@@ -336,7 +338,7 @@ def _applied(name: str, otherwise: str) -> str:
 
 
 def _params_show(args: argparse.Namespace) -> int:
-    from labd.config.sysid import read_set, set_path
+    from sysid.config import read_set, set_path
 
     config = config_from_args(args)
     directory = Path(config.params.dir)

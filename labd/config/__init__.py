@@ -1,5 +1,9 @@
 """labd's one configuration format: TOML, validated by pydantic, with named, unit-bearing errors.
 
+Each package owns its sections (``controllers.config``, ``rigs.config``, ``hw.sim_config``,
+``hw.can.config``, ``sysid.config``; the loop, safety, log and API blocks live here): this module
+composes them into :class:`LabConfig` and re-exports them, so ``from labd.config import X`` works for all.
+
 Every command takes ``--config FILE`` and repeated ``--set section.key=value`` overrides. An unknown
 key is an error; a bad value names the key, the value and the unit or range it should be in.
 """
@@ -14,44 +18,76 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError, model_validator
 
-from labd.config._base import Section, q
-from labd.config.control import (
+from controllers.config import (
+    MAX_TABLE_ROWS,
     AntistictionConfig,
     ControllerConfig,
     DlaParams,
+    LinearParams,
+    LqrParams,
     ObserverConfig,
     TrajectoryConfig,
 )
-from labd.config.daq import CanConfig, CanFrameIdsConfig
-from labd.config.rig import EncoderParams, LimitParams, PlantParams, RigConfig
+from hw.base import BackendSetup
+from hw.can.config import CanConfig, CanFrameIdsConfig
+from hw.sim_config import (
+    AmplifierParams,
+    DaqParams,
+    Disturbance,
+    FrictionParams,
+    InitialState,
+    SimConfig,
+    SimEncoderParams,
+)
+from labd.config.paramsets import apply_parameter_sets
 from labd.config.run import LogConfig, LoopConfig, SafetyConfig
 from labd.config.service import ApiConfig
-from labd.config.sim import FrictionParams, SimConfig
-from labd.config.sysid import ParamsConfig, SysidConfig, apply_parameter_sets
 from labd.errors import ConfigError
+from labd.section import LARGE, MAX_RUN_S, Section, q
+from rigs.config import EncoderParams, IdealCartPlant, LimitParams, PlantParams, RigConfig
+from sysid.config import FrictionTestConfig, ParamsConfig, StepTestConfig, SysidConfig
 
 __all__ = [
+    "LARGE",
+    "MAX_RUN_S",
+    "MAX_TABLE_ROWS",
+    "AmplifierParams",
     "AntistictionConfig",
     "ApiConfig",
     "CanConfig",
     "CanFrameIdsConfig",
     "ControllerConfig",
+    "DaqParams",
+    "Disturbance",
     "DlaParams",
     "EncoderParams",
     "FrictionParams",
+    "FrictionTestConfig",
+    "IdealCartPlant",
+    "InitialState",
     "LabConfig",
     "LimitParams",
+    "LinearParams",
     "LogConfig",
     "LoopConfig",
+    "LqrParams",
     "ObserverConfig",
+    "ParamsConfig",
     "PlantParams",
     "RigConfig",
     "SafetyConfig",
+    "Section",
     "SimConfig",
+    "SimEncoderParams",
+    "StepTestConfig",
+    "SysidConfig",
     "TrajectoryConfig",
+    "apply_parameter_sets",
+    "backend_setup",
     "config_dir",
     "default_config_path",
     "load_config",
+    "q",
 ]
 
 
@@ -148,6 +184,19 @@ def _dimension_problems(cfg: LabConfig, cls: Any) -> list[str]:
 def _legacy_force_plant(plant: Any) -> bool:
     value = plant.get("input") if isinstance(plant, dict) else getattr(plant, "input", None)
     return value == "force"
+
+
+def backend_setup(config: LabConfig) -> BackendSetup:
+    """What a backend may see of the config: the rig's blocks, the tick period, the safety clamp and the
+    transports' own sections (``hw.registry.open_backend`` hands it to the backend).
+    """
+    return BackendSetup(
+        rig=config.rig,
+        period_s=1.0 / config.loop.rate_hz,
+        max_volts=config.safety.max_volts,
+        sim=config.sim,
+        can=config.can,
+    )
 
 
 def config_dir() -> Path:

@@ -524,9 +524,10 @@ def _state_index(state: RunState) -> float:
 def zero_through_fresh_handle(config: LabConfig, backend_name: str) -> bool:
     """Write 0 V through a new backend handle (the loop process that held the rig is gone)."""
     from hw.registry import open_backend
+    from labd.config import backend_setup
 
     try:
-        backend = open_backend(backend_name, config)
+        backend = open_backend(backend_name, backend_setup(config))
     except LabError:
         return False
     try:

@@ -6,7 +6,7 @@ from collections.abc import Callable
 from typing import Any
 
 from labd.assembly import live_fields_for
-from labd.config import LabConfig
+from labd.config import LabConfig, backend_setup
 from labd.loop import LoopControl, execute_run
 from labd.loopproc.runlog import ActiveRun, close_run_log, discard_run_log, open_run_log, validate_controllers
 from labd.runs import RunResult, RunSpec, resolve_run
@@ -32,7 +32,7 @@ def run_in_process(
     resolved = resolve_run(config, spec)
     validate_controllers(resolved)
     own_backend = backend is None
-    bk = open_backend(name, resolved.config) if backend is None else backend
+    bk = open_backend(name, backend_setup(resolved.config)) if backend is None else backend
     try:
         ring, writer = open_run_log(resolved, backend_name=getattr(bk, "name", name))
         active = ActiveRun(resolved, ring, writer)

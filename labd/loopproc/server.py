@@ -23,6 +23,7 @@ from logs.ring import TickRing
 def loop_process_main(conn: Connection, control: LoopControl, config: LabConfig, backend_name: str) -> None:
     """Entry point of the loop process: open the backend, then serve run/reset/close requests."""
     from hw.registry import open_backend
+    from labd.config import backend_setup
 
     signals = LoopSignals(control)
 
@@ -37,7 +38,7 @@ def loop_process_main(conn: Connection, control: LoopControl, config: LabConfig,
     with signals.installed():
         try:
             try:
-                backend = open_backend(backend_name, config)
+                backend = open_backend(backend_name, backend_setup(config))
                 backend.configure(period_s=1.0 / config.loop.rate_hz)
             except BaseException as err:  # report, then exit
                 conn.send(msg.OpenFailed(portable(err)))
@@ -69,7 +70,7 @@ def loop_process_main(conn: Connection, control: LoopControl, config: LabConfig,
                     resolved = request.resolved
                     if _backend_relevant(resolved.config) != _backend_relevant(backend_config):
                         backend.close()
-                        backend = open_backend(backend_name, resolved.config)
+                        backend = open_backend(backend_name, backend_setup(resolved.config))
                         backend_config = resolved.config
                     _serve_run(conn, control, backend, resolved, request.ring_name, signals, owner_pid)
                 elif isinstance(request, msg.Reset):

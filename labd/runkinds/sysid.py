@@ -20,7 +20,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from controllers.profile import VoltageProfile
-from labd.config import LabConfig
+from labd.config import LabConfig, validate_config
 from labd.errors import ConfigError, FitError, HardwareError, LabTimeoutError
 from labd.runkinds.registry import RunContext, RunRequestBase, register_run_kind
 from labd.runs import RunResult, RunSpec, RunState, resolve_run
@@ -71,7 +71,7 @@ def plan_test(
 ) -> TestPlan:
     """Validate a design against the config and backend and build its run (nothing moves yet)."""
     name = check_backend(config, backend, on_blocks_confirmed=on_blocks_confirmed)
-    design.validate(daq_limit_v(config, name))
+    design.validate(daq_limit_v(config.safety.max_volts, config.sim.daq if name == "sim" else None))
     spec = build_spec(design, out=out, label=label)
     resolved = resolve_run(config, spec)  # raises ConfigError naming the field, before anything moves
     return TestPlan(spec.kind, spec, name, resolved.duration_s, design.as_dict())
@@ -191,7 +191,8 @@ def _check_on_blocks(ctx: RunContext, confirmed: bool) -> None:
 def _finish(
     ctx: RunContext, design: StepTestDesign | FrictionTestDesign, rate_hz: float | None, label: str
 ) -> RunSpec:
-    design.validate(daq_limit_v(ctx.config, ctx.backend))
+    sim_daq = ctx.config.sim.daq if ctx.backend == "sim" else None
+    design.validate(daq_limit_v(ctx.config.safety.max_volts, sim_daq))
     ctx.check_rate(rate_hz if rate_hz is not None else ctx.config.loop.rate_hz)
     spec = build_spec(design, label=label, rate_hz=rate_hz)
     resolve_run(ctx.config, spec)
@@ -231,7 +232,7 @@ def fit_after_run(config: LabConfig, kind: str, log_path: Path) -> dict[str, Any
 
     plots = log_path.with_name(f"{log_path.stem}-plots") if config.sysid.plots else None
     try:
-        data = OnBlocksData.from_log(log_path)
+        data = OnBlocksData.from_log(log_path, validate_config)
         identify = identify_drive if kind == STEP_KIND else identify_friction
         ident = identify([data], params_dir=Path(config.params.dir), plots_dir=plots)
     except FitError as err:

@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hw.encoders import SensorScale
-from labd.config._base import Section, q
+from labd.section import Section, q
 from rigs.base import (
     Axis,
     AxisKind,

@@ -20,9 +20,8 @@ from controllers.model import CartPendulumModel, CartPendulumParams
 from controllers.observer import LuenbergerObserver
 from controllers.trajectory import SingleAxis, trajectory_from_config, validate_trajectory
 from hw.encoders import EncoderScale, SensorScale
-from labd.config._base import Section
-from labd.config.rig import EncoderParams, IdealCartPlant, LimitParams, PlantParams
-from labd.config.sim import InitialState, SimEncoderParams
+from hw.sim_config import InitialState, SimEncoderParams
+from labd.section import Section
 from rigs.base import (
     Axis,
     AxisKind,
@@ -36,6 +35,7 @@ from rigs.base import (
     RigModel,
     Sensor,
 )
+from rigs.config import EncoderParams, IdealCartPlant, LimitParams, PlantParams
 
 _AXES = (
     Axis("x", AxisKind.LINEAR, True, "cart position"),

@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import model_validator
 
-from labd.config._base import Section, q
+from labd.section import Section, q
 
 
 class PlantParams(Section):

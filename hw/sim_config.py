@@ -6,7 +6,7 @@ from typing import Any, Literal
 
 from pydantic import model_validator
 
-from labd.config._base import LARGE, Section, q
+from labd.section import LARGE, Section, q
 
 
 class FrictionParams(Section):
