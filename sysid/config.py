@@ -27,6 +27,24 @@ CURRENT_FILE = "CURRENT"
 #: what ``params.*_applied`` says when no set applies
 NO_SET = "none"
 
+#: set table -> key -> the config keys it sets, for the controller's side and the simulator's side
+RIG_TARGETS: dict[str, dict[str, str]] = {
+    "plant": {k: f"rig.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
+    "friction": {
+        k: f"antistiction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
+    },
+    # a controller set (`labd tune`, docs/sweeps.md): the DLA constants, observer poles, dead band
+    "dla": {k: f"controller.dla.{k}" for k in ("lambda", "kdf", "gamma", "alpha1", "beta")},
+    "observer": {"poles": "observer.poles"},
+    "antistiction": {"deadband_mps": "antistiction.deadband_mps"},
+}
+SIM_TARGETS: dict[str, dict[str, str]] = {
+    "plant": {k: f"sim.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
+    "friction": {
+        k: f"sim.friction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
+    },
+}
+
 
 class StepTestConfig(Section):
     """Defaults of ``labd sysid step``: voltage steps on blocks, thesis (5.27)–(5.28)."""

@@ -11,28 +11,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labd.errors import ConfigError
-from sysid.config import NO_SET, read_current, read_set, set_path
+from sysid.config import NO_SET, RIG_TARGETS, SIM_TARGETS, read_current, read_set, set_path
 
 if TYPE_CHECKING:
     from labd.config import LabConfig
-
-#: set table -> key -> the config keys it sets, for the controller's side and the simulator's side
-_RIG_TARGETS: dict[str, dict[str, str]] = {
-    "plant": {k: f"rig.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
-    "friction": {
-        k: f"antistiction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
-    },
-    # a controller set (`labd tune`, docs/sweeps.md): the DLA constants, observer poles, dead band
-    "dla": {k: f"controller.dla.{k}" for k in ("lambda", "kdf", "gamma", "alpha1", "beta")},
-    "observer": {"poles": "observer.poles"},
-    "antistiction": {"deadband_mps": "antistiction.deadband_mps"},
-}
-_SIM_TARGETS: dict[str, dict[str, str]] = {
-    "plant": {k: f"sim.plant.{k}" for k in ("a2_kg", "a3_ns_per_m", "a4_n_per_v")},
-    "friction": {
-        k: f"sim.friction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
-    },
-}
 
 
 def apply_parameter_sets(config: LabConfig, overrides: Sequence[str] = ()) -> LabConfig:
@@ -49,8 +31,8 @@ def apply_parameter_sets(config: LabConfig, overrides: Sequence[str] = ()) -> La
     explicit = {item.partition("=")[0].strip() for item in overrides}
     updates: dict[str, Any] = {}
     for side, requested, applied, targets in (
-        ("rig", config.params.rig, config.params.rig_applied, _RIG_TARGETS),
-        ("sim", config.params.sim, config.params.sim_applied, _SIM_TARGETS),
+        ("rig", config.params.rig, config.params.rig_applied, RIG_TARGETS),
+        ("sim", config.params.sim, config.params.sim_applied, SIM_TARGETS),
     ):
         if applied and f"params.{side}" not in explicit:
             continue  # resolved once already (this config is a copy of a resolved one): keep it
