@@ -33,7 +33,7 @@ def _run(
     spec.out = tmp_path / "run.mcap"
     if spec.realtime is None:
         spec.realtime = False
-    bk = backend(cfg) if backend is not None else SimBackend.from_setup(backend_setup(cfg))
+    bk = (backend or SimBackend).from_setup(backend_setup(cfg))
     try:
         result = run_in_process(cfg, spec, backend=bk)
         applied_after = bk.applied_volts if isinstance(bk, SimBackend) else None
