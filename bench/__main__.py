@@ -23,6 +23,7 @@ MODULES: list[str] = [
     "bench.can",
     "bench.baseline",
     "bench.sweeps",
+    "bench.tracking",
 ]
 
 

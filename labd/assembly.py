@@ -13,6 +13,7 @@ from typing import Any
 
 from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout
+from controllers.integral import IntegralAction, integral_fields
 from controllers.pipeline import ControlPipeline
 from labd.config import LabConfig
 from logs.record import TickSchema
@@ -42,9 +43,19 @@ def sensors_section(config: LabConfig) -> Any:
     return getattr(config.rig, rig_class(config.rig.model).sensors_key)
 
 
+def control_extras(config: LabConfig) -> tuple[str, ...]:
+    """The fields the configured law adds to the control block: z_I per specified axis when the DLA's
+    integral action is on (whatever law a run picks, so a config has one layout)."""
+    if not config.controller.dla.integral_gain_per_s > 0:
+        return ()
+    rig = rig_class(config.rig.model)
+    axes = {a.name: a for a in rig.axes}
+    return integral_fields([(name, axes[name].unit) for name in rig.specified])
+
+
 def schema_for(config: LabConfig) -> TickSchema:
     """The tick layout of runs of the configured rig."""
-    return tick_schema(rig_model(config))
+    return tick_schema(rig_model(config), control_extras(config))
 
 
 def build_pipeline(
@@ -61,12 +72,25 @@ def build_pipeline(
     trajectory = rig.trajectory(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
+    extras = control_extras(config)
+    layout = ControlLayout(rig.n, rig.m, len(extras))
     law = rig.build_law(kind, config.controller, period_s, trajectory)
+    dla = config.controller.dla
+    if kind == "dla" and dla.integral_gain_per_s > 0:
+        law = IntegralAction(
+            law,
+            layout=layout,
+            specified=rig.specified_indices,
+            gain_per_s=dla.integral_gain_per_s,
+            clamp=dla.integral_clamp_m,
+            saturation=config.safety.max_volts,
+            slots=layout.extra[: len(rig.specified_indices)],
+        )
     observer = rig.build_observer(config.observer.poles, period_s)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(
-        layout=ControlLayout(rig.n, rig.m),
+        layout=layout,
         law=law,
         observer=observer,
         trajectory=trajectory,
@@ -86,4 +110,5 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
     from labd.loop import live_fields
 
     rig = rig_model(config)
-    return live_fields(tick_schema(rig), ControlLayout(rig.n, rig.m))
+    extras = control_extras(config)
+    return live_fields(tick_schema(rig, extras), ControlLayout(rig.n, rig.m, len(extras)))

@@ -25,6 +25,7 @@ COMMAND_MODULES: list[str] = [
     "labd.commands.sim_demo",
     "labd.commands.sweep_cmd",
     "labd.commands.tune_cmd",
+    "labd.commands.tune_linear_cmd",
 ]
 
 

@@ -23,7 +23,6 @@ from labd.errors import ConfigError
 from labd.runkinds.registry import RunKind, run_kind
 from logs.record import TickSchema
 from rigs.base import RigModel
-from rigs.schema import tick_schema
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -145,8 +144,10 @@ class ResolvedRun:
 
     @cached_property
     def schema(self) -> TickSchema:
-        """The run's tick layout (the rig's)."""
-        return tick_schema(self.rig)
+        """The run's tick layout (the rig's, with what its law adds)."""
+        from labd.assembly import schema_for
+
+        return schema_for(self.config)
 
     @property
     def period_ns(self) -> int:

@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError, model_validator
 
+from controllers.tuning_config import TuneLinearConfig
 from labd.config._base import Section, q
 from labd.config.control import (
     AntistictionConfig,
@@ -73,6 +74,7 @@ class LabConfig(Section):
     sysid: SysidConfig = SysidConfig()
     params: ParamsConfig = ParamsConfig()
     api: ApiConfig = ApiConfig()
+    tune_linear: TuneLinearConfig = TuneLinearConfig()
 
     @model_validator(mode="after")
     def _rig_sections(self) -> LabConfig:
@@ -184,7 +186,9 @@ def load_config(
             raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
     for item in overrides:
         apply_override(raw, item)
-    return apply_parameter_sets(validate_config(raw, where=where), overrides)
+    from controllers.dla_sets import resolve  # the named DLA constants, and their linearised stability
+
+    return resolve(apply_parameter_sets(validate_config(raw, where=where), overrides), overrides)
 
 
 def validate_config(raw: Mapping[str, Any], *, where: str = "<config>") -> LabConfig:

@@ -59,6 +59,22 @@ class DlaParams(Section):
         0.05, "fault when the (2.19) pivot's cancellation ratio falls below this (0…1)", gt=0, lt=1
     )
     bound_theta: float = q(0.9993, "θ of Lemma 2.1 (2.43), Table 3.2", gt=0, le=1)
+    integral_gain_per_s: float = q(
+        0.0, "1/s: k_I of the integral action on the specified axes (0: off; docs/tuning.md)", ge=0, le=1e3
+    )
+    integral_clamp_m: float = q(
+        0.01,
+        "m (rad on an angular axis): the most the integral may shift the reference, |k_I·z_I|",
+        gt=0,
+        le=10,
+    )
+    constants: str = q(
+        "",
+        "a named set of these constants (`labd tune-linear`; 'thesis': Table 5.2) that replaces"
+        " lambda, kdf, gamma, alpha1, beta and the integral keys; '' keeps the ones written here",
+        max_length=200,
+    )
+    constants_applied: str = q("", "text: the set applied (filled in by labd)", max_length=400)
 
     model_config = Section.model_config | {"populate_by_name": True}
 

@@ -38,7 +38,10 @@ _RIG_TARGETS: dict[str, dict[str, str]] = {
         k: f"antistiction.{k}" for k in ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
     },
     # a controller set (`labd tune`, docs/sweeps.md): the DLA constants, observer poles, dead band
-    "dla": {k: f"controller.dla.{k}" for k in ("lambda", "kdf", "gamma", "alpha1", "beta")},
+    "dla": {
+        k: f"controller.dla.{k}"
+        for k in ("lambda", "kdf", "gamma", "alpha1", "beta", "integral_gain_per_s", "integral_clamp_m")
+    },
     "observer": {"poles": "observer.poles"},
     "antistiction": {"deadband_mps": "antistiction.deadband_mps"},
 }

@@ -1,0 +1,92 @@
+"""Integral action on the specified axes, around any tracking law (the DLA's option, docs/tuning.md).
+
+z_I integrates the specified axes' error q − q_d; the law is handed the reference shifted by the
+clamped integral, q_d − k_I·z_I, and its rate q̇_d − k_I·ż_I, so a constant bias (friction left over
+by the compensator, the encoders' quantisation grid) is worked off instead of held as a steady error.
+Anti-windup: z_I stops while the last command saturated, and never leaves |k_I·z_I| ≤ the clamp.
+
+The wrapped law sees nothing but a different reference; the record keeps the true q_d (tracking error
+is measured against it) and gets z_I in the control block's extra fields.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from controllers.base import ControlLayout, Controller, Desired
+
+
+class IntegralAction(Controller):
+    """``law`` with integral action on the specified axes (``k_i`` in 1/s, ``clamp`` in axis units)."""
+
+    def __init__(
+        self,
+        law: Controller,
+        *,
+        layout: ControlLayout,
+        specified: Sequence[int],
+        gain_per_s: float,
+        clamp: float,
+        saturation: float,
+        slots: Sequence[int],
+    ) -> None:
+        if not gain_per_s > 0 or not clamp > 0:
+            raise ValueError(f"integral action needs k_I > 0 and a clamp > 0, got {gain_per_s}, {clamp}")
+        self.law = law
+        self.name = law.name
+        self.layout = layout
+        self.specified = tuple(specified)
+        self.k_i = float(gain_per_s)
+        self.z_max = float(clamp) / self.k_i  # |z_I| bound: the clamp on the shift k_I·z_I
+        self.saturation = float(saturation)
+        self.slots = tuple(slots)
+        if len(self.slots) != len(self.specified):
+            raise ValueError(f"integral action needs one record slot per specified axis, got {self.slots}")
+        self.reset()
+
+    def reset(self) -> None:
+        self.law.reset()
+        self.z = [0.0] * len(self.specified)
+        self.held = False  # the last command saturated: integration paused
+
+    # the linearisation (controllers.linear_tuning) moves the state directly
+    def state(self) -> list[float]:
+        return list(self.z)
+
+    def set_state(self, z: Sequence[float]) -> None:
+        self.z = [float(v) for v in z]
+
+    def update(
+        self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
+    ) -> list[float]:
+        pos, vel, acc = desired
+        k_i, z_max = self.k_i, self.z_max
+        shifted_pos: list[float] = []
+        shifted_vel: list[float] = []
+        rates: list[float] = []
+        for j, i in enumerate(self.specified):
+            z = self.z[j]
+            err = q[i] - pos[j]
+            # anti-windup: no integration while saturated or where it would push z_I past the clamp
+            pinned = (z >= z_max and err > 0.0) or (z <= -z_max and err < 0.0)
+            rate = 0.0 if self.held or pinned else err
+            rates.append(rate)
+            shifted_pos.append(pos[j] - k_i * z)
+            shifted_vel.append(vel[j] - k_i * rate)
+        out = self.law.update(q, dq, (shifted_pos, shifted_vel, acc), period_s, record)
+        lay = self.layout
+        for j, i in enumerate(self.specified):
+            # the record keeps the true reference (the law may have written the shifted one)
+            record[lay.desired[i]] = pos[j]
+            record[lay.desired_rate[i]] = vel[j]
+            record[self.slots[j]] = self.z[j]
+            self.z[j] = float(np.clip(self.z[j] + period_s * rates[j], -z_max, z_max))
+        self.held = any(abs(v) >= self.saturation for v in out)
+        return out
+
+
+def integral_fields(axis_fields: Sequence[tuple[str, str]]) -> tuple[str, ...]:
+    """The tick-log names of z_I for (axis name, position unit) pairs: ``x_integral_ms`` (m·s)."""
+    return tuple(f"{name}_integral_{unit}s" for name, unit in axis_fields)

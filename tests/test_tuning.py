@@ -1,0 +1,194 @@
+"""The DLA's linearised closed loop, its constant search, the named sets and the integral action."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controllers.dla_cart import CartDla
+from controllers.linear_tuning import discretised_plant, linearise, search
+from controllers.tuning_config import TuneLinearConfig
+from labd.assembly import build_pipeline, rig_model, schema_for
+from labd.config import load_config
+from labd.config.control import DlaParams
+from labd.errors import ConfigError
+
+THESIS = ["controller.dla.constants=thesis"]
+T = 1.0 / 400.0
+
+
+@pytest.fixture(scope="module")
+def lab() -> tuple[object, object]:
+    cfg = load_config(overrides=THESIS)
+    return cfg, rig_model(cfg)
+
+
+def test_thesis_constants_linearise_to_the_issue_s_slow_poles(lab: tuple[object, object]) -> None:
+    cfg, rig = lab
+    loop = linearise(rig, cfg.controller.dla, T)  # type: ignore[attr-defined]
+    poles = loop.poles_per_s
+    assert loop.slowest.real == pytest.approx(-0.51, abs=0.01) and abs(loop.slowest.imag) == pytest.approx(
+        2.26, abs=0.01
+    )
+    assert np.min(np.abs(poles - (-0.59))) < 0.01  # the real pole near −0.59
+    assert loop.stable and loop.min_damping == pytest.approx(0.219, abs=0.005)
+
+
+def test_the_gains_are_the_fast_cart_law_s_own_derivatives(lab: tuple[object, object]) -> None:
+    """∂u/∂(x, θ, ẋ, θ̇) from the generic law equal central differences of the closed-form CartDla."""
+    cfg, rig = lab
+    loop = linearise(rig, cfg.controller.dla, T)  # type: ignore[attr-defined]
+    law = CartDla(rig.params, cfg.controller.dla)  # type: ignore[attr-defined]
+    record = [0.0] * 64
+    h = 1e-6
+    for j in range(4):
+        state = [0.0] * 4
+        state[j] = h
+        law.reset()
+        up = law.command(*state, 0.0, 0.0, 0.0, T, record)
+        state[j] = -h
+        law.reset()
+        um = law.command(*state, 0.0, 0.0, 0.0, T, record)
+        assert loop.gains[0, j] == pytest.approx((up - um) / (2 * h), rel=1e-5)
+
+
+def test_the_linearisation_predicts_the_simulated_decay(lab: tuple[object, object]) -> None:
+    """The exact-state, frictionless closed loop from a small offset: its envelope decays at the
+    slowest pole's rate (the linearisation is of the loop as it runs)."""
+    from labd.simulate import simulate
+
+    cfg, rig = lab
+    loop = linearise(rig, cfg.controller.dla, T)  # type: ignore[attr-defined]
+    res = simulate(
+        cfg,  # type: ignore[arg-type]
+        duration_s=12.0,
+        exact_states=True,
+        initial_state=[0.002, 0.0, 0.0, 0.0],
+        overrides=["sim.friction.enabled=false", "antistiction.enabled=false", "trajectory.amplitude_m=0.0"],
+    )
+    x = np.abs(res.true_state[:, 0])
+    t = res.t_s
+    early = x[(t > 2.0) & (t < 4.0)].max()
+    late = x[(t > 8.0) & (t < 10.0)].max()
+    rate = math.log(late / early) / 6.0
+    assert rate == pytest.approx(loop.slowest.real, rel=0.15)
+
+
+def test_a_short_search_moves_the_slowest_pole_left_within_the_constraints(
+    lab: tuple[object, object], tmp_path: Path
+) -> None:
+    cfg, rig = lab
+    tl = TuneLinearConfig(iterations=4, population=5, seed=3)
+    res = search(rig, cfg.controller.dla, T, tl)  # type: ignore[attr-defined]
+    assert res.feasible and res.best.slowest.real < res.start.slowest.real - 0.2
+    assert res.best.min_damping >= tl.min_damping - 1e-9
+    assert np.all(np.max(np.abs(res.best.gains), axis=0) <= np.asarray(tl.max_gains))
+    assert res.constants.beta == cfg.controller.dla.beta  # type: ignore[attr-defined]
+    # the result's own linearisation, from a fresh start, is what the search reported
+    again = linearise(rig, res.constants, T, discretised_plant(rig, T))
+    assert np.allclose(again.poles_per_s, res.best.poles_per_s)
+
+
+def test_tune_linear_writes_a_set_that_a_config_selects(tmp_path: Path) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "labd.cli", "tune-linear", "--search", "--iterations", "3", "--seed", "2",
+         "--set", "tune_linear.population=4", "--set", "controller.dla.constants=thesis",
+         "--params-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "-0.5077 ± 2.257j" in out.stdout and "∂u/∂theta" in out.stdout
+    path = tmp_path / "dla-v001.toml"
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
+    assert data["set"]["kind"] == "dla" and data["set"]["labd_version"]
+    prov, fit = data["provenance"], data["fit"]
+    assert prov["rig"] == "lab-cart" and prov["rate_hz"] == 400.0 and prov["date_utc"]
+    assert fit["min_damping"] == 0.6 and fit["searched"] == ["lambda", "kdf", "gamma", "alpha1"]
+    assert min(fit["damping"]) >= 0.6 and fit["slowest_re_per_s"] < fit["start_slowest_re_per_s"]
+    cfg = load_config(overrides=[f"params.dir={str(tmp_path)!r}", "controller.dla.constants=dla-v001"])
+    assert cfg.controller.dla.lambda_ == data["dla"]["lambda"] and cfg.controller.dla.beta == -100.0
+    assert cfg.controller.dla.constants_applied == "dla-v001"
+
+
+def test_the_shipped_default_is_a_tuned_set_with_integral_action_and_the_thesis_stays() -> None:
+    shipped = load_config()
+    dla = shipped.controller.dla
+    assert dla.constants_applied and dla.constants_applied != "thesis" and dla.integral_gain_per_s > 0
+    thesis = load_config(overrides=THESIS).controller.dla
+    table = DlaParams()
+    assert (thesis.lambda_, thesis.kdf, thesis.gamma, thesis.alpha1, thesis.beta) == (
+        table.lambda_, table.kdf, table.gamma, table.alpha1, table.beta
+    )  # fmt: skip
+    assert thesis.integral_gain_per_s == 0.0
+    loop = linearise(rig_model(shipped), dla, T)
+    tl = shipped.tune_linear
+    assert loop.min_damping >= tl.min_damping and loop.slowest.real < -0.51
+    assert dla.beta == thesis.beta
+    # an explicit key wins over the set
+    assert load_config(overrides=["controller.dla.gamma=0.7"]).controller.dla.gamma == 0.7
+
+
+def test_unstable_constants_are_refused_naming_the_eigenvalue() -> None:
+    # integral action on the thesis constants diverges (issue 12): k_I = 1/s puts a pair at +0.32 ± 2.48j
+    with pytest.raises(ConfigError, match=r"unstable: eigenvalue 0\.32\d* ± 2\.47\d*j 1/s \(Re > 0\)"):
+        load_config(overrides=[*THESIS, "controller.dla.integral_gain_per_s=1.0"])
+    with pytest.raises(ConfigError, match=r"controller\.dla\.constants: 'nope' is no set"):
+        load_config(overrides=["controller.dla.constants=nope"])
+    out = subprocess.run(
+        [sys.executable, "-m", "labd.cli", "config", "show", "--set", "controller.dla.constants=thesis",
+         "--set", "controller.dla.integral_gain_per_s=1.0"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert out.returncode != 0 and "Traceback" not in out.stderr
+    assert "eigenvalue" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_integral_off_is_today_s_law_bit_for_bit() -> None:
+    """The thesis set with the integral gain 0 builds the law without the option (no wrapper, no
+    extra field), and its records equal those of a config that writes the thesis constants itself."""
+    from test_controllers_pipeline import _run
+
+    cfg = load_config(overrides=THESIS)
+    pipe = build_pipeline(cfg)
+    assert isinstance(pipe.law, CartDla) and "x_integral_ms" not in schema_for(cfg).control_fields
+    t = DlaParams()
+    written = load_config(
+        overrides=[
+            "controller.dla.constants=''", f"controller.dla.lambda={t.lambda_}", f"controller.dla.kdf={t.kdf}",
+            f"controller.dla.gamma={t.gamma}", f"controller.dla.alpha1={t.alpha1}",
+            "controller.dla.integral_gain_per_s=0.0",
+        ]
+    )  # fmt: skip
+    assert _run(pipe, 400) == _run(build_pipeline(written), 400)
+
+
+def test_integral_action_shifts_the_reference_holds_while_saturated_and_clamps() -> None:
+    from controllers.integral import IntegralAction
+
+    cfg = load_config()
+    pipe = build_pipeline(cfg)
+    law = pipe.law
+    assert isinstance(law, IntegralAction) and isinstance(law.law, CartDla)
+    names = schema_for(cfg).control_fields
+    slot = names.index("x_integral_ms")
+    rec = [0.0] * len(names)
+    law.reset()
+    for _ in range(10):  # a steady 1 mm error integrates at 1 mm per second
+        law.update([0.001, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.0]), T, rec)
+    assert law.z[0] == pytest.approx(10 * T * 0.001) and rec[slot] == pytest.approx(9 * T * 0.001)
+    assert rec[names.index("x_d_m")] == 0.0  # the log keeps the true reference
+    before = law.z[0]
+    law.held = True  # the last command saturated: no integration this tick
+    law.update([0.001, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.0]), T, rec)
+    assert law.z[0] == before
+    law.set_state([0.999 * law.z_max])  # a big error takes z_I to the clamp, and it stays there
+    for _ in range(3):
+        law.held = False
+        law.update([0.5, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.0]), T, rec)
+    assert law.k_i * law.z[0] == pytest.approx(cfg.controller.dla.integral_clamp_m)
