@@ -2,8 +2,9 @@
 
 This is the one place that reads the whole :class:`~labd.config.LabConfig` and hands each part its own
 section: the rig gets its plant, sensors and limits blocks, the law its ``[controller]`` block, the
-observer its poles, the anti-stiction its block. The loop, replay and the studies all build through
-here, so a run and its replay cannot be assembled differently.
+observer its block (Luenberger poles, or the disturbance observer's noise), the anti-stiction its
+block. The loop, replay and the studies all build through here, so a run and its replay cannot be
+assembled differently.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from labd.config import LabConfig
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
-from rigs.schema import tick_schema
+from rigs.schema import observer_fields, tick_schema
 
 CONTROLLER_KINDS = ("dla", "linear", "lqr", "feedforward")
 
@@ -53,9 +54,28 @@ def control_extras(config: LabConfig) -> tuple[str, ...]:
     return integral_fields([(name, axes[name].unit) for name in rig.specified])
 
 
+def extra_fields(rig: RigModel, config: LabConfig) -> tuple[str, ...]:
+    """The control block's extra fields: the observer's (d̂ per input), then the law's (z_I)."""
+    return (*observer_fields(rig, config.observer.kind), *control_extras(config))
+
+
 def schema_for(config: LabConfig) -> TickSchema:
-    """The tick layout of runs of the configured rig."""
-    return tick_schema(rig_model(config), control_extras(config))
+    """The tick layout of runs of the configured rig (with what its observer adds)."""
+    return run_schema(rig_model(config), config)
+
+
+def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
+    """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)
+    and the law's (z_I)."""
+    return tick_schema(rig, extra_fields(rig, config))
+
+
+def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
+    """The configured observer: the rig's Luenberger observer, or the disturbance-estimating one."""
+    obs = config.observer
+    if obs.kind == "disturbance-kalman":
+        return rig.build_disturbance_observer(obs.kalman, sensors_section(config), period_s)
+    return rig.build_observer(obs.poles, period_s)
 
 
 def build_pipeline(
@@ -72,8 +92,8 @@ def build_pipeline(
     trajectory = rig.trajectory(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
-    extras = control_extras(config)
-    layout = ControlLayout(rig.n, rig.m, len(extras))
+    extra = observer_fields(rig, config.observer.kind)
+    layout = ControlLayout(rig.n, rig.m, len(extra_fields(rig, config)))
     law = rig.build_law(kind, config.controller, period_s, trajectory)
     dla = config.controller.dla
     if kind == "dla" and dla.integral_gain_per_s > 0:
@@ -84,9 +104,9 @@ def build_pipeline(
             gain_per_s=dla.integral_gain_per_s,
             clamp=dla.integral_clamp_m,
             saturation=config.safety.max_volts,
-            slots=layout.extra[: len(rig.specified_indices)],
+            slots=layout.extra[len(extra) :],
         )
-    observer = rig.build_observer(config.observer.poles, period_s)
+    observer = build_observer(config, rig, period_s)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(
@@ -102,6 +122,8 @@ def build_pipeline(
         use_estimated_positions=config.observer.use_estimated_positions,
         runaway_limit=config.controller.runaway_factor * config.safety.max_volts,
         runaway_ticks=int(config.controller.runaway_s * config.loop.rate_hz),
+        compensate_disturbance=bool(extra) and config.observer.kalman.compensate,
+        disturbance_limit=config.observer.kalman.max_compensation,
     )
 
 
@@ -110,5 +132,5 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
     from labd.loop import live_fields
 
     rig = rig_model(config)
-    extras = control_extras(config)
-    return live_fields(tick_schema(rig, extras), ControlLayout(rig.n, rig.m, len(extras)))
+    extra = extra_fields(rig, config)
+    return live_fields(tick_schema(rig, extra), ControlLayout(rig.n, rig.m, len(extra)))

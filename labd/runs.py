@@ -144,10 +144,10 @@ class ResolvedRun:
 
     @cached_property
     def schema(self) -> TickSchema:
-        """The run's tick layout (the rig's, with what its law adds)."""
-        from labd.assembly import schema_for
+        """The run's tick layout (the rig's, and what its observer adds)."""
+        from labd.assembly import run_schema
 
-        return schema_for(self.config)
+        return run_schema(self.rig, self.config)
 
     @property
     def period_ns(self) -> int:
