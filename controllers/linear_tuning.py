@@ -11,8 +11,9 @@ direction of (2.20) that the robust variant's guard bounds (docs/thesis.md), nev
 Poles are reported in continuous time, s = ln(z)/T, with damping ζ = −Re s/|s|; the gains are
 ∂u/∂(q, q̇) of the law at the operating point (input units per state unit). :func:`search` places the
 slowest pole as far left as possible over Λ, K_Df (through a Cholesky factor, so it stays positive
-definite), γ and α₁ — β unchanged — subject to ζ ≥ ``min_damping`` on every pole and |∂u/∂·| within
-``max_gains``, with scipy's differential evolution (docs/tuning.md).
+definite), γ and α₁ — β unchanged — subject to ζ ≥ ``min_damping`` on every pole, |∂u/∂·| within
+``max_gains`` and K_Df's (2.19) pivot ratio at the operating point ≥ ``min_pivot_ratio``, with scipy's
+differential evolution (docs/tuning.md).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class LinearisedLoop:
     gains: FloatArray  # (m, 2n): ∂u/∂(q, q̇)
     gain_names: tuple[str, ...]
     period_s: float
+    pivot_ratio: float  # of (2.19) at the operating point with K_D = K_Df (0 at the singularity)
 
     @property
     def slowest(self) -> complex:
@@ -136,6 +138,8 @@ def linearise(
         jac[:, j] = (fp - fm) / (2 * h)
         du[:, j] = (up - um) / (2 * h)
     ctrl.reset()
+    minv = np.linalg.inv(np.asarray(rig.mass_matrix(q0), dtype=float) / inner.b)
+    pivot = float(inner._pivot_ratio(inner.kdf, minv))
     eig = np.linalg.eigvals(jac).astype(complex)
     with np.errstate(divide="ignore"):
         s = np.log(eig) / period_s
@@ -154,6 +158,7 @@ def linearise(
         gains=du[:, : 2 * n],
         gain_names=tuple(states[: 2 * n]),
         period_s=period_s,
+        pivot_ratio=pivot,
     )
 
 
@@ -220,8 +225,10 @@ def constants_from(vector: FloatArray, base: DlaParams, n: int, integral: bool =
 
 
 def violation(loop: LinearisedLoop, cfg: TuneLinearConfig) -> float:
-    """How far a loop is outside the constraints (0: inside): damping shortfall and relative gain excess."""
+    """How far a loop is outside the constraints (0: inside): damping shortfall, relative gain excess
+    and the pivot ratio's shortfall."""
     shortfall = np.clip(cfg.min_damping - loop.damping, 0.0, None).sum()
+    shortfall += max(0.0, cfg.min_pivot_ratio - loop.pivot_ratio)
     bounds = np.asarray(cfg.max_gains, dtype=float)
     excess = np.clip(np.max(np.abs(loop.gains), axis=0) / bounds - 1.0, 0.0, None).sum()
     return float(shortfall + excess)

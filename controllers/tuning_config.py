@@ -15,6 +15,13 @@ class TuneLinearConfig(Section):
         "|∂u/∂(q, q̇)| bounds, input units per state unit, positions then rates"
         " (the cart: V/m, V/rad, V/(m/s), V/(rad/s))",
     )
+    min_pivot_ratio: float = q(
+        0.3,
+        "the (2.19) pivot ratio K_Df must keep at the operating point (0…1; the thesis's: 0.38): how far"
+        " from the first matching equation's singularity the law starts",
+        ge=0,
+        lt=1,
+    )
     lambda_range_per_s: list[float] = q([0.2, 20.0], "1/s: the search box of each Λ entry (low, high)")
     gamma_range_per_s: list[float] = q([0.0, 20.0], "1/s: the search box of γ (low, high)")
     alpha1_range: list[float] = q([0.0, 50.0], "the search box of α₁ (low, high)")

@@ -14,8 +14,10 @@ def test_shipped_configs_load_with_their_sources() -> None:
     lab = load_config()
     assert lab.name == "lab-cart"
     assert lab.rig.plant.a4_n_per_v == pytest.approx(4.9695)
-    assert lab.controller.dla.kdf == [[40.0, -50.0], [-50.0, 75.0]]
-    assert lab.controller.dla.lambda_ == [0.85, 1.7]
+    assert lab.controller.dla.constants_applied == "dla-v001"  # the tuned set (docs/tuning.md)
+    thesis = load_config(overrides=["controller.dla.constants=thesis"]).controller.dla
+    assert thesis.kdf == [[40.0, -50.0], [-50.0, 75.0]]
+    assert thesis.lambda_ == [0.85, 1.7]
     assert "appendix" in lab.rig.plant.source
     ch3 = load_config(config_dir() / "chapter3-cart.toml")
     assert ch3.rig.plant.input == "force"

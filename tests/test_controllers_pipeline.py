@@ -16,6 +16,8 @@ from labd.assembly import build_pipeline
 from labd.config import load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
 
+THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:
     """Drive the pipeline with a real SimBackend (with friction) and return every record."""
@@ -39,7 +41,7 @@ def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> 
 
 
 def test_record_layout_and_period() -> None:
-    cfg = load_config()
+    cfg = load_config(overrides=THESIS)
     pipe = build_pipeline(cfg)
     assert pipe.period_s == 1.0 / cfg.loop.rate_hz
     assert isinstance(pipe.record, list) and len(pipe.record) == len(CONTROL_FIELDS)
@@ -149,7 +151,7 @@ def test_unknown_controller_is_refused() -> None:
 
 
 def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
-    pipe = build_pipeline(load_config())
+    pipe = build_pipeline(load_config(overrides=THESIS))
     pipe.observe_state((0.0, 1.1), (0.0, 0.0))  # θ ≈ 63°: the (2.19) singularity of the lab constants
     with pytest.raises(ControllerFault, match="singularity"):
         pipe.control(0.0)
@@ -157,7 +159,7 @@ def test_singular_state_faults_and_non_finite_counts_never_give_nan() -> None:
 
 
 def test_reset_restores_the_initial_controller_state() -> None:
-    cfg = load_config(overrides=["controller.dla.coriolis=appendix"])
+    cfg = load_config(overrides=[*THESIS, "controller.dla.coriolis=appendix"])
     pipe = build_pipeline(cfg)
     for k in range(5):
         pipe.observe_state((0.0, 0.002), (0.0, 0.3))
@@ -172,7 +174,7 @@ def test_reset_restores_the_initial_controller_state() -> None:
 
 def test_robust_variant_keeps_kd_in_its_box_where_the_thesis_law_faults() -> None:
     """Drive K_D hard along (2.20) with a swinging pendulum: robust stays in ±10 %, thesis faults."""
-    over = ["controller.dla.coriolis=appendix"]
+    over = [*THESIS, "controller.dla.coriolis=appendix"]
     plant = CartPendulumParams.from_config(load_config().rig.plant)
     robust = CartDla(plant, load_config(overrides=over).controller.dla)
     thesis = CartDla(plant, load_config(overrides=[*over, "controller.dla.variant=thesis"]).controller.dla)

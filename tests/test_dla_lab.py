@@ -10,6 +10,8 @@ import pytest
 from labd.config import load_config
 from labd.simulate import simulate
 
+THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # what the robust variant needs (docs/thesis.md)
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2
 # seven encoder zero-offset pairs (fractions of a count on the cart and pendulum grids)
@@ -18,7 +20,7 @@ OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
 
 def test_frictionless_exact_states_tracks_within_2_mm() -> None:
     """400 Hz, 60 s, x_d = 0.2(1 − cos 0.25t), exact states: RMS < 2 mm (a check of this law: 1.64 mm)."""
-    cfg = load_config(overrides=["sim.friction.enabled=false"])
+    cfg = load_config(overrides=[*THESIS, "sim.friction.enabled=false"])
     assert cfg.loop.rate_hz == 400 and cfg.loop.duration_s == 60
     res = simulate(cfg, exact_states=True, antistiction=False)
     assert res.fault is None
@@ -69,7 +71,7 @@ def test_thesis_law_runaway_is_faulted_before_the_cart_moves_a_few_cm() -> None:
             f"sim.encoders.cart_offset_counts={cart_off}",
             f"sim.encoders.pendulum_offset_counts={pend_off}",
         ]
-        res = simulate(load_config(overrides=[*base, "controller.dla.variant=thesis"]))
+        res = simulate(load_config(overrides=[*THESIS, *base, "controller.dla.variant=thesis"]))
         if res.fault is None:
             continue
         faulted += 1
@@ -112,7 +114,7 @@ def test_resting_cart_limit_cycle_is_bounded() -> None:
 
 
 def test_run_plot_is_a_png(tmp_path: Path) -> None:
-    res = simulate(load_config(), duration_s=2.0)
+    res = simulate(load_config(overrides=THESIS), duration_s=2.0)
     path = res.plot(tmp_path / "run.png")
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000

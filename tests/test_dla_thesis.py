@@ -17,7 +17,9 @@ from labd.config import config_dir, load_config
 from labd.errors import ControllerFault
 from labd.simulate import simulate
 
-LAB = load_config()
+THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+
+LAB = load_config(overrides=THESIS)
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)
 CHAPTER3 = config_dir() / "chapter3-cart.toml"
 
@@ -38,7 +40,7 @@ def _random_case(rng: np.random.Generator, kdf: np.ndarray, spread: float = 0.05
 
 
 def test_appendix_variant_matches_the_appendix_code_on_1000_states() -> None:
-    cfg = load_config(overrides=["controller.dla.coriolis=appendix"])
+    cfg = load_config(overrides=[*THESIS, "controller.dla.coriolis=appendix"])
     rng = np.random.default_rng(2026)
     worst = dict.fromkeys(("dkd1", "dkd2", "dkd3", "u2", "ddthetad"), 0.0)
     for _ in range(1000):
@@ -78,7 +80,11 @@ def test_physical_model_differs_from_the_appendix_only_by_the_extra_coriolis_ent
 def test_cart_specialisation_agrees_with_the_generic_law(integrator: str, coriolis: str, config: str) -> None:
     cfg = load_config(
         config_dir() / f"{config}.toml",
-        overrides=[f"controller.dla.integrator={integrator}", f"controller.dla.coriolis={coriolis}"],
+        overrides=[
+            f"controller.dla.integrator={integrator}",
+            f"controller.dla.coriolis={coriolis}",
+            *(THESIS if config == "lab-cart" else []),  # the tuned set's K_Df starts nearer (2.19)'s pivot
+        ],
     )
     dla = cfg.controller.dla
     params = CartPendulumParams.from_config(cfg.rig.plant)
@@ -274,7 +280,7 @@ def test_rk4_integrates_the_controller_state_more_accurately_than_euler() -> Non
 
     def start(integrator: str) -> DlaLaw:
         cfg = load_config(
-            overrides=["controller.dla.coriolis=appendix", f"controller.dla.integrator={integrator}"]
+            overrides=[*THESIS, "controller.dla.coriolis=appendix", f"controller.dla.integrator={integrator}"]
         )
         law = cart_law_from_config(PARAMS, cfg.controller.dla)
         law.kd = np.array([[41.0, -51.0], [-51.0, 77.0]])

@@ -21,6 +21,8 @@ from rigs.base import Axis, AxisKind, Input, check_rig
 from rigs.cart import IdealCartRig, LabCartRig
 from rigs.registry import available_rigs, rig_class
 
+THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+
 DATA = Path(__file__).parent / "data"
 OLD_LAB_LOG = DATA / "lab-cart-c36f5ce.mcap"
 OLD_CH3_LOG = DATA / "chapter3-cart-c36f5ce.mcap"
@@ -78,7 +80,7 @@ def test_an_inconsistent_rig_plugin_is_refused_naming_the_rig_and_what_is_expect
 
 def test_the_schema_rule_gives_the_cart_the_names_every_cart_log_has() -> None:
     old = open_log(OLD_LAB_LOG)
-    new = schema_for(load_config())
+    new = schema_for(load_config(overrides=THESIS))
     assert new.fields == old.schema.fields  # names, order and types of the c36f5ce layout
     assert new.rig == "lab-cart" and new.applied == ("volts_applied",)
     assert new.counts == ("cart_counts", "pendulum_counts")

@@ -160,9 +160,9 @@ def test_integral_off_is_today_s_law_bit_for_bit() -> None:
     t = DlaParams()
     written = load_config(
         overrides=[
-            "controller.dla.constants=''", f"controller.dla.lambda={t.lambda_}", f"controller.dla.kdf={t.kdf}",
-            f"controller.dla.gamma={t.gamma}", f"controller.dla.alpha1={t.alpha1}",
-            "controller.dla.integral_gain_per_s=0.0",
+            "controller.dla.constants=''", f"controller.dla.lambda={t.lambda_}",
+            f"controller.dla.kdf={t.kdf}", f"controller.dla.gamma={t.gamma}",
+            f"controller.dla.alpha1={t.alpha1}", "controller.dla.integral_gain_per_s=0.0",
         ]
     )  # fmt: skip
     assert _run(pipe, 400) == _run(build_pipeline(written), 400)
@@ -192,3 +192,18 @@ def test_integral_action_shifts_the_reference_holds_while_saturated_and_clamps()
         law.held = False
         law.update([0.5, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.0]), T, rec)
     assert law.k_i * law.z[0] == pytest.approx(cfg.controller.dla.integral_clamp_m)
+
+
+@pytest.mark.slow
+def test_the_shipped_default_beats_the_thesis_constants_on_the_bench() -> None:
+    """bench.tracking's figures, short: 3 encoder offsets × 20 s, friction on, observer in the loop."""
+    from bench.tracking import offsets, one_run, stats
+
+    grid = offsets(3)
+    shipped = [one_run([], off, 20.0) for off in grid]
+    thesis = [one_run(THESIS, off, 20.0) for off in grid]
+    med, worst, fails, peak = stats(shipped)
+    med_thesis, _, fails_thesis, _ = stats(thesis)
+    assert fails == 0 and fails_thesis == 0
+    assert worst <= 1.5e-3 and med < 0.5 * med_thesis, (med, worst, med_thesis)
+    assert peak < 10.0  # within the DAQ's range: the tuned gains do not saturate the command

@@ -100,7 +100,10 @@ def _tune_linear(args: argparse.Namespace) -> int:
     label = cfg.controller.dla.constants_applied or "config"
     for t in _tables(loop, f"{cfg.rig.model}, {label} constants"):
         console.print(t)
-    print(f"slowest pole {format_pole(loop.slowest)} 1/s, smallest ζ {loop.min_damping:.3f}")
+    print(
+        f"slowest pole {format_pole(loop.slowest)} 1/s, smallest ζ {loop.min_damping:.3f}, "
+        f"(2.19) pivot ratio {loop.pivot_ratio:.3f}"
+    )
     if not args.search:
         check_stable(rig, cfg.controller.dla, period_s)
         return 0
@@ -114,7 +117,10 @@ def _tune_linear(args: argparse.Namespace) -> int:
     for t in _tables(result.best, "searched constants"):
         console.print(t)
     best = result.best
-    print(f"slowest pole {format_pole(best.slowest)} 1/s, smallest ζ {best.min_damping:.3f}")
+    print(
+        f"slowest pole {format_pole(best.slowest)} 1/s, smallest ζ {best.min_damping:.3f}, "
+        f"(2.19) pivot ratio {best.pivot_ratio:.3f}"
+    )
     if not result.feasible:
         print("labd: error: no constants met the constraints; no parameter set written", file=sys.stderr)
         return 1
@@ -135,6 +141,8 @@ def _tune_linear(args: argparse.Namespace) -> int:
             "evaluations": result.evaluations,
             "start_slowest_re_per_s": float(result.start.poles_per_s[0].real),
             "min_damping": tl.min_damping,
+            "min_pivot_ratio": tl.min_pivot_ratio,
+            "pivot_ratio": best.pivot_ratio,
             "max_gains": list(tl.max_gains),
             "gain_units": "input units per state unit (the cart: V/m, V/rad, V/(m/s), V/(rad/s))",
         },
