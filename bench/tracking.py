@@ -116,6 +116,7 @@ def laws() -> list[tuple[str, list[str]]]:
         ("linear (appendix gains)", ["controller.kind=linear"]),
         ("DLA, tuned constants", list(TUNED)),
         ("DLA, tuned + integral (shipped default)", []),
+        ("DLA, tuned + integral + disturbance observer", ["observer.kind=disturbance-kalman"]),
     ]
 
 
@@ -134,7 +135,7 @@ def run() -> list[Row]:
     ]
     got = run_many(jobs, grid, dur)
     rows: list[Row] = []
-    where = f"{n} encoder offsets, {dur:g} s, 400 Hz, friction on, observer"
+    where = f"{n} encoder offsets, {dur:g} s, 400 Hz, friction on, Luenberger observer unless named"
     for label, _ in laws():
         med, worst, fails, peak = stats(got[label])
         shipped = label.endswith("(shipped default)")

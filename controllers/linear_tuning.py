@@ -48,6 +48,7 @@ class LinearisedLoop:
     gain_names: tuple[str, ...]
     period_s: float
     pivot_ratio: float  # of (2.19) at the operating point with K_D = K_Df (0 at the singularity)
+    matrix: FloatArray  # the tick map's Jacobian: state(k + 1) = matrix @ state(k), in ``states`` order
 
     @property
     def slowest(self) -> complex:
@@ -159,6 +160,7 @@ def linearise(
         gain_names=tuple(states[: 2 * n]),
         period_s=period_s,
         pivot_ratio=pivot,
+        matrix=jac,
     )
 
 
@@ -234,6 +236,14 @@ def violation(loop: LinearisedLoop, cfg: TuneLinearConfig) -> float:
     return float(shortfall + excess)
 
 
+def _pair(lo_hi: Sequence[float]) -> tuple[float, float]:
+    return float(lo_hi[0]), float(lo_hi[1])
+
+
+def _within(value: float, lo_hi: Sequence[float]) -> float:
+    return min(max(float(value), float(lo_hi[0])), float(lo_hi[1]))
+
+
 def search(rig: Any, start: DlaParams, period_s: float, cfg: TuneLinearConfig) -> SearchResult:
     """Λ, K_Df, γ, α₁ (β unchanged) placing the slowest linearised pole furthest left within ``cfg``."""
     from scipy.optimize import differential_evolution
@@ -254,10 +264,10 @@ def search(rig: Any, start: DlaParams, period_s: float, cfg: TuneLinearConfig) -
             chol_bounds.append((-f * scale, f * scale))
     lo, hi = cfg.lambda_range_per_s
     bounds = [(math.log(lo), math.log(hi))] * n
-    bounds += [tuple(cfg.gamma_range_per_s), tuple(cfg.alpha1_range), *chol_bounds]
+    bounds += [_pair(cfg.gamma_range_per_s), _pair(cfg.alpha1_range), *chol_bounds]
     with_ki = bool(cfg.integral_range_per_s)
     if with_ki:
-        bounds.append(tuple(cfg.integral_range_per_s))
+        bounds.append(_pair(cfg.integral_range_per_s))
     evaluations = 0
 
     def cost(vector: FloatArray) -> float:
@@ -277,9 +287,9 @@ def search(rig: Any, start: DlaParams, period_s: float, cfg: TuneLinearConfig) -
     x0 = np.concatenate(
         [
             np.log(np.clip(start.lambda_, lo, hi)),
-            [np.clip(start.gamma, *cfg.gamma_range_per_s), np.clip(start.alpha1, *cfg.alpha1_range)],
-            [np.clip(v, b[0], b[1]) for v, b in zip(l0, chol_bounds, strict=True)],
-            [np.clip(start.integral_gain_per_s, *cfg.integral_range_per_s)] if with_ki else [],
+            [_within(start.gamma, cfg.gamma_range_per_s), _within(start.alpha1, cfg.alpha1_range)],
+            [_within(v, b) for v, b in zip(l0, chol_bounds, strict=True)],
+            [_within(start.integral_gain_per_s, cfg.integral_range_per_s)] if with_ki else [],
         ]
     )
     res = differential_evolution(

@@ -16,9 +16,9 @@ class TuneLinearConfig(Section):
         " (the cart: V/m, V/rad, V/(m/s), V/(rad/s))",
     )
     min_pivot_ratio: float = q(
-        0.3,
-        "the (2.19) pivot ratio K_Df must keep at the operating point (0…1; the thesis's: 0.38): how far"
-        " from the first matching equation's singularity the law starts",
+        0.05,
+        "the (2.19) pivot ratio K_Df must keep at the operating point (0…1; the thesis's: 0.38; the law"
+        " faults below controller.dla.singularity_margin): how far from the singularity the law starts",
         ge=0,
         lt=1,
     )

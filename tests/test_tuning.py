@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import tomllib
@@ -21,6 +20,10 @@ from labd.errors import ConfigError
 
 THESIS = ["controller.dla.constants=thesis"]
 T = 1.0 / 400.0
+SHORT_SEARCH = {
+    "iterations": 4, "population": 5, "seed": 2, "min_damping": 0.2, "lambda_range_per_s": [0.5, 3.0],
+    "gamma_range_per_s": [0.0, 2.0], "alpha1_range": [0.0, 2.0], "kdf_factor": 3.0,
+}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -58,35 +61,38 @@ def test_the_gains_are_the_fast_cart_law_s_own_derivatives(lab: tuple[object, ob
         assert loop.gains[0, j] == pytest.approx((up - um) / (2 * h), rel=1e-5)
 
 
-def test_the_linearisation_predicts_the_simulated_decay(lab: tuple[object, object]) -> None:
-    """The exact-state, frictionless closed loop from a small offset: its envelope decays at the
-    slowest pole's rate (the linearisation is of the loop as it runs)."""
+def test_the_linearisation_predicts_the_simulated_response(lab: tuple[object, object]) -> None:
+    """From 5 cm off, exact states, no friction: the simulator's cart follows the linearised tick map."""
     from labd.simulate import simulate
 
     cfg, rig = lab
     loop = linearise(rig, cfg.controller.dla, T)  # type: ignore[attr-defined]
     res = simulate(
         cfg,  # type: ignore[arg-type]
-        duration_s=12.0,
+        duration_s=5.0,
         exact_states=True,
-        initial_state=[0.002, 0.0, 0.0, 0.0],
+        initial_state=[0.05, 0.0, 0.0, 0.0],
         overrides=["sim.friction.enabled=false", "antistiction.enabled=false", "trajectory.amplitude_m=0.0"],
     )
-    x = np.abs(res.true_state[:, 0])
-    t = res.t_s
-    early = x[(t > 2.0) & (t < 4.0)].max()
-    late = x[(t > 8.0) & (t < 10.0)].max()
-    rate = math.log(late / early) / 6.0
-    assert rate == pytest.approx(loop.slowest.real, rel=0.15)
+    z = np.zeros(len(loop.states))
+    z[0] = 0.05
+    predicted = []
+    for _ in range(len(res.t_s)):
+        predicted.append(z[0])
+        z = loop.matrix @ z
+    error = np.abs(res.true_state[:, 0] - np.asarray(predicted))
+    assert np.max(error) < 0.05 * 0.05, np.max(error)  # within 5 % of the offset, over 5 s
+    assert abs(res.true_state[-1, 0]) < 0.2 * 0.05  # and it did decay
 
 
 def test_a_short_search_moves_the_slowest_pole_left_within_the_constraints(
     lab: tuple[object, object], tmp_path: Path
 ) -> None:
     cfg, rig = lab
-    tl = TuneLinearConfig(iterations=4, population=5, seed=3)
+    # a short search in a narrow box around Table 5.2, the thesis's ζ = 0.22 as the floor
+    tl = TuneLinearConfig(**SHORT_SEARCH)
     res = search(rig, cfg.controller.dla, T, tl)  # type: ignore[attr-defined]
-    assert res.feasible and res.best.slowest.real < res.start.slowest.real - 0.2
+    assert res.feasible and res.best.slowest.real < res.start.slowest.real - 0.5  # −0.51 → −1.37 1/s
     assert res.best.min_damping >= tl.min_damping - 1e-9
     assert np.all(np.max(np.abs(res.best.gains), axis=0) <= np.asarray(tl.max_gains))
     assert res.constants.beta == cfg.controller.dla.beta  # type: ignore[attr-defined]
@@ -96,10 +102,10 @@ def test_a_short_search_moves_the_slowest_pole_left_within_the_constraints(
 
 
 def test_tune_linear_writes_a_set_that_a_config_selects(tmp_path: Path) -> None:
+    box = [f"--set=tune_linear.{k}={v}" for k, v in SHORT_SEARCH.items() if k not in ("iterations", "seed")]
     out = subprocess.run(
-        [sys.executable, "-m", "labd.cli", "tune-linear", "--search", "--iterations", "3", "--seed", "2",
-         "--set", "tune_linear.population=4", "--set", "controller.dla.constants=thesis",
-         "--params-dir", str(tmp_path)],
+        [sys.executable, "-m", "labd.cli", "tune-linear", "--search", "--iterations", "4", "--seed", "2",
+         *box, "--set", "controller.dla.constants=thesis", "--params-dir", str(tmp_path)],
         capture_output=True, text=True, timeout=300, check=False,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
@@ -109,8 +115,9 @@ def test_tune_linear_writes_a_set_that_a_config_selects(tmp_path: Path) -> None:
     assert data["set"]["kind"] == "dla" and data["set"]["labd_version"]
     prov, fit = data["provenance"], data["fit"]
     assert prov["rig"] == "lab-cart" and prov["rate_hz"] == 400.0 and prov["date_utc"]
-    assert fit["min_damping"] == 0.6 and fit["searched"] == ["lambda", "kdf", "gamma", "alpha1"]
-    assert min(fit["damping"]) >= 0.6 and fit["slowest_re_per_s"] < fit["start_slowest_re_per_s"]
+    assert fit["min_damping"] == 0.2 and fit["searched"] == ["lambda", "kdf", "gamma", "alpha1"]
+    assert min(fit["damping"]) >= 0.2 and fit["slowest_re_per_s"] < fit["start_slowest_re_per_s"] - 0.5
+    assert fit["pivot_ratio"] >= 0.05
     cfg = load_config(overrides=[f"params.dir={str(tmp_path)!r}", "controller.dla.constants=dla-v001"])
     assert cfg.controller.dla.lambda_ == data["dla"]["lambda"] and cfg.controller.dla.beta == -100.0
     assert cfg.controller.dla.constants_applied == "dla-v001"
@@ -207,3 +214,20 @@ def test_the_shipped_default_beats_the_thesis_constants_on_the_bench() -> None:
     assert fails == 0 and fails_thesis == 0
     assert worst <= 1.5e-3 and med < 0.5 * med_thesis, (med, worst, med_thesis)
     assert peak < 10.0  # within the DAQ's range: the tuned gains do not saturate the command
+
+
+def test_a_run_with_integral_action_logs_z_i_and_reruns_bit_exactly(tmp_path: Path) -> None:
+    from labd.loopproc import run_in_process
+    from labd.replay import rerun
+    from labd.runs import RunSpec
+    from logs.reader import open_log
+
+    cfg = load_config(overrides=["sim.encoders.cart_offset_counts=0.5"])
+    run_in_process(cfg, RunSpec(duration_s=1.0, realtime=False, out=tmp_path / "i.mcap"))
+    log = open_log(tmp_path / "i.mcap")
+    z = log.ticks()["x_integral_ms"]
+    assert np.max(np.abs(z)) > 0.0 and np.all(np.abs(z) * cfg.controller.dla.integral_gain_per_s <= 0.01)
+    res = rerun(log)
+    assert res.exact and res.field_max_abs_diff["x_integral_ms"] == 0.0
+    changed = rerun(log, ["controller.dla.integral_gain_per_s=0.5"])
+    assert not changed.exact  # the rerun does recompute the integral
