@@ -25,8 +25,16 @@ DURATION_S = float(os.environ.get("LABD_BENCH_TRACKING_S", "60"))
 WORKERS = int(os.environ.get("LABD_BENCH_WORKERS", "2"))
 
 #: the rows' settings (the shipped default is lab-cart.toml as it is)
-THESIS = ("controller.dla.constants=thesis",)
-TUNED = ("controller.dla.integral_gain_per_s=0.0",)  # the shipped set without its integral action
+LUENBERGER = ("observer.kind=luenberger",)  # the law rows' common observer (the lab cart's poles)
+THESIS = ("controller.dla.constants=thesis", *LUENBERGER)
+TUNED = ("controller.dla.integral_gain_per_s=0.0", *LUENBERGER)  # the shipped set, no integral action
+#: at rest from a small offset (5 mm, 10 mrad): what the encoders' quantisation leaves it doing
+REST = (
+    "trajectory.amplitude_m=0.0",
+    "sim.initial.cart_position_m=0.005",
+    "sim.initial.pendulum_angle_rad=0.01",
+)
+SHIPPED = "DLA, tuned + integral + disturbance observer (shipped default)"
 FRICTION = ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
 
 
@@ -112,11 +120,11 @@ def mass_scaled(factor: float) -> list[str]:
 def laws() -> list[tuple[str, list[str]]]:
     return [
         ("DLA, thesis constants (Table 5.2)", list(THESIS)),
-        ("LQR", ["controller.kind=lqr"]),
-        ("linear (appendix gains)", ["controller.kind=linear"]),
+        ("LQR", ["controller.kind=lqr", *LUENBERGER]),
+        ("linear (appendix gains)", ["controller.kind=linear", *LUENBERGER]),
         ("DLA, tuned constants", list(TUNED)),
-        ("DLA, tuned + integral (shipped default)", []),
-        ("DLA, tuned + integral + disturbance observer", ["observer.kind=disturbance-kalman"]),
+        ("DLA, tuned + integral", list(LUENBERGER)),
+        (SHIPPED, []),
     ]
 
 
@@ -127,7 +135,7 @@ def run() -> list[Row]:
     dur = DURATION_S
     jobs = [
         *laws(),
-        ("rest", ["trajectory.amplitude_m=0.0"]),
+        ("rest", list(REST)),
         ("friction -20 %", friction_scaled(0.8)),
         ("friction +20 %", friction_scaled(1.2)),
         ("mass -20 %", mass_scaled(0.8)),
@@ -135,10 +143,10 @@ def run() -> list[Row]:
     ]
     got = run_many(jobs, grid, dur)
     rows: list[Row] = []
-    where = f"{n} encoder offsets, {dur:g} s, 400 Hz, friction on, Luenberger observer unless named"
+    where = f"{n} encoder offsets, {dur:g} s, 400 Hz, friction on, Luenberger poles −30…−36 unless named"
     for label, _ in laws():
         med, worst, fails, peak = stats(got[label])
-        shipped = label.endswith("(shipped default)")
+        shipped = label == SHIPPED
         rows.append(
             Row(
                 area,
@@ -148,7 +156,7 @@ def run() -> list[Row]:
                 where,
             )
         )
-    nominal = stats(got["DLA, tuned + integral (shipped default)"])[0]
+    nominal = stats(got[SHIPPED])[0]
     rest = got["rest"]
     rows.append(
         Row(
@@ -156,7 +164,7 @@ def run() -> list[Row]:
             "resting limit cycle, worst offset (half peak-to-peak)",
             f"{max(o.rest_half_pp_m for o in rest) * 1e3:.2f} mm",
             "≤ 2 mm",
-            f"shipped default, x_d = 0, second half of {dur:g} s",
+            f"shipped default, x_d = 0 from 5 mm and 10 mrad off, second half of {dur:g} s",
         )
     )
     for label in ("friction -20 %", "friction +20 %"):

@@ -16,7 +16,8 @@ from labd.assembly import build_pipeline
 from labd.config import load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
 
-THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:

@@ -10,7 +10,8 @@ import pytest
 from labd.config import load_config
 from labd.simulate import simulate
 
-THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # what the robust variant needs (docs/thesis.md)
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2

@@ -17,7 +17,8 @@ from labd.config import config_dir, load_config
 from labd.errors import ControllerFault
 from labd.simulate import simulate
 
-THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 LAB = load_config(overrides=THESIS)
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)

@@ -21,7 +21,8 @@ from rigs.base import Axis, AxisKind, Input, check_rig
 from rigs.cart import IdealCartRig, LabCartRig
 from rigs.registry import available_rigs, rig_class
 
-THESIS = ["controller.dla.constants=thesis"]  # Table 5.2 and integral action off: what these tests pin
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 DATA = Path(__file__).parent / "data"
 OLD_LAB_LOG = DATA / "lab-cart-c36f5ce.mcap"

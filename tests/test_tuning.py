@@ -18,7 +18,7 @@ from labd.config import load_config
 from labd.config.control import DlaParams
 from labd.errors import ConfigError
 
-THESIS = ["controller.dla.constants=thesis"]
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]  # the lab cart before issue 12
 T = 1.0 / 400.0
 SHORT_SEARCH = {
     "iterations": 4, "population": 5, "seed": 2, "min_damping": 0.2, "lambda_range_per_s": [0.5, 3.0],
