@@ -170,6 +170,7 @@ def test_integral_off_is_today_s_law_bit_for_bit() -> None:
             "controller.dla.constants=''", f"controller.dla.lambda={t.lambda_}",
             f"controller.dla.kdf={t.kdf}", f"controller.dla.gamma={t.gamma}",
             f"controller.dla.alpha1={t.alpha1}", "controller.dla.integral_gain_per_s=0.0",
+            "observer.kind=luenberger",
         ]
     )  # fmt: skip
     assert _run(pipe, 400) == _run(build_pipeline(written), 400)
@@ -203,17 +204,27 @@ def test_integral_action_shifts_the_reference_holds_while_saturated_and_clamps()
 
 @pytest.mark.slow
 def test_the_shipped_default_beats_the_thesis_constants_on_the_bench() -> None:
-    """bench.tracking's figures, short: 3 encoder offsets × 20 s, friction on, observer in the loop."""
-    from bench.tracking import offsets, one_run, stats
+    """bench.tracking's rows, short: 3 encoder offsets × 20 s, friction on, observer in the loop."""
+    from labd.simulate import simulate
 
-    grid = offsets(3)
-    shipped = [one_run([], off, 20.0) for off in grid]
-    thesis = [one_run(THESIS, off, 20.0) for off in grid]
-    med, worst, fails, peak = stats(shipped)
-    med_thesis, _, fails_thesis, _ = stats(thesis)
-    assert fails == 0 and fails_thesis == 0
-    assert worst <= 1.5e-3 and med < 0.5 * med_thesis, (med, worst, med_thesis)
-    assert peak < 10.0  # within the DAQ's range: the tuned gains do not saturate the command
+    def rms(items: list[str]) -> tuple[list[float], float]:
+        out, peak = [], 0.0
+        for k in range(3):
+            grid = [
+                f"sim.encoders.cart_offset_counts={k / 3!r}",
+                f"sim.encoders.pendulum_offset_counts={2 * k % 3 / 3!r}",
+            ]
+            res = simulate(load_config(overrides=[*items, *grid]), duration_s=20.0)
+            assert not res.diverged, res.fault
+            out.append(res.summary["rms_error_m"])
+            peak = max(peak, res.summary["max_abs_volts"])
+        return out, peak
+
+    shipped, peak = rms([])
+    thesis, _ = rms(THESIS)
+    assert max(shipped) <= 1.5e-3, shipped
+    assert float(np.median(shipped)) < 0.5 * float(np.median(thesis)), (shipped, thesis)
+    assert peak < 10.0  # within the DAQ's range: the tuned gains and d̂ do not saturate the command
 
 
 def test_a_run_with_integral_action_logs_z_i_and_reruns_bit_exactly(tmp_path: Path) -> None:
