@@ -50,24 +50,30 @@ def find_set(name: str, params_dir: Path) -> tuple[Path, dict[str, Any]]:
     )
 
 
-def resolve(config: LabConfig, overrides: Sequence[str] = ()) -> LabConfig:
-    """``config`` with its named DLA set applied (explicit ``--set`` keys win), then checked stable."""
+def apply_named_set(config: LabConfig, overrides: Sequence[str] = ()) -> LabConfig:
+    """``config`` with its named DLA set applied (explicit ``--set`` keys win). Runs before the
+    ``params.rig`` parameter sets, so a set chosen with ``labd params use`` wins over the config's."""
     from labd.config import validate_config
 
     dla = config.controller.dla
     explicit = {item.partition("=")[0].strip() for item in overrides}
     name = dla.constants
-    if name and (dla.constants_applied != name or "controller.dla.constants" in explicit):
-        path, data = find_set(name, Path(config.params.dir))
-        raw = config.to_toml_dict()
-        node = raw["controller"]["dla"]
-        for key in KEYS:
-            if key in data["dla"] and f"controller.dla.{key}" not in explicit:
-                node[key] = data["dla"][key]
-        if "controller.dla.source" not in explicit:
-            node["source"] = f"parameter set {name} ({path})"
-        node["constants_applied"] = name
-        config = validate_config(raw, where=f"controller.dla.constants = {name!r} ({path})")
+    if not name or (dla.constants_applied == name and "controller.dla.constants" not in explicit):
+        return config
+    path, data = find_set(name, Path(config.params.dir))
+    raw = config.to_toml_dict()
+    node = raw["controller"]["dla"]
+    for key in KEYS:
+        if key in data["dla"] and f"controller.dla.{key}" not in explicit:
+            node[key] = data["dla"][key]
+    if "controller.dla.source" not in explicit:
+        node["source"] = f"parameter set {name} ({path})"
+    node["constants_applied"] = name
+    return validate_config(raw, where=f"controller.dla.constants = {name!r} ({path})")
+
+
+def check_config(config: LabConfig) -> LabConfig:
+    """``config`` if its DLA constants give a stable linearised loop (``controller.kind = "dla"``)."""
     if config.controller.kind == "dla":
         check(config)
     return config
@@ -98,16 +104,22 @@ def _problem(key: str, config: LabConfig) -> str:
     if key in _CACHE:
         return _CACHE[key]
     from controllers.linear_tuning import check_stable
+    from labd.errors import ControllerFault
     from rigs.base import check_rig
     from rigs.registry import rig_class
 
+    period_s = 1.0 / config.loop.rate_hz
+    problem = ""
+    if not 1e-6 <= period_s <= 1.0:
+        return problem  # no loop to linearise at such a rate: [loop] and the run refuse it, not this check
     try:
         rig = rig_class(config.rig.model)(config.rig.plant)
         check_rig(rig)
-        check_stable(rig, config.controller.dla, 1.0 / config.loop.rate_hz)
-        problem = ""
+        check_stable(rig, config.controller.dla, period_s, strict=False)
     except ConfigError as err:
         problem = str(err)
+    except (ControllerFault, ValueError, ArithmeticError):
+        pass  # not linearisable at the operating point (a rig's singular rest): no verdict
     if len(_CACHE) > 512:
         _CACHE.clear()
     _CACHE[key] = problem

@@ -164,11 +164,14 @@ def linearise(
     )
 
 
-def check_stable(rig: Any, dla: DlaParams, period_s: float) -> LinearisedLoop:
-    """The linearisation, or a ConfigError naming the first unstable pole."""
+def check_stable(rig: Any, dla: DlaParams, period_s: float, strict: bool = True) -> LinearisedLoop:
+    """The linearisation, or a ConfigError naming the first unstable pole (``strict``: also when the
+    law cannot be linearised at the operating point; otherwise that ControllerFault propagates)."""
     try:
         loop = linearise(rig, dla, period_s)
     except ControllerFault as err:
+        if not strict:
+            raise
         raise ConfigError(
             f"controller.dla: the law cannot be linearised at the operating point: {err}"
         ) from None

@@ -104,7 +104,7 @@ def test_counts_are_converted_with_the_rig_encoders() -> None:
 
 def test_antistiction_feedforward_and_observer_input() -> None:
     """The command is law + V_ff; the observer sees the previous applied volts minus the previous V_ff."""
-    cfg = load_config()
+    cfg = load_config(overrides=THESIS)
     pipe = build_pipeline(cfg, controller="linear", antistiction=True)
     pipe.observe((0, 0), (0.0,))
     pipe.observer.initialize([0.0, 0.0, 0.02, 0.0])  # moving forward at 2 cm/s

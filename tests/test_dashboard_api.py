@@ -136,7 +136,8 @@ def test_replay_with_changes_is_the_rerun_and_refuses_bad_keys(
         assert change["max_abs_v"] > 1e-3 and not body["rerun"]["exact"]
         assert c.get(f"/runs/{run_id}/plots/{body['plot']}").content[:4] == b"\x89PNG"
         # the logged γ (configs/lab-cart.toml) changes nothing: the replay reproduces the log bit for bit
-        same = c.post(f"/runs/{run_id}/replay", json={"set": {"controller.dla.gamma": 0.5}}).json()
+        logged = load_config().controller.dla.gamma
+        same = c.post(f"/runs/{run_id}/replay", json={"set": {"controller.dla.gamma": logged}}).json()
         assert same["volts_cmd_change"]["max_abs_v"] == 0.0 and same["rerun"]["exact"]
         bad = c.post(f"/runs/{run_id}/replay", json={"set": {"loop.rate_hz": 5}})
         assert bad.status_code == 422 and "set.loop.rate_hz" in bad.json()["message"]

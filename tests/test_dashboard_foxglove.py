@@ -17,9 +17,11 @@ from dashboard_support import Served, labd_serve
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.sync.client import connect
 
+from labd.assembly import schema_for
+from labd.config import load_config
 from labd.dashboard.foxglove import cart_layout
 from logs.reader import open_log
-from logs.tickcodec import TICK_SCHEMA_NAME
+from logs.tickcodec import TICK_SCHEMA_NAME, schema_data
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
@@ -58,7 +60,8 @@ def test_a_websocket_client_receives_and_decodes_the_live_ticks(served: Served) 
         assert (channel["encoding"], channel["schemaEncoding"], channel["schemaName"]) == (
             "protobuf", "protobuf", TICK_SCHEMA_NAME,
         )  # fmt: skip
-        assert base64.b64decode(channel["schema"]) == TICK_SCHEMA_DATA  # the MCAP /tick schema, byte for byte
+        # the MCAP /tick schema of the served config, byte for byte
+        assert base64.b64decode(channel["schema"]) == schema_data(schema_for(load_config()).fields)
         tick_cls = _message_class(channel["schema"])
         ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
 

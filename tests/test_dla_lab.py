@@ -31,7 +31,7 @@ def test_frictionless_exact_states_tracks_within_2_mm() -> None:
 
 def test_antistiction_improves_the_friction_run_at_least_5x() -> None:
     """Friction on, observer in the loop, thesis observer poles: the feed-forward is worth ≥ 5×."""
-    cfg = load_config(overrides=[THESIS_POLES])
+    cfg = load_config(overrides=[*THESIS, THESIS_POLES])
     assert cfg.sim.friction.enabled
     with_ff = simulate(cfg, antistiction=True)
     without = simulate(cfg, antistiction=False)
@@ -45,7 +45,7 @@ def test_robust_dla_survives_seven_friction_runs_with_median_rms_at_most_6_mm() 
     rms = []
     for cart_off, pend_off in OFFSETS:
         cfg = load_config(
-            overrides=[
+            overrides=[*THESIS,
                 FAST_POLES,
                 f"sim.encoders.cart_offset_counts={cart_off}",
                 f"sim.encoders.pendulum_offset_counts={pend_off}",

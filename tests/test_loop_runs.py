@@ -19,6 +19,9 @@ from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_r
 from labd.simulate import simulate
 from logs.reader import open_log
 
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
+
 
 def test_fast_run_logs_every_tick_and_matches_the_study_simulation(tmp_path: Path) -> None:
     cfg = load_config()
@@ -146,7 +149,7 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
     from labd.loop import LoopControl, execute_run
     from logs.ring import TickRing
 
-    cfg = load_config()
+    cfg = load_config(overrides=THESIS)
     run = resolve_run(cfg, RunSpec(duration_s=1.0, rate_hz=5000.0, realtime=True, out=tmp_path / "r.mcap"))
     bk = ArmCountingSim(run.config)
     ring = TickRing.create(4096, CART_SCHEMA)

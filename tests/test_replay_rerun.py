@@ -12,11 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cart_schema import CONTROL_FIELDS, TICK_FIELD_NAMES
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from labd.assembly import schema_for
 from labd.cli import main as labd_main
+from labd.config import load_config
 from labd.replay import rerun
 from logs.reader import open_log
 
@@ -80,7 +81,8 @@ def test_rerun_without_changes_is_bit_exact(
     assert r["exact"] is True and r["max_abs_diff"] == 0.0
     assert r["ticks"] == out["ticks"] == round(DURATION_S * RATE_HZ)
     assert r["law_ticks"] == r["ticks"]
-    assert set(r["field_max_abs_diff"]) == set(CONTROL_FIELDS)
+    # every control field of the shipped default's layout (z_I and d̂ included) is compared
+    assert set(r["field_max_abs_diff"]) == set(schema_for(load_config()).control_fields)
     assert out["summary"]["status"] == "done"
 
 
@@ -111,10 +113,11 @@ def test_csv_export_holds_every_tick_field_exactly(run_log: tuple[Path, dict], t
     ticks = open_log(path).ticks()
     with open(out, newline="") as f:
         rows = list(csv.reader(f))
-    assert tuple(rows[0]) == TICK_FIELD_NAMES
+    names = schema_for(load_config()).names  # the shipped default's layout
+    assert tuple(rows[0]) == names
     assert len(rows) - 1 == len(ticks)
     for k in (0, len(ticks) // 2, len(ticks) - 1):
-        for j, name in enumerate(TICK_FIELD_NAMES):
+        for j, name in enumerate(names):
             assert float(rows[k + 1][j]) == float(ticks[name][k]) or np.isnan(ticks[name][k])
 
 

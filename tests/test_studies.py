@@ -97,11 +97,13 @@ def test_sweep_on_two_workers_matches_direct_runs(tmp_path: Path, capsys: pytest
     # Λ₁₁ changes the tracking (the override reached the law), the offset changes the counts
     assert float(rows[0]["rms_tracking_error_m"]) != float(rows[1]["rms_tracking_error_m"])
     # a trial on a worker and `labd run trajectory` with the same overrides: the same numbers
+    lambda2 = load_config().controller.dla.lambda_[1]
     for i in (1, 6):
         r = rows[i]
         overrides = [
             f"sim.encoders.cart_offset_counts={r['sim.encoders.cart_offset_counts']}",
-            f"controller.dla.lambda=[{r['controller.dla.lambda[0]']}, 1.7]",
+            # Λ₂₂ is the shipped constants' (the sweep varies only Λ₁₁ of the resolved config)
+            f"controller.dla.lambda=[{r['controller.dla.lambda[0]']}, {lambda2}]",
         ]
         direct = _direct_run(capsys, tmp_path, f"direct{i}", overrides, 2.0)
         assert direct["status"] == "done"

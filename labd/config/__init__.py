@@ -186,9 +186,10 @@ def load_config(
             raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
     for item in overrides:
         apply_override(raw, item)
-    from controllers.dla_sets import resolve  # the named DLA constants, and their linearised stability
+    from controllers.dla_sets import apply_named_set, check_config  # named DLA constants, stability
 
-    return resolve(apply_parameter_sets(validate_config(raw, where=where), overrides), overrides)
+    config = apply_named_set(validate_config(raw, where=where), overrides)
+    return check_config(apply_parameter_sets(config, overrides))
 
 
 def validate_config(raw: Mapping[str, Any], *, where: str = "<config>") -> LabConfig:
