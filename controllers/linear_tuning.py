@@ -27,10 +27,10 @@ from typing import Any
 import numpy as np
 
 from controllers.base import ControlLayout
+from controllers.config import DlaParams
 from controllers.integral import IntegralAction
 from controllers.model import FloatArray
 from controllers.tuning_config import TuneLinearConfig
-from labd.config.control import DlaParams
 from labd.errors import ConfigError, ControllerFault
 
 #: 1/s: a pole with Re above this is unstable (within it: on the axis, to finite-difference accuracy)

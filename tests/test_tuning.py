@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controllers.config import DlaParams
 from controllers.dla_cart import CartDla
 from controllers.linear_tuning import discretised_plant, linearise, search
 from controllers.tuning_config import TuneLinearConfig
 from labd.assembly import build_pipeline, rig_model, schema_for
 from labd.config import load_config
-from labd.config.control import DlaParams
 from labd.errors import ConfigError
 
 THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]  # the lab cart before issue 12
