@@ -124,7 +124,7 @@ def _tune_linear(args: argparse.Namespace) -> int:
     if not result.feasible:
         print("labd: error: no constants met the constraints; no parameter set written", file=sys.stderr)
         return 1
-    from controllers.dla_sets import write_dla_set
+    from labd.config.dla_sets import write_dla_set
 
     directory = Path(args.params_dir) if args.params_dir else Path(cfg.params.dir)
     path = write_dla_set(

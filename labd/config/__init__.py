@@ -235,7 +235,7 @@ def load_config(
             raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
     for item in overrides:
         apply_override(raw, item)
-    from controllers.dla_sets import apply_named_set, check_config  # named DLA constants, stability
+    from labd.config.dla_sets import apply_named_set, check_config  # named DLA constants, stability
 
     config = apply_named_set(validate_config(raw, where=where), overrides)
     return check_config(apply_parameter_sets(config, overrides))
