@@ -14,6 +14,7 @@ from typing import Any
 
 from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout
+from controllers.integral import IntegralAction, integral_fields
 from controllers.pipeline import ControlPipeline
 from labd.config import LabConfig
 from logs.record import TickSchema
@@ -43,14 +44,30 @@ def sensors_section(config: LabConfig) -> Any:
     return getattr(config.rig, rig_class(config.rig.model).sensors_key)
 
 
+def control_extras(config: LabConfig) -> tuple[str, ...]:
+    """The fields the configured law adds to the control block: z_I per specified axis when the DLA's
+    integral action is on (whatever law a run picks, so a config has one layout)."""
+    if not config.controller.dla.integral_gain_per_s > 0:
+        return ()
+    rig = rig_class(config.rig.model)
+    axes = {a.name: a for a in rig.axes}
+    return integral_fields([(name, axes[name].unit) for name in rig.specified])
+
+
+def extra_fields(rig: RigModel, config: LabConfig) -> tuple[str, ...]:
+    """The control block's extra fields: the observer's (d̂ per input), then the law's (z_I)."""
+    return (*observer_fields(rig, config.observer.kind), *control_extras(config))
+
+
 def schema_for(config: LabConfig) -> TickSchema:
     """The tick layout of runs of the configured rig (with what its observer adds)."""
     return run_schema(rig_model(config), config)
 
 
 def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
-    """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)."""
-    return tick_schema(rig, observer_fields(rig, config.observer.kind))
+    """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)
+    and the law's (z_I)."""
+    return tick_schema(rig, extra_fields(rig, config))
 
 
 def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
@@ -75,13 +92,25 @@ def build_pipeline(
     trajectory = rig.trajectory(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
-    law = rig.build_law(kind, config.controller, period_s, trajectory)
-    observer = build_observer(config, rig, period_s)
     extra = observer_fields(rig, config.observer.kind)
+    layout = ControlLayout(rig.n, rig.m, len(extra_fields(rig, config)))
+    law = rig.build_law(kind, config.controller, period_s, trajectory)
+    dla = config.controller.dla
+    if kind == "dla" and dla.integral_gain_per_s > 0:
+        law = IntegralAction(
+            law,
+            layout=layout,
+            specified=rig.specified_indices,
+            gain_per_s=dla.integral_gain_per_s,
+            clamp=dla.integral_clamp_m,
+            saturation=config.safety.max_volts,
+            slots=layout.extra[len(extra) :],
+        )
+    observer = build_observer(config, rig, period_s)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(
-        layout=ControlLayout(rig.n, rig.m, len(extra)),
+        layout=layout,
         law=law,
         observer=observer,
         trajectory=trajectory,
@@ -103,5 +132,5 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
     from labd.loop import live_fields
 
     rig = rig_model(config)
-    extra = observer_fields(rig, config.observer.kind)
+    extra = extra_fields(rig, config)
     return live_fields(tick_schema(rig, extra), ControlLayout(rig.n, rig.m, len(extra)))

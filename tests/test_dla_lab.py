@@ -10,6 +10,9 @@ import pytest
 from labd.config import load_config
 from labd.simulate import simulate
 
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
+
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # what the robust variant needs (docs/thesis.md)
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2
 # seven encoder zero-offset pairs (fractions of a count on the cart and pendulum grids)
@@ -18,7 +21,7 @@ OFFSETS = [(i / 7, ((3 * i) % 7) / 7 + 0.05) for i in range(7)]
 
 def test_frictionless_exact_states_tracks_within_2_mm() -> None:
     """400 Hz, 60 s, x_d = 0.2(1 − cos 0.25t), exact states: RMS < 2 mm (a check of this law: 1.64 mm)."""
-    cfg = load_config(overrides=["sim.friction.enabled=false"])
+    cfg = load_config(overrides=[*THESIS, "sim.friction.enabled=false"])
     assert cfg.loop.rate_hz == 400 and cfg.loop.duration_s == 60
     res = simulate(cfg, exact_states=True, antistiction=False)
     assert res.fault is None
@@ -28,7 +31,7 @@ def test_frictionless_exact_states_tracks_within_2_mm() -> None:
 
 def test_antistiction_improves_the_friction_run_at_least_5x() -> None:
     """Friction on, observer in the loop, thesis observer poles: the feed-forward is worth ≥ 5×."""
-    cfg = load_config(overrides=[THESIS_POLES])
+    cfg = load_config(overrides=[*THESIS, THESIS_POLES])
     assert cfg.sim.friction.enabled
     with_ff = simulate(cfg, antistiction=True)
     without = simulate(cfg, antistiction=False)
@@ -42,7 +45,7 @@ def test_robust_dla_survives_seven_friction_runs_with_median_rms_at_most_6_mm() 
     rms = []
     for cart_off, pend_off in OFFSETS:
         cfg = load_config(
-            overrides=[
+            overrides=[*THESIS,
                 FAST_POLES,
                 f"sim.encoders.cart_offset_counts={cart_off}",
                 f"sim.encoders.pendulum_offset_counts={pend_off}",
@@ -69,7 +72,7 @@ def test_thesis_law_runaway_is_faulted_before_the_cart_moves_a_few_cm() -> None:
             f"sim.encoders.cart_offset_counts={cart_off}",
             f"sim.encoders.pendulum_offset_counts={pend_off}",
         ]
-        res = simulate(load_config(overrides=[*base, "controller.dla.variant=thesis"]))
+        res = simulate(load_config(overrides=[*THESIS, *base, "controller.dla.variant=thesis"]))
         if res.fault is None:
             continue
         faulted += 1
@@ -112,7 +115,7 @@ def test_resting_cart_limit_cycle_is_bounded() -> None:
 
 
 def test_run_plot_is_a_png(tmp_path: Path) -> None:
-    res = simulate(load_config(), duration_s=2.0)
+    res = simulate(load_config(overrides=THESIS), duration_s=2.0)
     path = res.plot(tmp_path / "run.png")
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000

@@ -27,6 +27,9 @@ from labd.simulate import ClosedLoopResult, simulate
 from logs.plots import _disturbance_field
 from logs.reader import open_log
 
+# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
+THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
+
 KALMAN = 'observer.kind="disturbance-kalman"'
 PUSH_N = 5.0  # a constant push on the cart from t = 1 s (N)
 PUSH = f"sim.disturbances=[{{axis='x',start_s=1.0,end_s=1000.0,value={PUSH_N}}}]"
@@ -108,10 +111,12 @@ def test_ball_beam_gets_the_kalman_design_python_control_computes_in_newton_metr
 
 
 def test_luenberger_stays_the_default_and_its_schema_is_unchanged() -> None:
-    cfg = load_config()
-    assert cfg.observer.kind == "luenberger"
+    from labd.config import ObserverConfig
+
+    cfg = load_config(overrides=THESIS)
+    assert ObserverConfig().kind == "luenberger"  # the schema's default (lab-cart.toml picks the Kalman)
     assert schema_for(cfg).control_fields == tuple(CONTROL_FIELDS)
-    kalman = schema_for(load_config(overrides=[KALMAN])).control_fields
+    kalman = schema_for(load_config(overrides=[*THESIS, KALMAN])).control_fields
     assert kalman == (*CONTROL_FIELDS, "disturbance_v")
 
 

@@ -28,6 +28,7 @@ from controllers.config import (
     ObserverConfig,
     TrajectoryConfig,
 )
+from controllers.tuning_config import TuneLinearConfig
 from hw.base import BackendSetup
 from hw.can.config import CanConfig, CanFrameIdsConfig
 from hw.sim_config import (
@@ -109,6 +110,7 @@ class LabConfig(Section):
     sysid: SysidConfig = SysidConfig()
     params: ParamsConfig = ParamsConfig()
     api: ApiConfig = ApiConfig()
+    tune_linear: TuneLinearConfig = TuneLinearConfig()
 
     @model_validator(mode="after")
     def _rig_sections(self) -> LabConfig:
@@ -233,7 +235,10 @@ def load_config(
             raise ConfigError(f"{cfg_path}: not valid TOML: {err}") from err
     for item in overrides:
         apply_override(raw, item)
-    return apply_parameter_sets(validate_config(raw, where=where), overrides)
+    from labd.config.dla_sets import apply_named_set, check_config  # named DLA constants, stability
+
+    config = apply_named_set(validate_config(raw, where=where), overrides)
+    return check_config(apply_parameter_sets(config, overrides))
 
 
 def validate_config(raw: Mapping[str, Any], *, where: str = "<config>") -> LabConfig:
