@@ -59,6 +59,9 @@ class Sample:
     status: StatusFlags
     #: the plant's exact state (q, q̇) — only a simulator in exact-state mode (studies of the law alone)
     state: tuple[float, ...] | None = None
+    #: what only a simulator knows, in the run's ``sim`` fields' order (``rigs.schema.sim_fields``): the
+    #: rig's auxiliary states, then the disturbance on each scheduled axis; None from a real rig
+    sim: tuple[float, ...] | None = None
 
 
 class Backend(ABC):

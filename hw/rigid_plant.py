@@ -5,7 +5,9 @@ located); every other rig runs here, on its ``accelerations(q, q̇, force)``:
 
     M(q) q̈ = B u + d(t) − C(q, q̇) q̇ − C_D q̇ − G(q) − F_f e₁
 
-``d`` is the disturbance schedule's generalised force per axis; ``F_f`` the friction of the first
+The rig's auxiliary states (the rolling wheel's contact point (4.2)–(4.3)) ride along after (q, q̇) in the
+same RK4 steps, so they are exact to the integrator's order. ``d`` is the disturbance schedule's
+generalised force per axis; ``F_f`` the friction of the first
 (actuated, driven) axis with the simulator's friction parameters: Coulomb plus Stribeck while sliding,
 and Karnopp sticking — while the axis is within the stick band and the force needed to hold it (from the
 constrained dynamics, q̈₁ = 0) is below breakaway, it stays put. Transitions are taken at the internal
@@ -34,13 +36,16 @@ class Dynamics(Protocol):
 
     def accelerations(self, q: FloatArray, dq: FloatArray, force: FloatArray) -> FloatArray: ...
 
+    def auxiliary_rates(self, q: FloatArray, dq: FloatArray) -> FloatArray: ...
+
 
 class RigidPlant:
-    """State y = (q, q̇) of a rig and one integration step at a time."""
+    """State y = (q, q̇, auxiliary states) of a rig and one integration step at a time."""
 
-    def __init__(self, model: Dynamics, friction: Any | None) -> None:
+    def __init__(self, model: Dynamics, friction: Any | None, n_aux: int = 0) -> None:
         self.model = model
         self.n = model.n
+        self.n_aux = n_aux
         self.force = np.zeros(self.n)  # B u + disturbances, generalised forces per axis
         self.friction = friction if friction is not None and friction.enabled else None
         self.mode = MODE_FREE
@@ -71,7 +76,7 @@ class RigidPlant:
 
     def _rates(self, y: FloatArray, mode: int) -> FloatArray:
         n = self.n
-        q, dq = y[:n], y[n:]
+        q, dq = y[:n], y[n : 2 * n]
         if mode == MODE_STUCK:
             dq = dq.copy()
             dq[0] = 0.0
@@ -86,6 +91,8 @@ class RigidPlant:
             force = self.force.copy()
             force[0] -= self._sliding(float(dq[0]), mode)
             ddq = self.model.accelerations(q, dq, force)
+        if self.n_aux:
+            return np.concatenate([dq, ddq, self.model.auxiliary_rates(q, dq)])
         return np.concatenate([dq, ddq])
 
     def advance(self, y: FloatArray, dt_s: float, n_sub: int) -> None:
@@ -105,13 +112,13 @@ class RigidPlant:
             v = float(y[n])
             if mode == MODE_STUCK:
                 y[n] = 0.0
-                hold = self.holding_force(y[:n], y[n:])
+                hold = self.holding_force(y[:n], y[n : 2 * n])
                 if hold > f.static_pos_n:
                     self.mode = MODE_FORWARD
                 elif hold < -f.static_neg_n:
                     self.mode = MODE_BACKWARD
             elif abs(v) <= f.stick_band_mps or (v > 0) != (mode == MODE_FORWARD):
-                hold = self.holding_force(y[:n], y[n:])
+                hold = self.holding_force(y[:n], y[n : 2 * n])
                 if -f.static_neg_n <= hold <= f.static_pos_n:
                     self.mode = MODE_STUCK
                     y[n] = 0.0

@@ -358,9 +358,11 @@ class SimBackend(Backend):
         seq = self._seq
         self._seq = seq + 1
         counts = (self._cart_zero + math.floor(cart), self._pend_zero + math.floor(pend))
+        # with a schedule, the push on the cart row from this instant on (the run's x_disturbance_n)
+        sim = (sum(v for start, end, v in self._pushes if start <= t_ns < end),) if self._pushes else None
         if self._exact:
-            return Sample(t_ns, seq, counts, _FLAGS[bits], tuple(self._y.tolist()))
-        return Sample(t_ns, seq, counts, _FLAGS[bits])
+            return Sample(t_ns, seq, counts, _FLAGS[bits], tuple(self._y.tolist()), sim)
+        return Sample(t_ns, seq, counts, _FLAGS[bits], None, sim)
 
     # --- inspection for tests and tools (the loop never uses these) ----------------------------------
     @property

@@ -5,7 +5,10 @@ DAQ and amplifier chain of :class:`hw.sim.SimBackend`; force and torque inputs a
 generalised force divided by b). Sensors are the rig's linear scales (encoders count without bound,
 analog channels clip at their full scale), with the simulator's grid offset per sensor
 (``sim.encoders.<sensor>_offset_counts``) and seeded noise. ``sim.disturbances`` adds generalised
-forces per axis over time windows (a push on the rolling wheel).
+forces per axis over time windows (a push on the rolling wheel). Each sample carries what only the
+simulator knows (``Sample.sim``, the run's ``rigs.schema.sim_fields``): the rig's auxiliary states (the
+wheel's contact point, integrated with the plant) and the disturbance each scheduled axis gets from the
+sample's instant on.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
 from hw.sim import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
 from labd.config import LabConfig
 from labd.errors import ConfigError, HardwareError
+from rigs.schema import disturbed_axes
 
 
 class RigSimBackend(SimBackend):
@@ -36,8 +40,9 @@ class RigSimBackend(SimBackend):
         sim = config.sim
         plant = self._set_plant(config, plant)
         self.model = plant
-        self._gen = RigidPlant(plant, sim.friction)
-        self._y = np.zeros(2 * plant.n)
+        self._n_aux = len(plant.auxiliary)
+        self._gen = RigidPlant(plant, sim.friction, self._n_aux)
+        self._y = np.zeros(2 * plant.n + self._n_aux)  # (q, q̇, auxiliary states)
         self._volts_input = plant.inputs[0].unit == "V"
         self._gain = float(plant.input_gain)
         self._scales = plant.sensor_scales(getattr(config.rig, type(plant).sensors_key))
@@ -56,6 +61,8 @@ class RigSimBackend(SimBackend):
             (plant.axis_index(d.axis), round(d.start_s * 1e9), round(d.end_s * 1e9), float(d.value))
             for d in getattr(sim, "disturbances", ())
         ]
+        self._pushed_axes = disturbed_axes(plant, [d.axis for d in getattr(sim, "disturbances", ())])
+        self._reports = bool(self._n_aux or self._pushed_axes)
         self._last_write_saturated = False
         self._forces = [0.0] * plant.m  # generalised forces of the inputs now
         self._pending_forces: list[float] | None = None
@@ -188,7 +195,7 @@ class RigSimBackend(SimBackend):
         y = self._y
         if not np.all(np.isfinite(y)):
             raise HardwareError(f"sim: the simulated plant diverged (state {y.tolist()})")
-        q = y.tolist()
+        q = y[: 2 * self._n].tolist()
         counts = []
         noise = self._rng.normal(0.0, self._noise_std, len(self._scales)) if self._noise_std > 0 else None
         for i, (scale, axis, grid) in enumerate(
@@ -205,21 +212,34 @@ class RigSimBackend(SimBackend):
             bits |= _STUCK
         seq = self._seq
         self._seq = seq + 1
+        sim = self._sim_values(t_ns) if self._reports else None
         if self._exact:
-            return Sample(t_ns, seq, tuple(counts), _FLAGS[bits], tuple(q))
-        return Sample(t_ns, seq, tuple(counts), _FLAGS[bits])
+            return Sample(t_ns, seq, tuple(counts), _FLAGS[bits], tuple(q), sim)
+        return Sample(t_ns, seq, tuple(counts), _FLAGS[bits], None, sim)
+
+    def _sim_values(self, t_ns: int) -> tuple[float, ...]:
+        """The auxiliary states now and the disturbance per scheduled axis from ``t_ns`` on."""
+        aux = self._y[2 * self._n :].tolist()
+        for i in self._pushed_axes:
+            aux.append(sum(v for a, start, end, v in self._disturbances if a == i and start <= t_ns < end))
+        return tuple(aux)
 
     # --- inspection for tests and tools ---------------------------------------------------------------
     @property
     def true_state(self) -> NDArray[np.float64]:
         """The plant's true state (q, q̇), a copy."""
-        return self._y.copy()
+        return self._y[: 2 * self._n].copy()
+
+    @property
+    def auxiliary_state(self) -> NDArray[np.float64]:
+        """The rig's auxiliary states now (the wheel's contact point), a copy."""
+        return self._y[2 * self._n :].copy()
 
     def set_state(self, state: ArrayLike) -> None:
         arr = np.asarray(state, dtype=float)
         if arr.shape != (2 * self._n,) or not np.all(np.isfinite(arr)):
             raise ConfigError(f"sim: set_state needs {2 * self._n} finite numbers (q, q̇), got {state!r}")
-        self._y[:] = arr
+        self._y[: 2 * self._n] = arr
         self._gen.reset_mode(self._y)
 
     @property
@@ -245,8 +265,8 @@ class RigSimBackend(SimBackend):
     @property
     def holding_force_n(self) -> float:
         n = self._n
-        return self._gen.holding_force(self._y[:n], self._y[n:])
+        return self._gen.holding_force(self._y[:n], self._y[n : 2 * n])
 
     def energy_j(self) -> float:
         n = self._n
-        return float(self.plant.energy_j(self._y[:n], self._y[n:]))
+        return float(self.plant.energy_j(self._y[:n], self._y[n : 2 * n]))

@@ -18,7 +18,7 @@ from labd.config import LabConfig
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
-from rigs.schema import tick_schema
+from rigs.schema import sim_fields, tick_schema
 
 CONTROLLER_KINDS = ("dla", "linear", "lqr", "feedforward")
 
@@ -42,9 +42,18 @@ def sensors_section(config: LabConfig) -> Any:
     return getattr(config.rig, rig_class(config.rig.model).sensors_key)
 
 
+def sim_fields_for(config: LabConfig, rig: RigModel) -> tuple[str, ...]:
+    """The simulator's own tick fields of a run: the rig's auxiliary states and, with a schedule, the
+    disturbance on each pushed axis (none on a real rig, so its logs keep their layout)."""
+    if config.backend != "sim":
+        return ()
+    return sim_fields(rig, [d.axis for d in config.sim.disturbances])
+
+
 def schema_for(config: LabConfig) -> TickSchema:
     """The tick layout of runs of the configured rig."""
-    return tick_schema(rig_model(config))
+    rig = rig_model(config)
+    return tick_schema(rig, sim=sim_fields_for(config, rig))
 
 
 def build_pipeline(
@@ -66,7 +75,7 @@ def build_pipeline(
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(
-        layout=ControlLayout(rig.n, rig.m),
+        layout=ControlLayout(rig.n, rig.m, len(rig.extra_fields)),
         law=law,
         observer=observer,
         trajectory=trajectory,
@@ -86,4 +95,4 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
     from labd.loop import live_fields
 
     rig = rig_model(config)
-    return live_fields(tick_schema(rig), ControlLayout(rig.n, rig.m))
+    return live_fields(tick_schema(rig), ControlLayout(rig.n, rig.m, len(rig.extra_fields)))

@@ -145,8 +145,10 @@ class ResolvedRun:
 
     @cached_property
     def schema(self) -> TickSchema:
-        """The run's tick layout (the rig's)."""
-        return tick_schema(self.rig)
+        """The run's tick layout (the rig's, with the simulator's own fields of a simulated run)."""
+        from labd.assembly import sim_fields_for
+
+        return tick_schema(self.rig, sim=sim_fields_for(self.config, self.rig))
 
     @property
     def period_ns(self) -> int:

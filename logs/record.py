@@ -106,6 +106,12 @@ class TickSchema:
         """The inputs' field stems (``volts`` for the lab cart)."""
         return tuple(a.removesuffix("_applied") for a in self.applied)
 
+    @cached_property
+    def sim_fields(self) -> tuple[str, ...]:
+        """What a simulator reports beside its sample (auxiliary states, the disturbance applied): the
+        fields after the timing block, none in a log of a real rig or a run without them."""
+        return self.names[self.index(TIMING_FIELDS[-1][0]) + 1 :] if TIMING_FIELDS[-1][0] in self.names else ()
+
     def control_index(self, name: str) -> int:
         """Index of a control field inside the pipeline's control record."""
         return self.control_fields.index(name)
@@ -143,8 +149,10 @@ def build_schema(
     control: Sequence[tuple[str, str]],
     applied: Sequence[str],
     version: int = SCHEMA_VERSION,
+    sim: Sequence[str] = (),
 ) -> TickSchema:
-    """sample (t_ns, seq, counts…, status) + control block + applied commands + safety and timing."""
+    """sample (t_ns, seq, counts…, status) + control block + applied commands + safety and timing, then
+    the simulator's own float fields ``sim`` (:attr:`TickSchema.sim_fields`)."""
     fields = (
         SAMPLE_HEAD
         + tuple((c, "i8") for c in counts)
@@ -152,6 +160,7 @@ def build_schema(
         + tuple(control)
         + tuple((a, "f8") for a in applied)
         + TIMING_FIELDS
+        + tuple((f, "f8") for f in sim)
     )
     return TickSchema(
         fields=fields,

@@ -112,6 +112,16 @@ class Sensor:
 
 
 @dataclass(frozen=True, slots=True)
+class AuxiliaryState:
+    """A state the simulator integrates beside (q, q̇) and logs per tick, e.g. the rolling wheel's
+    contact point (4.2)–(4.3): it follows from q, q̇ and feeds nothing back into (2.1)."""
+
+    field: str  # the tick field, unit included: "contact_x_m"
+    unit: str  # "m"
+    label: str
+
+
+@dataclass(frozen=True, slots=True)
 class Parameter:
     """A named constant with its unit and where it comes from (for ``labd rigs show``)."""
 
@@ -198,6 +208,11 @@ class RigModel(ABC):
     sensors_key: ClassVar[str] = "sensors"
     initial_model: ClassVar[type[Section] | None] = None
     sim_sensors_model: ClassVar[type[Section] | None] = None
+    #: states the simulator integrates beside (q, q̇) by :meth:`auxiliary_rates` and logs per tick (their
+    #: initial values are ``[sim.initial]`` keys after the rates)
+    auxiliary: ClassVar[tuple[AuxiliaryState, ...]] = ()
+    #: float fields the rig's law adds to the control block (after the commands), in this order
+    extra_fields: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def config_sections(cls) -> dict[str, type[Section]]:
@@ -282,6 +297,10 @@ class RigModel(ABC):
     @abstractmethod
     def energy_j(self, q: FloatArray, dq: FloatArray) -> float:
         """Kinetic plus potential energy (J); conserved without damping, inputs and friction."""
+
+    def auxiliary_rates(self, q: FloatArray, dq: FloatArray) -> FloatArray:
+        """d/dt of the :attr:`auxiliary` states at (q, q̇) (none by default)."""
+        return np.zeros(0)
 
     # --- operating point and linearisation ---------------------------------------------------------
     def operating_point(self) -> tuple[FloatArray, FloatArray]:
@@ -456,6 +475,11 @@ class RigModel(ABC):
             out[f"max_abs_{u.name}"] = max_abs_u[j]
         return out
 
+    def run_tracker(self, schema: Any) -> Any:
+        """An object the loop hands every tick's row (``add(row)``) and whose ``summary()`` dict joins the
+        run summary, for figures a rig adds (the wheel's contact-point path error); None: none."""
+        return None
+
     def describe(self) -> dict[str, Any]:
         """Plain data for the API and ``labd rigs show``."""
         return {
@@ -585,6 +609,8 @@ def _generated_initial(cls: type[RigModel]) -> type[Section]:
         for a in cls.axes:
             u, ut = a.kind.units, a.kind.unit_text
             fields[f"d{a.name}_{u[1]}"] = (float, q(0.0, ut[1], allow_inf_nan=False))
+        for aux in cls.auxiliary:  # then the auxiliary states, in their order
+            fields[aux.field] = (float, q(0.0, f"{aux.unit}: {aux.label}", allow_inf_nan=False))
         _publish(cls, "initial", create_model(f"{cls.__name__}Initial", __base__=Section, **fields))
     return _GENERATED[key]
 

@@ -5,13 +5,15 @@ For each axis ``a`` with position unit ``u`` (``m`` or ``rad``): ``a_u`` (measur
 quantities ``kd<ij>`` (upper triangle of K_D, (2.20)), ``s<i>`` (2.4), ``u1`` (2.35), ``u2``, ``f1``
 (F₁ = F_1m s), ``f2`` (2.22), ``s_norm`` and the Lemma 2.1 bound; then per input ``<input>_law``,
 ``<input>_antistiction``, ``<input>_cmd``; then what the observer and controller add (their
-``extra_fields``); the loop adds ``<input>_applied``. The cart's names are therefore the ones users'
+``extra_fields``, the rig's :attr:`~rigs.base.RigModel.extra_fields`); the loop adds ``<input>_applied``.
+A simulated run appends what only the simulator knows (:func:`sim_fields`): the rig's auxiliary states
+and, when ``sim.disturbances`` is set, the disturbance on each scheduled axis. The cart's names are therefore the ones users'
 scripts have read since the first log (x_m, theta_rad, kd11, volts_applied …).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from logs.record import TickSchema, build_schema
 from rigs.base import RigModel, vector_fields
@@ -36,15 +38,36 @@ def control_fields(rig: RigModel, extra: Sequence[str] = ()) -> tuple[str, ...]:
     out += BOUND_FIELDS
     for role in ("law", "antistiction", "cmd"):
         out += [f"{u.name}_{role}" for u in rig.inputs]
+    out += rig.extra_fields
     out += extra
     return tuple(out)
 
 
-def tick_schema(rig: RigModel, extra: Sequence[str] = ()) -> TickSchema:
-    """The rig's tick layout, with ``extra`` float fields appended to the control block."""
+def disturbance_field(rig: RigModel, axis: str) -> str:
+    """The tick field of the disturbance on ``axis``: ``psi_disturbance_nm``, ``x_disturbance_n``."""
+    ax = rig.axes[rig.axis_index(axis)]
+    return f"{ax.name}_disturbance_{ax.kind.force_unit.replace('·', '').lower()}"
+
+
+def disturbed_axes(rig: RigModel, axes: Iterable[str]) -> tuple[int, ...]:
+    """The indices of the axes a disturbance schedule names, each once, in the rig's axis order."""
+    return tuple(sorted({rig.axis_index(a) for a in axes}))
+
+
+def sim_fields(rig: RigModel, disturbances: Iterable[str] = ()) -> tuple[str, ...]:
+    """A simulated run's own fields: the auxiliary states, then the disturbance (generalised force) on
+    each axis ``disturbances`` names (the axes of ``sim.disturbances``)."""
+    pushed = [disturbance_field(rig, rig.axes[i].name) for i in disturbed_axes(rig, disturbances)]
+    return tuple(a.field for a in rig.auxiliary) + tuple(pushed)
+
+
+def tick_schema(rig: RigModel, extra: Sequence[str] = (), sim: Sequence[str] = ()) -> TickSchema:
+    """The rig's tick layout, with ``extra`` float fields appended to the control block and a simulated
+    run's ``sim`` fields (:func:`sim_fields`) after the timing block."""
     return build_schema(
         rig=rig.name,
         counts=[s.field for s in rig.sensors],
         control=[(name, "f8") for name in control_fields(rig, extra)],
         applied=[f"{u.name}_applied" for u in rig.inputs],
+        sim=sim,
     )

@@ -136,6 +136,7 @@ class _RunLoop:
         self.max_abs_cmd = [0.0] * rig.m
         self.overrun_events = 0
         self.daq_gap_ticks = 0
+        self.tracker = None if run.kind.open_loop else rig.run_tracker(ring.schema)
 
     # the hot loop: locals for everything touched per tick
     def run(self) -> None:
@@ -200,6 +201,9 @@ class _RunLoop:
         n_counts = len(schema.counts)
         c0 = idx(schema.counts[0])
         counts_slice = slice(c0, c0 + n_counts)
+        # the simulator's own fields (auxiliary states, disturbances): only a simulated run has them
+        n_sim = len(schema.sim_fields)
+        sim_slice = slice(len(schema.names) - n_sim, len(schema.names))
         cs = schema.control_slice
         base = cs.start
         I_LAW = [base + i for i in layout.law]
@@ -215,6 +219,9 @@ class _RunLoop:
         R_Q, R_QD = layout.position, layout.desired
         q_slice, dq_slice = slice(0, n_axes), slice(n_axes + 1, 3 * n_axes, 2)  # controllers.base layout
         R_ERR = [(R_Q[i], R_QD[i]) for i in (rig.axis_index(a) for a in rig.tracking_axes)]
+        # the rig's own summary figures (None for most rigs: nothing per tick)
+        tracker = self.tracker
+        track = tracker.add if tracker is not None else None
         # live words: (word, record index) for the owner's live field names this rig has
         live = self.control.live_slots(schema)
 
@@ -431,6 +438,8 @@ class _RunLoop:
             row[counts_slice] = counts
             row[I_STATUS] = status
             row[cs] = record
+            if n_sim:
+                row[sim_slice] = _sim_values(sample.sim, n_sim)
             if open_loop:
                 for j in range(n_in):
                     row[I_LAW[j]] = volts_cmd[j]
@@ -448,6 +457,8 @@ class _RunLoop:
             row[I_CTRL] = t_ctrl - t_obs
             row[I_WRITE] = t_write - t_ctrl
             row[I_LOG] = log_ns
+            if track is not None:
+                track(row)
             if fast and not k & 63 and ring.backlog >= capacity_margin:
                 self._wait_for_writer(t_s)
             try:
@@ -581,6 +592,8 @@ class _RunLoop:
                 "faults": [self.safety.fault.as_dict()] if self.safety.fault else [],
             }
         )
+        if self.tracker is not None:
+            out.update(self.tracker.summary())
         return out
 
 
@@ -734,6 +747,14 @@ def execute_run(
 @contextmanager
 def _null_context(sig: LoopSignals) -> Iterator[LoopSignals]:
     yield sig
+
+
+def _sim_values(values: tuple[float, ...] | None, n: int) -> tuple[float, ...]:
+    """A sample's simulator fields, checked against the run's schema (a backend that reports none or
+    the wrong number is a wiring error: the run stops with an internal fault, 0 V)."""
+    if values is None or len(values) != n:
+        raise RuntimeError(f"the backend reported simulator fields {values!r}, the run's schema has {n}")
+    return values
 
 
 def _zero(backend: Backend) -> None:

@@ -35,10 +35,12 @@ import numpy as np
 
 from hw.encoders import SensorScale
 from labd.config._base import Section, q
+from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, NavigatorParams
 from rigs.base import (
     Axis,
     AxisKind,
     AxisLimit,
+    AuxiliaryState,
     FloatArray,
     Input,
     Parameter,
@@ -62,6 +64,7 @@ class RollingWheelPlant(Section):
     max_tilt_rad: float = q(0.5, "rad either side of upright", gt=0)
     max_rolling_rate_radps: float = q(40.0, "rad/s", gt=0)
     max_torque_nm: float = q(20.0, "N*m on each actuated axis", gt=0)
+    navigator: NavigatorParams = NavigatorParams()  # beyond the thesis: φ_d re-planned from x̂, ŷ
 
 
 class RollingWheelSensors(Section):
@@ -110,6 +113,11 @@ class RollingWheelRig(RigModel):
     plant_model: ClassVar[type[Section]] = RollingWheelPlant
     sensors_model: ClassVar[type[Section]] = RollingWheelSensors
     controllers = ("dla", "feedforward", "linear", "lqr")
+    auxiliary = (
+        AuxiliaryState("contact_x_m", "m", "contact point x (4.2)"),
+        AuxiliaryState("contact_y_m", "m", "contact point y (4.3)"),
+    )
+    extra_fields = GUIDANCE_FIELDS
 
     def __new__(cls, plant: RollingWheelPlant | None = None) -> Any:
         # the config's theta_desired picks the scheme (see the module docstring)
@@ -173,6 +181,11 @@ class RollingWheelRig(RigModel):
 
     def energy_j(self, q: FloatArray, dq: FloatArray) -> float:
         return 0.5 * float(dq @ self.mass_matrix(q) @ dq) + self._mgr * math.cos(q[1])
+
+    def auxiliary_rates(self, q: FloatArray, dq: FloatArray) -> FloatArray:
+        """The contact point's (ẋ, ẏ) (4.2)–(4.3)."""
+        speed = self.p.wheel_radius_m * dq[0]
+        return np.array([speed * math.cos(q[2]), speed * math.sin(q[2])])
 
     # --- the law's part ----------------------------------------------------------------------------
     def lower_row(
@@ -249,12 +262,28 @@ class RollingWheelRig(RigModel):
         return [float(q_d0[1])], [float(dq_d0[1])]
 
     def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback."""
+        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback. Every law
+        runs inside :class:`~rigs.rolling_wheel.navigator.ContactPointGuidance` (the contact point and
+        its desired value in the record; the navigator when ``[rig.plant.navigator]`` enables it)."""
+        from controllers.base import ControlLayout
+        from rigs.rolling_wheel.navigator import ContactPointGuidance
+
         if kind == "feedforward":
             from rigs.rolling_wheel.feedforward import FeedForwardController
 
-            return FeedForwardController(self, trajectory.path)
-        return super().build_law(kind, controller, period_s, trajectory)
+            law = FeedForwardController(self, trajectory.path)
+        else:
+            law = super().build_law(kind, controller, period_s, trajectory)
+        if trajectory is None:
+            return law
+        layout = ControlLayout(self.n, self.m, len(self.extra_fields))
+        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, self.p.navigator)
+
+    def run_tracker(self, schema: Any) -> Any:
+        """The contact point's path error and the orientation errors (:mod:`.summary`)."""
+        from rigs.rolling_wheel.summary import WheelRunTracker
+
+        return WheelRunTracker(schema)
 
     def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         p = self.p
@@ -288,8 +317,10 @@ class WheelPath:
         self.path = path
         self.specified = list(specified)
         self.description = path.description
+        self.last_t_s = 0.0
 
     def sample(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        self.last_t_s = t_s  # the tick's time, for the contact point's desired value (navigator)
         q, dq, ddq = self.path.sample(t_s)
         s = self.specified
         return q[s].tolist(), dq[s].tolist(), ddq[s].tolist()
