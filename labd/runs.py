@@ -23,7 +23,7 @@ from labd.errors import ConfigError
 from labd.runkinds.registry import RunKind, run_kind
 from logs.record import TickSchema
 from rigs.base import RigModel
-from rigs.schema import tick_schema
+from rigs.schema import sim_fields, tick_schema
 
 __all__ = [
     "SUMMARY_KEYS",
@@ -113,8 +113,10 @@ def summary_figures() -> tuple[str, ...]:
     for name in available_rigs():
         cls = rig_class(name)
         rig = cls(cls.plant_model())
-        for key in rig.summary_maxima([0.0] * rig.n, [0.0] * rig.m):
-            if key not in out:
+        tracker = rig.run_tracker(tick_schema(rig, sim=sim_fields(rig)))  # the rig's own figures
+        extra = tracker.summary() if tracker is not None else {}
+        for key in [*rig.summary_maxima([0.0] * rig.n, [0.0] * rig.m), *extra]:
+            if key not in out and not isinstance(extra.get(key), str):
                 out.append(key)
     return tuple(out)
 

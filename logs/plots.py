@@ -6,6 +6,9 @@
   observer estimate and desired history; the tracking error below for the tracked axes;
 - one plot per input (the cart's ``volts.png``): the law's command, the anti-stiction feed-forward and
   what was applied;
+- ``contact.png`` — a log with a contact point (the rolling wheel): the X-Y path, desired (4.6)–(4.7)
+  against the simulator's contact point (4.2)–(4.3) or the law's odometry, the path error below, the
+  disturbance windows shaded;
 - ``sliding.png`` — ‖s‖ beside the Lemma 2.1 ultimate bound B (2.53), log scale;
 - ``lateness.png`` — histogram of tick lateness, with the half-period "late" threshold.
 
@@ -15,6 +18,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -29,6 +33,7 @@ class RerunResult(Protocol):
 
     overrides: list[str]
     records: np.ndarray
+
 
 _DPI = 110
 _SIZE = (10.0, 5.6)
@@ -90,6 +95,8 @@ def write_run_plots(
         save(_axis_figure(plt, run, ticks, t, schema, i, tracked), f"{_axis_stem(schema, i)}.png")
     for stem in schema.inputs:
         save(_input_figure(plt, run, ticks, t, stem, rerun), f"{stem}.png")
+    if contact_fields(schema.names) is not None:
+        save(_contact_figure(plt, run, ticks, t), "contact.png")
 
     # --- sliding vector and the Lemma 2.1 bound ------------------------------------------------------
     fig, ax = plt.subplots(figsize=_SIZE)
@@ -175,6 +182,146 @@ def write_run_plots(
     ax.grid(alpha=0.3)
     ax.set_title(_title(run, "Tick lateness"))
     save(fig, "lateness.png")
+    return paths
+
+
+def contact_fields(names: Any) -> tuple[str, str, str, str] | None:
+    """(x, y, x_d, y_d) field names of a log's contact point: the simulator's, else the odometry's."""
+    if "contact_x_d_m" not in names:
+        return None
+    stem = "contact_{}_m" if "contact_x_m" in names else "contact_{}_hat_m"
+    return stem.format("x"), stem.format("y"), "contact_x_d_m", "contact_y_d_m"
+
+
+def contact_error_m(ticks: np.ndarray) -> np.ndarray:
+    """‖(x, y) − (x_d, y_d)‖ per tick (metres)."""
+    names = contact_fields(ticks.dtype.names or ())
+    if names is None:
+        raise LogError("the log has no contact point (contact_x_d_m): not a rolling-wheel run")
+    x, y, xd, yd = names
+    return np.asarray(np.hypot(ticks[x] - ticks[xd], ticks[y] - ticks[yd]), dtype=float)
+
+
+def disturbance_windows(ticks: np.ndarray, t: np.ndarray) -> list[tuple[float, float, str]]:
+    """(start s, end s, axis field) of each logged disturbance's non-zero stretch."""
+    out: list[tuple[float, float, str]] = []
+    for name in ticks.dtype.names or ():
+        if "_disturbance_" not in name:
+            continue
+        on = np.asarray(ticks[name] != 0, dtype=np.int8)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], on, [0]])))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            end = t[b] if b < len(t) else t[-1]
+            out.append((float(t[a]), float(end), name))
+    return out
+
+
+def _contact_figure(plt: Any, run: RunLog, ticks: np.ndarray, t: np.ndarray) -> Any:
+    names = contact_fields(ticks.dtype.names or ())
+    assert names is not None
+    x, y, xd, yd = names
+    source = "simulator" if x == "contact_x_m" else "odometry"
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12.0, 5.6), gridspec_kw={"width_ratios": [1.3, 1]})
+    ax.plot(ticks[xd], ticks[yd], color="0.35", lw=1.6, ls="--", label="desired $(x_d, y_d)$ (4.6)–(4.7)")
+    ax.plot(ticks[x], ticks[y], color="tab:blue", lw=1.1, label=f"contact point $(x, y)$ ({source})")
+    ax.plot(ticks[x][:1], ticks[y][:1], "o", color="tab:blue", ms=4)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=9)
+    ax.set_title(_title(run, "Contact point"))
+    err = contact_error_m(ticks)
+    ax_err.plot(t, err * 1e3, color="tab:red", lw=0.9)
+    for a, b, _name in disturbance_windows(ticks, t):
+        ax_err.axvspan(a, b, color="tab:orange", alpha=0.25, lw=0)
+    ax_err.set_xlabel("time [s]")
+    ax_err.set_ylabel(r"path error $\|(x, y) - (x_d, y_d)\|$ [mm]")
+    ax_err.grid(alpha=0.3)
+    ax_err.set_title(
+        f"max {err.max() * 1e3:.3g} mm, RMS {np.sqrt(np.mean(err**2)) * 1e3:.3g} mm (shaded: disturbance)",
+        fontsize=9,
+        loc="left",
+    )
+    return fig
+
+
+def write_compare_plots(
+    logs: Sequence[RunLog | str | Path], out_dir: str | Path, labels: Sequence[str] | None = None
+) -> list[Path]:
+    """Overlay several runs of one rig: each axis's tracking error against time, and for a rig with a
+    contact point its X-Y paths and path errors (``compare-<axis>.png``, ``compare-contact.png``)."""
+    runs = [log if isinstance(log, RunLog) else open_log(log) for log in logs]
+    if len(runs) < 2:
+        raise LogError("compare needs at least two logs")
+    names = list(labels) if labels else [r.path.stem for r in runs]
+    if len(names) != len(runs):
+        raise LogError(f"compare: {len(names)} labels for {len(runs)} logs")
+    rigs = {r.rig for r in runs}
+    if len(rigs) > 1:
+        raise LogError(f"compare: the logs are of different rigs ({', '.join(sorted(rigs))})")
+    data = [r.ticks() for r in runs]
+    for r, d in zip(runs, data, strict=True):
+        if len(d) == 0:
+            raise LogError(f"{r.path} holds no ticks: nothing to compare")
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise LogError(f"cannot create the plot directory {out}: {err.strerror or err}") from err
+    plt = _pyplot()
+    times = [(d["t_ns"] - d["t_ns"][0]) * 1e-9 for d in data]
+    paths: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        p = out / name
+        fig.tight_layout()
+        try:
+            fig.savefig(p, dpi=_DPI)
+        except OSError as err:
+            raise LogError(f"cannot write {p}: {err.strerror or err}") from err
+        finally:
+            plt.close(fig)
+        paths.append(p)
+
+    schema = runs[0].schema
+    n = len(schema.axes)
+    cf = schema.control_fields
+    for i in range(n):
+        pos, des = cf[i], cf[3 * n + 3 * i]
+        linear = pos.endswith("_m")
+        scale, unit = (1e3, "mm") if linear else (1.0, "rad")
+        fig, ax = plt.subplots(figsize=_SIZE)
+        for d, t, label in zip(data, times, names, strict=True):
+            ax.plot(t, (d[pos] - d[des]) * scale, lw=1.0, label=label)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(f"{pos.rsplit('_', 1)[0]} error [{unit}]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=9)
+        ax.set_title(f"{_axis_stem(schema, i)}: measured minus desired")
+        save(fig, f"compare-{_axis_stem(schema, i)}.png")
+    if all(contact_fields(d.dtype.names or ()) is not None for d in data):
+        fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12.0, 5.6), gridspec_kw={"width_ratios": [1.3, 1]})
+        xd, yd = "contact_x_d_m", "contact_y_d_m"
+        ax.plot(data[0][xd], data[0][yd], color="0.35", lw=1.6, ls="--", label="desired $(x_d, y_d)$")
+        for d, t, label in zip(data, times, names, strict=True):
+            fx, fy, _, _ = contact_fields(d.dtype.names or ()) or ("", "", "", "")
+            ax.plot(d[fx], d[fy], lw=1.0, label=label)
+            ax_err.semilogy(t, np.maximum(contact_error_m(d), 1e-6), lw=1.0, label=label)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=9)
+        ax.set_title("Contact point: X-Y path")
+        for a, b, _name in disturbance_windows(data[0], times[0]):
+            ax_err.axvspan(a, b, color="tab:orange", alpha=0.2, lw=0)
+        ax_err.set_xlabel("time [s]")
+        ax_err.set_ylabel("path error [m]")
+        ax_err.grid(alpha=0.3, which="both")
+        ax_err.legend(loc="best", fontsize=9)
+        ax_err.set_title("path error (shaded: the first log's disturbance)", fontsize=9, loc="left")
+        save(fig, "compare-contact.png")
     return paths
 
 

@@ -110,7 +110,8 @@ class TickSchema:
     def sim_fields(self) -> tuple[str, ...]:
         """What a simulator reports beside its sample (auxiliary states, the disturbance applied): the
         fields after the timing block, none in a log of a real rig or a run without them."""
-        return self.names[self.index(TIMING_FIELDS[-1][0]) + 1 :] if TIMING_FIELDS[-1][0] in self.names else ()
+        last = TIMING_FIELDS[-1][0]
+        return self.names[self.index(last) + 1 :] if last in self.names else ()
 
     def control_index(self, name: str) -> int:
         """Index of a control field inside the pipeline's control record."""

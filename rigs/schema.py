@@ -6,9 +6,9 @@ quantities ``kd<ij>`` (upper triangle of K_D, (2.20)), ``s<i>`` (2.4), ``u1`` (2
 (F₁ = F_1m s), ``f2`` (2.22), ``s_norm`` and the Lemma 2.1 bound; then per input ``<input>_law``,
 ``<input>_antistiction``, ``<input>_cmd``; then what the observer and controller add (their
 ``extra_fields``, the rig's :attr:`~rigs.base.RigModel.extra_fields`); the loop adds ``<input>_applied``.
-A simulated run appends what only the simulator knows (:func:`sim_fields`): the rig's auxiliary states
-and, when ``sim.disturbances`` is set, the disturbance on each scheduled axis. The cart's names are therefore the ones users'
-scripts have read since the first log (x_m, theta_rad, kd11, volts_applied …).
+The cart's names are therefore the ones users' scripts have read since the first log (x_m, theta_rad,
+kd11, volts_applied …). A simulated run appends what only the simulator knows (:func:`sim_fields`): the
+rig's auxiliary states and, when ``sim.disturbances`` is set, the disturbance on each scheduled axis.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def control_fields(rig: RigModel, extra: Sequence[str] = ()) -> tuple[str, ...]:
     out += BOUND_FIELDS
     for role in ("law", "antistiction", "cmd"):
         out += [f"{u.name}_{role}" for u in rig.inputs]
-    out += rig.extra_fields
+    out += getattr(rig, "extra_fields", ())  # a duck-typed rig may have none
     out += extra
     return tuple(out)
 
@@ -58,7 +58,7 @@ def sim_fields(rig: RigModel, disturbances: Iterable[str] = ()) -> tuple[str, ..
     """A simulated run's own fields: the auxiliary states, then the disturbance (generalised force) on
     each axis ``disturbances`` names (the axes of ``sim.disturbances``)."""
     pushed = [disturbance_field(rig, rig.axes[i].name) for i in disturbed_axes(rig, disturbances)]
-    return tuple(a.field for a in rig.auxiliary) + tuple(pushed)
+    return tuple(a.field for a in getattr(rig, "auxiliary", ())) + tuple(pushed)
 
 
 def tick_schema(rig: RigModel, extra: Sequence[str] = (), sim: Sequence[str] = ()) -> TickSchema:

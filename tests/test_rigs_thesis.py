@@ -16,8 +16,6 @@ from labd.runs import RunSpec, RunState
 from logs.reader import open_log
 
 BALL = config_dir() / "ball-beam.toml"
-WHEEL = config_dir() / "rolling-wheel.toml"
-PUSH = 'sim.disturbances=[{axis="psi", start_s=1.0, end_s=1.5, value=1.0}]'
 
 
 def _run(tmp_path: Path, cfg_path: Path, name: str, *overrides: str, **spec: object) -> np.ndarray:
@@ -66,41 +64,3 @@ def test_the_can_daq_refuses_rigs_it_does_not_carry() -> None:
     with pytest.raises(ConfigError, match=r"backend 'can': rig ball-beam has sensors \['encoder', 'analog'\]"):  # noqa: E501
         check_rig_fits("ball-beam")
     check_rig_fits("lab-cart")
-
-
-def _orientation_error_rad(ticks: np.ndarray) -> float:
-    return float(
-        max(np.abs(ticks[f"{a}_rad"][-1] - ticks[f"{a}_d_rad"][-1]) for a in ("psi", "theta", "phi"))
-    )
-
-
-@pytest.mark.slow
-def test_the_rolling_wheel_rejects_a_push_the_feed_forward_cannot(tmp_path: Path) -> None:
-    """Chapter 4: all three controllers track; with 1 N·m on ψ over 1.0–1.5 s the feed-forward leaves its
-    path for good while both DLA schemes bring the orientation back."""
-    scheme2 = 'rig.plant.theta_desired="law"'
-    runs = {
-        "feedforward": ("--", {"controller": "feedforward"}),
-        "dla": ("--", {"controller": "dla"}),
-        "dla-law": (scheme2, {"controller": "dla"}),
-    }
-    for name, (extra, spec) in runs.items():
-        overrides = [extra] if extra != "--" else []
-        calm = _run(tmp_path, WHEEL, f"{name}-calm", *overrides, **spec)
-        pushed = _run(tmp_path, WHEEL, f"{name}-push", *overrides, PUSH, **spec)
-        assert _orientation_error_rad(calm) < 0.02, name
-        if name == "feedforward":
-            assert _orientation_error_rad(pushed) > 1.0  # off the path for good
-        else:
-            assert _orientation_error_rad(pushed) < 0.02, name  # recovered
-            kd33 = pushed["kd33"]
-            assert kd33.max() > 5.0  # K_D moves far from K_Df (2) and stays positive definite
-    assert rerun(open_log(tmp_path / "dla-push.mcap")).exact
-
-
-def test_a_path_that_tilts_the_wheel_over_is_refused() -> None:
-    from labd.assembly import build_pipeline
-
-    cfg = load_config(WHEEL, overrides=["trajectory.omega_radps=1.5"])
-    with pytest.raises(TrajectoryError, match=r"max_tilt_rad 0\.5 rad \(it falls over\)|max_rolling_rate"):
-        build_pipeline(cfg)

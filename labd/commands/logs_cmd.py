@@ -1,4 +1,4 @@
-"""``labd logs info FILE`` and ``labd logs recover FILE [-o OUT]``."""
+"""``labd logs info FILE``, ``labd logs recover FILE [-o OUT]``, ``labd logs compare FILE… [--plots DIR]``."""
 
 from __future__ import annotations
 
@@ -24,6 +24,15 @@ def register(sub: Any) -> None:
     rec.add_argument("-o", "--out", metavar="OUT", help="the rebuilt log (default: FILE.recovered.mcap)")
     rec.add_argument("--json", action="store_true", help="print one JSON object")
     rec.set_defaults(func=_recover)
+    cmp_ = logs_sub.add_parser(
+        "compare",
+        help="runs of one rig side by side: summary figures, and overlaid error (and X-Y path) plots",
+    )
+    cmp_.add_argument("files", metavar="FILE", nargs="+", help="two or more labd run logs of one rig")
+    cmp_.add_argument("--label", action="append", default=[], help="a name per log, in order (repeat)")
+    cmp_.add_argument("--plots", metavar="DIR", help="write compare-*.png into DIR")
+    cmp_.add_argument("--json", action="store_true", help="print one JSON object")
+    cmp_.set_defaults(func=_compare)
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -147,3 +156,63 @@ def _recover(args: argparse.Namespace) -> int:
     )
     print(f"wrote {res.out}")
     return 0
+
+
+#: the summary figures ``labd logs compare`` puts side by side, where the logs have them
+COMPARE_KEYS = (
+    "status",
+    "controller",
+    "rms_tracking_error_m",
+    "max_abs_tracking_error_m",
+    "rms_tracking_error_rad",
+    "max_abs_tracking_error_rad",
+    "xy_max_path_error_m",
+    "xy_rms_path_error_m",
+    "xy_end_path_error_m",
+    "orientation_end_error_rad",
+    "psi_end_error_rad",
+    "theta_end_error_rad",
+    "phi_end_error_rad",
+)
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from labd.errors import ConfigError
+    from logs.plots import write_compare_plots
+    from logs.reader import open_log
+
+    if len(args.files) < 2:
+        raise ConfigError(f"logs compare: needs two or more logs, got {len(args.files)}")
+    if args.label and len(args.label) != len(args.files):
+        raise ConfigError(f"logs compare: --label given {len(args.label)} times for {len(args.files)} logs")
+    logs = [open_log(f) for f in args.files]
+    rigs = {log.rig for log in logs}
+    if len(rigs) > 1:
+        raise ConfigError(f"compare: the logs are of different rigs ({', '.join(sorted(rigs))})")
+    labels = args.label or [log.path.stem for log in logs]
+    rows: dict[str, dict[str, Any]] = {}
+    for label, log in zip(labels, logs, strict=True):
+        s = dict(log.summary)
+        s.setdefault("controller", log.run_metadata.get("controller", "").strip('"'))
+        rows[label] = {k: s[k] for k in COMPARE_KEYS if k in s}
+    plots = [str(p) for p in write_compare_plots(logs, args.plots, labels)] if args.plots else []
+    if args.json:
+        print(json.dumps({"runs": rows, "plots": plots}, default=str))
+        return 0
+    table = Table(title="runs compared")
+    table.add_column("figure", style="bold")
+    for label in labels:
+        table.add_column(label)
+    for key in COMPARE_KEYS:
+        if any(key in r for r in rows.values()):
+            table.add_row(key, *(_cell(rows[label].get(key)) for label in labels))
+    Console().print(table)
+    for p in plots:
+        print(f"plot:  {p}")
+    return 0
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return "–"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)

@@ -35,12 +35,11 @@ import numpy as np
 
 from hw.encoders import SensorScale
 from labd.config._base import Section, q
-from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, NavigatorParams
 from rigs.base import (
+    AuxiliaryState,
     Axis,
     AxisKind,
     AxisLimit,
-    AuxiliaryState,
     FloatArray,
     Input,
     Parameter,
@@ -48,6 +47,7 @@ from rigs.base import (
     RigModel,
     Sensor,
 )
+from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, NavigatorParams
 
 
 class RollingWheelPlant(Section):
@@ -252,6 +252,20 @@ class RollingWheelRig(RigModel):
                 f"trajectory {path.description} needs |ψ̇_d| = {pk.velocity_mps:.4g} rad/s, above "
                 f"max_rolling_rate_radps {p.max_rolling_rate_radps:g} rad/s"
             )
+        # the torques (4.1) asks for along the path (inverse dynamics, as the feed-forward applies them)
+        from rigs.rolling_wheel.feedforward import WheelFeedForward
+
+        ff = WheelFeedForward(RollingWheelRig(p), path)
+        limit = min(p.max_torque_nm, max_input)
+        for t in np.linspace(0.0, path.duration_s, 1001):
+            tau = ff.torques(float(t))
+            worst = float(np.max(np.abs(tau)))
+            if worst > limit:
+                which = "max_torque_nm" if limit == p.max_torque_nm else "safety.max_volts"
+                raise TrajectoryError(
+                    f"trajectory {path.description} needs |τ| = {worst:.4g} N·m at t = {t:.3g} s, above "
+                    f"{which} {limit:g} N·m"
+                )
         return WheelPath(path, self.specified_indices)
 
     def initial_desired(self, trajectory: Any) -> tuple[list[float] | None, list[float] | None]:
@@ -277,7 +291,8 @@ class RollingWheelRig(RigModel):
         if trajectory is None:
             return law
         layout = ControlLayout(self.n, self.m, len(self.extra_fields))
-        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, self.p.navigator)
+        nav = self.p.navigator
+        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, nav)
 
     def run_tracker(self, schema: Any) -> Any:
         """The contact point's path error and the orientation errors (:mod:`.summary`)."""
