@@ -222,12 +222,11 @@ def test_a_wheel_tipping_over_faults_with_zero_torque(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_the_rest_api_runs_the_wheel(tmp_path: Path) -> None:
-    """`labd serve --config rolling-wheel.toml`: POST /runs with the push, the summary and log come back."""
-    with labd_serve(tmp_path, "--config", str(WHEEL)) as srv, srv.client() as c:
-        r = c.post(
-            "/runs",
-            json={"kind": "trajectory", "duration_s": 2.0, "controller": "dla", "overrides": [PUSH]},
-        )
+    """`labd serve` with the wheel's config and the push (the simulator is the daemon's own: a request
+    may not change it): POST /runs, and the summary and the log come back."""
+    with labd_serve(tmp_path, "--config", str(WHEEL), "--set", PUSH) as srv, srv.client() as c:
+        body = {"kind": "trajectory", "duration_s": 2.0, "controller": "dla", "realtime": False}
+        r = c.post("/runs", json=body)
         assert r.status_code == 201, r.text
         run_id = r.json()["run_id"]
         srv.wait_idle(120.0)
@@ -243,5 +242,5 @@ def test_the_rest_api_runs_the_wheel(tmp_path: Path) -> None:
         t = open_log(path).ticks()
         assert t["psi_disturbance_nm"].max() == 1.0
         assert math.isclose(float(t["contact_x_d_m"][-1]), R_M * math.sin(OMEGA * t["t_ns"][-1] * 1e-9))
-        bad = c.post("/runs", json={"kind": "trajectory", "overrides": ["trajectory.radius_m=30.0"]})
+        bad = c.post("/runs", json={"kind": "trajectory", "overrides": {"trajectory.radius_m": 30.0}})
         assert bad.status_code == 422 and "max_rolling_rate_radps" in bad.text, bad.text
