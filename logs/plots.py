@@ -314,13 +314,14 @@ def write_compare_plots(
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=9)
         ax.set_title("Contact point: X-Y path")
-        for a, b, _name in disturbance_windows(data[0], times[0]):
+        windows = {w[:2] for d, t in zip(data, times, strict=True) for w in disturbance_windows(d, t)}
+        for a, b in sorted(windows):
             ax_err.axvspan(a, b, color="tab:orange", alpha=0.2, lw=0)
         ax_err.set_xlabel("time [s]")
         ax_err.set_ylabel("path error [m]")
         ax_err.grid(alpha=0.3, which="both")
         ax_err.legend(loc="best", fontsize=9)
-        ax_err.set_title("path error (shaded: the first log's disturbance)", fontsize=9, loc="left")
+        ax_err.set_title("path error (shaded: the disturbances)", fontsize=9, loc="left")
         save(fig, "compare-contact.png")
     return paths
 

@@ -292,7 +292,8 @@ class RollingWheelRig(RigModel):
             return law
         layout = ControlLayout(self.n, self.m, len(self.extra_fields))
         nav = self.p.navigator
-        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, nav)
+        phi = self.axis_index("phi")
+        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, nav, phi)
 
     def run_tracker(self, schema: Any) -> Any:
         """The contact point's path error and the orientation errors (:mod:`.summary`)."""
@@ -322,6 +323,7 @@ class RollingWheelRig(RigModel):
             Parameter("max tilt", p.max_tilt_rad, "rad", src),
             Parameter("max rolling rate", p.max_rolling_rate_radps, "rad/s", src),
             Parameter("max torque", p.max_torque_nm, "N·m", src),
+            Parameter("navigator", p.navigator.enabled, "", "labd, beyond the thesis (docs/rigs.md)"),
         ]
 
 

@@ -55,6 +55,7 @@ class ContactPointGuidance(Controller):
         layout: ControlLayout,
         specified: Sequence[str],
         navigator: NavigatorParams,
+        phi_axis: int = 2,
     ) -> None:
         self.law = law
         self.name = law.name
@@ -63,7 +64,8 @@ class ContactPointGuidance(Controller):
         self.navigator = navigator
         self._radius = path.wheel_radius_m
         self._j_phi = list(specified).index("phi")
-        self._i_phi = (layout.desired[2], layout.desired_rate[2], layout.desired_acceleration[2])
+        i = phi_axis
+        self._i_phi = (layout.desired[i], layout.desired_rate[i], layout.desired_acceleration[i])
         self._extra = layout.extra
         self.reset()
 
