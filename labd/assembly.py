@@ -15,6 +15,7 @@ from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout
 from controllers.pipeline import ControlPipeline
 from labd.config import LabConfig
+from labd.errors import ConfigError
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
@@ -47,6 +48,13 @@ def sim_fields_for(config: LabConfig, rig: RigModel) -> tuple[str, ...]:
     disturbance on each pushed axis (none on a real rig, so its logs keep their layout)."""
     if config.backend != "sim":
         return ()
+    names = [a.name for a in rig.axes]
+    for i, d in enumerate(config.sim.disturbances):
+        if d.axis not in names:
+            raise ConfigError(
+                f"sim.disturbances[{i}].axis: {d.axis!r} is not an axis of rig {rig.name} "
+                f"(its axes: {', '.join(names)})"
+            )
     return sim_fields(rig, [d.axis for d in config.sim.disturbances])
 
 
@@ -65,6 +73,7 @@ def build_pipeline(
 ) -> ControlPipeline:
     """Build and validate everything before anything runs (ConfigError / TrajectoryError)."""
     rig = rig_model(config)
+    sim_fields_for(config, rig)  # a disturbance on an axis the rig does not have is refused here
     period_s = 1.0 / config.loop.rate_hz
     kind = controller if controller is not None else config.controller.kind
     trajectory = rig.trajectory(

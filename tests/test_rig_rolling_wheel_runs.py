@@ -21,7 +21,7 @@ from dashboard_support import labd_serve
 
 from labd.cli import main as labd_main
 from labd.config import config_dir, load_config
-from labd.errors import TrajectoryError
+from labd.errors import ConfigError, TrajectoryError
 from labd.loopproc import run_in_process
 from labd.replay import rerun
 from labd.runs import RunSpec, RunState
@@ -198,6 +198,10 @@ def test_paths_the_wheel_cannot_follow_are_refused_before_the_run(capsys: Any) -
     for override, message in cases.items():
         with pytest.raises(TrajectoryError, match=message):
             build_pipeline(load_config(WHEEL, overrides=[override]))
+    with pytest.raises(
+        ConfigError, match=r"sim\.disturbances\[0\]\.axis: 'x' is not an axis of rig rolling-wheel"
+    ):
+        build_pipeline(load_config(WHEEL, overrides=[PUSH.replace('"psi"', '"x"')]))
     # the command line says so in one line, before anything moves
     assert labd_main(["run", "trajectory", "--config", str(WHEEL), "--fast", "--set", override]) == 2
     err = capsys.readouterr().err.strip().splitlines()
