@@ -64,6 +64,7 @@ class ControlPipeline:
         runaway_ticks: int = 0,
         compensate_disturbance: bool = False,
         disturbance_limit: float = math.inf,
+        disturbance_slots: Sequence[int] | None = None,
     ) -> None:
         self.layout = layout
         self.n, self.m = layout.n, layout.m
@@ -98,13 +99,15 @@ class ControlPipeline:
         self._sample = trajectory.sample
         self._update = law.update
         self._step = observer.step
-        # a disturbance observer's d̂ (one per input): logged in the first m extra fields
+        # a disturbance observer's d̂ (one per input): logged in ``disturbance_slots`` (by default the
+        # first m extra fields; after a rig's own extra fields when it has some)
         self._n_dist = int(getattr(observer, "n_disturbances", 0))
-        if self._n_dist and (self._n_dist != self.m or layout.n_extra < self.m):
+        slots = tuple(lay.extra[: self._n_dist] if disturbance_slots is None else disturbance_slots)
+        if self._n_dist and (self._n_dist != self.m or len(slots) != self.m):
             raise ValueError(
                 f"a disturbance observer needs one estimate per input ({self.m}) and as many extra fields"
             )
-        self._dist_i = lay.extra[: self._n_dist]
+        self._dist_i = slots[: self._n_dist]
         self._compensate = bool(compensate_disturbance) and self._n_dist > 0
         self.disturbance_limit = disturbance_limit
         self.reset()

@@ -17,10 +17,11 @@ from controllers.base import ControlLayout
 from controllers.integral import IntegralAction, integral_fields
 from controllers.pipeline import ControlPipeline
 from labd.config import LabConfig
+from labd.errors import ConfigError
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
-from rigs.schema import observer_fields, tick_schema
+from rigs.schema import observer_fields, sim_fields, tick_schema
 
 CONTROLLER_KINDS = ("dla", "linear", "lqr", "feedforward")
 
@@ -55,19 +56,35 @@ def control_extras(config: LabConfig) -> tuple[str, ...]:
 
 
 def extra_fields(rig: RigModel, config: LabConfig) -> tuple[str, ...]:
-    """The control block's extra fields: the observer's (d̂ per input), then the law's (z_I)."""
+    """The control block's configured extra fields, after the rig's own (``rig.extra_fields``): the
+    observer's (d̂ per input), then the law's (z_I)."""
     return (*observer_fields(rig, config.observer.kind), *control_extras(config))
 
 
+def sim_fields_for(config: LabConfig, rig: RigModel) -> tuple[str, ...]:
+    """The simulator's own tick fields of a run: the rig's auxiliary states and, with a schedule, the
+    disturbance on each pushed axis (none on a real rig, so its logs keep their layout)."""
+    if config.backend != "sim":
+        return ()
+    names = [a.name for a in rig.axes]
+    for i, d in enumerate(config.sim.disturbances):
+        if d.axis not in names:
+            raise ConfigError(
+                f"sim.disturbances[{i}].axis: {d.axis!r} is not an axis of rig {rig.name} "
+                f"(its axes: {', '.join(names)})"
+            )
+    return sim_fields(rig, [d.axis for d in config.sim.disturbances])
+
+
 def schema_for(config: LabConfig) -> TickSchema:
-    """The tick layout of runs of the configured rig (with what its observer adds)."""
+    """The tick layout of runs of the configured rig (with what its observer and law add)."""
     return run_schema(rig_model(config), config)
 
 
 def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
     """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)
-    and the law's (z_I)."""
-    return tick_schema(rig, extra_fields(rig, config))
+    and the law's (z_I), and a simulated run's own fields after the timing block."""
+    return tick_schema(rig, extra_fields(rig, config), sim=sim_fields_for(config, rig))
 
 
 def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
@@ -87,13 +104,15 @@ def build_pipeline(
 ) -> ControlPipeline:
     """Build and validate everything before anything runs (ConfigError / TrajectoryError)."""
     rig = rig_model(config)
+    sim_fields_for(config, rig)  # a disturbance on an axis the rig does not have is refused here
     period_s = 1.0 / config.loop.rate_hz
     kind = controller if controller is not None else config.controller.kind
     trajectory = rig.trajectory(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
     extra = observer_fields(rig, config.observer.kind)
-    layout = ControlLayout(rig.n, rig.m, len(extra_fields(rig, config)))
+    own = len(rig.extra_fields)  # the rig's own extra fields come first (rigs.schema)
+    layout = ControlLayout(rig.n, rig.m, own + len(extra_fields(rig, config)))
     law = rig.build_law(kind, config.controller, period_s, trajectory)
     dla = config.controller.dla
     if kind == "dla" and dla.integral_gain_per_s > 0:
@@ -104,7 +123,7 @@ def build_pipeline(
             gain_per_s=dla.integral_gain_per_s,
             clamp=dla.integral_clamp_m,
             saturation=config.safety.max_volts,
-            slots=layout.extra[len(extra) :],
+            slots=layout.extra[own + len(extra) :],
         )
     observer = build_observer(config, rig, period_s)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
@@ -123,6 +142,7 @@ def build_pipeline(
         runaway_limit=config.controller.runaway_factor * config.safety.max_volts,
         runaway_ticks=int(config.controller.runaway_s * config.loop.rate_hz),
         compensate_disturbance=bool(extra) and config.observer.kalman.compensate,
+        disturbance_slots=layout.extra[own : own + len(extra)],
         disturbance_limit=config.observer.kalman.max_compensation,
     )
 
@@ -133,4 +153,5 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
 
     rig = rig_model(config)
     extra = extra_fields(rig, config)
-    return live_fields(tick_schema(rig, extra), ControlLayout(rig.n, rig.m, len(extra)))
+    layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields) + len(extra))
+    return live_fields(tick_schema(rig, extra), layout)

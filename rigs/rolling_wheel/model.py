@@ -36,6 +36,7 @@ import numpy as np
 from hw.encoders import SensorScale
 from labd.section import Section, q
 from rigs.base import (
+    AuxiliaryState,
     Axis,
     AxisKind,
     AxisLimit,
@@ -46,6 +47,7 @@ from rigs.base import (
     RigModel,
     Sensor,
 )
+from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, NavigatorParams
 
 
 class RollingWheelPlant(Section):
@@ -62,6 +64,7 @@ class RollingWheelPlant(Section):
     max_tilt_rad: float = q(0.5, "rad either side of upright", gt=0)
     max_rolling_rate_radps: float = q(40.0, "rad/s", gt=0)
     max_torque_nm: float = q(20.0, "N*m on each actuated axis", gt=0)
+    navigator: NavigatorParams = NavigatorParams()  # beyond the thesis: φ_d re-planned from x̂, ŷ
 
 
 class RollingWheelSensors(Section):
@@ -110,6 +113,11 @@ class RollingWheelRig(RigModel):
     plant_model: ClassVar[type[Section]] = RollingWheelPlant
     sensors_model: ClassVar[type[Section]] = RollingWheelSensors
     controllers = ("dla", "feedforward", "linear", "lqr")
+    auxiliary = (
+        AuxiliaryState("contact_x_m", "m", "contact point x (4.2)"),
+        AuxiliaryState("contact_y_m", "m", "contact point y (4.3)"),
+    )
+    extra_fields = GUIDANCE_FIELDS
 
     def __new__(cls, plant: RollingWheelPlant | None = None) -> Any:
         # the config's theta_desired picks the scheme (see the module docstring)
@@ -173,6 +181,11 @@ class RollingWheelRig(RigModel):
 
     def energy_j(self, q: FloatArray, dq: FloatArray) -> float:
         return 0.5 * float(dq @ self.mass_matrix(q) @ dq) + self._mgr * math.cos(q[1])
+
+    def auxiliary_rates(self, q: FloatArray, dq: FloatArray) -> FloatArray:
+        """The contact point's (ẋ, ẏ) (4.2)–(4.3)."""
+        speed = self.p.wheel_radius_m * dq[0]
+        return np.array([speed * math.cos(q[2]), speed * math.sin(q[2])])
 
     # --- the law's part ----------------------------------------------------------------------------
     def lower_row(
@@ -239,6 +252,20 @@ class RollingWheelRig(RigModel):
                 f"trajectory {path.description} needs |ψ̇_d| = {pk.velocity_mps:.4g} rad/s, above "
                 f"max_rolling_rate_radps {p.max_rolling_rate_radps:g} rad/s"
             )
+        # the torques (4.1) asks for along the path (inverse dynamics, as the feed-forward applies them)
+        from rigs.rolling_wheel.feedforward import WheelFeedForward
+
+        ff = WheelFeedForward(RollingWheelRig(p), path)
+        limit = min(p.max_torque_nm, max_input)
+        for t in np.linspace(0.0, path.duration_s, 1001):
+            tau = ff.torques(float(t))
+            worst = float(np.max(np.abs(tau)))
+            if worst > limit:
+                which = "max_torque_nm" if limit == p.max_torque_nm else "safety.max_volts"
+                raise TrajectoryError(
+                    f"trajectory {path.description} needs |τ| = {worst:.4g} N·m at t = {t:.3g} s, above "
+                    f"{which} {limit:g} N·m"
+                )
         return WheelPath(path, self.specified_indices)
 
     def initial_desired(self, trajectory: Any) -> tuple[list[float] | None, list[float] | None]:
@@ -249,12 +276,30 @@ class RollingWheelRig(RigModel):
         return [float(q_d0[1])], [float(dq_d0[1])]
 
     def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback."""
+        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback. Every law
+        runs inside :class:`~rigs.rolling_wheel.navigator.ContactPointGuidance` (the contact point and
+        its desired value in the record; the navigator when ``[rig.plant.navigator]`` enables it)."""
+        from controllers.base import ControlLayout
+        from rigs.rolling_wheel.navigator import ContactPointGuidance
+
         if kind == "feedforward":
             from rigs.rolling_wheel.feedforward import FeedForwardController
 
-            return FeedForwardController(self, trajectory.path)
-        return super().build_law(kind, controller, period_s, trajectory)
+            law = FeedForwardController(self, trajectory.path)
+        else:
+            law = super().build_law(kind, controller, period_s, trajectory)
+        if trajectory is None:
+            return law
+        layout = ControlLayout(self.n, self.m, len(self.extra_fields))
+        nav = self.p.navigator
+        phi = self.axis_index("phi")
+        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, nav, phi)
+
+    def run_tracker(self, schema: Any) -> Any:
+        """The contact point's path error and the orientation errors (:mod:`.summary`)."""
+        from rigs.rolling_wheel.summary import WheelRunTracker
+
+        return WheelRunTracker(schema)
 
     def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         p = self.p
@@ -278,6 +323,7 @@ class RollingWheelRig(RigModel):
             Parameter("max tilt", p.max_tilt_rad, "rad", src),
             Parameter("max rolling rate", p.max_rolling_rate_radps, "rad/s", src),
             Parameter("max torque", p.max_torque_nm, "N·m", src),
+            Parameter("navigator", p.navigator.enabled, "", "labd, beyond the thesis (docs/rigs.md)"),
         ]
 
 
@@ -288,8 +334,10 @@ class WheelPath:
         self.path = path
         self.specified = list(specified)
         self.description = path.description
+        self.last_t_s = 0.0
 
     def sample(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        self.last_t_s = t_s  # the tick's time, for the contact point's desired value (navigator)
         q, dq, ddq = self.path.sample(t_s)
         s = self.specified
         return q[s].tolist(), dq[s].tolist(), ddq[s].tolist()
