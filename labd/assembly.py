@@ -62,7 +62,7 @@ def build_pipeline(
         config.trajectory, config.rig.limits, config.safety.max_volts, base_dir, config.loop.duration_s
     )
     law = rig.build_law(kind, config.controller, period_s, trajectory)
-    observer = rig.build_observer(config.observer.poles, period_s)
+    observer = rig.build_observer_kind(config.observer, sensors_section(config), period_s)
     use_ff = config.antistiction.enabled if antistiction is None else antistiction
     ff = FrictionFeedForward(config.antistiction, rig.input_gain) if use_ff else None
     return ControlPipeline(

@@ -385,6 +385,19 @@ class RigModel(ABC):
         a, b = self.linearized()
         return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
 
+    def build_observer_kind(self, settings: Any, sensors: Section, period_s: float) -> Any:
+        """The observer ``[observer] kind`` names: ``luenberger`` (:meth:`build_observer`), ``scheduled``
+        (its gain rescheduled on one axis) or ``extended`` (an EKF on the nonlinear model)."""
+        if settings.kind == "scheduled":
+            from controllers.observer_scheduled import ScheduledObserver
+
+            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled)
+        if settings.kind == "extended":
+            from controllers.observer_extended import ExtendedObserver
+
+            return ExtendedObserver.for_rig(self, sensors, period_s, settings.extended)
+        return self.build_observer(settings.poles, period_s)
+
     def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
         """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
 

@@ -121,12 +121,44 @@ class ControllerConfig(Section):
     lqr: LqrParams = LqrParams()
 
 
-class ObserverConfig(Section):
-    """Luenberger observer on the model linearised about upright."""
+NoiseEntry = Annotated[float, Field(gt=0, le=LARGE)]
+ScheduleEntry = Annotated[float, Field(ge=-1e4, le=1e4)]
 
+
+class ScheduledObserverParams(Section):
+    """A Luenberger gain rescheduled on one axis (controllers/observer_scheduled.py)."""
+
+    axis: str | None = q(None, "the axis it is scheduled on (default: the rig's first unactuated axis)")
+    grid: list[ScheduleEntry] | None = q(
+        None, "axis units: increasing design points (default: 9 across the axis's position limit)"
+    )
+
+
+class ExtendedObserverParams(Section):
+    """An extended Kalman filter on the rig's nonlinear model (controllers/observer_extended.py)."""
+
+    process_noise: list[NoiseEntry] | None = q(
+        None, "per axis: acceleration noise density, axis units/s² per √Hz (default 1 each)"
+    )
+    measurement_noise: list[NoiseEntry] | None = q(
+        None, "per sensor: standard deviation, axis units (default: one count / √12, the quantisation)"
+    )
+    substeps: int = q(1, "RK4 steps of the prediction per tick", ge=1, le=100)
+    mid_count: bool = q(True, "bool: measure from the middle of the count (a reading is its last edge)")
+
+
+class ObserverConfig(Section):
+    """The state observer: Luenberger on the model linearised about the operating point, or one of the
+    observers for a rig that moves far from it (docs/rigs.md)."""
+
+    kind: Literal["luenberger", "scheduled", "extended"] = q(
+        "luenberger", "luenberger (linearised once), scheduled (gain on a grid of one axis), extended (EKF)"
+    )
     poles: list[PoleEntry] = q(
         [-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0"
     )
+    scheduled: ScheduledObserverParams = ScheduledObserverParams()
+    extended: ExtendedObserverParams = ExtendedObserverParams()
     use_estimated_positions: bool = q(
         False, "bool: feed the law the observer's x̂, θ̂ instead of the measured x, θ"
     )

@@ -1,0 +1,166 @@
+"""The observers for a rig that moves far from one operating point (controllers/observer_scheduled.py,
+controllers/observer_extended.py), on the ball and beam whose ball travels the beam.
+
+The reference is the true plant (3.3) itself: a cascade law (not the thesis's: it only has to move the
+ball along the beam, cheaply) drives it by RK4 over 8 s from r = 0.1 m to 0.3 m, the encoder and the
+12-bit analog channel quantise its exact positions as the simulator does (a floor), and each observer
+gets those counts and the previous tick's torque, as the control pipeline gives them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rig_closed_loop import ClosedLoop, run
+
+from controllers.observer import LinearObserver
+from controllers.observer_extended import ExtendedObserver
+from controllers.observer_scheduled import ScheduledObserver
+from labd.config import load_config
+from labd.config.control import ExtendedObserverParams, ScheduledObserverParams
+from labd.errors import ConfigError
+from rigs.ball_beam import BallBeamRig, BallBeamSensors, BallCosineTrajectory
+
+RIG = BallBeamRig()
+PERIOD_S = 1e-3
+POLES = [-20.0, -22.0, -24.0, -26.0]  # configs/ball-beam.toml
+SENSORS = BallBeamSensors()
+SETTLED = 2000  # ticks: the estimates compared after 2 s
+
+
+@pytest.fixture(scope="module")
+def travel() -> ClosedLoop:
+    """The ball carried from 0.1 m towards 0.3 m: θ_ref from a PD on r, the beam by a PD plus its gravity."""
+    traj = BallCosineTrajectory(0.1, 0.4)
+    g = RIG.p.gravity_mps2
+
+    def law(t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        theta_ref = 7.0 / (5.0 * g) * ((q[1] - traj.sample(t)[0]) + 1.5 * dq[1])  # r̈ ≈ −5/7 g θ
+        return np.array([RIG.gravity_vector(q)[0] + 200.0 * (theta_ref - q[0]) - 20.0 * dq[0]])
+
+    res = run(RIG, law, np.array([0.0, 0.1]), np.zeros(2), 8.0, 1.0 / PERIOD_S)
+    assert res.q[:, 1].max() > 0.27  # the ball went far from r = 0 (the beam's inertia +33 % there)
+    return res
+
+
+def _estimates(observer: object, res: ClosedLoop) -> np.ndarray:
+    """Feed the counts of the exact positions and the previous torque; the estimates, one row per tick."""
+    scales = RIG.sensor_scales(SENSORS)
+    observer.reset()  # type: ignore[attr-defined]
+    out = []
+    for i in range(len(res.t_s)):
+        y = [s.value(s.counts(float(v))) for s, v in zip(scales, res.q[i], strict=True)]
+        u = [float(res.u[i - 1, 0])] if i else [0.0]
+        out.append(observer.step(y, u))  # type: ignore[attr-defined]
+    return np.asarray(out)
+
+
+def _rms_errors(est: np.ndarray, res: ClosedLoop) -> np.ndarray:
+    """RMS of (θ̂ − θ, r̂ − r, θ̂̇ − θ̇, r̂̇ − ṙ) after :data:`SETTLED`."""
+    err = est - np.hstack([res.q, res.dq])
+    return np.asarray(np.sqrt(np.mean(err[SETTLED:] ** 2, axis=0)))
+
+
+def test_scheduled_observer_is_the_luenberger_observer_at_each_design_point() -> None:
+    obs = ScheduledObserver.for_rig(RIG, POLES, PERIOD_S, ScheduledObserverParams())
+    assert obs.axis == 1 and obs.grid == pytest.approx(np.linspace(-0.5, 0.5, 9))  # r over the beam
+    at_zero = LinearObserver(*RIG.linearized(), RIG.measurement_matrix(), POLES, PERIOD_S)
+    w0 = obs.map_at(0.0)
+    np.testing.assert_allclose(w0[:, :4], at_zero._fm, atol=1e-12)  # the r = 0 design is today's
+    np.testing.assert_allclose(w0[:, 4:5], at_zero._gm, atol=1e-12)
+    np.testing.assert_allclose(w0[:, 5:7], at_zero.gain, atol=1e-12)
+    np.testing.assert_allclose(w0[:, 7], 0.0, atol=1e-15)  # r = 0, τ = 0 is an equilibrium
+    want = sorted(math.exp(p * PERIOD_S) for p in POLES)
+    for s, gain in zip(obs.grid, obs.gains, strict=True):
+        q0 = np.array([0.0, s])
+        u0 = RIG.gravity_vector(q0)[:1]  # the torque that holds the ball at s
+        lin = LinearObserver(*RIG.linearized(q0, u0), RIG.measurement_matrix(), POLES, PERIOD_S)
+        lin.set_gain(gain)
+        assert sorted(np.linalg.eigvals(lin.error_matrix()).real) == pytest.approx(want, abs=1e-9)
+    # the ball held at rest at a design point is a fixed point of the update
+    q0 = np.array([0.0, 0.25])
+    x0 = np.concatenate([q0, np.zeros(2)])
+    obs.initialize(x0)
+    np.testing.assert_allclose(obs.step(q0, RIG.gravity_vector(q0)[:1]), x0, atol=1e-12)
+    # between design points the update is the blend of its neighbours'
+    np.testing.assert_allclose(obs.map_at(0.3), 0.6 * obs.maps[6] + 0.4 * obs.maps[7], atol=1e-15)
+
+
+@pytest.fixture(scope="module")
+def errors(travel: ClosedLoop) -> dict[str, np.ndarray]:
+    """RMS estimation errors of each observer over the travel (one pass each, shared by the tests)."""
+    ekf = ExtendedObserverParams(process_noise=[0.01, 0.01])
+    observers = {
+        "luenberger": RIG.build_observer(POLES, PERIOD_S),
+        "scheduled": ScheduledObserver.for_rig(RIG, POLES, PERIOD_S, ScheduledObserverParams()),
+        "extended": ExtendedObserver.for_rig(RIG, SENSORS, PERIOD_S, ekf),
+        "extended, no mid-count": ExtendedObserver.for_rig(
+            RIG, SENSORS, PERIOD_S, ekf.model_copy(update={"mid_count": False})
+        ),
+    }
+    return {k: _rms_errors(_estimates(o, travel), travel) for k, o in observers.items()}
+
+
+@pytest.mark.slow
+def test_extended_observer_follows_the_plant_along_the_beam_better_than_luenberger(
+    errors: dict[str, np.ndarray],
+) -> None:
+    """The EKF on (3.3) against the Luenberger observer linearised at r = 0 and the one rescheduled on r.
+
+    Measured (θ mrad, r mm, θ̇ mrad/s, ṙ mm/s): Luenberger 1.05, 0.110, 2.7, 0.65; scheduled the same to 1 %;
+    extended 0.51, 0.011, 3.5, 0.50. A floored count reads low by half a count on average: 0.77 mrad on
+    the beam's 1.53 mrad count, which the Luenberger observers keep; the EKF measures from the middle of
+    the count.
+    """
+    lue, sch, ekf = errors["luenberger"], errors["scheduled"], errors["extended"]
+    count_rad = 2.0 * math.pi / SENSORS.beam_counts_per_rev
+    assert lue[0] > count_rad / 2.0  # the floor's bias and more
+    assert sch[0] == pytest.approx(lue[0], rel=0.05) and sch[1] == pytest.approx(lue[1], rel=0.05)
+    assert ekf[0] < 0.6 * lue[0]  # the beam angle
+    assert ekf[1] < 0.2 * lue[1]  # the ball's position
+    assert ekf[3] < 0.9 * lue[3]  # the ball's speed
+    assert ekf[2] < 1.5 * lue[2]  # the beam's rate: a little noisier (the stated noise trusts the model)
+
+
+@pytest.mark.slow
+def test_the_extended_observers_gain_in_estimation_is_the_mid_count(errors: dict[str, np.ndarray]) -> None:
+    """Without measuring from the middle of the count the EKF estimates θ and r no better than the
+    Luenberger observer: on an exact model with the ball moving slowly, the estimate's gain is the
+    measurement model, not the nonlinear prediction (the closed loop's numbers: docs/rigs.md)."""
+    lue, bare = errors["luenberger"], errors["extended, no mid-count"]
+    assert bare[0] == pytest.approx(lue[0], rel=0.05)
+    assert bare[1] == pytest.approx(lue[1], rel=0.2)
+
+
+@pytest.mark.slow
+def test_extended_observer_covariance_stays_symmetric_positive_definite(travel: ClosedLoop) -> None:
+    obs = ExtendedObserver.for_rig(RIG, SENSORS, PERIOD_S, ExtendedObserverParams(process_noise=[0.01, 0.01]))
+    _estimates(obs, travel)
+    cov = obs.covariance
+    np.testing.assert_array_equal(cov, cov.T)
+    assert np.linalg.eigvalsh(cov).min() > 0
+    # the sensed coordinates end known to within their counts' spread (Δ²/12), from many counts
+    assert cov[1, 1] < (1.0 / SENSORS.ball_counts_per_m) ** 2 / 12.0
+
+
+def test_observer_kind_is_chosen_in_the_config_and_bad_settings_name_the_key() -> None:
+    from labd.assembly import build_pipeline
+    from labd.config import config_dir
+
+    path = config_dir() / "ball-beam.toml"
+    assert isinstance(build_pipeline(load_config(path)).observer, ExtendedObserver)  # the shipped one
+    for kind, cls in (("scheduled", ScheduledObserver), ("luenberger", LinearObserver)):
+        pipe = build_pipeline(load_config(path, overrides=[f'observer.kind="{kind}"']))
+        assert type(pipe.observer) is cls
+    with pytest.raises(ConfigError, match=r"observer\.kind"):
+        load_config(path, overrides=['observer.kind="kalman"'])
+    noise = r"observer\.extended\.process_noise: has 3 values; rig ball-beam needs 2"
+    with pytest.raises(ConfigError, match=noise):
+        build_pipeline(load_config(path, overrides=["observer.extended.process_noise=[1.0, 1.0, 1.0]"]))
+    scheduled = 'observer.kind="scheduled"'
+    with pytest.raises(ConfigError, match=r"scheduled\.grid \[0\.2, 0\.1\] must hold .* increasing"):
+        build_pipeline(load_config(path, overrides=[scheduled, "observer.scheduled.grid=[0.2, 0.1]"]))
+    with pytest.raises(ConfigError, match=r"no axis 'x'"):
+        build_pipeline(load_config(path, overrides=[scheduled, 'observer.scheduled.axis="x"']))
