@@ -43,13 +43,24 @@ def test_ball_and_beam_reproduces_table_3_4_from_its_own_log(tmp_path: Path) -> 
     assert rerun(open_log(tmp_path / "ball.mcap")).exact
 
 
+@pytest.mark.slow
 def test_ball_and_beam_with_its_sensors_and_the_observer(tmp_path: Path) -> None:
-    """The encoder and the 12-bit analog channel through the Luenberger observer, 20 s."""
-    ticks = _run(tmp_path, BALL, "ball-sensors", "sim.exact_states=false", duration_s=20.0)
+    """The encoder and the 12-bit analog channel through the shipped observer (the EKF, docs/rigs.md), 8 s;
+    the log reruns bit-exactly through it, and its plots are the rig's."""
+    from logs.plots import write_run_plots
+
+    ticks = _run(tmp_path, BALL, "ball-sensors", "sim.exact_states=false", duration_s=8.0)
     err = ticks["r_m"] - ticks["r_d_m"]
-    assert float(np.sqrt(np.mean(err**2))) < 5e-3  # 2.7 mm measured: one ADC count is 0.24 mm
+    assert float(np.sqrt(np.mean(err**2))) < 1e-3  # 0.24 mm over 60 s; the Luenberger observer 2.3 mm
     assert np.all(ticks["ball_counts"] >= 0) and np.all(ticks["ball_counts"] <= 4095)
     assert np.any(ticks["r_hat_m"] != ticks["r_m"])  # the observer, not the exact state
+    log = open_log(tmp_path / "ball-sensors.mcap")
+    assert rerun(log).exact
+    names = sorted(p.name for p in write_run_plots(log, tmp_path / "plots"))
+    assert names == ["ball.png", "beam.png", "lateness.png", "sliding.png", "torque_nm.png"]
+    # the Lemma 2.1 bound the sliding plot draws holds once the start's transient has passed
+    late = ticks["t_ns"] > 1e9
+    assert np.all(ticks["s_norm"][late] <= ticks["bound_b"][late])
 
 
 def test_a_ball_path_off_the_beam_is_refused_naming_the_limit() -> None:
