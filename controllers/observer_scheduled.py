@@ -11,7 +11,8 @@ s_k) and u₀, the input that holds the actuated rows there (b u₀ = G(q₀) ov
     x̂⁻ = x₀ + A_d (x̂ − x₀) + B_d (u − u₀) + d,    x̂ = x̂⁻ + L_k (y − C x̂⁻),
 
 one affine map x̂ ← W_k [x̂; u; y; 1] per point. Between s_k and s_{k+1} the maps are blended linearly in
-the previous estimate of the scheduled axis (clamped to the grid's ends).
+the previous estimate of the scheduled axis (clamped to the grid's ends). With ``mid_count`` it measures
+from the middle of each count, as the extended observer does (controllers/observer_extended.py).
 """
 
 from __future__ import annotations
@@ -35,7 +36,13 @@ class ScheduledObserver:
     """State estimate (q̂, q̂̇) of a rig from its measured coordinates, the gain scheduled on one axis."""
 
     def __init__(
-        self, rig: Any, axis: str, grid: Sequence[float], poles: Sequence[float], period_s: float
+        self,
+        rig: Any,
+        axis: str,
+        grid: Sequence[float],
+        poles: Sequence[float],
+        period_s: float,
+        count_steps: Sequence[float] | None = None,  # one count per sensor: measure from its middle
     ) -> None:
         n, m = rig.n, rig.m
         self.axis = rig.axis_index(axis)
@@ -75,12 +82,17 @@ class ScheduledObserver:
         self.maps: list[FloatArray] = maps
         self.gains: list[FloatArray] = [w[:, 2 * n + m : -1] for w in maps]
         self._n2 = 2 * n
+        steps = count_steps if count_steps is not None else [0.0] * self.c.shape[0]
+        self.half_count = [0.5 * float(v) for v in steps]
         self.reset()
 
     @classmethod
-    def for_rig(cls, rig: Any, poles: Sequence[float], period_s: float, settings: Any) -> ScheduledObserver:
+    def for_rig(
+        cls, rig: Any, poles: Sequence[float], period_s: float, settings: Any, sensors: Any = None
+    ) -> ScheduledObserver:
         """From ``[observer.scheduled]``: the axis (default the first unactuated one) and its grid (default
-        :data:`DEFAULT_POINTS` across ± the axis's position limit)."""
+        :data:`DEFAULT_POINTS` across ± the axis's position limit); with ``mid_count`` a count of each
+        sensor from its scale (``rig.sensor_scales(sensors)``)."""
         axis = settings.axis or next(a.name for a in rig.axes if not a.actuated)
         rig.axis_index(axis)  # an axis the rig does not have is refused naming its axes
         grid = settings.grid
@@ -91,7 +103,10 @@ class ScheduledObserver:
                     f"observer.scheduled.grid: rig {rig.name} has no position limit on {axis}: set the grid"
                 )
             grid = np.linspace(-limit.position, limit.position, DEFAULT_POINTS).tolist()
-        return cls(rig, axis, grid, poles, period_s)
+        steps = None
+        if settings.mid_count:
+            steps = [1.0 / s.counts_per_unit for s in rig.sensor_scales(sensors)]
+        return cls(rig, axis, grid, poles, period_s, steps)
 
     def reset(self) -> None:
         self.estimate = [0.0] * self._n2
@@ -115,10 +130,11 @@ class ScheduledObserver:
 
     def step(self, measured: Sequence[float], model_input: Sequence[float]) -> list[float]:
         """One tick: predict with the previous tick's model input, correct with this tick's measurement."""
+        measured = [float(y) + h for y, h in zip(measured, self.half_count, strict=True)]
         if not self._started:  # measured coordinates where sensed, the rest at rest
             est = [0.0] * self._n2
             for row, y in zip(self.c, measured, strict=True):
-                est[int(np.argmax(row))] = float(y)
+                est[int(np.argmax(row))] = y
             self.estimate = est
             self._started = True
             return est

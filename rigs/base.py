@@ -391,7 +391,7 @@ class RigModel(ABC):
         if settings.kind == "scheduled":
             from controllers.observer_scheduled import ScheduledObserver
 
-            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled)
+            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled, sensors)
         if settings.kind == "extended":
             from controllers.observer_extended import ExtendedObserver
 

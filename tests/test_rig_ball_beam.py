@@ -7,6 +7,7 @@ states (tests/rig_closed_loop.py), Table 3.3's constants, r(0) = 0.1 m, everythi
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -230,3 +231,37 @@ def test_a_path_off_the_beam_or_beyond_the_motor_is_refused() -> None:
 def test_sensor_counts_to_positions() -> None:
     s = BallBeamSensors()
     np.testing.assert_allclose(s.positions(1024, 2048 + 410), [math.pi / 2, 410 / 4096])
+
+
+def test_a_path_that_needs_the_beam_tilted_beyond_its_limit_is_refused() -> None:
+    """The closed form of the tilt (3.4) needs is the r row of (3.3) sampled along the path."""
+    traj = BallCosineTrajectory(0.1, 4.0)
+    t = np.linspace(0.0, 2.0 * math.pi / 4.0, 20001)
+    samples = np.array([traj.sample(float(x)) for x in t])
+    need = np.abs(1.4 * samples[:, 2] + PLANT.rolling_damping_ns_per_m / PLANT.ball_mass_kg * samples[:, 1])
+    sin_theta = float(need.max()) / PLANT.gravity_mps2  # 0.228: inside the 0.35 rad limit
+    validate_ball_trajectory(traj, PLANT)
+    tight = BallBeamPlant(max_beam_angle_rad=0.95 * math.asin(sin_theta))
+    with pytest.raises(TrajectoryError, match=r"rad to move the ball, beyond max_beam_angle_rad") as err:
+        validate_ball_trajectory(traj, tight)
+    assert float(err.value.args[0].split("tilted ")[1].split(" rad")[0]) == pytest.approx(
+        math.asin(sin_theta), rel=1e-4
+    )
+
+
+def test_the_cli_refuses_a_ball_path_beyond_the_motor_before_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from labd.cli import main
+    from labd.config import config_dir
+
+    out = tmp_path / "x.mcap"
+    argv = ["run", "trajectory", "--config", str(config_dir() / "ball-beam.toml"), "--fast"]
+    rc = main([*argv, "--set", "rig.plant.max_torque_nm=2.0", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
+    assert "needs at least 4.415 N·m to hold the ball at 0.3 m, above the motor limit 2 N·m" in err
+    rc = main([*argv, "--set", "trajectory.offset_m=0.35", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "|r_d| = 0.55 m, beyond the beam's half length 0.5 m" in err
+    assert not out.exists()  # refused before anything ran

@@ -132,6 +132,7 @@ class ScheduledObserverParams(Section):
     grid: list[ScheduleEntry] | None = q(
         None, "axis units: increasing design points (default: 9 across the axis's position limit)"
     )
+    mid_count: bool = q(False, "bool: measure from the middle of the count (a reading is its last edge)")
 
 
 class ExtendedObserverParams(Section):

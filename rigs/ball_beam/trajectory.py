@@ -38,7 +38,9 @@ def validate_ball_trajectory(traj: BallCosineTrajectory, plant: BallBeamPlant) -
     """Refuse a ball path that leaves the beam, or whose ball the motor cannot hold (TrajectoryError).
 
     Holding the ball at r against gravity needs at least m g |r| of beam torque (the r row of (3.3) at
-    rest, carried by the θ row); beyond max_torque_nm the beam cannot be held level enough.
+    rest, carried by the θ row); beyond max_torque_nm the beam cannot be held level enough. Moving it
+    along (3.4) needs the beam tilted: the r row with the beam's rates small, 7/5 m r̈ + C_d ṙ = −m g sin θ,
+    and for the cosine 7/5 a₁ω² cos ωt + (C_d/m) a₁ω sin ωt peaks at a₁ω √((7/5 ω)² + (C_d/m)²).
     """
     pk = traj.peaks()
     problems = []
@@ -52,6 +54,15 @@ def validate_ball_trajectory(traj: BallCosineTrajectory, plant: BallBeamPlant) -
         problems.append(
             f"needs at least {hold:.4g} N·m to hold the ball at {pk.position_m:.4g} m, above the motor "
             f"limit {plant.max_torque_nm:g} N·m"
+        )
+    a, w = abs(traj.amplitude_m), abs(traj.omega_radps)
+    damping = plant.rolling_damping_ns_per_m / plant.ball_mass_kg
+    tilt = a * w * math.hypot(1.4 * w, damping) / plant.gravity_mps2  # sin θ the path needs at its peak
+    if tilt >= math.sin(plant.max_beam_angle_rad):
+        need = "more than a vertical beam" if tilt >= 1.0 else f"{math.asin(tilt):.4g} rad"
+        problems.append(
+            f"needs the beam tilted {need} to move the ball, beyond max_beam_angle_rad "
+            f"{plant.max_beam_angle_rad:g} rad"
         )
     if problems:
         raise TrajectoryError(f"trajectory {traj.description} " + "; ".join(problems))
