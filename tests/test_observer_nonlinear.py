@@ -100,7 +100,9 @@ def errors(travel: ClosedLoop) -> dict[str, np.ndarray]:
             RIG, SENSORS, PERIOD_S, ekf.model_copy(update={"mid_count": False})
         ),
     }
-    return {k: _rms_errors(_estimates(o, travel), travel) for k, o in observers.items()}
+    out = {k: _rms_errors(_estimates(o, travel), travel) for k, o in observers.items()}
+    out["extended covariance"] = observers["extended"].covariance  # type: ignore[attr-defined]
+    return out
 
 
 @pytest.mark.slow
@@ -135,10 +137,8 @@ def test_the_extended_observers_gain_in_estimation_is_the_mid_count(errors: dict
 
 
 @pytest.mark.slow
-def test_extended_observer_covariance_stays_symmetric_positive_definite(travel: ClosedLoop) -> None:
-    obs = ExtendedObserver.for_rig(RIG, SENSORS, PERIOD_S, ExtendedObserverParams(process_noise=[0.01, 0.01]))
-    _estimates(obs, travel)
-    cov = obs.covariance
+def test_extended_observer_covariance_stays_positive_definite(errors: dict[str, np.ndarray]) -> None:
+    cov = errors["extended covariance"]  # after the 8 s travel
     np.testing.assert_array_equal(cov, cov.T)
     assert np.linalg.eigvalsh(cov).min() > 0
     # the sensed coordinates end known to within their counts' spread (Δ²/12), from many counts

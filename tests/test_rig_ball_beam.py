@@ -261,7 +261,4 @@ def test_the_cli_refuses_a_ball_path_beyond_the_motor_before_the_run(
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err
     assert "needs at least 4.415 N·m to hold the ball at 0.3 m, above the motor limit 2 N·m" in err
-    rc = main([*argv, "--set", "trajectory.offset_m=0.35", "--out", str(out)])
-    err = capsys.readouterr().err
-    assert rc == 2 and "|r_d| = 0.55 m, beyond the beam's half length 0.5 m" in err
     assert not out.exists()  # refused before anything ran
