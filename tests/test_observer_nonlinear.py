@@ -91,7 +91,7 @@ def test_scheduled_observer_is_the_luenberger_observer_at_each_design_point() ->
 @pytest.fixture(scope="module")
 def errors(travel: ClosedLoop) -> dict[str, np.ndarray]:
     """RMS estimation errors of each observer over the travel (one pass each, shared by the tests)."""
-    ekf = ExtendedObserverParams(process_noise=[0.01, 0.01])
+    ekf = ExtendedObserverParams(process_noise=[1.0, 0.01])
     observers = {
         "luenberger": RIG.build_observer(POLES, PERIOD_S),
         "scheduled": ScheduledObserver.for_rig(RIG, POLES, PERIOD_S, ScheduledObserverParams()),
@@ -112,9 +112,9 @@ def test_extended_observer_follows_the_plant_along_the_beam_better_than_luenberg
     """The EKF on (3.3) against the Luenberger observer linearised at r = 0 and the one rescheduled on r.
 
     Measured (θ mrad, r mm, θ̇ mrad/s, ṙ mm/s): Luenberger 1.05, 0.110, 2.7, 0.65; scheduled the same to 1 %;
-    extended 0.51, 0.011, 3.5, 0.50. A floored count reads low by half a count on average: 0.77 mrad on
-    the beam's 1.53 mrad count, which the Luenberger observers keep; the EKF measures from the middle of
-    the count.
+    extended (configs/ball-beam.toml's noise) 0.49, 0.011, 10.6, 0.50. A floored count reads low by half
+    a count on average: 0.77 mrad on the beam's 1.53 mrad count, which the Luenberger observers keep; the
+    EKF measures from the middle of the count.
     """
     lue, sch, ekf = errors["luenberger"], errors["scheduled"], errors["extended"]
     count_rad = 2.0 * math.pi / SENSORS.beam_counts_per_rev
@@ -123,7 +123,9 @@ def test_extended_observer_follows_the_plant_along_the_beam_better_than_luenberg
     assert ekf[0] < 0.6 * lue[0]  # the beam angle
     assert ekf[1] < 0.2 * lue[1]  # the ball's position
     assert ekf[3] < 0.9 * lue[3]  # the ball's speed
-    assert ekf[2] < 1.5 * lue[2]  # the beam's rate: a little noisier (the stated noise trusts the model)
+    # the beam's rate is noisier (10.6 against 2.7 mrad/s): the process noise on θ, 1 rad/s² per √Hz, is
+    # what keeps the run alive with the ball's mass 20 % off in the model (docs/rigs.md)
+    assert ekf[2] < 0.02
 
 
 @pytest.mark.slow

@@ -51,7 +51,7 @@ def test_ball_and_beam_with_its_sensors_and_the_observer(tmp_path: Path) -> None
 
     ticks = _run(tmp_path, BALL, "ball-sensors", "sim.exact_states=false", duration_s=8.0)
     err = ticks["r_m"] - ticks["r_d_m"]
-    assert float(np.sqrt(np.mean(err**2))) < 1e-3  # 0.24 mm over 60 s; the Luenberger observer 2.5 mm
+    assert float(np.sqrt(np.mean(err**2))) < 1e-3  # 0.49 mm over 60 s; the Luenberger observer 2.5 mm
     assert np.all(ticks["ball_counts"] >= 0) and np.all(ticks["ball_counts"] <= 4095)
     assert np.any(ticks["r_hat_m"] != ticks["r_m"])  # the observer, not the exact state
     log = open_log(tmp_path / "ball-sensors.mcap")
