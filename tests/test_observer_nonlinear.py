@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from rig_closed_loop import ClosedLoop, run
 
+from controllers.config import ExtendedObserverParams, ScheduledObserverParams
 from controllers.observer import LinearObserver
 from controllers.observer_extended import ExtendedObserver
 from controllers.observer_scheduled import ScheduledObserver
 from labd.config import load_config
-from labd.config.control import ExtendedObserverParams, ScheduledObserverParams
 from labd.errors import ConfigError
 from rigs.ball_beam import BallBeamRig, BallBeamSensors, BallCosineTrajectory
 
