@@ -88,11 +88,8 @@ def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
 
 
 def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
-    """The configured observer: the rig's Luenberger observer, or the disturbance-estimating one."""
-    obs = config.observer
-    if obs.kind == "disturbance-kalman":
-        return rig.build_disturbance_observer(obs.kalman, sensors_section(config), period_s)
-    return rig.build_observer(obs.poles, period_s)
+    """The configured observer (``observer.kind``: RigModel.build_observer_kind)."""
+    return rig.build_observer_kind(config.observer, sensors_section(config), period_s)
 
 
 def build_pipeline(

@@ -424,6 +424,22 @@ class RigModel(ABC):
             state_names=[*names, *disturbance_estimate_fields(self)],
         )
 
+    def build_observer_kind(self, settings: Any, sensors: Section, period_s: float) -> Any:
+        """The observer ``[observer] kind`` names: ``luenberger`` (:meth:`build_observer`),
+        ``disturbance-kalman`` (:meth:`build_disturbance_observer`), ``scheduled`` (its gain rescheduled
+        on one axis) or ``extended`` (an EKF on the nonlinear model)."""
+        if settings.kind == "scheduled":
+            from controllers.observer_scheduled import ScheduledObserver
+
+            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled, sensors)
+        if settings.kind == "extended":
+            from controllers.observer_extended import ExtendedObserver
+
+            return ExtendedObserver.for_rig(self, sensors, period_s, settings.extended)
+        if settings.kind == "disturbance-kalman":
+            return self.build_disturbance_observer(settings.kalman, sensors, period_s)
+        return self.build_observer(settings.poles, period_s)
+
     def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
         """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
 
