@@ -1,6 +1,11 @@
 """This code against a previous revision, side by side in one run: the loop's fast mode, the pipeline's
 per-tick time and the 5 kHz real-time figures.
 
+Like for like, this tree runs the lab cart with the law and observer the previous revision ran (the
+thesis's constants, the Luenberger observer: ``SAME_WORK``); the shipped default (tuned constants,
+integral action, the disturbance-estimating observer, docs/tuning.md) does more work per tick and is
+measured beside it, as a third column.
+
 The previous revision (``LABD_BENCH_BASELINE``, default c36f5ce: the last cart-only labd) is exported
 with ``git archive`` into a scratch directory and imported from there (``PYTHONPATH`` comes before the
 editable install), with the same interpreter and libraries. Old and new alternate, best of
@@ -20,6 +25,8 @@ from bench.common import Row
 
 BASELINE = os.environ.get("LABD_BENCH_BASELINE", "c36f5ce")
 REPO = Path(__file__).resolve().parents[1]
+#: this tree's settings that do the previous revision's work per tick (the lab cart before issue 12)
+SAME_WORK = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 # one measurement in a fresh interpreter; prints one JSON object. It runs against either revision.
 _PROBE = r"""
@@ -28,7 +35,9 @@ from pathlib import Path
 import numpy as np
 from labd.config import load_config
 what, out_dir = sys.argv[1], Path(sys.argv[2])
-cfg = load_config(str(Path(sys.argv[3]) / "configs" / "lab-cart.toml"))
+overrides = json.loads(sys.argv[4])
+path = str(Path(sys.argv[3]) / "configs" / "lab-cart.toml")
+cfg = load_config(path, overrides=overrides) if overrides else load_config(path)
 try:
     from labd.loopproc import run_in_process, LoopProcess
 except ImportError:  # the previous revision's name for the loop's process
@@ -75,10 +84,10 @@ def _export(rev: str, into: Path) -> bool:
     return True
 
 
-def _probe(what: str, tree: Path, scratch: Path) -> dict[str, float]:
+def _probe(what: str, tree: Path, scratch: Path, overrides: list[str]) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run(
-        [sys.executable, "-c", _PROBE, what, str(scratch), str(tree)],
+        [sys.executable, "-c", _PROBE, what, str(scratch), str(tree), json.dumps(overrides)],
         capture_output=True,
         text=True,
         env=env,
@@ -106,28 +115,32 @@ def run() -> list[Row]:
             ("pipeline", "p50_us", "pipeline per tick, median (µs)", min, "within 10 %"),
             ("rt5k", "work_p99_us", "5 kHz real time: work per tick p99 (µs)", min, "within 10 %"),
         ):
-            got: dict[str, list[float]] = {"old": [], "new": []}
-            late: dict[str, list[float]] = {"old": [], "new": []}
+            sides: list[tuple[str, Path, list[str]]] = [
+                ("old", old, []), ("new", REPO, SAME_WORK), ("shipped", REPO, [])
+            ]
+            got: dict[str, list[float]] = {side: [] for side, _, _ in sides}
+            late: dict[str, list[float]] = {side: [] for side, _, _ in sides}
             for _ in range(repeats):
-                for side, tree in (("old", old), ("new", REPO)):
+                for side, tree, overrides in sides:
                     scratch = Path(tmp) / f"{what}-{side}"
                     scratch.mkdir(exist_ok=True)
-                    r = _probe(what, tree, scratch)
+                    r = _probe(what, tree, scratch, overrides)
                     got[side].append(r[key])
                     if "late_ticks" in r:
                         late[side].append(100.0 * r["late_ticks"] / max(1.0, r["ticks"]))
-            o, n = better(got["old"]), better(got["new"])
+            o, n, shipped = better(got["old"]), better(got["new"]), better(got["shipped"])
             change = 100.0 * (n - o) / o
-            note = f"best of {repeats} each, alternating"
+            note = f"best of {repeats} each, alternating; shipped default {shipped:.2f}"
             if late["new"]:
                 note += f"; late ticks {min(late['old']):.2f} % → {min(late['new']):.2f} %"
+                note += f" (shipped {min(late['shipped']):.2f} %)"
             rows.append(
                 Row(
                     area,
                     label,
                     f"{o:.2f} → {n:.2f} ({change:+.1f} %)",
                     target,
-                    f"{BASELINE} → this tree; {note}",
+                    f"{BASELINE} → this tree, same work; {note}",
                 )
             )
         return rows
