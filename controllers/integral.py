@@ -12,6 +12,7 @@ is measured against it) and gets z_I in the control block's extra fields.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +46,17 @@ class IntegralAction(Controller):
         if len(self.slots) != len(self.specified):
             raise ValueError(f"integral action needs one record slot per specified axis, got {self.slots}")
         self.reset()
+
+    @classmethod
+    def from_dla(
+        cls, law: Controller, dla: Any, *, layout: ControlLayout, specified: Sequence[int],
+        saturation: float, slots: Sequence[int],
+    ) -> IntegralAction:
+        """From the ``[controller.dla]`` block's ``integral_gain_per_s`` and ``integral_clamp_m``."""
+        return cls(
+            law, layout=layout, specified=specified, gain_per_s=dla.integral_gain_per_s,
+            clamp=dla.integral_clamp_m, saturation=saturation, slots=slots,
+        )  # fmt: skip
 
     def reset(self) -> None:
         self.law.reset()

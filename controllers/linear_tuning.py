@@ -72,14 +72,8 @@ def _controller(rig: Any, dla: DlaParams, period_s: float) -> tuple[Any, Any, in
     n_spec = len(rig.specified_indices)
     if dla.integral_gain_per_s > 0:
         layout = ControlLayout(rig.n, rig.m, n_spec)
-        law = IntegralAction(
-            law,
-            layout=layout,
-            specified=rig.specified_indices,
-            gain_per_s=dla.integral_gain_per_s,
-            clamp=dla.integral_clamp_m,
-            saturation=math.inf,
-            slots=layout.extra,
+        law = IntegralAction.from_dla(
+            law, dla, layout=layout, specified=rig.specified_indices, saturation=math.inf, slots=layout.extra
         )
         return law, inner, n_spec
     return law, inner, 0

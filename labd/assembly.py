@@ -113,12 +113,11 @@ def build_pipeline(
     law = rig.build_law(kind, config.controller, period_s, trajectory)
     dla = config.controller.dla
     if kind == "dla" and dla.integral_gain_per_s > 0:
-        law = IntegralAction(
+        law = IntegralAction.from_dla(
             law,
+            dla,
             layout=layout,
             specified=rig.specified_indices,
-            gain_per_s=dla.integral_gain_per_s,
-            clamp=dla.integral_clamp_m,
             saturation=config.safety.max_volts,
             slots=layout.extra[own + len(extra) :],
         )

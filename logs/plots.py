@@ -48,6 +48,18 @@ def _pyplot() -> Any:
     return plt
 
 
+def _save(plt: Any, fig: Any, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` and close it; a disk error is a LogError naming the file."""
+    fig.tight_layout()
+    try:
+        fig.savefig(path, dpi=_DPI)
+    except OSError as err:
+        raise LogError(f"cannot write {path}: {err.strerror or err}") from err
+    finally:
+        plt.close(fig)
+    return path
+
+
 def _title(log: RunLog, what: str) -> str:
     md = log.run_metadata
     bits = [md.get("run_id", log.path.stem)]
@@ -79,15 +91,7 @@ def write_run_plots(
     paths: list[Path] = []
 
     def save(fig: Any, name: str) -> None:
-        p = out / name
-        fig.tight_layout()
-        try:
-            fig.savefig(p, dpi=_DPI)
-        except OSError as err:
-            raise LogError(f"cannot write {p}: {err.strerror or err}") from err
-        finally:
-            plt.close(fig)
-        paths.append(p)
+        paths.append(_save(plt, fig, out / name))
 
     schema = run.schema
     tracked = _tracked_axes(run, schema)
@@ -274,15 +278,7 @@ def write_compare_plots(
     paths: list[Path] = []
 
     def save(fig: Any, name: str) -> None:
-        p = out / name
-        fig.tight_layout()
-        try:
-            fig.savefig(p, dpi=_DPI)
-        except OSError as err:
-            raise LogError(f"cannot write {p}: {err.strerror or err}") from err
-        finally:
-            plt.close(fig)
-        paths.append(p)
+        paths.append(_save(plt, fig, out / name))
 
     schema = runs[0].schema
     n = len(schema.axes)
