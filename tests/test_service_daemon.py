@@ -151,7 +151,9 @@ def test_watchdog_pauses_while_the_loop_process_is_dead(daemon: Daemon) -> None:
     assert not [t for t in pings if died < t < back], (died, back, pings)
     assert back - died > WATCHDOG_USEC / 2e6  # at least one ping interval went without a ping …
     assert len([t for t in pings if t > back]) >= 2  # … and sees them again once the loop is back
-    assert t_back >= back
+    # the announcement is stamped when this test reads it, which may be just after it saw the rig ready:
+    # it must have been sent by then, so it arrives within the poll that follows
+    assert back - t_back < 0.6, (t_back, back)
 
 
 def test_sigterm_mid_run_ends_at_zero_volts_with_a_readable_log_and_exit_0(daemon: Daemon) -> None:
