@@ -45,12 +45,11 @@ def sensors_section(config: LabConfig) -> Any:
     return getattr(config.rig, rig_class(config.rig.model).sensors_key)
 
 
-def control_extras(config: LabConfig) -> tuple[str, ...]:
+def control_extras(rig: RigModel, config: LabConfig) -> tuple[str, ...]:
     """The fields the configured law adds to the control block: z_I per specified axis when the DLA's
     integral action is on (whatever law a run picks, so a config has one layout)."""
     if not config.controller.dla.integral_gain_per_s > 0:
         return ()
-    rig = rig_class(config.rig.model)
     axes = {a.name: a for a in rig.axes}
     return integral_fields([(name, axes[name].unit) for name in rig.specified])
 
@@ -58,7 +57,7 @@ def control_extras(config: LabConfig) -> tuple[str, ...]:
 def extra_fields(rig: RigModel, config: LabConfig) -> tuple[str, ...]:
     """The control block's configured extra fields, after the rig's own (``rig.extra_fields``): the
     observer's (d̂ per input), then the law's (z_I)."""
-    return (*observer_fields(rig, config.observer.kind), *control_extras(config))
+    return (*observer_fields(rig, config.observer.kind), *control_extras(rig, config))
 
 
 def sim_fields_for(config: LabConfig, rig: RigModel) -> tuple[str, ...]:

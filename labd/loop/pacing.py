@@ -102,8 +102,6 @@ def untune_process(tuning: ProcessTuning | None = None) -> None:
     if tuning is not None and tuning.saved_cpus is not None:
         with suppress(OSError, AttributeError):
             os.sched_setaffinity(0, tuning.saved_cpus)
-    try:
+    with suppress(OSError, AttributeError):
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
