@@ -26,7 +26,11 @@ from bench.common import Row
 BASELINE = os.environ.get("LABD_BENCH_BASELINE", "c36f5ce")
 REPO = Path(__file__).resolve().parents[1]
 #: this tree's settings that do the previous revision's work per tick (the lab cart before issue 12)
-SAME_WORK = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
+SAME_WORK = [
+    "controller.dla.constants=thesis",
+    "observer.kind=luenberger",
+    "antistiction.standstill_knee_v=0.0",
+]
 
 # one measurement in a fresh interpreter; prints one JSON object. It runs against either revision.
 _PROBE = r"""

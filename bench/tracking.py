@@ -4,9 +4,9 @@ Every row is the lab-cart config, friction on, observer in the loop, 400 Hz, 60 
 x_d = 0.2(1 − cos 0.25t), run in the fast (simulated-clock) mode over ``LABD_BENCH_OFFSETS`` (default 7)
 encoder grid offsets, two processes at a time. Rows: the DLA with the thesis's constants, LQR, the
 appendix's linear feedback, the tuned DLA without and with integral action (and the shipped default,
-which adds what else it selects), then the shipped default at rest (the limit cycle), with the
-simulator's friction ±20 % off the compensator's, and with ±20 % pendulum mass in the controller's
-model. Targets are issue 12's (docs/tuning.md).
+which adds what else it selects), then the shipped default at rest (the limit cycle, from a small
+offset and after a 0.1 m move), with the simulator's friction ±20 % off the compensator's, and with
+±20 % pendulum mass in the controller's model. Targets are issue 12's (docs/tuning.md).
 """
 
 from __future__ import annotations
@@ -34,6 +34,13 @@ REST = (
     "sim.initial.cart_position_m=0.005",
     "sim.initial.pendulum_angle_rad=0.01",
 )
+#: a 0.1 m smooth step in 2 s, then x_d stands still: the limit cycle and the offset a move leaves
+MOVE = (
+    "trajectory.kind=smooth_step",
+    "trajectory.start_m=0.0",
+    "trajectory.target_m=0.1",
+    "trajectory.move_s=2.0",
+)
 SHIPPED = "DLA, tuned + integral + disturbance observer (shipped default)"
 FRICTION = ("coulomb_pos_n", "coulomb_neg_n", "static_pos_n", "static_neg_n")
 
@@ -50,6 +57,7 @@ class Outcome:
     peak_v: float
     failed: bool
     rest_half_pp_m: float  # half the peak-to-peak cart excursion over the run's second half
+    rest_offset_m: float  # the mean of x − x_d over the run's second half
 
 
 def one_run(overrides: Sequence[str], offset: tuple[float, float], duration_s: float) -> Outcome:
@@ -68,12 +76,15 @@ def one_run(overrides: Sequence[str], offset: tuple[float, float], duration_s: f
     try:
         cfg = load_config(None, items)
     except ConfigError:  # refused (e.g. an unstable linearised loop): a failure of that row
-        return Outcome(math.nan, math.nan, True, math.nan)
+        return Outcome(math.nan, math.nan, True, math.nan, math.nan)
     res = simulate(cfg, duration_s=duration_s)
-    x = res.x_m[len(res.x_m) // 2 :]
+    half = len(res.x_m) // 2
+    x = res.x_m[half:]
     half_pp = float(0.5 * (np.max(x) - np.min(x))) if len(x) else math.nan
+    mean_error = float(np.mean(res.tracking_error_m[half:])) if len(x) else math.nan
     rms = res.summary["rms_error_m"]
-    return Outcome(rms, res.summary["max_abs_volts"], res.diverged or not math.isfinite(rms), half_pp)
+    failed = res.diverged or not math.isfinite(rms)
+    return Outcome(rms, res.summary["max_abs_volts"], failed, half_pp, mean_error)
 
 
 def run_many(
@@ -136,6 +147,7 @@ def run() -> list[Row]:
     jobs = [
         *laws(),
         ("rest", list(REST)),
+        ("move", list(MOVE)),
         ("friction -20 %", friction_scaled(0.8)),
         ("friction +20 %", friction_scaled(1.2)),
         ("mass -20 %", mass_scaled(0.8)),
@@ -165,6 +177,18 @@ def run() -> list[Row]:
             f"{max(o.rest_half_pp_m for o in rest) * 1e3:.2f} mm",
             "≤ 2 mm",
             f"shipped default, x_d = 0 from 5 mm and 10 mrad off, second half of {dur:g} s",
+        )
+    )
+    move = got["move"]
+    rows.append(
+        Row(
+            area,
+            "at rest after a 0.1 m move: limit cycle / offset, worst offset",
+            f"{max(o.rest_half_pp_m for o in move) * 1e3:.2f} mm / "
+            f"{max(abs(o.rest_offset_m) for o in move) * 1e3:.2f} mm"
+            f"{'' if not any(o.failed for o in move) else ', failed'}",
+            "≤ 2 mm / —",
+            f"shipped default, 2 s smooth step, half peak-to-peak and mean x − x_d, second half of {dur:g} s",
         )
     )
     for label in ("friction -20 %", "friction +20 %"):

@@ -68,6 +68,13 @@ class DlaParams(Section):
         gt=0,
         le=10,
     )
+    integral_rest_fraction: float = q(
+        1.0,
+        "z_I integrates at this fraction of k_I while the reference stands still (rate and acceleration"
+        " 0): slower at rest, it does not hunt on stiction and the encoders' counts (0…1; docs/tuning.md)",
+        ge=0,
+        le=1,
+    )
     constants: str = q(
         "",
         "a named set of these constants (`labd tune-linear`; 'thesis': Table 5.2) that replaces"
@@ -235,6 +242,13 @@ class AntistictionConfig(Section):
     stribeck_velocity_mps: float = q(0.01, "m/s", gt=0, le=10)
     deadband_mps: float = q(
         0.0005, "m/s: no feed-forward while |v̂| ≤ this (0.5 mm/s; 3 mm/s hunted twice as far)", ge=0, le=10
+    )
+    standstill_knee_v: float = q(
+        0.0,
+        "input units: within the dead band the feed-forward is the breakaway force in the direction of"
+        " the command, scaled by |command|/this up to all of it (0: none at standstill; docs/tuning.md)",
+        ge=0,
+        le=1e3,
     )
 
 

@@ -4,6 +4,9 @@ z_I integrates the specified axes' error q − q_d; the law is handed the refere
 clamped integral, q_d − k_I·z_I, and its rate q̇_d − k_I·ż_I, so a constant bias (friction left over
 by the compensator, the encoders' quantisation grid) is worked off instead of held as a steady error.
 Anti-windup: z_I stops while the last command saturated, and never leaves |k_I·z_I| ≤ the clamp.
+While an axis's reference stands still (rate and acceleration 0) z_I integrates at ``rest_fraction``
+of its rate: at full rate it hunts on stiction and the encoders' counts there (the resting limit
+cycle), held still it would keep what a move's lag put into it as a steady error (docs/tuning.md).
 
 The wrapped law sees nothing but a different reference; the record keeps the true q_d (tracking error
 is measured against it) and gets z_I in the control block's extra fields.
@@ -32,6 +35,7 @@ class IntegralAction(Controller):
         clamp: float,
         saturation: float,
         slots: Sequence[int],
+        rest_fraction: float = 1.0,
     ) -> None:
         if not gain_per_s > 0 or not clamp > 0:
             raise ValueError(f"integral action needs k_I > 0 and a clamp > 0, got {gain_per_s}, {clamp}")
@@ -42,6 +46,7 @@ class IntegralAction(Controller):
         self.k_i = float(gain_per_s)
         self.z_max = float(clamp) / self.k_i  # |z_I| bound: the clamp on the shift k_I·z_I
         self.saturation = float(saturation)
+        self.rest_fraction = float(rest_fraction)
         self.slots = tuple(slots)
         if len(self.slots) != len(self.specified):
             raise ValueError(f"integral action needs one record slot per specified axis, got {self.slots}")
@@ -50,12 +55,14 @@ class IntegralAction(Controller):
     @classmethod
     def from_dla(
         cls, law: Controller, dla: Any, *, layout: ControlLayout, specified: Sequence[int],
-        saturation: float, slots: Sequence[int],
+        saturation: float, slots: Sequence[int], rest_fraction: float | None = None,
     ) -> IntegralAction:
-        """From the ``[controller.dla]`` block's ``integral_gain_per_s`` and ``integral_clamp_m``."""
+        """From the ``[controller.dla]`` block's ``integral_gain_per_s``, ``integral_clamp_m`` and
+        ``integral_rest_fraction`` (``rest_fraction`` given: that instead)."""
+        at_rest = dla.integral_rest_fraction if rest_fraction is None else rest_fraction
         return cls(
             law, layout=layout, specified=specified, gain_per_s=dla.integral_gain_per_s,
-            clamp=dla.integral_clamp_m, saturation=saturation, slots=slots,
+            clamp=dla.integral_clamp_m, saturation=saturation, slots=slots, rest_fraction=at_rest,
         )  # fmt: skip
 
     def reset(self) -> None:
@@ -74,7 +81,7 @@ class IntegralAction(Controller):
         self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
     ) -> list[float]:
         pos, vel, acc = desired
-        k_i, z_max = self.k_i, self.z_max
+        k_i, z_max, at_rest = self.k_i, self.z_max, self.rest_fraction
         shifted_pos: list[float] = []
         shifted_vel: list[float] = []
         rates: list[float] = []
@@ -84,6 +91,8 @@ class IntegralAction(Controller):
             # anti-windup: no integration while saturated or where it would push z_I past the clamp
             pinned = (z >= z_max and err > 0.0) or (z <= -z_max and err < 0.0)
             rate = 0.0 if self.held or pinned else err
+            if at_rest != 1.0 and vel[j] == 0.0 and acc[j] == 0.0:  # the reference stands still
+                rate *= at_rest
             rates.append(rate)
             shifted_pos.append(pos[j] - k_i * z)
             shifted_vel.append(vel[j] - k_i * rate)

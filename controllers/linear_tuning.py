@@ -72,9 +72,11 @@ def _controller(rig: Any, dla: DlaParams, period_s: float) -> tuple[Any, Any, in
     n_spec = len(rig.specified_indices)
     if dla.integral_gain_per_s > 0:
         layout = ControlLayout(rig.n, rig.m, n_spec)
+        # the loop as it tracks: the reference is held still here, so its rest fraction is left out
         law = IntegralAction.from_dla(
-            law, dla, layout=layout, specified=rig.specified_indices, saturation=math.inf, slots=layout.extra
-        )
+            law, dla, layout=layout, specified=rig.specified_indices, saturation=math.inf,
+            slots=layout.extra, rest_fraction=1.0,
+        )  # fmt: skip
         return law, inner, n_spec
     return law, inner, 0
 

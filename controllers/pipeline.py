@@ -186,7 +186,10 @@ class ControlPipeline:
         prev_ff = self._prev_ff
         ff = self.feedforward
         if ff is not None:
-            v_ff = ff.volts(dq[0])  # the friction of the first actuated axis (the cart's drive)
+            # the friction of the first actuated axis (the cart's drive); at standstill it follows the
+            # command it adds to: the law's, less the clamped d̂ when that is subtracted
+            u0 = law[0] - self._clamped_disturbance(0) if self._compensate else law[0]
+            v_ff = ff.volts(dq[0], u0)
             prev_ff[0] = v_ff
             rec[self._ff_i[0]] = v_ff
         law_i, cmd_i = self._law_i, self._cmd_i
@@ -206,15 +209,18 @@ class ControlPipeline:
             out.append(cmd)
         return out
 
+    def _clamped_disturbance(self, j: int) -> float:
+        """d̂ of input j clamped to ± disturbance_limit (what is subtracted from the command)."""
+        d = self.record[self._dist_i[j]]
+        lim = self.disturbance_limit
+        return lim if d > lim else -lim if d < -lim else d
+
     def _compensated(self, law: Sequence[float], prev_ff: Sequence[float]) -> list[float]:
         """commands = law + anti-stiction − d̂, the estimate clamped to ± disturbance_limit."""
         rec = self.record
-        lim = self.disturbance_limit
         out: list[float] = []
         for j, v in enumerate(law):
-            d = rec[self._dist_i[j]]
-            d = lim if d > lim else -lim if d < -lim else d
-            cmd = v + prev_ff[j] - d
+            cmd = v + prev_ff[j] - self._clamped_disturbance(j)
             rec[self._law_i[j]] = v
             rec[self._cmd_i[j]] = cmd
             out.append(cmd)

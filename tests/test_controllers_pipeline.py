@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 from cart_schema import CONTROL_FIELDS, FIELD_INDEX
+from pinned import THESIS
 
 from controllers.dla_cart import CartDla
 from controllers.model import CartPendulumParams
@@ -15,9 +16,6 @@ from hw.sim import SimBackend
 from labd.assembly import build_pipeline
 from labd.config import backend_setup, load_config
 from labd.errors import ConfigError, ControllerFault, TrajectoryError
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:
@@ -125,6 +123,36 @@ def test_antistiction_feedforward_and_observer_input() -> None:
     off.observe((0, 0), (0.0,))
     off.control(0.0)
     assert off.record[FIELD_INDEX["volts_antistiction"]] == 0.0 and not off.antistiction
+
+
+def test_at_standstill_the_feedforward_ramps_to_breakaway_with_the_command() -> None:
+    """Within the dead band V_ff = F_s·clip(u / knee, −1, 1) / A4 of the command u it adds to (the law's
+    less the clamped d̂); knee 0 keeps the old 0 V; moving, the command does not matter."""
+    from controllers.antistiction import FrictionFeedForward
+
+    cfg = load_config()
+    a, a4 = cfg.antistiction, cfg.rig.plant.a4_n_per_v
+    knee = a.standstill_knee_v
+    assert knee > 0  # the shipped lab cart breaks away at standstill
+    ff = FrictionFeedForward(a, a4)
+    assert ff.volts(0.0, 0.5 * knee) == pytest.approx(0.5 * a.static_pos_n / a4, rel=1e-12)
+    assert ff.volts(0.0, -3.0 * knee) == pytest.approx(-a.static_neg_n / a4, rel=1e-12)
+    assert ff.volts(0.0, 0.0) == 0.0
+    assert ff.volts(0.02, -1.0) == ff.volts(0.02, 1.0) > 0.0
+    assert FrictionFeedForward(a.model_copy(update={"standstill_knee_v": 0.0}), a4).volts(0.0, 1.0) == 0.0
+    # in the pipeline the ramp follows law − d̂, the command it is added to: a cart 1 mm off at rest
+    from labd.assembly import schema_for
+
+    pipe = build_pipeline(cfg)
+    slot = schema_for(cfg).control_fields.index("disturbance_v")
+    pipe.observe((20, 0), (0.0,))
+    pipe.record[slot] = 0.02  # as if the observer had estimated 20 mV
+    (cmd,) = pipe.control(0.0)
+    rec = pipe.record
+    law, v_ff = rec[FIELD_INDEX["volts_law"]], rec[FIELD_INDEX["volts_antistiction"]]
+    assert rec[FIELD_INDEX["dx_hat_mps"]] == 0.0 and abs(law - 0.02) > 0.01
+    assert v_ff == pytest.approx(ff.volts(0.0, law - 0.02), rel=1e-12) and v_ff != 0.0
+    assert cmd == pytest.approx(law + v_ff - 0.02, rel=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -6,12 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pinned import THESIS
 
 from labd.config import load_config
 from labd.simulate import simulate
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 FAST_POLES = "observer.poles=[-30, -32, -34, -36]"  # what the robust variant needs (docs/thesis.md)
 THESIS_POLES = "observer.poles=[-10, -11, -12, -13]"  # Table 5.2

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from cart_schema import CONTROL_FIELDS
 from dla_appendix_code import appendix_dla
+from pinned import THESIS
 
 from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
 from controllers.dla import DlaLaw, cart_law_from_config
@@ -16,9 +17,6 @@ from controllers.model import CartPendulumModel, CartPendulumParams
 from labd.config import config_dir, load_config
 from labd.errors import ControllerFault
 from labd.simulate import simulate
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 LAB = load_config(overrides=THESIS)
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)

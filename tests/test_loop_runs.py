@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 from cart_schema import CART_SCHEMA
+from pinned import THESIS
 
 from hw.sim import SimBackend
 from labd.config import backend_setup, load_config
@@ -18,9 +19,6 @@ from labd.loopproc import run_in_process
 from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_run
 from labd.simulate import simulate
 from logs.reader import open_log
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 
 def test_fast_run_logs_every_tick_and_matches_the_study_simulation(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cart_schema import CONTROL_FIELDS
+from pinned import THESIS
 
 from controllers.disturbance_observer import DisturbanceKalmanObserver
 from labd.assembly import build_observer, build_pipeline, rig_model, schema_for
@@ -26,9 +27,6 @@ from labd.replay import rerun
 from labd.simulate import ClosedLoopResult, simulate
 from logs.plots import _disturbance_field
 from logs.reader import open_log
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 KALMAN = 'observer.kind="disturbance-kalman"'
 PUSH_N = 5.0  # a constant push on the cart from t = 1 s (N)

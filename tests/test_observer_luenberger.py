@@ -7,15 +7,13 @@ import math
 import control
 import numpy as np
 import pytest
+from pinned import THESIS
 
 from controllers.model import CartPendulumModel
 from controllers.observer import MEASUREMENT_MATRIX, LuenbergerObserver, discretize
 from labd.config import load_config
 from labd.errors import ConfigError
 from labd.simulate import simulate
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

@@ -93,9 +93,11 @@ def test_rerun_with_other_constants_shows_what_the_controller_would_have_command
     log = open_log(path)
     res = rerun(log, ["controller.dla.gamma=2.0"])
     assert not res.exact and res.first_mismatch_tick is not None
-    # the measurements are the logged ones: the observer half is unchanged, the law's half is not
-    for name in ("x_m", "theta_rad", "x_hat_m", "dx_hat_mps"):
+    # the measurements are the logged ones; the observer is driven by the logged volts less V_ff, which
+    # follows the law's command only at standstill (antistiction.standstill_knee_v): its estimates barely move
+    for name in ("x_m", "theta_rad"):
         assert res.field_max_abs_diff[name] == 0.0
+    assert res.field_max_abs_diff["x_hat_m"] < 1e-4 and res.field_max_abs_diff["dx_hat_mps"] < 1e-2
     change = res.volts_cmd_change(log.ticks())
     assert change["max_abs_v"] > 1e-3
     assert labd_main(["replay", str(path), "--set", "controller.dla.gamma=2.0"]) == 0

@@ -172,7 +172,8 @@ def test_the_cart_logs_its_push_and_compare_refuses_other_rigs(
     without a schedule a cart log has exactly the layout cart logs always had (the lab cart as it was
     before its tuned default: thesis constants, Luenberger observer, no integral state)."""
     push = 'sim.disturbances=[{axis="x", start_s=0.1, end_s=0.2, value=5.0}]'
-    thesis = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
+    from pinned import THESIS as thesis
+
     plain, pushed = tmp_path / "cart.mcap", tmp_path / "cart-push.mcap"
     for path, extra in ((plain, thesis), (pushed, [*thesis, push])):
         spec = RunSpec(realtime=False, out=path, duration_s=0.4)

@@ -9,6 +9,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import pytest
+from pinned import THESIS
 
 from labd.assembly import rig_model, schema_for
 from labd.config import backend_setup, config_dir, load_config
@@ -20,9 +21,6 @@ from logs.reader import open_log
 from rigs.base import Axis, AxisKind, Input, check_rig
 from rigs.cart import IdealCartRig, LabCartRig
 from rigs.registry import available_rigs, rig_class
-
-# Table 5.2, integral action off and the Luenberger observer: the lab-cart default these tests pin
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]
 
 DATA = Path(__file__).parent / "data"
 OLD_LAB_LOG = DATA / "lab-cart-c36f5ce.mcap"

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pinned import THESIS
 
 from controllers.config import DlaParams
 from controllers.dla_cart import CartDla
@@ -18,7 +19,6 @@ from labd.assembly import build_pipeline, rig_model, schema_for
 from labd.config import load_config
 from labd.errors import ConfigError
 
-THESIS = ["controller.dla.constants=thesis", "observer.kind=luenberger"]  # the lab cart before issue 12
 T = 1.0 / 400.0
 SHORT_SEARCH = {
     "iterations": 4, "population": 5, "seed": 2, "min_damping": 0.2, "lambda_range_per_s": [0.5, 3.0],
@@ -170,7 +170,7 @@ def test_integral_off_is_today_s_law_bit_for_bit() -> None:
             "controller.dla.constants=''", f"controller.dla.lambda={t.lambda_}",
             f"controller.dla.kdf={t.kdf}", f"controller.dla.gamma={t.gamma}",
             f"controller.dla.alpha1={t.alpha1}", "controller.dla.integral_gain_per_s=0.0",
-            "observer.kind=luenberger",
+            "observer.kind=luenberger", "antistiction.standstill_knee_v=0.0",
         ]
     )  # fmt: skip
     assert _run(pipe, 400) == _run(build_pipeline(written), 400)
@@ -179,7 +179,7 @@ def test_integral_off_is_today_s_law_bit_for_bit() -> None:
 def test_integral_action_shifts_the_reference_holds_while_saturated_and_clamps() -> None:
     from controllers.integral import IntegralAction
 
-    cfg = load_config()
+    cfg = load_config(overrides=["controller.dla.integral_rest_fraction=1.0"])
     pipe = build_pipeline(cfg)
     law = pipe.law
     assert isinstance(law, IntegralAction) and isinstance(law.law, CartDla)
@@ -200,6 +200,73 @@ def test_integral_action_shifts_the_reference_holds_while_saturated_and_clamps()
         law.held = False
         law.update([0.5, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.0]), T, rec)
     assert law.k_i * law.z[0] == pytest.approx(cfg.controller.dla.integral_clamp_m)
+
+
+def test_while_the_reference_stands_still_the_integral_runs_at_its_rest_fraction() -> None:
+    cfg = load_config()
+    frac = cfg.controller.dla.integral_rest_fraction
+    assert 0.0 < frac < 1.0  # the shipped lab cart integrates slower at rest
+    law = build_pipeline(cfg).law
+    rec = [0.0] * len(schema_for(cfg).control_fields)
+    for reference, rate in ((([0.0], [0.0], [0.0]), frac), (([0.0], [0.01], [0.0]), 1.0)):
+        law.reset()
+        for _ in range(10):  # a steady 1 mm error
+            law.update([0.001, 0.0], [0.0, 0.0], reference, T, rec)
+        assert law.z[0] == pytest.approx(10 * T * 0.001 * rate, rel=1e-12)
+    law.reset()  # accelerating from rest (the cosine's first tick) counts as moving
+    law.update([0.001, 0.0], [0.0, 0.0], ([0.0], [0.0], [0.1]), T, rec)
+    assert law.z[0] == pytest.approx(T * 0.001, rel=1e-12)
+    # the linearisation is of the loop as it tracks: the same with the rest fraction or without
+    rig = rig_model(cfg)
+    full = load_config(overrides=["controller.dla.integral_rest_fraction=1.0"])
+    a, b = (linearise(rig, c.controller.dla, T).poles_per_s for c in (cfg, full))
+    assert np.allclose(a, b, rtol=0, atol=1e-9)
+
+
+def _rest(items: list[str], offset: tuple[float, float], duration_s: float = 60.0) -> tuple[float, float]:
+    """(half peak-to-peak of x, mean of x − x_d) over the second half of a run at an encoder offset."""
+    from labd.simulate import simulate
+
+    grid = [
+        f"sim.encoders.cart_offset_counts={offset[0]!r}",
+        f"sim.encoders.pendulum_offset_counts={offset[1]!r}",
+    ]
+    res = simulate(load_config(overrides=[*items, *grid]), duration_s=duration_s)
+    assert not res.diverged, res.fault
+    half = len(res.x_m) // 2
+    x = res.x_m[half:]
+    return 0.5 * float(np.max(x) - np.min(x)), float(np.mean(res.tracking_error_m[half:]))
+
+
+# x_d = 0 from 5 mm and 10 mrad off, as bench.tracking's "rest" row; its worst offsets (k/7, 2k/7 mod 1)
+REST = [
+    "trajectory.amplitude_m=0.0",
+    "sim.initial.cart_position_m=0.005",
+    "sim.initial.pendulum_angle_rad=0.01",
+]
+HUNTING = ["controller.dla.integral_rest_fraction=1.0", "antistiction.standstill_knee_v=0.0"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", [3, 4])
+def test_the_shipped_default_rests_within_2_mm_where_integrating_at_full_rate_hunts(k: int) -> None:
+    """Issue 12: a resting limit cycle ≤ 2 mm half peak-to-peak (friction on, encoders quantising).
+    With the integral at full rate at rest and no breakaway at standstill the same cart hunts wider."""
+    offset = (k / 7, (2 * k % 7) / 7)
+    shipped, _ = _rest(REST, offset)
+    hunting, _ = _rest([*REST, *HUNTING], offset)
+    assert shipped <= 2.0e-3, shipped
+    assert hunting > 2.0e-3 and hunting > 1.2 * shipped, (hunting, shipped)
+
+
+@pytest.mark.slow
+def test_after_a_move_the_cart_rests_on_its_target() -> None:
+    """A 0.1 m step, then x_d stands still: the limit cycle stays ≤ 2 mm and the integral, slower at
+    rest but still on, works off the offset the move left (held still it would keep ≈ 10 mm)."""
+    move = ["trajectory.kind=smooth_step", "trajectory.start_m=0.0", "trajectory.target_m=0.1"]
+    for k in (1, 4):
+        half_pp, offset = _rest(move, (k / 7, (2 * k % 7) / 7), duration_s=40.0)
+        assert half_pp <= 2.0e-3 and abs(offset) <= 0.5e-3, (k, half_pp, offset)
 
 
 @pytest.mark.slow
