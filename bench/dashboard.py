@@ -5,9 +5,11 @@ A real ``labd serve`` (subprocess, loopback, ``--foxglove``) drives the simulate
 process paced by the host clock. Runs alternate idle / streamed (``PAIRS`` pairs) so that the shared
 machine's drifting load falls on both; the figure is the median p99 of each kind and their ratio, and
 the CPU the daemon process (not the loop's) spends per second of run, which is what the stream costs.
-Measured twice: with labd's default loop settings, and with a lab PC's real-time settings (the loop
-process pinned to a CPU of its own with SCHED_FIFO, docs/loop.md), under which the API process and the
-viewers cannot preempt the loop.
+Measured twice: with labd's default loop settings — a lab PC's real-time settings, the loop process
+pinned to a CPU of its own with SCHED_FIFO where permitted (docs/loop.md), under which the API process
+and the viewers cannot preempt the loop — and without them (``loop.cpu = "none"``,
+``loop.sched_fifo = false``), as on a machine that does not permit them. ``LABD_BENCH_DASH_LOAD=N``
+keeps N busy processes running beside, as on a loaded lab PC.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from labd.api.auth import new_token, read_token
 RATE_HZ = 1000.0
 RUN_S = float(os.environ.get("LABD_BENCH_DASH_RUN_S", "5"))
 PAIRS = int(os.environ.get("LABD_BENCH_DASH_PAIRS", "3"))
+#: busy processes (one spinning Python each, ordinary priority) kept running while measuring: a loaded PC
+LOAD = int(os.environ.get("LABD_BENCH_DASH_LOAD", "0"))
 
 
 def _free_port() -> int:
@@ -150,14 +154,12 @@ def _one_run(srv: _Serve, *, streamed: bool) -> tuple[dict[str, Any], dict[str, 
     return run["summary"], counts
 
 
-#: the loop settings measured: labd's defaults, and a lab PC's real-time settings (docs/loop.md): the loop
-#: process pinned to the last CPU with SCHED_FIFO, so the API process and the viewers cannot preempt it
-SETTINGS: list[tuple[str, list[str]]] = [("default settings", [])]
-if (os.cpu_count() or 1) >= 2:
-    SETTINGS.append((
-        "loop pinned, SCHED_FIFO",
-        [f"loop.cpu={(os.cpu_count() or 2) - 1}", "loop.sched_fifo=true"],
-    ))
+#: the loop settings measured: labd's defaults (docs/loop.md: on two or more CPUs the loop process pins
+#: itself to the last one with SCHED_FIFO where permitted), and without those real-time settings
+SETTINGS: list[tuple[str, list[str]]] = [
+    ("default settings", []),
+    ("no pinning, no SCHED_FIFO", ["loop.cpu=none", "loop.sched_fifo=false"]),
+]
 
 
 def _pairs(sets: list[str]) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, int]]:
@@ -190,26 +192,44 @@ def _median(runs: list[dict[str, Any]], key: str) -> float:
     return statistics.median(float(r[key]) for r in runs)
 
 
+def _busy(count: int) -> list[subprocess.Popen[bytes]]:
+    """``count`` processes spinning at ordinary priority (LABD_BENCH_DASH_LOAD): a loaded lab PC."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+
+
 def run() -> list[Row]:
     rows: list[Row] = []
     per_run = f"{PAIRS} × {RUN_S:g} s runs each, after a warm-up run"
-    for label, sets in SETTINGS:
-        idle, streamed, totals = _pairs(sets)
-        p_idle, p_streamed = _median(idle, "lateness_p99_us"), _median(streamed, "lateness_p99_us")
-        ratio = max(p_streamed, RESOLUTION_US) / max(p_idle, RESOLUTION_US)
-        rows += [
-            Row("dashboard", f"{label}: loop lateness p99 at 1 kHz, no viewer", f"{p_idle:.2f} µs", "",
-                f"median of {per_run}: " + ", ".join(f"{r['lateness_p99_us']:.2f}" for r in idle)),
-            Row("dashboard", f"{label}: … with the page's /live stream and a Foxglove client",
-                f"{p_streamed:.2f} µs", "within 10 % of idle",
-                ", ".join(f"{r['lateness_p99_us']:.2f}" for r in streamed)
-                + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks"),
-            Row("dashboard", f"{label}: ratio streamed / idle (p99)", f"{ratio:.2f}", "≤ 1.10",
-                f"p99s below {RESOLUTION_US:g} µs count as {RESOLUTION_US:g} µs (spin granularity); "
-                f"p99.9 idle / streamed {_median(idle, 'lateness_p999_us'):.1f} / "
-                f"{_median(streamed, 'lateness_p999_us'):.1f} µs"),
-            Row("dashboard", f"{label}: daemon CPU during a 1 kHz run, no viewer / streamed",
-                f"{_median(idle, 'daemon_cpu_pct'):.0f} / {_median(streamed, 'daemon_cpu_pct'):.0f} %", "",
-                "% of one core, the API process only (the loop runs in its own process)"),
-        ]  # fmt: skip
+    if LOAD:
+        per_run += f", {LOAD} busy processes beside"
+    busy = _busy(LOAD)
+    try:
+        for label, sets in SETTINGS:
+            rows += _rows(label, sets, per_run)
+    finally:
+        for proc in busy:
+            proc.kill()
+            proc.wait()
     return rows
+
+
+def _rows(label: str, sets: list[str], per_run: str) -> list[Row]:
+    """One setting's rows: p99 idle and streamed, their ratio, and the daemon's CPU."""
+    idle, streamed, totals = _pairs(sets)
+    p_idle, p_streamed = _median(idle, "lateness_p99_us"), _median(streamed, "lateness_p99_us")
+    ratio = max(p_streamed, RESOLUTION_US) / max(p_idle, RESOLUTION_US)
+    return [
+        Row("dashboard", f"{label}: loop lateness p99 at 1 kHz, no viewer", f"{p_idle:.2f} µs", "",
+            f"median of {per_run}: " + ", ".join(f"{r['lateness_p99_us']:.2f}" for r in idle)),
+        Row("dashboard", f"{label}: … with the page's /live stream and a Foxglove client",
+            f"{p_streamed:.2f} µs", "within 10 % of idle",
+            ", ".join(f"{r['lateness_p99_us']:.2f}" for r in streamed)
+            + f"; {totals.get('sse', 0)} SSE samples, {totals.get('foxglove', 0)} Foxglove ticks"),
+        Row("dashboard", f"{label}: ratio streamed / idle (p99)", f"{ratio:.2f}", "≤ 1.10",
+            f"p99s below {RESOLUTION_US:g} µs count as {RESOLUTION_US:g} µs (spin granularity); "
+            f"p99.9 idle / streamed {_median(idle, 'lateness_p999_us'):.1f} / "
+            f"{_median(streamed, 'lateness_p999_us'):.1f} µs"),
+        Row("dashboard", f"{label}: daemon CPU during a 1 kHz run, no viewer / streamed",
+            f"{_median(idle, 'daemon_cpu_pct'):.0f} / {_median(streamed, 'daemon_cpu_pct'):.0f} %", "",
+            "% of one core, the API process only (the loop runs in its own process)"),
+    ]  # fmt: skip

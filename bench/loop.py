@@ -55,7 +55,8 @@ def _realtime_rows(rig: LoopProcess, out_dir: Path, rate: float, fifo: bool, sec
     late_after_log = int(np.sum(late & slow_log))
     n = len(ticks)
     area = "loop"
-    tag = f"{rate:.0f} Hz, SCHED_FIFO {'on' if fifo_got else 'off'}"
+    pinned = f"pinned to CPU {tuning['cpu']}" if tuning.get("cpu") is not None else "not pinned"
+    tag = f"{rate:.0f} Hz, {pinned}, SCHED_FIFO {'on' if fifo_got else 'off'}"
     note = f"{seconds:g} s real-time sim run, logging on"
     if fifo and not fifo_got:
         note += "; SCHED_FIFO not permitted: " + "; ".join(tuning.get("notes", []))

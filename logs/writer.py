@@ -288,6 +288,7 @@ def start_writer_process(
     params: Mapping[str, Any] | None = None,
     expected_ticks: int = 0,
     start_unix_ns: int | None = None,
+    avoid_cpu: int | None = None,
     timeout: float = _START_TIMEOUT_S,
 ) -> WriterHandle:
     """Start the writer for one run; returns when the file is open and its header is written.
@@ -295,8 +296,9 @@ def start_writer_process(
     ``ring``: the run's :class:`TickRing` (or its name); ``metadata``: run facts (run_id, kind,
     backend, rate_hz …; non-string values are stored as JSON) written as the ``labd`` metadata with the
     labd version; ``config``: the full resolved config (``labd.config.LabConfig`` or its plain data);
-    ``params``: the parameter set in use (default: the config's ``rig.plant``). Raises
-    :class:`LogError` for an unwritable path or a full disk.
+    ``params``: the parameter set in use (default: the config's ``rig.plant``); ``avoid_cpu``: the
+    CPU the run's loop pins itself to, which the writer keeps off. Raises :class:`LogError` for an
+    unwritable path or a full disk.
     """
     ring_name = ring.name if isinstance(ring, TickRing) else str(ring)
     config_data: dict[str, Any] = dict(config) if isinstance(config, Mapping) else config.to_toml_dict()
@@ -313,6 +315,7 @@ def start_writer_process(
         "params": dict(params) if params is not None else None,
         "chunk_size_bytes": chunk_size,
         "start_unix_ns": time.time_ns() if start_unix_ns is None else int(start_unix_ns),
+        "avoid_cpu": avoid_cpu,
     }
     try:
         proc = subprocess.Popen(

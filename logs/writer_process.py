@@ -231,7 +231,7 @@ def _say(msg: dict[str, Any]) -> None:
         pass  # the parent is gone; the file is what matters
 
 
-def _stay_out_of_the_loops_way(config: dict[str, Any]) -> None:
+def _stay_out_of_the_loops_way(loop_cpu: int | None) -> None:
     """The writer must never compete with the loop: ordinary scheduling, lower priority, other CPUs.
 
     A child inherits its parent's CPU affinity and scheduling policy, so a writer started by a
@@ -241,7 +241,6 @@ def _stay_out_of_the_loops_way(config: dict[str, Any]) -> None:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     with contextlib.suppress(OSError):
         os.nice(5)
-    loop_cpu = (config.get("loop") or {}).get("cpu")
     with contextlib.suppress(OSError, AttributeError, TypeError):
         cpus = set(range(os.cpu_count() or 1))
         others = cpus - {int(loop_cpu)} if loop_cpu is not None else cpus
@@ -259,7 +258,7 @@ def _main() -> int:
         buf += data
     line, buf = buf.split(b"\n", 1)
     start = json.loads(line)
-    _stay_out_of_the_loops_way(start.get("config") or {})
+    _stay_out_of_the_loops_way(start.get("avoid_cpu"))
     try:
         proc = _WriterProcess(start)
     except (OSError, LogError, ValueError) as err:

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
+
+from pydantic import Field
 
 from labd.config._base import MAX_RUN_S, Section, q
+
+CpuNumber = Annotated[int, Field(ge=0, le=4095)]
 
 
 class LoopConfig(Section):
@@ -20,8 +24,18 @@ class LoopConfig(Section):
     # Measured on a 2-core VM: waking from a sleep costs 100 µs-scale stalls, spinning the last
     # millisecond gave 0 late ticks at 400 Hz and 1 kHz (docs/loop.md). It costs up to one core, in runs only.
     spin_us: float = q(1000.0, "µs spun before each deadline instead of sleeping", ge=0, le=1e6)
-    cpu: int | None = q(None, "CPU to pin the loop process to", ge=0, le=4095)
-    sched_fifo: bool = q(False, "bool: SCHED_FIFO for the loop process when permitted")
+    # A lab PC's real-time settings by default (docs/loop.md): the viewers and the API process cannot
+    # preempt a loop on a CPU of its own; the systemd unit grants CAP_SYS_NICE for SCHED_FIFO.
+    cpu: CpuNumber | Literal["auto", "none"] = q(
+        "auto",
+        "CPU the loop process pins itself to in runs paced by a clock: a number, 'auto' (the last CPU it"
+        " may use, when it may use two or more) or 'none'",
+    )
+    sched_fifo: bool | Literal["auto"] = q(
+        "auto",
+        "SCHED_FIFO for the loop process in runs paced by a clock, where permitted: true, false or 'auto'"
+        " (when it is pinned to a CPU)",
+    )
     sched_priority: int = q(50, "SCHED_FIFO priority (1..99) when sched_fifo is on", ge=1, le=99)
     timer_slack_ns: int = q(1, "ns: prctl PR_SET_TIMERSLACK for the loop process (Linux)", ge=1, le=10**9)
     ring_seconds: float = q(4.0, "s of ticks the log hand-off ring holds", gt=0, le=60)

@@ -69,6 +69,28 @@ class ProcessTuning:
 _PR_SET_TIMERSLACK = 29
 
 
+def loop_cpu(setting: int | str, pacing: Pacing) -> int | None:
+    """The CPU a run's loop pins itself to: a number always; ``"auto"`` the last CPU this process may
+    use, when it may use two or more and a clock paces the run (a fast run is not pinned); else none."""
+    if isinstance(setting, int):
+        return setting
+    if setting != "auto" or pacing is Pacing.SIMULATED:
+        return None
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):  # no affinity API (not Linux)
+        return None
+    return cpus[-1] if len(cpus) >= 2 else None
+
+
+def loop_sched_fifo(setting: bool | str, cpu: int | None, pacing: Pacing) -> bool:
+    """Whether a run's loop asks for SCHED_FIFO: never in a fast run; ``"auto"`` when it is pinned
+    (a real-time loop spinning on a CPU it shares would starve what else runs there)."""
+    if pacing is Pacing.SIMULATED:
+        return False
+    return cpu is not None if setting == "auto" else bool(setting)
+
+
 def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int) -> ProcessTuning:
     """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits."""
     tuning = ProcessTuning()

@@ -29,7 +29,7 @@ import numpy as np
 from hw.base import Backend, Clock
 from labd.errors import ConfigError, ControllerFault, LabError, LogError
 from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl
-from labd.loop.pacing import Pacing, choose_pacing, tune_process, untune_process
+from labd.loop.pacing import Pacing, choose_pacing, loop_cpu, loop_sched_fifo, tune_process, untune_process
 from labd.loop.signals import LoopSignals, _Wake
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
@@ -658,10 +658,11 @@ def execute_run(
     words = control.words
     if words[Ctl.ESTOP]:
         raise RunRefused("an e-stop is latched: reset the rig first")
+    cpu = loop_cpu(cfg.loop.cpu, pacing)
     tuning = tune_process(
         timer_slack_ns=cfg.loop.timer_slack_ns,
-        cpu=cfg.loop.cpu,
-        sched_fifo=cfg.loop.sched_fifo and pacing is not Pacing.SIMULATED,
+        cpu=cpu,
+        sched_fifo=loop_sched_fifo(cfg.loop.sched_fifo, cpu, pacing),
         priority=cfg.loop.sched_priority,
     )
     gc_was_enabled = gc.isenabled()

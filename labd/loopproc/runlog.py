@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.errors import LabError, LogError
+from labd.loop.pacing import Pacing, loop_cpu
 from labd.runs import ResolvedRun, RunResult, RunState
 from logs.ring import TickRing, capacity_for
 from logs.writer import WriterHandle, WriterResult, start_writer_process
@@ -91,6 +92,8 @@ def open_run_log(resolved: ResolvedRun, *, backend_name: str) -> tuple[TickRing,
             config=resolved.config.to_toml_dict(),
             params=resolved.config.rig.plant.model_dump(mode="json"),
             expected_ticks=resolved.n_ticks,
+            # the CPU a clock-paced loop takes (a fast run's loop is not pinned: nothing lost there)
+            avoid_cpu=loop_cpu(resolved.config.loop.cpu, Pacing.HOST),
         )
     except BaseException:
         ring.close()
