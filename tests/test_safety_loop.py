@@ -341,9 +341,20 @@ def test_log_writer_death_faults_the_run_and_leaves_a_recoverable_log(tmp_path: 
     ring, writer = open_run_log(run, backend_name="sim")
     try:
         import threading
+        import time
 
-        killer = threading.Timer(0.5, writer.kill)  # the writer dies 0.5 s into the run
-        outcome = execute_run(run, bk, ring, LoopControl(), on_armed=lambda info: killer.start())
+        armed = threading.Event()
+
+        def kill_during_the_run() -> None:
+            if armed.wait(30):
+                time.sleep(0.5)
+                writer.kill()  # the writer dies 0.5 s into the run
+
+        # started before the run: a thread the loop started would inherit its CPU and SCHED_FIFO and,
+        # at the loop's priority, never run beside it
+        killer = threading.Thread(target=kill_during_the_run, daemon=True)
+        killer.start()
+        outcome = execute_run(run, bk, ring, LoopControl(), on_armed=lambda info: armed.set())
         killer.join()
         applied_after = bk.applied_volts
     finally:
