@@ -110,6 +110,7 @@ class ControlPipeline:
         self._dist_i = slots[: self._n_dist]
         self._compensate = bool(compensate_disturbance) and self._n_dist > 0
         self.disturbance_limit = disturbance_limit
+        self._subtracted = [0.0] * self.m  # this tick's d̂, clamped: what the command subtracts
         self.reset()
 
     @property
@@ -183,13 +184,14 @@ class ControlPipeline:
                 )
         else:
             self._beyond = 0
+        if self._compensate:
+            self._clamp_disturbances()
         prev_ff = self._prev_ff
         ff = self.feedforward
         if ff is not None:
             # the friction of the first actuated axis (the cart's drive); at standstill it follows the
-            # command it adds to: the law's, less the clamped d̂ when that is subtracted
-            u0 = law[0] - self._clamped_disturbance(0) if self._compensate else law[0]
-            v_ff = ff.volts(dq[0], u0)
+            # command it adds to: the law's, less the d̂ subtracted (0 when none is)
+            v_ff = ff.volts(dq[0], law[0] - self._subtracted[0])
             prev_ff[0] = v_ff
             rec[self._ff_i[0]] = v_ff
         law_i, cmd_i = self._law_i, self._cmd_i
@@ -209,18 +211,19 @@ class ControlPipeline:
             out.append(cmd)
         return out
 
-    def _clamped_disturbance(self, j: int) -> float:
-        """d̂ of input j clamped to ± disturbance_limit (what is subtracted from the command)."""
-        d = self.record[self._dist_i[j]]
-        lim = self.disturbance_limit
-        return lim if d > lim else -lim if d < -lim else d
+    def _clamp_disturbances(self) -> None:
+        """This tick's d̂ per input, clamped to ± disturbance_limit, into the subtracted values."""
+        rec, lim, sub = self.record, self.disturbance_limit, self._subtracted
+        for j, i in enumerate(self._dist_i):
+            d = rec[i]
+            sub[j] = lim if d > lim else -lim if d < -lim else d
 
     def _compensated(self, law: Sequence[float], prev_ff: Sequence[float]) -> list[float]:
         """commands = law + anti-stiction − d̂, the estimate clamped to ± disturbance_limit."""
-        rec = self.record
+        rec, sub = self.record, self._subtracted
         out: list[float] = []
         for j, v in enumerate(law):
-            cmd = v + prev_ff[j] - self._clamped_disturbance(j)
+            cmd = v + prev_ff[j] - sub[j]
             rec[self._law_i[j]] = v
             rec[self._cmd_i[j]] = cmd
             out.append(cmd)
