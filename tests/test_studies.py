@@ -173,6 +173,40 @@ workers = 2
     assert changed.returncode == 2 and "differs" in changed.stderr
 
 
+CLOSING_WORKER_LOGS = """
+import logging
+from distributed import WorkerPlugin
+from labd.studies.engine import TrialCluster
+
+class ErrorOnClose(WorkerPlugin):
+    # what a heartbeat lost to the scheduler's shutdown does: an ERROR with a traceback
+    def teardown(self, worker):
+        try:
+            raise OSError("Stream is closed")
+        except OSError:
+            logging.getLogger("distributed.worker").exception("error while %s", worker.status)
+
+    def setup(self, worker):
+        logging.getLogger("distributed.worker").error("a worker's error while the study runs")
+
+if __name__ == "__main__":  # the workers are spawned: they import this file too
+    with TrialCluster(workers=1) as cluster:
+        cluster._client.register_plugin(ErrorOnClose())
+    print("closed")
+"""
+
+
+@pytest.mark.slow
+def test_a_closing_study_prints_no_worker_tracebacks(tmp_path: Path) -> None:
+    """Dask's lines from workers that are being shut down do not reach the terminal."""
+    script = tmp_path / "closing.py"
+    script.write_text(CLOSING_WORKER_LOGS, encoding="utf-8")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "closed", done.stderr
+    assert "a worker's error while the study runs" in done.stderr  # the worker's stderr is this one
+    assert "Traceback" not in done.stderr and "Stream is closed" not in done.stderr, done.stderr
+
+
 def _wait_group_gone(pgid: int) -> None:
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:

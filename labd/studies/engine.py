@@ -31,6 +31,19 @@ def _sigint_ignored() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
+def _quiet_dask_logs() -> None:
+    """Dask's own log lines stop short of CRITICAL in this process (run in each worker at close).
+
+    A study that is closing (done, or stopped by Ctrl-C) races its workers' heartbeats against the
+    scheduler's shutdown; dask logs a lost heartbeat as an ERROR with a traceback. The study's own
+    rows already say which trials failed and why, so nothing the user needs is in those lines.
+    """
+    root = logging.getLogger("distributed")
+    root.setLevel(logging.CRITICAL)
+    for handler in root.handlers:
+        handler.setLevel(logging.CRITICAL)
+
+
 class TrialCluster:
     """A Dask client on a local cluster of ``workers`` processes, or on the scheduler at ``address``."""
 
@@ -114,13 +127,19 @@ class TrialCluster:
             self._client.cancel(futures, force=True)
 
     def close(self) -> None:
-        if self._client is not None:
-            try:
-                self._client.close(timeout=10)
-            finally:
-                self._client = None
-        if self._cluster is not None:
-            try:
-                self._cluster.close(timeout=20)
-            finally:
-                self._cluster = None
+        from distributed.utils import silence_logging_cmgr
+
+        with silence_logging_cmgr(logging.CRITICAL):  # the scheduler and nannies live in this process
+            if self._cluster is not None and self._client is not None:
+                # only the workers this study started; a shared cluster's workers are not ours to quiet
+                self._client.run(_quiet_dask_logs, on_error="ignore")
+            if self._client is not None:
+                try:
+                    self._client.close(timeout=10)
+                finally:
+                    self._client = None
+            if self._cluster is not None:
+                try:
+                    self._cluster.close(timeout=20)
+                finally:
+                    self._cluster = None
