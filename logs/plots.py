@@ -48,16 +48,29 @@ def _pyplot() -> Any:
     return plt
 
 
-def _save(plt: Any, fig: Any, path: Path) -> Path:
-    """Write ``fig`` as a PNG at ``path`` and close it; a disk error is a LogError naming the file."""
-    fig.tight_layout()
-    try:
-        fig.savefig(path, dpi=_DPI)
-    except OSError as err:
-        raise LogError(f"cannot write {path}: {err.strerror or err}") from err
-    finally:
-        plt.close(fig)
-    return path
+class _PlotDir:
+    """A directory (created) that PNGs are saved into; a disk error is a LogError naming the path."""
+
+    def __init__(self, out_dir: str | Path) -> None:
+        self.out = Path(out_dir)
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise LogError(f"cannot create the plot directory {self.out}: {err.strerror or err}") from err
+        self.plt = _pyplot()
+        self.paths: list[Path] = []
+
+    def save(self, fig: Any, name: str) -> None:
+        """Write ``fig`` as ``name`` and close it."""
+        path = self.out / name
+        fig.tight_layout()
+        try:
+            fig.savefig(path, dpi=_DPI)
+        except OSError as err:
+            raise LogError(f"cannot write {path}: {err.strerror or err}") from err
+        finally:
+            self.plt.close(fig)
+        self.paths.append(path)
 
 
 def _title(log: RunLog, what: str) -> str:
@@ -81,17 +94,9 @@ def write_run_plots(
     ticks = run.ticks()
     if len(ticks) == 0:
         raise LogError(f"{run.path} holds no ticks: nothing to plot")
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise LogError(f"cannot create the plot directory {out}: {err.strerror or err}") from err
-    plt = _pyplot()
+    pngs = _PlotDir(out_dir)
+    plt, save = pngs.plt, pngs.save
     t = (ticks["t_ns"] - ticks["t_ns"][0]) * 1e-9
-    paths: list[Path] = []
-
-    def save(fig: Any, name: str) -> None:
-        paths.append(_save(plt, fig, out / name))
 
     schema = run.schema
     tracked = _tracked_axes(run, schema)
@@ -186,7 +191,7 @@ def write_run_plots(
     ax.grid(alpha=0.3)
     ax.set_title(_title(run, "Tick lateness"))
     save(fig, "lateness.png")
-    return paths
+    return pngs.paths
 
 
 def contact_fields(names: Any) -> tuple[str, str, str, str] | None:
@@ -220,19 +225,25 @@ def disturbance_windows(ticks: np.ndarray, t: np.ndarray) -> list[tuple[float, f
     return out
 
 
+def _contact_axes(plt: Any) -> tuple[Any, Any, Any]:
+    """A contact-point figure: the X-Y path on equal axes (left), the path error against time."""
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12.0, 5.6), gridspec_kw={"width_ratios": [1.3, 1]})
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    return fig, ax, ax_err
+
+
 def _contact_figure(plt: Any, run: RunLog, ticks: np.ndarray, t: np.ndarray) -> Any:
     names = contact_fields(ticks.dtype.names or ())
     assert names is not None
     x, y, xd, yd = names
     source = "simulator" if x == "contact_x_m" else "odometry"
-    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12.0, 5.6), gridspec_kw={"width_ratios": [1.3, 1]})
+    fig, ax, ax_err = _contact_axes(plt)
     ax.plot(ticks[xd], ticks[yd], color="0.35", lw=1.6, ls="--", label="desired $(x_d, y_d)$ (4.6)–(4.7)")
     ax.plot(ticks[x], ticks[y], color="tab:blue", lw=1.1, label=f"contact point $(x, y)$ ({source})")
     ax.plot(ticks[x][:1], ticks[y][:1], "o", color="tab:blue", ms=4)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=9)
     ax.set_title(_title(run, "Contact point"))
     err = contact_error_m(ticks)
@@ -268,17 +279,9 @@ def write_compare_plots(
     for r, d in zip(runs, data, strict=True):
         if len(d) == 0:
             raise LogError(f"{r.path} holds no ticks: nothing to compare")
-    out = Path(out_dir)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise LogError(f"cannot create the plot directory {out}: {err.strerror or err}") from err
-    plt = _pyplot()
+    pngs = _PlotDir(out_dir)
+    plt, save = pngs.plt, pngs.save
     times = [(d["t_ns"] - d["t_ns"][0]) * 1e-9 for d in data]
-    paths: list[Path] = []
-
-    def save(fig: Any, name: str) -> None:
-        paths.append(_save(plt, fig, out / name))
 
     schema = runs[0].schema
     n = len(schema.axes)
@@ -297,17 +300,13 @@ def write_compare_plots(
         ax.set_title(f"{_axis_stem(schema, i)}: measured minus desired")
         save(fig, f"compare-{_axis_stem(schema, i)}.png")
     if all(contact_fields(d.dtype.names or ()) is not None for d in data):
-        fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(12.0, 5.6), gridspec_kw={"width_ratios": [1.3, 1]})
+        fig, ax, ax_err = _contact_axes(plt)
         xd, yd = "contact_x_d_m", "contact_y_d_m"
         ax.plot(data[0][xd], data[0][yd], color="0.35", lw=1.6, ls="--", label="desired $(x_d, y_d)$")
         for d, t, label in zip(data, times, names, strict=True):
             fx, fy, _, _ = contact_fields(d.dtype.names or ()) or ("", "", "", "")
             ax.plot(d[fx], d[fy], lw=1.0, label=label)
             ax_err.semilogy(t, np.maximum(contact_error_m(d), 1e-6), lw=1.0, label=label)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=9)
         ax.set_title("Contact point: X-Y path")
         windows = {w[:2] for d, t in zip(data, times, strict=True) for w in disturbance_windows(d, t)}
@@ -319,7 +318,7 @@ def write_compare_plots(
         ax_err.legend(loc="best", fontsize=9)
         ax_err.set_title("path error (shaded: the disturbances)", fontsize=9, loc="left")
         save(fig, "compare-contact.png")
-    return paths
+    return pngs.paths
 
 
 def _positive_floor(*arrays: np.ndarray) -> float:
