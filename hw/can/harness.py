@@ -33,7 +33,7 @@ class EmulatorProcess:
         # lives as long as the child; closed by stop() / kill()
         self._stderr = tempfile.TemporaryFile(mode="w+", encoding="utf-8")  # noqa: SIM115
         self._log_text = ""
-        # the product's command, as a lab user starts it
+        # the product's command, real-time priority included (docs/can.md)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "labd.cli", "daq-emulator", *args],
             stdout=subprocess.PIPE,

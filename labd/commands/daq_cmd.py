@@ -22,10 +22,22 @@ def register(sub: Any) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import sys
+
     from hw.can.firmware import run_emulator
     from hw.can.firmware_cli import emulator_overrides
     from labd.config import backend_setup
+    from labd.loop.pacing import tune_daq_emulator
 
     args.overrides = emulator_overrides(args)
-    run_emulator(backend_setup(config_from_args(args)))
+    config = config_from_args(args)
+    loop = config.loop
+    tuning = tune_daq_emulator(
+        timer_slack_ns=loop.timer_slack_ns, sched_fifo=loop.sched_fifo, loop_priority=loop.sched_priority
+    )
+    if tuning.sched_fifo:
+        print(f"daq-emulator: SCHED_FIFO priority {max(1, loop.sched_priority - 1)}", file=sys.stderr)
+    for note in tuning.notes:
+        print(f"daq-emulator: {note}", file=sys.stderr)
+    run_emulator(backend_setup(config))
     return 0

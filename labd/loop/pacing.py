@@ -119,6 +119,24 @@ def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, prio
     return tuning
 
 
+def tune_daq_emulator(*, timer_slack_ns: int, sched_fifo: bool | str, loop_priority: int) -> ProcessTuning:
+    """The DAQ emulator stands in for a board whose firmware has a processor to itself: SCHED_FIFO one
+    step below the loop (``loop.sched_fifo`` not false), where permitted, and not pinned.
+
+    With the loop pinned to one CPU of a 2-core PC, the log writer keeps to the other, and so, mostly,
+    does the emulator: at ordinary priority a writer compressing a chunk (several ms of CPU) held its
+    samples back past the host's receive timeout. At real-time priority the writer waits instead, and a
+    CPU the loop happens to take is left for the other at once (the kernel pushes a waiting real-time
+    task to a CPU that runs only ordinary ones).
+    """
+    return tune_process(
+        timer_slack_ns=timer_slack_ns,
+        cpu=None,
+        sched_fifo=sched_fifo is not False,
+        priority=max(1, loop_priority - 1),
+    )
+
+
 def untune_process(tuning: ProcessTuning | None = None) -> None:
     """Back to SCHED_OTHER and the CPUs it had (an idle rig process must not hold a real-time core)."""
     if tuning is not None and tuning.saved_cpus is not None:

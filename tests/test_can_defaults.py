@@ -1,0 +1,25 @@
+"""CAN runs with the shipped real-time settings (the loop pinned under SCHED_FIFO where permitted, the
+DAQ's 3-tick watchdog, the 3-tick receive timeout: nothing widened) against ``labd daq-emulator`` over
+udp_multicast. ``python -m bench can`` makes the same check over 20 runs of 15 s."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hw.can.harness import runs_with_shipped_defaults
+
+pytestmark = pytest.mark.realtime  # paced by the DAQ's clock: runs in make test's serial phase
+
+
+def test_runs_with_the_shipped_defaults_end_done_without_a_fault(tmp_path: Path) -> None:
+    runs, stats = runs_with_shipped_defaults(3, 5.0, tmp_path)
+    for run in runs:
+        assert run.status == "done" and run.faults == [], run
+        assert run.ticks == 2000, run
+        assert run.late_share < 0.01, run
+    # the shipped defaults really were in force: pinned, real-time where this machine permits it
+    if runs[0].tuning.get("sched_fifo"):
+        assert runs[0].tuning.get("cpu") is not None, runs[0].tuning
+    assert stats["watchdog_trips"] == 0, stats
