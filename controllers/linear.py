@@ -116,8 +116,24 @@ class StateFeedback(Controller):
         return [float(v) for v in self.gains @ e]
 
 
+def holding_gain(a: np.ndarray, b: np.ndarray, n: int, specified: Sequence[int]) -> np.ndarray | None:
+    """N (m × specified) with u = N q_d the input that holds the linearised rig at rest at q_d, or None
+    when none is needed (every such column of A is zero: the cart holds anywhere at 0 V).
+
+    At rest the acceleration rows of ẋ = A x + B u vanish: A_qq q_d + B_q u = 0, solved in least squares.
+    The ball and beam needs it: the ball's weight at r_d twists the beam by m g r_d, which u = −K e alone
+    leaves to a standing error of m g r_d / K_r (6 cm on the shipped trajectory).
+    """
+    cols = a[n:, list(specified)]
+    if not np.any(cols):
+        return None
+    hold, *_ = np.linalg.lstsq(b[n:], -cols, rcond=None)
+    return np.asarray(hold, dtype=float)
+
+
 class LqrStateFeedback(StateFeedback):
-    """u = −K e with K the discrete LQR gain on the rig linearised about its operating point."""
+    """u = N q_d − K e with K the discrete LQR gain on the rig linearised about its operating point and
+    N the input that holds it at the desired position (:func:`holding_gain`; none on most rigs)."""
 
     name = "lqr"
 
@@ -143,11 +159,25 @@ class LqrStateFeedback(StateFeedback):
             ) from err
         k = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
         super().__init__(-k, specified)
+        self.hold = holding_gain(np.asarray(a, dtype=float), np.asarray(b, dtype=float), self.n, specified)
+
+    def update(
+        self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
+    ) -> list[float]:
+        u = super().update(q, dq, desired, period_s, record)
+        if self.hold is None:
+            return u
+        return [float(v) for v in np.asarray(u) + self.hold @ np.asarray(desired[0], dtype=float)]
 
     def design_products(self) -> dict[str, FloatArray]:
-        """The build-time result the tick reads (controllers.design): the gains −K."""
-        return {"gains": self.gains}
+        """The build-time result the tick reads (controllers.design): the gains −K (and N if any)."""
+        out = {"gains": self.gains}
+        if self.hold is not None:
+            out["hold"] = self.hold
+        return out
 
     def use_design(self, products: Mapping[str, FloatArray]) -> None:
         """Run on recorded gains (controllers.design) instead of this machine's DARE."""
         self.gains = np.array(products["gains"], dtype=float)
+        if "hold" in products:
+            self.hold = np.array(products["hold"], dtype=float)

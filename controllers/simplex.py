@@ -6,11 +6,14 @@ linearisation discretised at the loop's rate (P from the LQR's Riccati equation,
 Lyapunov equation A_clᵀPA_cl − P = −(Q + KᵀRK)); c is the largest level inside the state limits and the
 fallback's input limits, each shrunk by a margin: c = minᵢ hᵢ² / (aᵢᵀP⁻¹aᵢ) for rows |aᵢᵀe| ≤ hᵢ.
 
-Each tick the candidate's command is applied only if the model's one-step prediction e⁺ = A_d e + B_d u
-stays at eᵀPe ≤ ρc (or does no worse than the fallback's own command); a raise, a non-finite answer or
+Each tick the candidate's command is applied only if the model's one-step prediction
+e⁺ = A_d e + B_d (u − N q_d) stays at eᵀPe ≤ ρc (or does no worse than the fallback's own command); a raise, a non-finite answer or
 one beyond the input limits is the fallback's tick at once. Control is handed back after eᵀPe/c stayed
 below a lower ratio for a dwell (hysteresis), or never. Mode, reason and ratio go into the tick record,
-with the candidate's own answer, so a replay can reproduce every decision.
+with the candidate's own answer, so a replay can reproduce every decision. N q_d is the input that holds
+the rig at rest at the desired position (``controllers.linear.holding_gain``: the ball's weight on the
+beam; none on the carts): the error dynamics are linear about it, and the fallback's own command
+−K e rides on it, so the fallback's input rows get only the room it leaves.
 """
 
 from __future__ import annotations
@@ -70,7 +73,8 @@ class Limit:
 
 @dataclass(frozen=True)
 class Certificate:
-    """{eᵀPe ≤ c} for the fallback u = −K e on e⁺ = A_d e + B_d u; ``binding`` names the row that sets c."""
+    """{eᵀPe ≤ c} for the fallback u = N q_d − K e on e⁺ = A_d e + B_d (u − N q_d); ``binding`` names the
+    row that sets c; ``hold`` is N (None: no holding input)."""
 
     a_d: np.ndarray
     b_d: np.ndarray
@@ -79,6 +83,7 @@ class Certificate:
     c: float
     binding: str
     rows: tuple[Limit, ...]
+    hold: np.ndarray | None = None
 
     def describe(self) -> dict[str, Any]:
         """Plain data for the log's metadata and ``labd controllers check``."""
@@ -89,6 +94,7 @@ class Certificate:
             "p": self.p.tolist(),
             "limits": [{"name": r.name, "h": r.h} for r in self.rows],
             "closed_loop_spectral_radius": float(max(abs(np.linalg.eigvals(self.a_d - self.b_d @ self.k)))),
+            **({"hold": self.hold.tolist()} if self.hold is not None else {}),
         }
 
 
@@ -101,11 +107,14 @@ def lqr_certificate(
     limits: Sequence[Limit],
     input_limit: float,
     margin: float,
+    hold: np.ndarray | None = None,
+    held: Sequence[float] = (),
 ) -> Certificate:
     """The LQR fallback's certificate: P from the discrete Riccati equation, c from the shrunk limits.
 
-    ``limits`` hold the state rows unshrunk; the fallback's |Kⱼe| ≤ input_limit rows are added here.
-    Raises ConfigError when the design fails or no positive level fits.
+    ``limits`` hold the state rows unshrunk; the fallback's |Kⱼe| ≤ input_limit − held[j] rows are added
+    here (``held``: the largest holding input |N q_d| per input over the run). Raises ConfigError when the
+    design fails or no positive level fits.
     """
     a_d, b_d = discretize(a, b, period_s)
     qm = np.diag(np.asarray(q_diag, dtype=float))
@@ -119,7 +128,8 @@ def lqr_certificate(
     if not np.all(np.isfinite(p)) or float(np.min(np.linalg.eigvalsh((p + p.T) / 2))) <= 0:
         raise ConfigError("supervisor: no certificate: the Riccati solution P is not positive definite")
     rows = [Limit(r_.name, r_.a, (1.0 - margin) * r_.h) for r_ in limits]
-    rows += [Limit(f"input {j}", k[j], (1.0 - margin) * input_limit) for j in range(k.shape[0])]
+    room = [input_limit - (held[j] if j < len(held) else 0.0) for j in range(k.shape[0])]
+    rows += [Limit(f"input {j}", k[j], (1.0 - margin) * room[j]) for j in range(k.shape[0])]
     best, binding = math.inf, ""
     for row in rows:
         if not row.h > 0:
@@ -129,7 +139,7 @@ def lqr_certificate(
             best, binding = level, row.name
     if not (math.isfinite(best) and best > 0):
         raise ConfigError("supervisor: no certificate: no positive level set fits the limits")
-    return Certificate(a_d, b_d, k, p, best, binding, tuple(rows))
+    return Certificate(a_d, b_d, k, p, best, binding, tuple(rows), hold)
 
 
 class SimplexSupervisor(Controller):
@@ -175,6 +185,7 @@ class SimplexSupervisor(Controller):
         )
         self._g = _rows(cert.b_d.T @ cert.p @ cert.a_d / c)
         self._h = _rows(cert.b_d.T @ cert.p @ cert.b_d / c)
+        self._hold = _rows(cert.hold) if cert.hold is not None else None
         self._slots = tuple(slots)
         self.t_s = 0.0
         self._set_time = getattr(candidate, "set_time", None)
@@ -269,8 +280,13 @@ class SimplexSupervisor(Controller):
                     reason = Reason.OUT_OF_RANGE
             if reason is Reason.OK:
                 ge = [_dot(row, e) for row in self._g]
-                v_c = self._predicted(eme, ge, u_c)
-                if v_c > self.rho and v_c > self._predicted(eme, ge, u_f):
+                if self._hold is None:
+                    v_c, v_f = self._predicted(eme, ge, u_c), self._predicted(eme, ge, u_f)
+                else:  # the error dynamics are linear about the holding input
+                    u_eq = [_dot(row, desired[0]) for row in self._hold]
+                    v_c = self._predicted(eme, ge, [u - h for u, h in zip(u_c, u_eq, strict=True)])
+                    v_f = self._predicted(eme, ge, [u - h for u, h in zip(u_f, u_eq, strict=True)])
+                if v_c > self.rho and v_c > v_f:
                     reason = Reason.CERTIFICATE
         mode = self.mode
         if mode is Mode.CANDIDATE:

@@ -124,11 +124,8 @@ def certificate_limits(rig: RigModel, config: LabConfig, trajectory: Any) -> lis
     """The certificate's state rows |e_i| ≤ h_i: each axis's safety limit, less the largest |q_d| of a
     specified axis over the run (the set is one of tracking errors about the reference)."""
     n = rig.n
-    duration = config.loop.duration_s
-    times = np.linspace(0.0, duration, 401)
     reach = [0.0] * n
-    for t in times:
-        pos, _, _ = trajectory.sample(float(t))
+    for pos in _reference(config, trajectory):
         for j, i in enumerate(rig.specified_indices):
             reach[i] = max(reach[i], abs(float(pos[j])))
     out: list[Limit] = []
@@ -140,6 +137,21 @@ def certificate_limits(rig: RigModel, config: LabConfig, trajectory: Any) -> lis
     return out
 
 
+def _reference(config: LabConfig, trajectory: Any) -> list[list[float]]:
+    """The specified axes' desired positions at 401 instants over the run."""
+    times = np.linspace(0.0, config.loop.duration_s, 401)
+    return [[float(v) for v in trajectory.sample(float(t))[0]] for t in times]
+
+
+def holding_reach(rig: RigModel, config: LabConfig, trajectory: Any, hold: np.ndarray) -> list[float]:
+    """The largest holding input |N q_d| per input over the run: the fallback's command rides on it."""
+    reach = [0.0] * rig.m
+    for pos in _reference(config, trajectory):
+        for j, v in enumerate(hold @ np.asarray(pos)):
+            reach[j] = max(reach[j], abs(float(v)))
+    return reach
+
+
 def build_supervisor(
     config: LabConfig, rig: RigModel, candidate: Controller, trajectory: Any, period_s: float, slots: Any
 ) -> SimplexSupervisor:
@@ -149,6 +161,8 @@ def build_supervisor(
     fallback = rig.build_law("lqr", config.controller, period_s, trajectory)
     a, b = rig.linearized()
     lq = config.controller.lqr
+    hold = getattr(fallback, "hold", None)
+    held = holding_reach(rig, config, trajectory, hold) if hold is not None else ()
     try:
         cert = lqr_certificate(
             np.asarray(a, dtype=float),
@@ -159,6 +173,8 @@ def build_supervisor(
             certificate_limits(rig, config, trajectory),
             config.safety.max_volts,
             sup.margin,
+            hold,
+            held,
         )
     except ConfigError as err:
         raise ConfigError(

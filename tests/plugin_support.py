@@ -58,13 +58,18 @@ class StallsOnce(LqrPlugin):
 
 
 class Flipped(LqrPlugin):
-    """The LQR with the pendulum feedback's sign flipped: destabilising."""
+    """The LQR with the unactuated axis's feedback (the pendulum's, the ball's) sign flipped: destabilising."""
     name = "flipped"
 
     def __init__(self, rig, params):
         super().__init__(rig, self.Params())
-        g = self.g
-        self.g = (g[0], g[1], -g[2], -g[3])
+        for i, axis in enumerate(rig.axes):
+            if not axis.actuated:
+                self.gains[:, i] *= -1.0
+                self.gains[:, rig.n + i] *= -1.0
+        if self.g:
+            g = self.g
+            self.g = (g[0], g[1], -g[2], -g[3])
 
 
 class RaisesAfter2s(LqrPlugin):

@@ -45,6 +45,11 @@ class LqrPlugin(ControllerPlugin):
         p = scipy.linalg.solve_discrete_are(a_d, b_d, qm, rm)
         k = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)
         self.gains = -k
+        # the input that holds the rig at rest at the desired position (the ball's weight on the beam):
+        # the acceleration rows of A x + B u vanish there; none needed on the carts
+        n, spec = rig.n, list(rig.specified)
+        cols = rig.a[n:, spec]
+        self.hold = np.linalg.lstsq(rig.b[n:], -cols, rcond=None)[0] if np.any(cols) else None
         # a one-input, two-axis rig in plain floats, summed in the order (x, ẋ, θ, θ̇)
         self.cart = (rig.n, rig.m) == (2, 1)
         g = self.gains[0]
@@ -60,4 +65,7 @@ class LqrPlugin(ControllerPlugin):
         for j, i in enumerate(self.rig.specified):
             e[i] -= pos[j]
             e[n + i] -= vel[j]
-        return [float(v) for v in self.gains @ e]
+        u = [float(v) for v in self.gains @ e]
+        if self.hold is None:
+            return u
+        return [float(v) for v in np.asarray(u) + self.hold @ np.asarray(pos, dtype=float)]
