@@ -98,6 +98,20 @@ class Certificate:
         }
 
 
+def unstabilisable(a_d: np.ndarray, b_d: np.ndarray) -> int | None:
+    """The state entry most involved in a mode that no input reaches and that does not decay (the PBH
+    test: wᵀ[A_d − λI, B_d] = 0 for an eigenvalue |λ| ≥ 1), or None when (A_d, B_d) is stabilisable."""
+    n = a_d.shape[0]
+    for lam in np.linalg.eigvals(a_d):
+        if abs(lam) < 1.0 - 1e-9:
+            continue
+        pbh = np.hstack([a_d - lam * np.eye(n), b_d]).T
+        _, sv, vh = np.linalg.svd(pbh)
+        if sv[-1] <= 1e-9 * max(1.0, sv[0]):
+            return int(np.argmax(np.abs(vh[-1])))
+    return None
+
+
 def lqr_certificate(
     a: np.ndarray,
     b: np.ndarray,
@@ -109,14 +123,22 @@ def lqr_certificate(
     margin: float,
     hold: np.ndarray | None = None,
     held: Sequence[float] = (),
+    states: Sequence[str] = (),
 ) -> Certificate:
     """The LQR fallback's certificate: P from the discrete Riccati equation, c from the shrunk limits.
 
     ``limits`` hold the state rows unshrunk; the fallback's |Kⱼe| ≤ input_limit − held[j] rows are added
     here (``held``: the largest holding input |N q_d| per input over the run). Raises ConfigError when the
-    design fails or no positive level fits.
+    design fails or no positive level fits (``states`` name the state's entries for that line).
     """
     a_d, b_d = discretize(a, b, period_s)
+    stuck = unstabilisable(a_d, b_d)
+    if stuck is not None:
+        what = states[stuck] if stuck < len(states) else f"state {stuck}"
+        raise ConfigError(
+            f"supervisor: no certificate: the linearisation at the operating point is not stabilisable "
+            f"(no input moves {what} there), so no LQR fallback exists"
+        )
     qm = np.diag(np.asarray(q_diag, dtype=float))
     rm = float(r) * np.eye(b.shape[1])
     try:

@@ -251,6 +251,13 @@ class SimBackend(Backend):
         self._t0_ns = time.monotonic_ns()
         self._period_ns_exact = period_s * 1e9
 
+    def _arm(self) -> None:
+        """On the host clock, a plant not yet advanced starts from ``sim.initial`` now: the time the loop
+        took to arm (an isolated plugin's process starting, a loaded machine) is not spent at 0 V (on
+        the ball and beam the ball's weight would tip the beam onto its stop meanwhile)."""
+        if self._clock is Clock.HOST and self._plant_ns == 0:
+            self._t0_ns = time.monotonic_ns()
+
     def _disarm(self) -> None:
         self._zero_output()
 

@@ -20,6 +20,7 @@ from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout, Controller
 from controllers.integral import IntegralAction, integral_fields
 from controllers.isolation import IsolatedLaw
+from controllers.linear import holding_gain
 from controllers.pipeline import ControlPipeline
 from controllers.plugin import AxisInfo, InputInfo, PluginLaw, RigInfo
 from controllers.simplex import Limit, SimplexSupervisor, lqr_certificate, supervisor_fields
@@ -158,11 +159,12 @@ def build_supervisor(
     """The candidate under the simplex supervisor: the LQR fallback and its certificate (ConfigError
     in one line, naming why, when the rig has none)."""
     sup = config.supervisor
-    fallback = rig.build_law("lqr", config.controller, period_s, trajectory)
     a, b = rig.linearized()
     lq = config.controller.lqr
-    hold = getattr(fallback, "hold", None)
+    n = rig.n
+    hold = holding_gain(np.asarray(a, dtype=float), np.asarray(b, dtype=float), n, rig.specified_indices)
     held = holding_reach(rig, config, trajectory, hold) if hold is not None else ()
+    states = [*(f"{x.name} position" for x in rig.axes), *(f"{x.name} rate" for x in rig.axes)]
     try:
         cert = lqr_certificate(
             np.asarray(a, dtype=float),
@@ -175,11 +177,13 @@ def build_supervisor(
             sup.margin,
             hold,
             held,
+            states,
         )
     except ConfigError as err:
         raise ConfigError(
             f"{err} on rig {rig.name}; a plugin on it needs supervisor.enabled = false"
         ) from err
+    fallback = rig.build_law("lqr", config.controller, period_s, trajectory)
     return SimplexSupervisor(
         candidate,
         fallback,
@@ -268,6 +272,36 @@ def observer_start_refusal(config: LabConfig, pipeline: ControlPipeline) -> str 
                 f"({', '.join(f'{a.name} {a.kind.unit_text[1]}' for a in rig.axes)})"
             )
     return None
+
+
+def certificate_start_refusal(config: LabConfig, pipeline: ControlPipeline) -> str | None:
+    """One line when a supervised simulated run starts outside the certificate, or None.
+
+    The fallback is verified only from inside {eᵀPe ≤ c}: a run that starts outside (the Chapter 3
+    cart's pendulum at 15 rad/s) would hand a plugin's first mistake to a fallback that cannot catch it.
+    """
+    sup = pipeline.supervisor
+    if sup is None or config.backend != "sim":
+        return None
+    rig = rig_model(config)
+    initial = config.sim.initial
+    keys = list(type(initial).model_fields)[: 2 * rig.n]  # positions, then rates (rigs.base)
+    e = np.array([float(getattr(initial, k)) for k in keys])
+    pos, vel, _ = pipeline.trajectory.sample(0.0)
+    for j, i in enumerate(rig.specified_indices):
+        e[i] -= pos[j]
+        e[rig.n + i] -= vel[j]
+    cert = sup.certificate
+    ratio = float(e @ cert.p @ e) / cert.c
+    if ratio <= 1.0:
+        return None
+    worst = int(np.argmax([abs(v) * math.sqrt(cert.p[i, i]) for i, v in enumerate(e)]))  # most of V
+    unit = rig.axes[worst % rig.n].kind.unit_text[worst // rig.n]
+    return (
+        f"supervisor: the run starts outside the certificate (eᵀPe/c = {ratio:.3g} at t = 0, "
+        f"sim.initial.{keys[worst]} = {e[worst]:g} {unit} off the reference): the LQR fallback is verified only "
+        "from inside it; start inside, or set supervisor.enabled = false"
+    )
 
 
 def build_pipeline(

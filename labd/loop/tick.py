@@ -620,12 +620,15 @@ def preflight(run: ResolvedRun, backend: Backend, pipeline: Any | None = None) -
             "measures it (set sim.exact_states = false)"
         )
     pacing = choose_pacing(cfg.loop.pacing, backend.clock, run.spec.realtime, backend.name)
-    from labd.assembly import build_pipeline, observer_start_refusal
+    from labd.assembly import build_pipeline, certificate_start_refusal, observer_start_refusal
 
     if pipeline is None:
         pipeline = build_pipeline(cfg)
-    # a simulated run that starts moving where the observer starts at rest is refused, before arming
-    refusal = None if backend.name != "sim" or run.kind.open_loop else observer_start_refusal(cfg, pipeline)
+    # a simulated run that starts moving where the observer starts at rest, or outside the supervisor's
+    # certificate, is refused, before arming
+    refusal = None if backend.name != "sim" or run.kind.open_loop else (
+        observer_start_refusal(cfg, pipeline) or certificate_start_refusal(cfg, pipeline)
+    )
     if refusal is not None:
         raise RunRefused(refusal)
     backend.configure(period_s=run.period_s, on_blocks=run.spec.on_blocks)

@@ -31,6 +31,10 @@ class BallBeamPoles(ControllerPlugin):
         a_d, b_d = zoh(rig.a, rig.b, rig.period_s)
         z = np.exp(np.asarray(params.poles) * rig.period_s)
         self.k = scipy.signal.place_poles(a_d, b_d, z).gain_matrix
+        # the torque that holds the ball at rest at r_d (its weight on the beam, m g r_d): where the
+        # acceleration rows of A x + B u vanish
+        n, spec = rig.n, list(rig.specified)
+        self.hold = np.linalg.lstsq(rig.b[n:], -rig.a[n:, spec], rcond=None)[0]
 
     def command(self, t_s: float, q: Sequence[float], dq: Sequence[float], desired: tuple) -> list[float]:
         n = self.rig.n
@@ -39,4 +43,4 @@ class BallBeamPoles(ControllerPlugin):
         for j, i in enumerate(self.rig.specified):
             e[i] -= pos[j]
             e[n + i] -= vel[j]
-        return [float(v) for v in -(self.k @ e)]
+        return [float(v) for v in self.hold @ np.asarray(pos, dtype=float) - self.k @ e]
