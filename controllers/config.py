@@ -346,6 +346,13 @@ class SupervisorConfig(Section):
         0.4, "fraction of the tick period an isolated plugin has to answer (a missed answer: fallback)",
         gt=0, le=0.8,
     )
+    memory_limit_mb: float = q(
+        256.0,
+        "MB of address space an isolated plugin may add once built (RLIMIT_AS on its process); at the "
+        "limit its process ends and the fallback drives for the rest of the run",
+        gt=0,
+        le=65536,
+    )
 
     @model_validator(mode="after")
     def _hysteresis(self) -> SupervisorConfig:

@@ -6,7 +6,9 @@ plugin's process with one byte on a pipe; it then waits for the answer's number 
 past the deadline. A missing answer is :class:`~controllers.plugin.PluginLate` (the supervisor's
 fallback tick); a process that is gone is :class:`~controllers.plugin.PluginDead` (the fallback for the
 rest of the run). The plugin's process can hang, crash, leak or call ``os._exit``: the loop only ever
-reads words it owns a copy of, and the safety layer below never depends on it.
+reads words it owns a copy of, and the safety layer below never depends on it. A leak ends at the
+process's address-space limit (``RLIMIT_AS``, set once the plugin is built): the allocation that
+crosses it fails, and the process leaves at once, so the loop finds it gone.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import math
 import mmap
 import os
 import pickle
+import resource
 import select
 import signal
 import subprocess
@@ -35,6 +38,8 @@ _IN = 6
 SIMULATED_DEADLINE_S = 1.0
 #: seconds the plugin's process has to import and build the plugin
 START_TIMEOUT_S = 60.0
+#: the exit code of a plugin's process that reached its memory limit
+EXIT_MEMORY = 70
 
 
 def _layout(rig: RigInfo) -> tuple[int, int]:
@@ -47,8 +52,11 @@ def _layout(rig: RigInfo) -> tuple[int, int]:
 class IsolatedLaw(Controller):
     """The plugin ``kind`` behind shared memory in a spawned process; ``deadline_s`` after each request."""
 
-    def __init__(self, kind: str, rig: RigInfo, params: Any, deadline_s: float, name: str) -> None:
+    def __init__(
+        self, kind: str, rig: RigInfo, params: Any, deadline_s: float, name: str, memory_limit_mb: float
+    ) -> None:
         self.kind = kind
+        self.memory_limit_bytes = int(memory_limit_mb * 1e6)
         self.rig = rig
         self.params = params
         self.deadline_ns = int(deadline_s * 1e9)
@@ -90,7 +98,7 @@ class IsolatedLaw(Controller):
             os.close(r)
         assert proc.stdin is not None
         with proc.stdin:
-            pickle.dump((self.kind, self.rig, self.params, self._size), proc.stdin)
+            pickle.dump((self.kind, self.rig, self.params, self._size, self.memory_limit_bytes), proc.stdin)
         self._proc, self._wake = proc, w
         deadline = time.monotonic() + START_TIMEOUT_S
         while not self._words[_READY]:
@@ -190,7 +198,9 @@ class IsolatedLaw(Controller):
             if perf() > give_up:
                 if self._proc.poll() is not None:
                     self._dead = True
-                    raise PluginDead(f"{self.name}: its process is gone (exit code {self._proc.returncode})")
+                    code = self._proc.returncode
+                    why = "its memory limit" if code == EXIT_MEMORY else f"exit code {code}"
+                    raise PluginDead(f"{self.name}: its process is gone ({why})")
                 raise PluginLate(f"{self.name}: no answer within {self.deadline_ns / 1000:.0f} µs")
         u = list(w[self._out : self._size])
         status = w[_STATUS]
@@ -200,8 +210,9 @@ class IsolatedLaw(Controller):
         return u
 
 
-def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int) -> None:
-    """The plugin's process: build it, then answer each request; leave when the owner is gone."""
+def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int, limit: int) -> None:
+    """The plugin's process: build it, limit its memory, then answer each request; leave when the owner
+    is gone or at the memory limit."""
     from controllers import registry
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the owner stops the run; this process follows
@@ -216,6 +227,7 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         return
     n, s = rig.n, len(rig.specified)
     out, _ = _layout(rig)
+    _limit_memory(limit)
     words[_READY] = 1.0
     done = 0.0
     followed = False
@@ -235,6 +247,8 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
                 _warm(cls(rig, p).command, rig)  # first calls are slow (imports, caches): not on a tick
                 command = cls(rig, p).command
                 words[_STATUS] = 0.0
+            except MemoryError:
+                os._exit(EXIT_MEMORY)
             except Exception:
                 words[_STATUS] = 1.0
             words[_ANS] = done = seq
@@ -255,6 +269,8 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         try:
             u = [float(v) for v in command(t_s, q, dq, desired)]
             status = 0.0 if len(u) == rig.m else 1.0
+        except MemoryError:
+            os._exit(EXIT_MEMORY)  # at the limit: gone, so the loop's fallback drives from now on
         except Exception:
             u, status = [math.nan] * rig.m, 1.0
         for j in range(min(len(u), rig.m)):
@@ -262,6 +278,13 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         words[_STATUS] = status
         words[_ANS] = seq
         done = seq
+
+
+def _limit_memory(extra_bytes: int) -> None:
+    """RLIMIT_AS at what the process maps now plus ``extra_bytes`` (soft and hard: it cannot lift it)."""
+    with open("/proc/self/statm", "rb") as f:
+        mapped = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    resource.setrlimit(resource.RLIMIT_AS, (mapped + extra_bytes, mapped + extra_bytes))
 
 
 def _warm(command: Any, rig: RigInfo) -> None:
@@ -295,9 +318,9 @@ def _main(argv: list[str]) -> None:
     """``python -m controllers.isolation MEMFD PIPEFD OWNER`` with (kind, rig, params, words) pickled on
     stdin by :meth:`IsolatedLaw.start` (its own parent: nothing else writes there)."""
     mem, fd, owner = (int(a) for a in argv)
-    kind, rig, params, size = pickle.load(sys.stdin.buffer)
+    kind, rig, params, size, limit = pickle.load(sys.stdin.buffer)
     words = memoryview(mmap.mmap(mem, 8 * size)).cast("d")
-    _serve(kind, rig, params, words, fd, owner)
+    _serve(kind, rig, params, words, fd, owner, limit)
 
 
 if __name__ == "__main__":

@@ -7,13 +7,14 @@ Lyapunov equation A_clᵀPA_cl − P = −(Q + KᵀRK)); c is the largest level 
 fallback's input limits, each shrunk by a margin: c = minᵢ hᵢ² / (aᵢᵀP⁻¹aᵢ) for rows |aᵢᵀe| ≤ hᵢ.
 
 Each tick the candidate's command is applied only if the model's one-step prediction
-e⁺ = A_d e + B_d (u − N q_d) stays at eᵀPe ≤ ρc (or does no worse than the fallback's own command); a raise, a non-finite answer or
-one beyond the input limits is the fallback's tick at once. Control is handed back after eᵀPe/c stayed
-below a lower ratio for a dwell (hysteresis), or never. Mode, reason and ratio go into the tick record,
-with the candidate's own answer, so a replay can reproduce every decision. N q_d is the input that holds
-the rig at rest at the desired position (``controllers.linear.holding_gain``: the ball's weight on the
-beam; none on the carts): the error dynamics are linear about it, and the fallback's own command
-−K e rides on it, so the fallback's input rows get only the room it leaves.
+e⁺ = A_d e + B_d (u − N q_d) stays at eᵀPe ≤ ρc (or does no worse than the fallback's own command); a
+raise, a non-finite answer or one beyond the input limits is the fallback's tick at once. Control is
+handed back after eᵀPe/c stayed below a lower ratio for a dwell (hysteresis), or never. Mode, reason
+and ratio go into the tick record, with the candidate's own answer, so a replay can reproduce every
+decision. N q_d is the input that holds the rig at rest at the desired position
+(``controllers.linear.holding_gain``: the ball's weight on the beam; none on the carts): the error
+dynamics are linear about it, and the fallback's −K e rides on it, so its input rows get only the room
+it leaves.
 """
 
 from __future__ import annotations

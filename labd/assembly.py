@@ -117,7 +117,7 @@ def build_plugin(config: LabConfig, rig: RigModel, kind: str, period_s: float) -
     if config.supervisor.isolation == "process":
         params = (config.controller.__pydantic_extra__ or {}).get(cls.name, {})
         deadline = config.supervisor.deadline_fraction * period_s
-        return IsolatedLaw(kind, info, params, deadline, cls.name)
+        return IsolatedLaw(kind, info, params, deadline, cls.name, config.supervisor.memory_limit_mb)
     return PluginLaw(plugin)
 
 
@@ -299,8 +299,8 @@ def certificate_start_refusal(config: LabConfig, pipeline: ControlPipeline) -> s
     unit = rig.axes[worst % rig.n].kind.unit_text[worst // rig.n]
     return (
         f"supervisor: the run starts outside the certificate (eᵀPe/c = {ratio:.3g} at t = 0, "
-        f"sim.initial.{keys[worst]} = {e[worst]:g} {unit} off the reference): the LQR fallback is verified only "
-        "from inside it; start inside, or set supervisor.enabled = false"
+        f"sim.initial.{keys[worst]} = {e[worst]:g} {unit} off the reference): the LQR fallback is verified "
+        "only from inside it; start inside, or set supervisor.enabled = false"
     )
 
 

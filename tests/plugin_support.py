@@ -36,7 +36,8 @@ def example_plugins_installed(tmp: Path) -> Iterator[Path]:
 
 
 #: plugins that go wrong on purpose, as a student's file (``--controller FILE.py:CLASS``): each is the
-#: example LQR until its fault sets in (a stall, a flipped sign, a raise, NaN, twice the limit, exit)
+#: example LQR until its fault sets in (a stall, a flipped sign, a raise, NaN, twice the limit, a leak,
+#: exit)
 MISBEHAVING_LAWS = '''
 import os
 import time
@@ -58,7 +59,7 @@ class StallsOnce(LqrPlugin):
 
 
 class Flipped(LqrPlugin):
-    """The LQR with the unactuated axis's feedback (the pendulum's, the ball's) sign flipped: destabilising."""
+    """The LQR with the unactuated axis's feedback (the pendulum's, the ball's) flipped: destabilising."""
     name = "flipped"
 
     def __init__(self, rig, params):
@@ -98,6 +99,19 @@ class TwiceTheLimit(RaisesAfter2s):
         if t_s >= 1.0:
             return [2.0 * self.rig.inputs[0].limit]
         return LqrPlugin.command(self, t_s, q, dq, desired)
+
+
+class Leaks(LqrPlugin):
+    """Keeps 50 MB more every second (its share each call, written to, so it is resident)."""
+    name = "leaks"
+
+    def __init__(self, rig, params):
+        super().__init__(rig, self.Params())
+        self.hoard = []
+
+    def command(self, t_s, q, dq, desired):
+        self.hoard.append(bytearray(b"x" * int(50e6 * self.rig.period_s)))
+        return super().command(t_s, q, dq, desired)
 
 
 class KillsItself(StallsOnce):

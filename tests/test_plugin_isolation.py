@@ -31,8 +31,8 @@ def laws(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         yield path
 
 
-def _run(kind: str, tmp: Path) -> tuple[dict, np.ndarray, list]:
-    cfg = load_config(overrides=[f"log.dir='{tmp}'", "sim.clock='host'"])
+def _run(kind: str, tmp: Path, *extra: str) -> tuple[dict, np.ndarray, list]:
+    cfg = load_config(overrides=[f"log.dir='{tmp}'", "sim.clock='host'", *extra])
     spec = RunSpec(kind="trajectory", controller=kind, duration_s=3.0, realtime=True)
     result = run_in_process(cfg, spec, "sim")
     log = open_log(result.log_path)
@@ -100,3 +100,23 @@ def test_a_misbehaving_isolated_plugin_in_real_time_ends_done_with_the_rig_safe(
         # answer missed its deadline on that very tick), and drives from then on
         assert mode[k_bad] == Mode.FALLBACK and why[k_bad] in (reason, Reason.LATE)
         assert (mode[k_bad:] == Mode.FALLBACK).all()
+
+
+def test_a_plugin_that_leaks_memory_is_stopped_at_its_limit_and_the_run_goes_on_on_the_fallback(
+    laws: Path, tmp_path: Path
+) -> None:
+    """50 MB/s against a 64 MB limit: its process ends after about 64 / 50 = 1.3 s of the run (what the
+    example answered at arming aside), the fallback drives from then on, and the run ends done."""
+    kind = registry.load_file(f"{laws}:Leaks")
+    summary, ticks, events = _run(kind, tmp_path, "supervisor.memory_limit_mb=64")
+    assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]
+    t = ticks["t_ns"] * 1e-9
+    why, mode = ticks["supervisor_reason"], ticks["supervisor_mode"]
+    assert (why == Reason.DEAD).any(), "the leaking process was never stopped"
+    k_dead = int(np.argmax(why == Reason.DEAD))
+    assert 0.6 < t[k_dead] < 2.0, t[k_dead]
+    assert (mode[k_dead:] == Mode.FALLBACK).all() and (why[k_dead:] == Reason.DEAD).all()
+    assert np.abs(ticks["theta_rad"]).max() <= 0.5 * 0.6
+    assert ticks["control_ns"].max() < 15_000_000
+    switch = [e for e in events if e.kind == "supervisor" and e.payload["reason"] == "dead"]
+    assert len(switch) == 1 or summary["supervisor_first_reason"] == "late"

@@ -58,7 +58,9 @@ def _config(rig: str, tmp: Path, *extra: str) -> object:
     )
 
 
-def _run(rig: str, kind: str, tmp: Path, duration_s: float, *, realtime: bool = False) -> tuple[dict, np.ndarray]:
+def _run(
+    rig: str, kind: str, tmp: Path, duration_s: float, *, realtime: bool = False
+) -> tuple[dict, np.ndarray]:
     extra = ("sim.clock='host'",) if realtime else ()
     spec = RunSpec(kind="trajectory", controller=kind, duration_s=duration_s, realtime=realtime)
     result = run_in_process(_config(rig, tmp, *extra), spec, "sim")  # type: ignore[arg-type]
@@ -182,7 +184,8 @@ def test_a_supervised_run_that_starts_outside_the_certificate_is_refused_in_one_
 ) -> None:
     ch3 = str(config_dir() / "chapter3-cart.toml")
     rc = main(
-        ["run", "trajectory", "--config", ch3, "--controller", "lqr-plugin", "--fast", "--duration", "1", "--set", f"log.dir='{tmp_path}'", "--set", "sim.exact_states=false",
+        ["run", "trajectory", "--config", ch3, "--controller", "lqr-plugin", "--fast", "--duration", "1",
+         "--set", f"log.dir='{tmp_path}'", "--set", "sim.exact_states=false",
          "--set", f"loop.rate_hz={RATE_HZ}"]
     )  # fmt: skip
     err = capsys.readouterr().err.strip()
