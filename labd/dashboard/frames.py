@@ -1,4 +1,5 @@
-"""The ``/live`` sample: the scope's fields of the newest tick of the active run.
+"""The ``/live`` sample: the scope's fields of the newest tick of the active run (and the supervisor's
+mode, reason and ratio when the run's controller is supervised).
 
 Read from the run's tick ring (every field of the record is there, ‖s‖ and the bound included); before
 the ring has a tick, or when it cannot be mapped, from the loop's live words (t, x, x_d, θ, θ_d, volts).
@@ -18,8 +19,8 @@ from labd.errors import LabError
 class LiveFrames:
     """One per stream: it maps the ring itself and unmaps it on :meth:`close`."""
 
-    def __init__(self, daemon: Daemon) -> None:
-        self.fields = live_fields(daemon.config)
+    def __init__(self, daemon: Daemon, controller: str | None = None) -> None:
+        self.fields = live_fields(daemon.config, controller)
         self._daemon = daemon
         self._tap = RunTap(self._active_ring)
 

@@ -12,6 +12,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
+from labd.assembly import supervised
 from labd.config import LabConfig
 
 
@@ -56,11 +57,18 @@ def live_scope(config: LabConfig) -> list[ScopePanel]:
     return panels
 
 
-def live_fields(config: LabConfig) -> tuple[str, ...]:
-    """``t_s`` and every field the scope plots, in panel order: the payload of a ``/live`` sample."""
+#: what a supervised run's ``/live`` samples add: the page shows who drives, why, and eᵀPe/c
+SUPERVISOR_LIVE = ("supervisor_mode", "supervisor_reason", "supervisor_ratio")
+
+
+def live_fields(config: LabConfig, controller: str | None = None) -> tuple[str, ...]:
+    """``t_s`` and every field the scope plots, in panel order: the payload of a ``/live`` sample; with
+    the supervisor's fields when ``controller`` runs under it (``supervisor.enabled``)."""
     out = ["t_s"]
     for panel in live_scope(config):
         out += [f for f in panel.fields if f not in out]
+    if controller is not None and supervised(config, controller):
+        out += SUPERVISOR_LIVE
     return tuple(out)
 
 

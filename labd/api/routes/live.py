@@ -46,7 +46,8 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
     period_s = 1.0 / daemon.config.api.live_rate_hz
 
     async def stream() -> AsyncIterator[bytes]:
-        frames = LiveFrames(daemon)  # the scope's fields (GET /rig → scope) of the newest tick
+        # the scope's fields (GET /rig → scope) of the newest tick, and the supervisor's if it is on
+        frames = LiveFrames(daemon, record.controller or None)
         try:
             async for chunk in _samples(frames):
                 yield chunk

@@ -494,7 +494,25 @@
     for (const { plot } of state.scope.plots) plot.setSize({ width: Math.max(300, host.clientWidth - 24), height: PLOT_HEIGHT });
   }
 
+  // the supervisor's reason codes (controllers/simplex.py Reason), as the log's events name them
+  const SUPERVISOR_REASONS = ["ok", "certificate", "raised", "non-finite", "out-of-range", "dwell", "late", "dead"];
+
+  function showSupervisor(s) {
+    const on = s.supervisor_mode !== undefined && s.supervisor_mode !== null;
+    for (const id of ["#scope-supervisor", "#run-supervisor"]) {
+      const badge = $(id);
+      badge.hidden = !on;
+      if (!on) continue;
+      const fallback = s.supervisor_mode >= 0.5;
+      const why = SUPERVISOR_REASONS[Math.round(s.supervisor_reason)] || String(s.supervisor_reason);
+      const ratio = s.supervisor_ratio == null ? "–" : s.supervisor_ratio.toFixed(2);
+      badge.dataset.mode = fallback ? "fallback" : "plugin";
+      badge.textContent = fallback ? `supervisor: FALLBACK drives (${why}), eᵀPe/c ${ratio}` : `supervisor: the plugin drives, eᵀPe/c ${ratio}`;
+    }
+  }
+
   function addSample(s) {
+    showSupervisor(s);
     const sc = state.scope;
     sc.t.push(s.t_s);
     for (const f of Object.keys(sc.series)) sc.series[f].push(s[f] === undefined ? null : s[f]);
@@ -603,6 +621,7 @@
 
   function onRunEvent(msg) {
     const sc = state.scope;
+    if (!msg.fields.includes("supervisor_mode")) showSupervisor({});  // not supervised: no badge
     if (sc.runId !== msg.run_id) {
       sc.t = [];
       for (const f of Object.keys(sc.series)) sc.series[f] = [];
