@@ -33,11 +33,14 @@ expect.set_options(timeout=TIMEOUT_MS)
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
-    with example_plugins_installed(tmp_path_factory.mktemp("plugins")) as site:
-        with pytest.MonkeyPatch.context() as mp:  # the daemon's process finds them too
-            mp.setenv("PYTHONPATH", os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]))
-            with labd_serve(tmp_path_factory.mktemp("dash")) as s:
-                yield s
+    # the daemon's process finds the installed plugins too
+    with (
+        example_plugins_installed(tmp_path_factory.mktemp("plugins")) as site,
+        pytest.MonkeyPatch.context() as mp,
+    ):
+        mp.setenv("PYTHONPATH", os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")]))
+        with labd_serve(tmp_path_factory.mktemp("dash")) as s:
+            yield s
 
 
 @pytest.fixture(scope="module")
@@ -61,13 +64,16 @@ def page(served: Served, tmp_path_factory: pytest.TempPathFactory) -> Iterator[P
         assert not errors, errors
 
 
-def test_the_scope_and_the_run_page_show_who_drives_live(page: Page, served: Served, tmp_path: Path) -> None:
+def test_the_scope_and_the_run_page_show_who_drives_live(
+    page: Page, served: Served, tmp_path: Path
+) -> None:
     page.goto(served.url + "/")
     page.fill("#login-token", served.token)
     page.click("#login-go")
     expect(page.locator("#login")).to_be_hidden()
     with served.client() as c:
-        r = c.post("/runs", json={"kind": "trajectory", "controller": "pd", "duration_s": 12.0, "rate_hz": 400})
+        body = {"kind": "trajectory", "controller": "pd", "duration_s": 12.0, "rate_hz": 400}
+        r = c.post("/runs", json=body)
         assert r.status_code in (200, 201, 202), r.text
         run_id = r.json()["run_id"]
     page.click("#tabs a[data-page=scope]")
@@ -88,7 +94,7 @@ def test_the_scope_and_the_run_page_show_who_drives_live(page: Page, served: Ser
     assert run["state"] == "done", run
     summary = run.get("summary", run)
     assert summary["supervisor_switches"] >= 1 and summary["supervisor_fallback_share"] > 0
-    # what the page showed is what the log holds: the reason it named is one the log's fallback ticks have
+    # what the page showed is what the log holds: it named a reason the log's fallback ticks have
     log = open_log(next(served.runs_dir.rglob(f"{run_id}*.mcap")))
     ticks = log.ticks()
     names = ["ok", "certificate", "raised", "non-finite", "out-of-range", "dwell", "late", "dead"]
