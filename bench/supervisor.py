@@ -66,12 +66,18 @@ def _round_trip_rows() -> list[Row]:
                 late += 1
             while time.perf_counter() < t0 + (i + 1) * 1e-3:
                 pass
-        rt = np.asarray(iso.round_trips_ns, dtype=float) / 1000
+        deadline_us = iso.deadline_ns / 1000
+        # a call past the deadline counts at the deadline (at least): the percentiles are of every call
+        rt = np.concatenate([np.asarray(iso.round_trips_ns, dtype=float) / 1000, np.full(late, deadline_us)])
     finally:
         pipe.close()
         _untune(tuned)
     how = "pinned to the last CPU, SCHED_FIFO" if tuned else "not pinned (SCHED_FIFO refused)"
-    note = f"{ROUND_TRIP_S:g} s at 1 kHz, spin-paced, {how}; {late} of {n} past the 400 µs deadline"
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    note = (
+        f"{ROUND_TRIP_S:g} s at 1 kHz, spin-paced, {how}; {late} of {n} past the {deadline_us:.0f} µs "
+        f"deadline (counted at it); load average {load}"
+    )
     return [
         Row("supervisor", "isolated plugin round trip p50", f"{np.percentile(rt, 50):.1f} µs", "", note),
         Row(

@@ -317,8 +317,10 @@ class SupervisorConfig(Section):
     enabled: Literal["auto"] | bool = q(
         "auto", "auto (on for every plugin controller, off for the built-ins), true or false"
     )
-    fallback: Literal["lqr"] = q(
-        "lqr", "the fallback law: the LQR of [controller.lqr] on the rig's linearisation"
+    fallback: Literal["lqr", "dla"] = q(
+        "lqr",
+        "the fallback law: the LQR of [controller.lqr] on the rig's linearisation (dla: refused, no "
+        "certificate for it yet)",
     )
     margin: float = q(
         0.5,

@@ -159,6 +159,12 @@ def build_supervisor(
     """The candidate under the simplex supervisor: the LQR fallback and its certificate (ConfigError
     in one line, naming why, when the rig has none)."""
     sup = config.supervisor
+    if sup.fallback == "dla":
+        raise ConfigError(
+            f"supervisor.fallback: 'dla': no certificate for the DLA fallback on rig {rig.name}: the law "
+            "carries states of its own (the unspecified axes' desired history, K_D) that a level set of "
+            "the tracking error alone does not bound; use fallback = 'lqr'"
+        )
     a, b = rig.linearized()
     lq = config.controller.lqr
     n = rig.n

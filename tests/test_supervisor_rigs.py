@@ -16,8 +16,10 @@ from plugin_support import MISBEHAVING_LAWS, example_plugins_installed
 
 from controllers import registry
 from controllers.simplex import Mode, Reason
+from labd.assembly import build_pipeline, rig_model
 from labd.cli import main
 from labd.config import config_dir, load_config
+from labd.errors import ConfigError
 from labd.loopproc import run_in_process
 from labd.runs import RunSpec
 from logs.reader import open_log
@@ -143,8 +145,6 @@ def test_a_misbehaving_isolated_plugin_in_real_time_on_the_rig_ends_done_with_th
 
 
 def _limits(cfg: object) -> list:
-    from labd.assembly import rig_model
-
     return rig_model(cfg).safety_limits(cfg.safety, balancing=True)  # type: ignore[arg-type,attr-defined]
 
 
@@ -192,3 +192,15 @@ def test_a_supervised_run_that_starts_outside_the_certificate_is_refused_in_one_
     assert rc == 2 and "\n" not in err
     assert "supervisor: the run starts outside the certificate" in err
     assert "sim.initial.pendulum_rate_radps = 15 rad/s" in err and "supervisor.enabled = false" in err
+
+
+@pytest.mark.parametrize("rig", ["lab-cart", "ball-beam"])
+def test_the_dla_fallback_is_refused_in_one_line_saying_why(tmp_path: Path, rig: str) -> None:
+    cfg = load_config(
+        config_dir() / f"{rig}.toml", overrides=["supervisor.enabled=true", 'supervisor.fallback="dla"']
+    )
+    with pytest.raises(ConfigError) as err:
+        build_pipeline(cfg)
+    text = str(err.value)
+    assert "\n" not in text and text.startswith("supervisor.fallback: 'dla': no certificate")
+    assert f"on rig {rig}" in text and "use fallback = 'lqr'" in text
