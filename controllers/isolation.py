@@ -301,17 +301,15 @@ def _follow(owner: int) -> None:
     """Off the loop's CPU when it is pinned to one, and just below it when it runs SCHED_FIFO: woken, the
     plugin then runs at once on the other core instead of queueing behind every ordinary process."""
     try:
-        # the priority first: moved to the other core as an ordinary process, it would queue there
-        # behind every other one before it could answer this first call
+        mine = os.sched_getaffinity(owner)
+        every = set(range(os.cpu_count() or 1))
+        if len(mine) == 1 and len(every) > 1:
+            os.sched_setaffinity(0, every - mine)
         if os.sched_getscheduler(owner) == os.SCHED_FIFO:
             prio = os.sched_getparam(owner).sched_priority
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
         else:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        mine = os.sched_getaffinity(owner)
-        every = set(range(os.cpu_count() or 1))
-        if len(mine) == 1 and len(every) > 1:
-            os.sched_setaffinity(0, every - mine)
     except OSError:
         pass  # not permitted here: the plugin answers as an ordinary process
 

@@ -45,7 +45,7 @@ def test_an_isolated_plugin_that_stalls_or_dies_is_a_fallback_tick_not_a_late_on
 ) -> None:
     kind = registry.load_file(f"{laws}:{law}")
     summary, ticks, events = _run(kind, tmp_path)
-    assert summary["status"] == "done" and summary["faults"] == [], summary
+    assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]
     assert summary["pacing"] == "host"
     # the loop never waited for the plugin: no tick's control step anywhere near the 20 ms stall (it
     # waits at most the deadline, 1 ms at 400 Hz)
@@ -87,7 +87,7 @@ def test_a_misbehaving_isolated_plugin_in_real_time_ends_done_with_the_rig_safe(
 ) -> None:
     kind = registry.load_file(f"{laws}:{law}")
     summary, ticks, _ = _run(kind, tmp_path)
-    assert summary["status"] == "done" and summary["faults"] == [], summary  # no safety fault latches
+    assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]  # no fault latches
     assert np.abs(ticks["theta_rad"]).max() <= 0.5 * 0.6  # half of safety.pendulum_limit_rad
     assert np.abs(ticks["x_m"]).max() <= 0.5 * 0.45  # half of safety.travel_limit_m
     assert ticks["control_ns"].max() < 15_000_000

@@ -113,7 +113,7 @@ def test_a_misbehaving_isolated_plugin_in_real_time_on_the_rig_ends_done_with_th
     summary, ticks = _run(rig, kind, tmp_path / "law", 3.0, realtime=True)
     baseline, ticks0 = _run(rig, "lqr", tmp_path / "base", 3.0, realtime=True)
     assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]  # no fault latches
-    assert baseline["status"] == "done", baseline
+    assert baseline["status"] == "done", baseline["faults"]
     cfg = _config(rig, tmp_path)
     tracked, unactuated, u = AXES[rig]
     limits = {s.axis: s.limit for s in _limits(cfg)}
