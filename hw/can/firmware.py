@@ -24,6 +24,7 @@ CLI's imports. :mod:`hw.can.harness` starts it as a child process for tests and 
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -352,6 +353,10 @@ class DaqEmulator:
         rate_hz = 1.0 / self.period_s
         self._heartbeat_every = max(1, round(rate_hz / self.heartbeat_hz)) if self.heartbeat_hz else 0
         self.output_volts = 0.0
+        # firmware has no collector pauses: what exists now (the plant, its kernels, the imports) is
+        # moved out of the collector's reach, so a later full collection scans only what ticks leave
+        gc.collect()
+        gc.freeze()
 
     # --- helpers ---------------------------------------------------------------------------------
     def _latch(self, code: proto.FaultCode) -> None:
@@ -450,6 +455,8 @@ def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO =
         from hw.sim import warm_up_kernel
 
         warm_up_kernel()  # compile or load the simulator's kernel before the first tick is due
+        gc.collect()
+        gc.freeze()  # as at each plant restart: no full collection rescans the start-up's objects
         ready: dict[str, Any] = {
             "event": "ready",
             "interface": setup.can.interface,
