@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint bench clean browser
+.PHONY: install run test lint bench clean browser architecture
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/mypy
 	$(BIN)/lint-imports
+	$(BIN)/python tools/archgraph.py --check
 
 # Debian's chromium for the dashboard's browser test: installed when missing and this user can (root and
 # apt-get); quiet and idempotent. Without it the browser test is skipped and says why.
@@ -42,6 +43,10 @@ browser:
 test: lint browser
 	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile
 	$(BIN)/pytest -m realtime
+
+# docs/architecture.md's package graphs, measured from the code (make lint fails when they are stale)
+architecture: $(STAMP)
+	$(BIN)/python tools/archgraph.py --write
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -14,13 +14,12 @@ import numpy as np
 
 from bench.common import Row
 from controllers.base import ControlLayout
-from controllers.dla import cart_law_from_config
-from controllers.dla_cart import CartDla
-from controllers.model import CartPendulumModel, CartPendulumParams
-from controllers.observer import LuenbergerObserver
 from labd.assembly import build_pipeline
 from labd.config import LabConfig, load_config
 from labd.simulate import simulate
+from rigs.cart.dla import CartDla, cart_law_from_config
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
+from rigs.cart.observer import LuenbergerObserver
 
 AREA = "controllers"
 

@@ -65,7 +65,7 @@ def one_run(overrides: Sequence[str], offset: tuple[float, float], duration_s: f
     import numpy as np
 
     from labd.config import load_config
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
     from labd.simulate import simulate
 
     items = [

@@ -130,7 +130,7 @@ class Controller(ABC):
     ) -> list[float]:
         """The commands (input units) for this tick; fills its part of ``record``; advances own state.
 
-        Raises :class:`labd.errors.ControllerFault` on a singularity, a non-finite value or a runaway.
+        Raises :class:`labd.core.errors.ControllerFault` on a singularity, a non-finite value or a runaway.
         """
 
 

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import ConfigDict, Field, model_validator
 
-from labd.section import LARGE, MAX_RUN_S, Section, q
+from labd.core.section import LARGE, MAX_RUN_S, Section, q
 
 # list entries carry their own bounds (finite, and far from overflow in the law's arithmetic)
 KdfEntry = Annotated[float, Field(ge=-1e6, le=1e6)]

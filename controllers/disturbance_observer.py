@@ -25,12 +25,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from controllers.model import FloatArray
 from controllers.observer import discretize
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 #: a PBH test's smallest singular value below this × the matrix scale is a mode the sensors cannot see
 UNOBSERVABLE_TOL = 1e-9
@@ -240,3 +241,17 @@ class DisturbanceKalmanObserver:
         self.estimate = z[:n2]
         self.disturbance = z[n2:]
         return self.estimate
+
+
+#: the lab's unit words in field names (volts → ``_v``; N·m → ``_nm``)
+_UNIT_STEMS = {"V": "v", "N": "n", "N·m": "nm"}
+
+
+def disturbance_estimate_fields(rig: Any) -> tuple[str, ...]:
+    """The disturbance observer's estimate per input, in its units: the cart's ``disturbance_v``, the
+    ideal cart's ``disturbance_n``; with several inputs ``disturbance_<input>`` (the rolling wheel's
+    ``disturbance_tau_psi_nm``)."""
+    if rig.m == 1:
+        u = rig.inputs[0]
+        return (f"disturbance_{_UNIT_STEMS.get(u.unit, u.name)}",)
+    return tuple(f"disturbance_{u.name}" for u in rig.inputs)

@@ -34,13 +34,13 @@ Each :meth:`DlaLaw.step`:
 
 K_D guard (``variant = "robust"``, a change against the thesis): ``kd_guard = "box"`` scales
 K_D − K_Df back radially into ±``kd_box_ratio``·|K_Df| per entry with det K_D ≥ ``kd_min_det_ratio``
-· det K_Df (the cart's choice, exactly :func:`controllers.dla_cart.radial_kd_scale` for n = 2);
+· det K_Df (the cart's choice, exactly :func:`controllers.dla.radial_kd_scale` for n = 2);
 ``kd_guard = "band"`` (what other rigs use: the wheel's kd33 moves 2 → 12) scales it back radially
 only as far as needed to keep K_D positive definite with every eigenvalue in
 [λ_min(K_Df)/``kd_band_ratio``, λ_max(K_Df)·``kd_band_ratio``]. ``variant = "thesis"`` runs (2.20)
 as printed and faults when K_D leaves the box (±``kd_fault_ratio``) or the band.
 
-The cart's loop uses the closed-form :class:`controllers.dla_cart.CartDla` (tested equal to this). A rig
+The cart's loop uses the closed-form :class:`rigs.cart.dla.CartDla` (tested equal to this). A rig
 with model kernels (``model_kernels()``, :mod:`controllers.model_kernels`) runs each tick as one
 compiled call (:mod:`controllers.dla_kernel`, tested equal to the methods here); ``compiled=False``
 keeps the readable path.
@@ -55,10 +55,8 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from controllers.config import DlaParams
-from controllers.dla_cart import radial_kd_scale
-from controllers.model import CartPendulumParams, FloatArray, MechanicalModel
-from labd.errors import ConfigError, ControllerFault
+from controllers.model import FloatArray, MechanicalModel
+from labd.core.errors import ConfigError, ControllerFault
 
 DesiredMode = Literal["acceleration", "velocity", "none"]
 
@@ -102,30 +100,6 @@ class LawModel(Protocol):
         lam: FloatArray,
         gamma: float,
     ) -> FloatArray: ...
-
-
-class CartStabiliser:
-    """(5.32): u₂ = ½m_p l cosθ(ẍ_d − λ₁ė₁) + ½m_p g l sinθ − ½γ m_p l cosθ s₁ + J(γ ė₂ + λ₂θ̇)."""
-
-    def __init__(self, params: CartPendulumParams, lam: Sequence[float], gamma: float) -> None:
-        self.p = params
-        self.l1, self.l2 = float(lam[0]), float(lam[1])
-        self.gamma = gamma
-
-    def u2(
-        self, q: FloatArray, dq: FloatArray, q_d: FloatArray, dq_d: FloatArray, ddq_d_spec: FloatArray
-    ) -> FloatArray:
-        p, l1, l2, g = self.p, self.l1, self.l2, self.gamma
-        c, sn = math.cos(q[1]), math.sin(q[1])
-        de1 = dq[0] - dq_d[0]
-        s1 = de1 + l1 * (q[0] - q_d[0])
-        val = (
-            p.half_ml * c * (ddq_d_spec[0] - l1 * de1)
-            + p.half_ml * p.gravity_mps2 * sn
-            - g * p.half_ml * c * s1
-            + p.pendulum_inertia_kgm2 * (g * (dq[1] - dq_d[1]) + l2 * dq[1])
-        )
-        return np.array([val])
 
 
 class StabilisedModel:
@@ -763,26 +737,30 @@ class DlaLaw:
         return out
 
 
-def cart_law_from_config(
-    plant: CartPendulumParams, dla: DlaParams, coriolis: Literal["physical", "appendix"] | None = None
-) -> DlaLaw:
-    """The generic law on the cart model (5.26) with the cart stabiliser (5.32) and ``dla``'s constants."""
-    from controllers.model import CartPendulumModel
-
-    model = CartPendulumModel(plant, coriolis if coriolis is not None else dla.coriolis)
-    return DlaLaw(
-        model,
-        CartStabiliser(plant, dla.lambda_, dla.gamma),
-        kdf=dla.kdf,
-        lam=dla.lambda_,
-        gamma=dla.gamma,
-        alpha1=dla.alpha1,
-        beta=dla.beta,
-        integrator=dla.integrator,
-        variant=dla.variant,
-        kd_box_ratio=dla.kd_box_ratio,
-        kd_min_det_ratio=dla.kd_min_det_ratio,
-        kd_fault_ratio=dla.kd_fault_ratio,
-        singularity_margin=dla.singularity_margin,
-        bound_theta=dla.bound_theta,
-    )
+def radial_kd_scale(
+    kf: tuple[float, float, float], dev: tuple[float, float, float], box_ratio: float, min_det_ratio: float
+) -> float:
+    """σ ∈ [0, 1] with K_Df + σ·dev inside the ±box_ratio·|K_Df| box and det ≥ min_det_ratio·det K_Df."""
+    sigma = 1.0
+    for f, d in zip(kf, dev, strict=True):
+        lim = box_ratio * abs(f)
+        if abs(d) > lim:
+            sigma = min(sigma, lim / abs(d))
+    f1, f2, f3 = kf
+    d1, d2, d3 = dev
+    det_f = f1 * f3 - f2 * f2
+    lin = f1 * d3 + f3 * d1 - 2.0 * f2 * d2
+    quad = d1 * d3 - d2 * d2
+    target = min_det_ratio * det_f
+    if det_f + sigma * lin + sigma * sigma * quad >= target:
+        return sigma
+    # det(K_Df + σ dev) is quadratic in σ and above target at σ = 0: take its first crossing
+    c0 = det_f - target
+    if quad == 0.0:
+        root = -c0 / lin
+    else:
+        disc = lin * lin - 4.0 * quad * c0
+        sq = math.sqrt(max(disc, 0.0))
+        roots = [r for r in ((-lin - sq) / (2.0 * quad), (-lin + sq) / (2.0 * quad)) if r > 0.0]
+        root = min(roots) if roots else 0.0
+    return max(0.0, min(sigma, root))

@@ -4,7 +4,7 @@
 record in the rig's layout: the desired history of every axis (the specified ones from the trajectory,
 the others from the law), K_D's upper triangle (2.20), s (2.4), u₁ (2.35), u₂, F₁, F₂ (2.22) in
 generalised-force units, ‖s‖ and the Lemma 2.1 bound (2.53). The cart runs its closed-form
-specialisation instead (``controllers.dla_cart``), which tests hold equal to this one. A compiled law
+specialisation instead (``rigs.cart.dla``), which tests hold equal to this one. A compiled law
 (a rig with model kernels) hands back that stretch of the record as one block, written in one slice.
 """
 

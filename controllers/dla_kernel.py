@@ -13,7 +13,7 @@ static call, cached on disk like any other (a compiled function handed to anothe
 neither cacheable nor cheap to call from Python). Only the copies' functions are called.
 
 A fault is not raised in here: each function returns a status code and the value that caused it, and
-the caller raises :class:`labd.errors.ControllerFault` with the reference's message.
+the caller raises :class:`labd.core.errors.ControllerFault` with the reference's message.
 """
 
 from __future__ import annotations
@@ -311,7 +311,7 @@ def _band_scale(kdf: FloatArray, dev: FloatArray, lo: float, hi: float) -> float
 
 @njit(cache=True)
 def _radial_scale(kdf: FloatArray, dev: FloatArray, box_ratio: float, min_det_ratio: float) -> float:
-    """controllers.dla_cart.radial_kd_scale on K_D's (11, 12, 22) entries."""
+    """controllers.dla.radial_kd_scale on K_D's (11, 12, 22) entries."""
     kf = (kdf[0, 0], kdf[0, 1], kdf[1, 1])
     dv = (dev[0, 0], dev[0, 1], dev[1, 1])
     sigma = 1.0

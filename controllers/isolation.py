@@ -25,7 +25,7 @@ from typing import Any
 
 from controllers.base import Controller, Desired
 from controllers.plugin import PluginDead, PluginLate, RigInfo
-from labd.errors import ConfigError, ControllerFault
+from labd.core.errors import ConfigError, ControllerFault
 
 # word indices (_OP: 0 a command, 1 a reset: the plugin rebuilt as new)
 _REQ, _ANS, _STATUS, _READY, _T, _OP = 0, 1, 2, 3, 4, 5

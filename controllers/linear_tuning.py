@@ -29,9 +29,10 @@ import numpy as np
 from controllers.base import ControlLayout
 from controllers.config import DlaParams
 from controllers.integral import IntegralAction
+from controllers.laws import dla_law
 from controllers.model import FloatArray
 from controllers.tuning_config import TuneLinearConfig
-from labd.errors import ConfigError, ControllerFault
+from labd.core.errors import ConfigError, ControllerFault
 
 #: 1/s: a pole with Re above this is unstable (within it: on the axis, to finite-difference accuracy)
 MARGINAL_PER_S = 1e-6
@@ -65,20 +66,18 @@ class LinearisedLoop:
 
 def _controller(rig: Any, dla: DlaParams, period_s: float) -> tuple[Any, Any, int]:
     """The generic law (plus integral action) for the linearisation, and its DlaLaw and extras count."""
-    from rigs.base import RigModel
-
-    law = RigModel.build_law(rig, "dla", SimpleNamespace(dla=dla), period_s)
-    inner = law.law
+    dla_ctrl = dla_law(rig, SimpleNamespace(dla=dla), period_s)  # the generic law, whatever the rig's own
+    inner = dla_ctrl.law
     n_spec = len(rig.specified_indices)
     if dla.integral_gain_per_s > 0:
         layout = ControlLayout(rig.n, rig.m, n_spec)
         # the loop as it tracks: the reference is held still here, so its rest fraction is left out
         law = IntegralAction.from_dla(
-            law, dla, layout=layout, specified=rig.specified_indices, saturation=math.inf,
+            dla_ctrl, dla, layout=layout, specified=rig.specified_indices, saturation=math.inf,
             slots=layout.extra, rest_fraction=1.0,
         )  # fmt: skip
         return law, inner, n_spec
-    return law, inner, 0
+    return dla_ctrl, inner, 0
 
 
 def discretised_plant(rig: Any, period_s: float) -> tuple[FloatArray, FloatArray]:

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from controllers.model import FloatArray
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 class ExtendedObserver:
@@ -76,9 +76,9 @@ class ExtendedObserver:
         self.reset()
 
     @classmethod
-    def for_rig(cls, rig: Any, sensors: Any, period_s: float, settings: Any) -> ExtendedObserver:
-        """From ``[observer.extended]``; a count of each sensor from its scale (``rig.sensor_scales``)."""
-        steps = [1.0 / s.counts_per_unit for s in rig.sensor_scales(sensors)]
+    def for_rig(cls, rig: Any, scales: Sequence[Any], period_s: float, settings: Any) -> ExtendedObserver:
+        """From ``[observer.extended]``; a count of each sensor from its scale (``scales``)."""
+        steps = [1.0 / s.counts_per_unit for s in scales]
         r = settings.measurement_noise or [s / np.sqrt(12.0) for s in steps]
         q = settings.process_noise or [1.0] * rig.n
         return cls(rig, period_s, q, r, steps if settings.mid_count else None, settings.substeps)

@@ -26,7 +26,7 @@ import numpy as np
 
 from controllers.model import FloatArray
 from controllers.observer import discretize, observer_gain
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 #: design points when the config gives no grid: this many across ± the axis's position limit
 DEFAULT_POINTS = 9
@@ -88,11 +88,11 @@ class ScheduledObserver:
 
     @classmethod
     def for_rig(
-        cls, rig: Any, poles: Sequence[float], period_s: float, settings: Any, sensors: Any = None
+        cls, rig: Any, poles: Sequence[float], period_s: float, settings: Any, scales: Sequence[Any] = ()
     ) -> ScheduledObserver:
         """From ``[observer.scheduled]``: the axis (default the first unactuated one) and its grid (default
         :data:`DEFAULT_POINTS` across ± the axis's position limit); with ``mid_count`` a count of each
-        sensor from its scale (``rig.sensor_scales(sensors)``)."""
+        sensor from its scale (``scales``: the rig's sensor scales)."""
         axis = settings.axis or next(a.name for a in rig.axes if not a.actuated)
         rig.axis_index(axis)  # an axis the rig does not have is refused naming its axes
         grid = settings.grid
@@ -105,7 +105,7 @@ class ScheduledObserver:
             grid = np.linspace(-limit.position, limit.position, DEFAULT_POINTS).tolist()
         steps = None
         if settings.mid_count:
-            steps = [1.0 / s.counts_per_unit for s in rig.sensor_scales(sensors)]
+            steps = [1.0 / s.counts_per_unit for s in scales]
         return cls(rig, axis, grid, poles, period_s, steps)
 
     def design_products(self) -> dict[str, FloatArray]:

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout, Controller, Desired
 from controllers.design import Design, design_of, use_design
-from labd.errors import ControllerFault
+from labd.core.errors import ControllerFault
 
 
 class Observer(Protocol):

@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from controllers.base import Controller, Desired
-from labd.errors import ControllerFault
+from labd.core.errors import ControllerFault
 
 
 class PluginLate(ControllerFault):

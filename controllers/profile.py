@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

@@ -20,11 +20,11 @@ from importlib.metadata import entry_points
 from pathlib import Path
 
 from controllers.plugin import ControllerPlugin
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 ENTRY_POINT_GROUP = "labd.controllers"
 
-#: the laws labd ships (built by the rig: ``RigModel.build_law``), name → one line
+#: the laws labd ships (built by :func:`labd.assembly.build_law`), name → one line
 BUILTIN_CONTROLLERS: dict[str, str] = {
     "dla": "Direct Lyapunov Approach tracking law (thesis Chapter 2)",
     "linear": "linear state feedback on the tracking error (the appendix's gains on the lab cart)",

@@ -27,7 +27,7 @@ import scipy.linalg
 from controllers.base import Controller, Desired
 from controllers.observer import discretize
 from controllers.plugin import PluginDead, PluginLate
-from labd.errors import ConfigError, ControllerFault
+from labd.core.errors import ConfigError, ControllerFault
 
 
 class Mode(enum.IntEnum):

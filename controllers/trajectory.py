@@ -19,14 +19,24 @@ from typing import Protocol
 import numpy as np
 
 from controllers.config import TrajectoryConfig
-from labd.errors import TrajectoryError, UnsafeFileError
-from labd.safefiles import read_file
-from rigs.config import LimitParams
+from labd.core.errors import TrajectoryError, UnsafeFileError
+from labd.core.safefiles import read_file
 
 #: rows a trajectory table may have (the API's own limit, ``api.max_trajectory_points``, is at most this)
 MAX_TABLE_ROWS = 100_000
 #: bytes a table file may take: 64 a row on average ("123.456789,-0.123456789\r\n" is 25)
 MAX_TABLE_BYTES = MAX_TABLE_ROWS * 64
+
+
+class MotionLimits(Protocol):
+    """A single axis's motion limits, as a rig's limits block gives them (SI units)."""
+
+    @property
+    def travel_m(self) -> float: ...
+    @property
+    def max_velocity_mps(self) -> float: ...
+    @property
+    def max_acceleration_mps2(self) -> float: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,7 +176,7 @@ class TableTrajectory:
     def from_csv(cls, path: str | Path) -> TableTrajectory:
         """Read a CSV with a header row naming columns ``t_s`` and ``x_m``.
 
-        The file must be a regular file (not a link, FIFO or device: ``labd.safefiles``) of at most
+        The file must be a regular file (not a link, FIFO or device: ``labd.core.safefiles``) of at most
         :data:`MAX_TABLE_BYTES`, so no name on the command line can make the run read forever.
         """
         p = Path(path)
@@ -280,7 +290,7 @@ def trajectory_from_config(cfg: TrajectoryConfig, base_dir: Path | None = None) 
     return TableTrajectory.from_csv(path)
 
 
-def validate_trajectory(traj: Trajectory, limits: LimitParams) -> TrajectoryPeaks:
+def validate_trajectory(traj: Trajectory, limits: MotionLimits) -> TrajectoryPeaks:
     """Refuse a trajectory beyond the rig's travel, velocity or acceleration limit (TrajectoryError)."""
     pk = traj.peaks()
     problems = []

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from labd.errors import ConfigError
-from labd.section import Section, q
+from labd.core.errors import ConfigError
+from labd.core.section import Section, q
 
 
 class TuneLinearConfig(Section):

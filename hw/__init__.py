@@ -1,7 +1,7 @@
 """Hardware I/O: one backend interface, a registry by name, the simulator and the CAN/serial DAQ.
 
 The names below are imported on first use (PEP 562), so that a light submodule such as
-:mod:`hw.can.firmware_cli` (part of every ``labd`` start) does not bring the config models with it.
+:mod:`hw.can.protocol` does not bring the config models with it.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-import labd  # noqa: F401  first: numba's compiled kernels go to labd.numba_cache_dir(), not the source tree
+import labd.core  # noqa: F401  first: numba's kernels go to labd.core.numba_cache_dir(), not the source tree
 
 if TYPE_CHECKING:
     from hw.base import Backend, Clock, Lifecycle, Sample, StatusFlags

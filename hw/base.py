@@ -18,8 +18,8 @@ from typing import Any, ClassVar, Self
 
 from hw.can.config import CanConfig
 from hw.sim_config import SimConfig
-from labd.errors import ConfigError, LifecycleError
-from rigs.config import RigConfig
+from labd.core.errors import ConfigError, LifecycleError
+from rigs.cart.config import RigConfig
 
 
 class Lifecycle(enum.Enum):

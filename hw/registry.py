@@ -1,18 +1,15 @@
-"""Backends by name: the built-ins plus third-party rigs from the ``labd.backends`` entry-point group.
-
-Modules are imported lazily, so a missing vendor library fails with a clear error only when that
-backend is asked for (as python-can does for its interfaces).
-"""
+"""Backends by name: the built-ins plus third parties' from the ``labd.backends`` entry-point group
+(:class:`labd.core.registry.Registry`, as the rigs' ``rigs.registry``); ``hw.base`` is imported only
+when a backend is asked for."""
 
 from __future__ import annotations
 
-import importlib
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING
 
-from labd.errors import BackendNotFoundError, ConfigError
+from labd.core.errors import BackendNotFoundError
+from labd.core.registry import Registry
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # hw.base brings the config models: a light import of hw.registry does not
     from hw.base import Backend, BackendSetup
 
 ENTRY_POINT_GROUP = "labd.backends"
@@ -23,33 +20,19 @@ BUILTIN_BACKENDS: dict[str, str] = {
     "can": "hw.can.backend:CanBackend",
 }
 
-
-def _entry_point_backends() -> dict[str, str]:
-    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+BACKENDS: Registry[Backend] = Registry(
+    "backend", ENTRY_POINT_GROUP, BUILTIN_BACKENDS, "hw.base:Backend", missing=BackendNotFoundError
+)
 
 
 def available_backends() -> list[str]:
     """Every backend name that :func:`open_backend` accepts."""
-    return sorted({**_entry_point_backends(), **BUILTIN_BACKENDS})
+    return BACKENDS.names()
 
 
 def backend_class(name: str) -> type[Backend]:
     """The backend class registered under ``name``."""
-    from hw.base import Backend
-
-    target = BUILTIN_BACKENDS.get(name) or _entry_point_backends().get(name)
-    if target is None:
-        raise BackendNotFoundError(
-            f"unknown backend {name!r}; available: {', '.join(available_backends())}"
-        )
-    module_name, _, attr = target.partition(":")
-    try:
-        cls = getattr(importlib.import_module(module_name), attr)
-    except (ImportError, AttributeError) as err:
-        raise BackendNotFoundError(f"backend {name!r} ({target}) cannot be loaded: {err}") from err
-    if not (isinstance(cls, type) and issubclass(cls, Backend)):
-        raise ConfigError(f"backend {name!r} ({target}) is not a hw.base.Backend")
-    return cls
+    return BACKENDS.get(name)
 
 
 def open_backend(name: str, setup: BackendSetup) -> Backend:

@@ -31,13 +31,14 @@ from typing import Any, ClassVar, Self
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from controllers.model import CartPendulumModel, CartPendulumParams
 from hw import _plant
 from hw.base import Backend, BackendSetup, Clock, Lifecycle, Sample, StatusFlags
-from hw.encoders import EncoderScale
 from hw.sim_config import SimConfig
-from labd.errors import ConfigError, HardwareError
-from rigs.config import RigConfig
+from labd.core.errors import ConfigError, HardwareError
+from rigs.cart.config import RigConfig
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
+from rigs.cart.sensors import EncoderScale
+from rigs.registry import rig_class
 
 # StatusFlags(int) goes through enum machinery (~1 µs); a sample picks its flags from this table.
 _FLAGS: tuple[StatusFlags, ...] = tuple(StatusFlags(i) for i in range(256))
@@ -66,8 +67,6 @@ def _true_plant(rig: RigConfig, sim: SimConfig, plant: Any | None) -> Any:
     """The simulated rig: the given model, else the configured rig with ``sim.plant``'s numbers."""
     if plant is not None:
         return plant
-    from rigs.registry import rig_class
-
     return rig_class(rig.model)(sim.plant)
 
 

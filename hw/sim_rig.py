@@ -27,8 +27,8 @@ from hw.base import Clock, Lifecycle, Sample
 from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
 from hw.sim import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
 from hw.sim_config import SimConfig
-from labd.errors import ConfigError, HardwareError
-from rigs.config import RigConfig
+from labd.core.errors import ConfigError, HardwareError
+from rigs.cart.config import RigConfig
 from rigs.schema import disturbed_axes
 
 

@@ -20,11 +20,12 @@ from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout, Controller
 from controllers.integral import IntegralAction, integral_fields
 from controllers.isolation import IsolatedLaw
-from controllers.pipeline import ControlPipeline
+from controllers.laws import LAWS, OBSERVERS
+from controllers.pipeline import ControlPipeline, Observer
 from controllers.plugin import AxisInfo, InputInfo, PluginLaw, RigInfo
 from controllers.simplex import Limit, SimplexSupervisor, lqr_certificate, supervisor_fields
 from labd.config import LabConfig, plugin_params
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from logs.record import TickSchema
 from rigs.base import RigModel, check_rig
 from rigs.registry import rig_class
@@ -50,6 +51,27 @@ def true_plant(config: LabConfig) -> RigModel:
     rig = rig_class(config.rig.model)(config.sim.plant)
     check_rig(rig)
     return rig
+
+
+def build_law(
+    rig: RigModel, kind: str, controller: Any, period_s: float, trajectory: Any = None
+) -> Controller:
+    """The built-in law ``kind`` for ``rig``: the rig's own builder (``rig.laws``) or the generic one
+    (:data:`controllers.laws.LAWS`), from the ``[controller]`` block."""
+    build = rig.laws.get(kind) or (LAWS.get(kind) if kind in rig.controllers else None)
+    if build is None:
+        raise ConfigError(
+            f"controller.kind: unknown controller {kind!r} for rig {rig.name}: choose one of "
+            f"{', '.join(rig.controllers)}"
+        )
+    return build(rig, controller, period_s, trajectory)
+
+
+def build_observer_for(rig: RigModel, settings: Any, sensors: Any, period_s: float) -> Observer:
+    """The observer ``settings.kind`` names for ``rig`` (the ``[observer]`` block): the rig's own builder
+    (``rig.observers``) or the generic one (:data:`controllers.laws.OBSERVERS`)."""
+    build = rig.observers.get(settings.kind) or OBSERVERS[settings.kind]
+    return build(rig, settings, rig.sensor_scales(sensors), period_s)
 
 
 def sensors_section(config: LabConfig) -> Any:
@@ -146,7 +168,7 @@ def build_supervisor(
     """The candidate under the simplex supervisor: the LQR fallback and its certificate (ConfigError
     in one line, naming why, when the rig has none)."""
     sup = config.supervisor
-    fallback = rig.build_law("lqr", config.controller, period_s, trajectory)
+    fallback = build_law(rig, "lqr", config.controller, period_s, trajectory)
     a, b = rig.linearized()
     lq = config.controller.lqr
     try:
@@ -204,9 +226,9 @@ def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
     return tick_schema(rig, extra_fields(rig, config), sim=sim_fields_for(config, rig))
 
 
-def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Any:
-    """The configured observer (``observer.kind``: RigModel.build_observer_kind)."""
-    return rig.build_observer_kind(config.observer, sensors_section(config), period_s)
+def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Observer:
+    """The configured observer (``[observer]``, :func:`build_observer_for`)."""
+    return build_observer_for(rig, config.observer, sensors_section(config), period_s)
 
 
 def observer_start_rates(config: LabConfig, rig: RigModel, trajectory: Any) -> list[float]:
@@ -277,7 +299,7 @@ def build_pipeline(
     fields = extra_fields(rig, config, kind)
     layout = ControlLayout(rig.n, rig.m, own + len(fields))
     if registry.is_builtin(kind):
-        law = rig.build_law(kind, config.controller, period_s, trajectory)
+        law = build_law(rig, kind, config.controller, period_s, trajectory)
     elif candidate is not None:
         law = candidate
     else:

@@ -15,7 +15,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any, NoReturn
 
-from labd.errors import LabError
+from labd.core.errors import LabError
 
 #: modules that add sub-commands; each defines register(subparsers) and sets ``func`` on its parser
 COMMAND_MODULES: list[str] = [

@@ -13,7 +13,7 @@ import time
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from labd.config import LabConfig

@@ -24,7 +24,7 @@ import numpy as np
 
 from controllers.design import Design
 from labd.config import LabConfig, apply_override, validate_config
-from labd.errors import ConfigError, ControllerFault, LogError
+from labd.core.errors import ConfigError, ControllerFault, LogError
 from labd.fingerprint import fingerprint_differences, machine_fingerprint, parse_fingerprint
 from labd.runkinds import run_kind
 from labd.runs import SUMMARY_KEYS

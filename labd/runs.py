@@ -19,7 +19,7 @@ from typing import Any
 
 from controllers.profile import VoltageProfile
 from labd.config import LabConfig, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.runkinds.registry import RunKind, run_kind
 from logs.record import TickSchema
 from rigs.base import RigModel

@@ -20,7 +20,7 @@ from hw.base import Sample
 from hw.sim import SimBackend
 from labd.assembly import build_pipeline, true_plant
 from labd.config import LabConfig, RigConfig, SimConfig
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from rigs.base import RigModel
 from rigs.registry import rig_class
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 
 
 def write_csv(ticks: np.ndarray, path: str | Path) -> Path:

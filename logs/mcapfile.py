@@ -48,7 +48,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-from labd import __version__
+from labd.core import __version__
 from logs.record import TickSchema
 from logs.tickcodec import TICK_SCHEMA_NAME, Fields, payload_layout, schema_data
 

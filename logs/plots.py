@@ -25,8 +25,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from labd.errors import LogError
-from labd.safefiles import create_in
+from labd.core.errors import LogError
+from labd.core.safefiles import create_in
 from logs.reader import RunLog, open_log
 
 
@@ -53,7 +53,7 @@ def _pyplot() -> Any:
 class _PlotDir:
     """A directory (created) that PNGs are saved into; a disk error is a LogError naming the path.
 
-    Given ``dir_fd`` (a folder the caller opened, e.g. ``labd.safefiles.own_dir``), each PNG is created
+    Given ``dir_fd`` (a folder the caller opened, e.g. ``labd.core.safefiles.own_dir``), each PNG is created
     in that very folder without following a link named like it; else in ``out_dir`` as named.
     """
 

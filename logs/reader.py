@@ -30,8 +30,8 @@ from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Metadata, Schema
 
-from labd.errors import LogError, UnsafeFileError
-from labd.safefiles import open_file
+from labd.core.errors import LogError, UnsafeFileError
+from labd.core.safefiles import open_file
 from logs.mcapfile import EVENTS_TOPIC, MCAP_MAGIC, TICK_TOPIC
 from logs.record import TickSchema, schema_from_fields
 from logs.tickcodec import (
@@ -127,7 +127,7 @@ def _stream(body: bytes | memoryview) -> ReadDataStream:
 def scan_file(path: str | Path, *, root: str | Path | None = None) -> LogScan:
     """Walk the top-level records of an MCAP file, stopping cleanly at a truncation.
 
-    The file must be a regular file, not a link, FIFO or device (``labd.safefiles``): inside ``root``
+    The file must be a regular file, not a link, FIFO or device (``labd.core.safefiles``): inside ``root``
     with no link on any component below it when given, else in the folder its path names.
     Raises :class:`LogError` only when the file cannot be read or is not MCAP at all.
     """

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 from logs.mcapfile import TickLogFile, json_metadata
 from logs.reader import LogEvent, decode_scan, scan_file
 from logs.record import schema_from_fields

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 from logs.record import TickSchema
 
 _SHM_DIR = Path("/dev/shm") if Path("/dev/shm").is_dir() else None

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 
 Fields = tuple[tuple[str, str], ...]
 

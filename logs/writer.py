@@ -31,7 +31,7 @@ from typing import IO, Any, Protocol
 
 import numpy as np
 
-from labd.errors import ConfigError, LogError
+from labd.core.errors import ConfigError, LogError
 from logs.ring import TickRing
 
 #: the child's module: ``python -m logs.writer_process``

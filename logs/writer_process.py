@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from labd import __version__
-from labd.errors import LogError
+from labd.core import __version__
+from labd.core.errors import LogError
 from logs.mcapfile import TickLogFile, json_metadata
 from logs.ring import WRITER_DONE, WRITER_FAILED, WRITER_RUNNING, RingEvent, TickRing
 from logs.writer import json_default

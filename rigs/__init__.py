@@ -1,3 +1,3 @@
 """Rig models: one package per underactuated system (see rigs.base and docs/rigs.md)."""
 
-import labd  # noqa: F401  first: numba's compiled kernels go to labd.numba_cache_dir(), not the source tree
+import labd.core  # noqa: F401  first: numba's kernels go to labd.core.numba_cache_dir(), not the source tree

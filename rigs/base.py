@@ -23,16 +23,18 @@ from __future__ import annotations
 import enum
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import create_model
 
-from hw.encoders import SensorScale
-from labd.errors import ConfigError
-from labd.section import Section
+from controllers.laws import LawBuilder, ObserverBuilder
+from labd.core.errors import ConfigError
+from labd.core.section import Section, q
+from rigs.sensors import SensorScale
 
 FloatArray = NDArray[np.float64]
 
@@ -199,6 +201,10 @@ class RigModel(ABC):
     trajectories: ClassVar[tuple[str, ...]]
     #: control laws (``controller.kind``) this rig runs
     controllers: ClassVar[tuple[str, ...]] = ("dla", "linear", "lqr")
+    #: the rig's own builders, by kind, in place of controllers.laws' generic ones (labd.assembly asks
+    #: here first): a faster closed form of the same law, or a law only this rig has
+    laws: ClassVar[Mapping[str, LawBuilder]] = {}
+    observers: ClassVar[Mapping[str, ObserverBuilder]] = {}
     #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``, the true plant),
     #: the sensors block ``[rig.<sensors_key>]``, ``[rig.limits]``; ``[sim.initial]`` and ``[sim.encoders]``
     #: (grid offsets, noise) are generated from the axes and sensors unless the rig gives its own
@@ -411,93 +417,6 @@ class RigModel(ABC):
             rates[i] = float(v)
         return rates
 
-    def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
-        """The state observer (a ``controllers.pipeline.Observer``): Luenberger on :meth:`linearized`."""
-        from controllers.observer import LinearObserver
-
-        a, b = self.linearized()
-        return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
-
-    def build_disturbance_observer(self, kalman: Any, sensors: Section, period_s: float) -> Any:
-        """The disturbance-estimating observer (controllers.disturbance_observer) on :meth:`linearized`:
-        a bias per input, the Kalman gain from the sensors' count sizes and ``[observer.kalman]``."""
-        from controllers.disturbance_observer import DisturbanceKalmanObserver
-        from rigs.schema import disturbance_estimate_fields
-
-        a, b = self.linearized()
-        names = [ax.estimate_fields[0] for ax in self.axes] + [ax.estimate_fields[1] for ax in self.axes]
-        return DisturbanceKalmanObserver(
-            a,
-            b,
-            self.measurement_matrix(),
-            [1.0 / abs(s.counts_per_unit) for s in self.sensor_scales(sensors)],
-            input_noise=kalman.input_noise,
-            acceleration_noise=kalman.acceleration_noise,
-            disturbance_walk=kalman.disturbance_walk,
-            period_s=period_s,
-            state_names=[*names, *disturbance_estimate_fields(self)],
-        )
-
-    def build_observer_kind(self, settings: Any, sensors: Section, period_s: float) -> Any:
-        """The observer ``[observer] kind`` names: ``luenberger`` (:meth:`build_observer`),
-        ``disturbance-kalman`` (:meth:`build_disturbance_observer`), ``scheduled`` (its gain rescheduled
-        on one axis) or ``extended`` (an EKF on the nonlinear model)."""
-        if settings.kind == "scheduled":
-            from controllers.observer_scheduled import ScheduledObserver
-
-            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled, sensors)
-        if settings.kind == "extended":
-            from controllers.observer_extended import ExtendedObserver
-
-            return ExtendedObserver.for_rig(self, sensors, period_s, settings.extended)
-        if settings.kind == "disturbance-kalman":
-            return self.build_disturbance_observer(settings.kalman, sensors, period_s)
-        return self.build_observer(settings.poles, period_s)
-
-    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
-
-        ``dla`` is the generic law (controllers.dla) with the eigenvalue-band K_D guard; the desired
-        history of the unspecified axes starts at :meth:`initial_desired`.
-        """
-        from controllers.base import ControlLayout
-        from controllers.linear import LqrStateFeedback, StateFeedback
-        from labd.errors import ConfigError
-
-        if kind == "dla":
-            from controllers.dla import DlaLaw
-            from controllers.dla_controller import DlaController
-
-            d = controller.dla
-            q0, dq0 = self.initial_desired(trajectory)
-            law = DlaLaw(
-                self,
-                kdf=d.kdf,
-                lam=d.lambda_,
-                gamma=d.gamma,
-                alpha1=d.alpha1,
-                beta=d.beta,
-                integrator=d.integrator,
-                variant=d.variant,
-                kd_guard="band",
-                kd_fault_ratio=d.kd_fault_ratio,
-                singularity_margin=d.singularity_margin,
-                bound_theta=d.bound_theta,
-                initial_q_d=q0,
-                initial_dq_d=dq0,
-            )
-            return DlaController(law, ControlLayout(self.n, self.m))
-        if kind == "linear":
-            return StateFeedback(np.asarray([controller.linear.gains]), self.specified_indices)
-        if kind == "lqr":
-            a, b = self.linearized()
-            lq = controller.lqr
-            return LqrStateFeedback(a, b, lq.q_diag, lq.r, period_s, self.specified_indices)
-        raise ConfigError(
-            f"controller.kind: unknown controller {kind!r} for rig {self.name}: choose one of "
-            f"{', '.join(self.controllers)}"
-        )
-
     # --- description -------------------------------------------------------------------------------
     @abstractmethod
     def parameters(self) -> list[Parameter]:
@@ -647,9 +566,6 @@ def generated_model(attr: str) -> type[Section]:
 
 def _generated_initial(cls: type[RigModel]) -> type[Section]:
     """``[sim.initial]`` for a rig: each axis's position and velocity, named like its tick fields."""
-    from pydantic import create_model
-
-    from labd.section import q
 
     key = (cls, "initial")
     if key not in _GENERATED:
@@ -667,9 +583,6 @@ def _generated_initial(cls: type[RigModel]) -> type[Section]:
 
 def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
     """``[sim.encoders]`` for a rig: each sensor's quantisation-grid offset, plus noise and its seed."""
-    from pydantic import create_model
-
-    from labd.section import q
 
     key = (cls, "sensors")
     if key not in _GENERATED:

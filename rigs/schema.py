@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 
+from controllers.disturbance_observer import disturbance_estimate_fields
 from logs.record import TickSchema, build_schema
 from rigs.base import RigModel, vector_fields
 
@@ -41,20 +42,6 @@ def control_fields(rig: RigModel, extra: Sequence[str] = ()) -> tuple[str, ...]:
     out += getattr(rig, "extra_fields", ())  # a duck-typed rig may have none
     out += extra
     return tuple(out)
-
-
-#: the lab's unit words in field names (volts → ``_v``; N·m → ``_nm``)
-_UNIT_STEMS = {"V": "v", "N": "n", "N·m": "nm"}
-
-
-def disturbance_estimate_fields(rig: RigModel) -> tuple[str, ...]:
-    """The disturbance observer's estimate per input, in its units: the cart's ``disturbance_v``, the
-    ideal cart's ``disturbance_n``; with several inputs ``disturbance_<input>`` (the rolling wheel's
-    ``disturbance_tau_psi_nm``)."""
-    if rig.m == 1:
-        u = rig.inputs[0]
-        return (f"disturbance_{_UNIT_STEMS.get(u.unit, u.name)}",)
-    return tuple(f"disturbance_{u.name}" for u in rig.inputs)
 
 
 def observer_fields(rig: RigModel, observer_kind: str) -> tuple[str, ...]:

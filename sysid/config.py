@@ -17,9 +17,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
-from labd.errors import ConfigError, UnsafeFileError
-from labd.safefiles import read_file
-from labd.section import Section, q
+from labd.core.errors import ConfigError, UnsafeFileError
+from labd.core.safefiles import read_file
+from labd.core.section import Section, q
 
 #: a step of the series, DAQ volts (bounded like safety.max_volts)
 StepVolts = Annotated[float, Field(ge=-100, le=100)]

@@ -15,8 +15,8 @@ from numpy.typing import NDArray
 from controllers.config import AntistictionConfig
 from hw.base import StatusFlags
 from hw.sim_config import SimConfig
-from labd.errors import ConfigError, FitError, LabError
-from rigs.config import RigConfig
+from labd.core.errors import ConfigError, FitError, LabError
+from rigs.cart.config import RigConfig
 from sysid.config import ParamsConfig, SysidConfig
 
 FloatArray = NDArray[np.float64]

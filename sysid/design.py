@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from hw.sim_config import DaqParams
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from sysid.config import FrictionTestConfig, StepTestConfig
 
 Directions = Literal["both", "forward", "backward"]

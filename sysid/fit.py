@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from labd.errors import FitError
+from labd.core.errors import FitError
 from sysid.data import FloatArray, OnBlocksData, StepWindow, find_steps
 from sysid.onblocks import DriveParams, drive_from_vector, simulate_on_blocks
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from labd.errors import FitError
+from labd.core.errors import FitError
 from sysid.data import FloatArray, OnBlocksData, RampWindow, find_ramps
 from sysid.fit import Z95, autocorrelation_inflation
 from sysid.onblocks import DriveParams, drive_from_vector, simulate_on_blocks

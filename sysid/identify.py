@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labd.errors import FitError
+from labd.core.errors import FitError
 from sysid.data import FRICTION_KIND, STEP_KIND, ConfigReader, OnBlocksData
 from sysid.fit import StepFitResult, fit_steps
 from sysid.friction import FrictionFit, fit_friction

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from labd import __version__
-from labd.errors import ConfigError
+from labd.core import __version__
+from labd.core.errors import ConfigError
 from sysid.config import CURRENT_FILE, ParamsConfig, read_current, read_set, set_path
 
 SCHEMA_VERSION = 1

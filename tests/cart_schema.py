@@ -2,7 +2,7 @@
 
 from logs.tickcodec import message_size, schema_data
 from rigs.cart import LabCartRig
-from rigs.config import PlantParams
+from rigs.cart.config import PlantParams
 from rigs.schema import tick_schema
 
 CART_SCHEMA = tick_schema(LabCartRig(PlantParams()))

@@ -22,7 +22,7 @@ from hw.can.backend import CanBackend
 from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from hw.registry import open_backend
 from labd.config import LabConfig, backend_setup, load_config
-from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
+from labd.core.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
 
 IDS = proto.FrameIds()
 PERIOD_S = 1 / 400

@@ -167,7 +167,7 @@ def test_packers_refuse_fields_that_do_not_fit() -> None:
 
 
 def test_can_config_errors_name_the_key_and_the_unit() -> None:
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"can.watchdog_ticks: 0 is not >= 1 \(ticks without a valid"):
         load_config(None, ["can.watchdog_ticks=0"])

@@ -24,7 +24,7 @@ from hw.can import protocol as proto
 from hw.can.backend import CanBackend
 from hw.can.harness import EmulatorProcess, private_udp_link, set_args
 from labd.config import LabConfig, backend_setup, load_config
-from labd.errors import HardwareError, ProtocolError
+from labd.core.errors import HardwareError, ProtocolError
 
 IDS = proto.FrameIds()
 PERIOD_S = 1 / 400

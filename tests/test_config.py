@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from labd.config import LabConfig, apply_override, config_dir, load_config, validate_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 def test_shipped_configs_load_with_their_sources() -> None:

@@ -17,7 +17,7 @@ from controllers import registry
 from controllers.simplex import Limit, Mode, Reason, lqr_certificate
 from labd.cli import main
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.simulate import simulate
 
 pytestmark = pytest.mark.slow

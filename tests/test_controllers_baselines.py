@@ -8,12 +8,13 @@ import pytest
 from cart_schema import CONTROL_FIELDS
 
 from controllers.base import LAW_FIELDS
-from controllers.linear import LinearFeedback, LqrFeedback, lqr_gain
-from controllers.model import CartPendulumModel
+from controllers.linear import LinearFeedback
 from controllers.observer import discretize
 from labd.assembly import build_pipeline
 from labd.config import load_config
 from labd.simulate import simulate
+from rigs.cart.linear import LqrFeedback, lqr_gain
+from rigs.cart.model import CartPendulumModel
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

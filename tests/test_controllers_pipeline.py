@@ -9,13 +9,13 @@ import pytest
 from cart_schema import CONTROL_FIELDS, FIELD_INDEX
 from pinned import THESIS
 
-from controllers.dla_cart import CartDla
-from controllers.model import CartPendulumParams
 from controllers.pipeline import ControlPipeline
 from hw.sim import SimBackend
 from labd.assembly import build_pipeline
 from labd.config import backend_setup, load_config
-from labd.errors import ConfigError, ControllerFault, TrajectoryError
+from labd.core.errors import ConfigError, ControllerFault, TrajectoryError
+from rigs.cart.dla import CartDla
+from rigs.cart.model import CartPendulumParams
 
 
 def _run(pipe: ControlPipeline, n: int, cfg_overrides: tuple[str, ...] = ()) -> list[list[float]]:

@@ -17,7 +17,7 @@ from controllers.trajectory import (
     validate_trajectory,
 )
 from labd.config import load_config
-from labd.errors import TrajectoryError
+from labd.core.errors import TrajectoryError
 
 LIMITS = load_config().rig.limits
 

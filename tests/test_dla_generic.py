@@ -12,11 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.dla import DlaLaw, cart_law_from_config
-from controllers.model import CartPendulumModel, CartPendulumParams
+from controllers.dla import DlaLaw
 from labd.config import load_config
-from labd.errors import ConfigError, ControllerFault
+from labd.core.errors import ConfigError, ControllerFault
 from rigs.ball_beam import BallBeamRig
+from rigs.cart.dla import cart_law_from_config
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
 from rigs.rolling_wheel import FigureEightPath, RollingWheelPlant, RollingWheelRig
 
 LAB = load_config()

@@ -20,7 +20,7 @@ from controllers import dla_kernel
 from controllers.dla import DlaLaw, DlaStep
 from controllers.kernel_build import bind
 from controllers.model_kernels import kernels_for
-from labd.errors import ControllerFault
+from labd.core.errors import ControllerFault
 from rigs.ball_beam import BallBeamRig
 from rigs.rolling_wheel import FigureEightPath, RollingWheelPlant, RollingWheelRig
 

@@ -11,12 +11,12 @@ from dla_appendix_code import appendix_dla
 from pinned import THESIS
 
 from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
-from controllers.dla import DlaLaw, cart_law_from_config
-from controllers.dla_cart import CartDla, radial_kd_scale
-from controllers.model import CartPendulumModel, CartPendulumParams
+from controllers.dla import DlaLaw, radial_kd_scale
 from labd.config import config_dir, load_config
-from labd.errors import ControllerFault
+from labd.core.errors import ControllerFault
 from labd.simulate import simulate
+from rigs.cart.dla import CartDla, cart_law_from_config
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
 
 LAB = load_config(overrides=THESIS)
 PARAMS = CartPendulumParams.from_config(LAB.rig.plant)

@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 
 from hw.base import Backend, Clock, Lifecycle, Sample, StatusFlags
-from hw.encoders import EncoderScale
 from hw.registry import available_backends, backend_class, open_backend
 from labd.config import backend_setup, load_config
-from labd.errors import BackendNotFoundError, ConfigError, LabError, LifecycleError
+from labd.core.errors import BackendNotFoundError, ConfigError, LabError, LifecycleError
+from rigs.cart.sensors import EncoderScale
 
 
 class RecordingBackend(Backend):

@@ -7,7 +7,7 @@ import pytest
 from cart_schema import TICK_DTYPE, TICK_FIELD_NAMES, TICK_FIELDS, TICK_MESSAGE_SIZE, TICK_SCHEMA_DATA
 from google.protobuf import descriptor_pb2
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 from logs.tickcodec import decode_fixed, decode_generic, encode_ticks, tick_message_class, tick_proto_source
 
 

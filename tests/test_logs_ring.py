@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from cart_schema import CART_SCHEMA, TICK_DTYPE, TICK_FIELDS
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 from logs.ring import TickRing, capacity_for
 
 

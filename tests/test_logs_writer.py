@@ -27,7 +27,7 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from labd.cli import main as labd_main
-from labd.errors import ConfigError, LogError
+from labd.core.errors import ConfigError, LogError
 from logs.reader import open_log
 from logs.ring import TickRing
 from logs.writer import EST_BYTES_PER_TICK, MIN_FREE_BYTES, check_log_path, start_writer_process

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from labd.config import load_config
-from labd.errors import ConfigError, LifecycleError
+from labd.core.errors import ConfigError, LifecycleError
 from labd.loopproc import LoopBusyError, LoopProcess
 from labd.loopproc.handle import describe_exit
 from labd.runs import RunSpec, RunState
@@ -252,7 +252,7 @@ def _pid_alive(pid: int) -> bool:
 
 
 def test_a_backend_that_cannot_open_is_a_clear_error_at_start() -> None:
-    from labd.errors import BackendNotFoundError
+    from labd.core.errors import BackendNotFoundError
 
     rig = LoopProcess(load_config(), "warp-drive")
     with pytest.raises(BackendNotFoundError, match="unknown backend 'warp-drive'"):

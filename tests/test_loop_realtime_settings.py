@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.loop.pacing import Pacing, loop_cpu, loop_sched_fifo
 from labd.loopproc import run_in_process
 from labd.runs import RunSpec

@@ -13,7 +13,7 @@ from pinned import THESIS
 
 from hw.sim import SimBackend
 from labd.config import backend_setup, load_config
-from labd.errors import ConfigError, LogError
+from labd.core.errors import ConfigError, LogError
 from labd.loop import Pacing, RunRefused, choose_pacing
 from labd.loopproc import run_in_process
 from labd.runs import SUMMARY_KEYS, RunSpec, RunState, VoltageProfile, resolve_run

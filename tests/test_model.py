@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from controllers.model import CartPendulumModel
 from labd.config import config_dir, load_config
+from rigs.cart.model import CartPendulumModel
 
 
 @pytest.fixture

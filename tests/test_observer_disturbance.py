@@ -22,7 +22,7 @@ from controllers.disturbance_observer import DisturbanceKalmanObserver
 from labd.assembly import build_observer, build_pipeline, rig_model, schema_for
 from labd.cli import main as labd_main
 from labd.config import config_dir, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.replay import rerun
 from labd.simulate import ClosedLoopResult, simulate
 from logs.plots import _disturbance_field

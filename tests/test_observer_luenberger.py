@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from pinned import THESIS
 
-from controllers.model import CartPendulumModel
-from controllers.observer import MEASUREMENT_MATRIX, LuenbergerObserver, discretize
+from controllers.observer import discretize
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.simulate import simulate
+from rigs.cart.model import CartPendulumModel
+from rigs.cart.observer import MEASUREMENT_MATRIX, LuenbergerObserver
 
 LAB = load_config()
 MODEL = CartPendulumModel.from_config(LAB.rig.plant)

@@ -20,7 +20,7 @@ from controllers.observer import LinearObserver
 from controllers.observer_extended import ExtendedObserver
 from controllers.observer_scheduled import ScheduledObserver
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from rigs.ball_beam import BallBeamRig, BallBeamSensors, BallCosineTrajectory
 
 RIG = BallBeamRig()
@@ -93,11 +93,11 @@ def errors(travel: ClosedLoop) -> dict[str, np.ndarray]:
     """RMS estimation errors of each observer over the travel (one pass each, shared by the tests)."""
     ekf = ExtendedObserverParams(process_noise=[1.0, 0.01])
     observers = {
-        "luenberger": RIG.build_observer(POLES, PERIOD_S),
+        "luenberger": LinearObserver(*RIG.linearized(), RIG.measurement_matrix(), POLES, PERIOD_S),
         "scheduled": ScheduledObserver.for_rig(RIG, POLES, PERIOD_S, ScheduledObserverParams()),
-        "extended": ExtendedObserver.for_rig(RIG, SENSORS, PERIOD_S, ekf),
+        "extended": ExtendedObserver.for_rig(RIG, RIG.sensor_scales(SENSORS), PERIOD_S, ekf),
         "extended, no mid-count": ExtendedObserver.for_rig(
-            RIG, SENSORS, PERIOD_S, ekf.model_copy(update={"mid_count": False})
+            RIG, RIG.sensor_scales(SENSORS), PERIOD_S, ekf.model_copy(update={"mid_count": False})
         ),
     }
     out = {k: _rms_errors(_estimates(o, travel), travel) for k, o in observers.items()}

@@ -15,7 +15,7 @@ from rig_closed_loop import ClosedLoop, run
 from scipy.integrate import solve_ivp
 
 from controllers.dla import DlaLaw
-from labd.errors import TrajectoryError
+from labd.core.errors import TrajectoryError
 from rigs.ball_beam import (
     BallBeamPlant,
     BallBeamRig,

@@ -14,7 +14,7 @@ import pytest
 from rig_closed_loop import run
 from scipy.integrate import solve_ivp
 
-from labd.errors import TrajectoryError
+from labd.core.errors import TrajectoryError
 from rigs.base import check_rig
 from rigs.rolling_wheel import (
     FigureEightPath,

@@ -21,7 +21,7 @@ from dashboard_support import labd_serve
 
 from labd.cli import main as labd_main
 from labd.config import config_dir, load_config
-from labd.errors import ConfigError, TrajectoryError
+from labd.core.errors import ConfigError, TrajectoryError
 from labd.loopproc import run_in_process
 from labd.replay import rerun
 from labd.runs import RunSpec, RunState

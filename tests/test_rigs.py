@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from pinned import THESIS
 
-from labd.assembly import rig_model, schema_for
+from labd.assembly import build_law, build_observer_for, rig_model, schema_for
 from labd.config import backend_setup, config_dir, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.loopproc import run_in_process
 from labd.replay import logged_config, rerun
 from labd.runs import RunSpec, RunState
@@ -237,7 +237,8 @@ def test_the_generic_observer_and_lqr_equal_the_carts_fast_ones() -> None:
     cfg = load_config()
     rig = rig_model(cfg)
     period = 1 / 400
-    fast = rig.build_observer(cfg.observer.poles, period)
+    luenberger = cfg.observer.model_copy(update={"kind": "luenberger"})
+    fast = build_observer_for(rig, luenberger, cfg.rig.encoders, period)  # the cart's unrolled one
     a, b = rig.linearized()
     generic = LinearObserver(a, b, rig.measurement_matrix(), cfg.observer.poles, period)
     rng = np.random.default_rng(3)
@@ -246,7 +247,7 @@ def test_the_generic_observer_and_lqr_equal_the_carts_fast_ones() -> None:
         np.testing.assert_allclose(fast.step(y, u), generic.step(y, u), rtol=0, atol=1e-12)
     lq = cfg.controller.lqr
     gen = LqrStateFeedback(a, b, lq.q_diag, lq.r, period, rig.specified_indices)
-    cart = rig.build_law("lqr", cfg.controller, period)
+    cart = build_law(rig, "lqr", cfg.controller, period)  # the cart's own
     rec = [0.0] * 64
     for _ in range(50):
         q, dq = rng.normal(0, 0.05, 2).tolist(), rng.normal(0, 0.1, 2).tolist()

@@ -10,7 +10,7 @@ import pytest
 from rig_closed_loop import run
 
 from labd.config import config_dir, load_config
-from labd.errors import ConfigError, TrajectoryError
+from labd.core.errors import ConfigError, TrajectoryError
 from labd.loopproc import run_in_process
 from labd.replay import rerun
 from labd.runs import RunSpec, RunState

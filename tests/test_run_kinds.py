@@ -10,7 +10,7 @@ from typing import Literal
 import pytest
 
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.loopproc import messages as msg
 from labd.runkinds import RunContext, RunRequestBase, load_run_kinds, register_run_kind, registry, run_kind
 from labd.runs import RunSpec, resolve_run

@@ -17,7 +17,7 @@ import pytest
 from hw.base import Sample, StatusFlags
 from hw.sim import SimBackend
 from labd.config import LabConfig, backend_setup, load_config
-from labd.errors import ControllerFault, HardwareError
+from labd.core.errors import ControllerFault, HardwareError
 from labd.loop import Ctl, LoopControl, execute_run
 from labd.loopproc import open_run_log, run_in_process
 from labd.runs import RunSpec, RunState, VoltageProfile, resolve_run

@@ -13,7 +13,7 @@ import pytest
 from labd.api.auth import new_token, read_token, token_matches
 from labd.cli import main as cli_main
 from labd.commands.serve_cmd import UNIT_FILE, unit_text
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 def _unit_settings(text: str) -> dict[str, list[str]]:

@@ -12,11 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hw.base import Clock, Lifecycle, StatusFlags
-from hw.encoders import EncoderScale
 from hw.registry import open_backend
 from hw.sim import SimBackend
 from labd.config import backend_setup, config_dir, load_config
-from labd.errors import ConfigError, HardwareError, LifecycleError
+from labd.core.errors import ConfigError, HardwareError, LifecycleError
+from rigs.cart.sensors import EncoderScale
 
 LSB = 20.0 / 4096  # ±10 V, 12 bits
 

@@ -12,10 +12,10 @@ import pytest
 from numpy.typing import NDArray
 from scipy.integrate import solve_ivp
 
-from controllers.model import CartPendulumModel
 from hw.base import StatusFlags
 from hw.sim import SimBackend
 from labd.config import FrictionParams, backend_setup, load_config
+from rigs.cart.model import CartPendulumModel
 
 Array = NDArray[np.float64]
 

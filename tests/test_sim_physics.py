@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from controllers.model import CartPendulumModel
 from hw.base import StatusFlags
 from hw.sim import SimBackend
 from labd.config import LabConfig, SimConfig, backend_setup, config_dir, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
+from rigs.cart.model import CartPendulumModel
 
 
 def make_sim(overrides: Sequence[str] = (), path: str | None = None) -> SimBackend:

@@ -14,7 +14,7 @@ import hw.registry
 from hw.base import Backend, Clock, Sample, StatusFlags
 from labd.cli import main
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.runkinds.sysid import plan_test
 from sysid.design import FrictionTestDesign, StepTestDesign
 

@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 
 from labd.cli import main
 from labd.config import LabConfig, load_config
-from labd.errors import FitError
+from labd.core.errors import FitError
 from logs.reader import open_log
 from sysid.data import OnBlocksData
 from sysid.design import FrictionTestDesign, StepTestDesign

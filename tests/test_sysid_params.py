@@ -13,7 +13,7 @@ import pytest
 
 from labd.cli import main
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.runkinds.sysid import plan_test, run_test
 from labd.runs import RunSpec, VoltageProfile, resolve_run
 from logs.reader import open_log

@@ -12,12 +12,12 @@ import pytest
 from pinned import THESIS
 
 from controllers.config import DlaParams
-from controllers.dla_cart import CartDla
 from controllers.linear_tuning import discretised_plant, linearise, search
 from controllers.tuning_config import TuneLinearConfig
 from labd.assembly import build_pipeline, rig_model, schema_for
 from labd.config import load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
+from rigs.cart.dla import CartDla
 
 T = 1.0 / 400.0
 SHORT_SEARCH = {

@@ -25,8 +25,9 @@ from hw.base import Backend, BackendSetup, Clock, Sample, StatusFlags
 from hw.can import busload
 from hw.can import protocol as proto
 from hw.can.config import CanConfig
-from labd.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
-from rigs.config import RigConfig
+from labd.core.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
+from rigs.cart.config import RigConfig
+from rigs.registry import rig_class
 
 _FAULT_NAMES = {int(c): c.name.lower() for c in proto.FaultCode}
 MAX_EVENTS = 1000
@@ -68,8 +69,6 @@ def open_bus(cfg: CanConfig, *, who: str = "can") -> can.BusABC:
 
 def check_rig_fits(rig_name: str) -> None:
     """The DAQ's frames carry two quadrature encoders and one DAQ voltage (docs/can.md): refuse other rigs."""
-    from rigs.registry import rig_class
-
     cls = rig_class(rig_name)
     kinds = [s.kind for s in cls.sensors]
     units = [u.unit for u in cls.inputs]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import model_validator
 
-from labd.section import Section, q
+from labd.core.section import Section, q
 
 
 class CanFrameIdsConfig(Section):

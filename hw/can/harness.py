@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from labd.errors import HardwareError, LabError, LabTimeoutError
+from labd.core.errors import HardwareError, LabError, LabTimeoutError
 from logs.reader import open_log
 
 

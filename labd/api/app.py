@@ -28,8 +28,8 @@ from labd.api.routes import audit, live, rig, safety, users
 from labd.api.routes.queue import build_queue_router
 from labd.api.routes.runs import build_runs_router, request_adapter
 from labd.config import LabConfig
+from labd.core.errors import LabError
 from labd.dashboard import routes as dashboard
-from labd.errors import LabError
 from labd.runkinds import load_run_kinds
 from labd.state.audit import AuditTrail
 from labd.state.catalogue import Catalogue

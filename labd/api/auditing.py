@@ -17,7 +17,7 @@ from typing import Any
 
 from labd.api.auth import AUTH, SAFE_METHODS, Principal, Refusal
 from labd.api.guard import Message, Receive, Scope, Send
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.state.audit import AuditTrail
 
 log = logging.getLogger("labd.api")

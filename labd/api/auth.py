@@ -21,7 +21,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.state.users import Role, Users
 
 #: bytes of randomness in a new token (256 bits, URL-safe base64)

@@ -16,7 +16,7 @@ from pathlib import Path
 from labd.api.daemon import Daemon
 from labd.api.history import RunRecord, load_history
 from labd.api.routes.runs import run_info
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.state.catalogue import Catalogue, CatalogueEntry, metrics_of
 
 log = logging.getLogger("labd.catalogue")

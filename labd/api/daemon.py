@@ -26,7 +26,7 @@ from labd.api.history import RunRecord, format_fault, load_history
 from labd.api.notify import Notifier
 from labd.api.supervisor import Supervisor
 from labd.config import LabConfig
-from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
+from labd.core.errors import ConfigError, HardwareError, LabError, LifecycleError, SafetyFault
 from labd.runkinds import RunContext, RunKind, RunRequestBase
 from labd.runs import RunSpec, RunState
 

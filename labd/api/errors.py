@@ -15,7 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from labd.api.bodies import short_errors
 from labd.api.daemon import RunConflict, RunNotFound
-from labd.errors import ConfigError, HardwareError, LabError, LifecycleError, LogError, SafetyFault
+from labd.core.errors import ConfigError, HardwareError, LabError, LifecycleError, LogError, SafetyFault
 from labd.state.db import StateError
 from labd.state.users import UserError, UserExists, UserNotFound
 

@@ -12,7 +12,7 @@ import os
 from fastapi.responses import StreamingResponse
 from starlette.background import BackgroundTask
 
-from labd.safefiles import FileChunks
+from labd.core.safefiles import FileChunks
 
 
 def fd_response(fd: int, *, media_type: str, headers: dict[str, str] | None = None) -> StreamingResponse:

@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from labd.errors import LabError, UnsafeFileError
+from labd.core.errors import LabError, UnsafeFileError
+from labd.core.safefiles import is_regular, regular_files
 from labd.runs import RunState
-from labd.safefiles import is_regular, regular_files
 from logs.reader import open_log
 
 log = logging.getLogger("labd.api")

@@ -18,7 +18,7 @@ from typing import Any
 from fastapi.exceptions import RequestValidationError
 
 from labd.api.daemon import Daemon, RunConflict, RunNotFound
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.runkinds import RunRequestBase
 from labd.runs import RunState
 from labd.state.db import StateError

@@ -14,7 +14,7 @@ import threading
 import time
 from typing import TYPE_CHECKING
 
-from labd.errors import LabError
+from labd.core.errors import LabError
 
 if TYPE_CHECKING:
     from labd.api.daemon import Daemon

@@ -17,7 +17,7 @@ import re
 import stat
 from pathlib import Path
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 #: what a table name may be: no separators, no dots, so it can only name a file in the directory
 TABLE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")

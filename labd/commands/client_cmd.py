@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labd.cli_common import add_config_args, parse_time
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from rich.console import Console

@@ -15,7 +15,7 @@ from rich.table import Table
 from controllers import registry
 from controllers.simplex import Reason
 from labd.cli_common import config_from_args
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 def _parameters(name: str) -> str:

@@ -15,7 +15,7 @@ from typing import Any
 import httpx
 
 from labd.cli_common import config_from_args
-from labd.errors import ConfigError, LabError
+from labd.core.errors import ConfigError, LabError
 
 
 class DaemonError(LabError, RuntimeError):

@@ -185,7 +185,7 @@ def _compare(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
     from logs.plots import write_compare_plots
     from logs.reader import open_log
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 def register(sub: Any) -> None:

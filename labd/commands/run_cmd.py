@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labd.cli_common import add_config_args, config_from_args
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from labd.loop import LoopControl

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.cli_common import add_config_args, config_from_args
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 #: the systemd unit, shipped as package data (``labd/packaging/labd.service``)
 UNIT_FILE = Path(str(resources.files("labd") / "packaging" / "labd.service"))

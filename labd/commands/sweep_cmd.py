@@ -30,7 +30,7 @@ def register(sub: Any) -> None:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
     from labd.studies.sweep import run_sweep
 
     if args.workers is not None and args.workers < 1:

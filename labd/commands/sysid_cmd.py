@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from labd.cli_common import add_config_args, config_from_args
-from labd.errors import FitError
+from labd.core.errors import FitError
 
 if TYPE_CHECKING:
     from labd.config import LabConfig

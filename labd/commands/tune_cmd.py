@@ -29,7 +29,7 @@ def _tune(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
     from labd.studies.tune import run_tune
 
     if args.workers is not None and args.workers < 1:

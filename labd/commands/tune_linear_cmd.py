@@ -83,7 +83,7 @@ def _tune_linear(args: argparse.Namespace) -> int:
     from labd import __version__
     from labd.assembly import rig_model
     from labd.config import load_config
-    from labd.errors import ConfigError
+    from labd.core.errors import ConfigError
 
     items = _overrides(args)
     try:

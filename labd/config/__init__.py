@@ -1,6 +1,6 @@
 """labd's one configuration format: TOML, validated by pydantic, with named, unit-bearing errors.
 
-Each package owns its sections (``controllers.config``, ``rigs.config``, ``hw.sim_config``,
+Each package owns its sections (``controllers.config``, ``rigs.cart.config``, ``hw.sim_config``,
 ``hw.can.config``, ``sysid.config``; the loop, safety, log and API blocks live here): this module
 composes them into :class:`LabConfig` and re-exports them, so ``from labd.config import X`` works for all.
 
@@ -39,18 +39,24 @@ from hw.sim_config import (
     DaqParams,
     Disturbance,
     FrictionParams,
-    InitialState,
     SimConfig,
-    SimEncoderParams,
 )
 from labd.config.elements import is_element_item, whole_items
 from labd.config.paramsets import apply_parameter_sets
 from labd.config.run import LogConfig, LoopConfig, SafetyConfig
 from labd.config.service import ApiConfig, StateConfig
-from labd.errors import ConfigError, UnsafeFileError
-from labd.safefiles import read_file
-from labd.section import LARGE, MAX_RUN_S, Section, q
-from rigs.config import EncoderParams, IdealCartPlant, LimitParams, PlantParams, RigConfig
+from labd.core.errors import ConfigError, UnsafeFileError
+from labd.core.safefiles import read_file
+from labd.core.section import LARGE, MAX_RUN_S, Section, q
+from rigs.cart.config import (
+    EncoderParams,
+    IdealCartPlant,
+    InitialState,
+    LimitParams,
+    PlantParams,
+    RigConfig,
+    SimEncoderParams,
+)
 from sysid.config import FrictionTestConfig, ParamsConfig, StepTestConfig, SysidConfig
 
 __all__ = [

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from labd.config import LabConfig
@@ -104,7 +104,7 @@ def _problem(key: str, config: LabConfig) -> str:
     if key in _CACHE:
         return _CACHE[key]
     from controllers.linear_tuning import check_stable
-    from labd.errors import ControllerFault
+    from labd.core.errors import ControllerFault
     from rigs.base import check_rig
     from rigs.registry import rig_class
 

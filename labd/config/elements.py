@@ -11,7 +11,7 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 _INDEX_RE = re.compile(r"\[(\d+)\]")
 KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*(\[\d+\])*$")

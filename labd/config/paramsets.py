@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from sysid.config import NO_SET, RIG_TARGETS, SIM_TARGETS, read_current, read_set, set_path
 
 if TYPE_CHECKING:

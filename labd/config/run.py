@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field
 
-from labd.config._base import MAX_RUN_S, Section, q
+from labd.core.section import MAX_RUN_S, Section, q
 
 CpuNumber = Annotated[int, Field(ge=0, le=4095)]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import field_validator
 
-from labd.config._base import Section, q
+from labd.core.section import Section, q
 
 
 class ApiConfig(Section):

@@ -30,8 +30,8 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from labd.core.errors import ConfigError, LabError
 from labd.dashboard.tap import RingSource, RunTap
-from labd.errors import ConfigError, LabError
 from logs.record import TickSchema
 from logs.tickcodec import TICK_SCHEMA_NAME, encode_ticks, fields_of, message_size, schema_data
 

@@ -10,9 +10,9 @@ import math
 from typing import Any
 
 from labd.api.daemon import Daemon
+from labd.core.errors import LabError
 from labd.dashboard.scope import live_fields
 from labd.dashboard.tap import RunTap
-from labd.errors import LabError
 
 
 class LiveFrames:

@@ -24,8 +24,8 @@ import numpy as np
 
 from controllers import registry
 from labd.api.history import log_root
-from labd.errors import ConfigError, LabError, LogError
-from labd.safefiles import create_in, names_in, open_dir, open_inside, own_dir
+from labd.core.errors import ConfigError, LabError, LogError
+from labd.core.safefiles import create_in, names_in, open_dir, open_inside, own_dir
 from logs.reader import open_log
 
 #: a replay that takes longer than this is abandoned (a 60 s run at 1 kHz takes about a second)

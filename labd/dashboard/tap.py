@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from labd.errors import LogError
+from labd.core.errors import LogError
 from logs.ring import TickRing
 
 #: where the active run's ring is: () -> (run id, ring name) or None (``LoopProcess.active_ring``)

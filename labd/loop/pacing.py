@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hw.base import Clock
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 class Pacing(enum.Enum):

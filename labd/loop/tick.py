@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from hw.base import Backend, Clock
-from labd.errors import ConfigError, ControllerFault, LabError, LogError
+from labd.core.errors import ConfigError, ControllerFault, LabError, LogError
 from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl
 from labd.loop.pacing import Pacing, choose_pacing, loop_cpu, loop_sched_fifo, tune_process, untune_process
 from labd.loop.signals import LoopSignals, _Wake

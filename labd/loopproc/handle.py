@@ -25,7 +25,7 @@ from typing import Any
 
 from labd.assembly import live_fields_for
 from labd.config import LabConfig
-from labd.errors import (
+from labd.core.errors import (
     HardwareError,
     LabError,
     LabTimeoutError,
@@ -214,7 +214,7 @@ class LoopProcess:
                     f"can pace ({max_rate:g} Hz)"
                 )
             if spec.on_blocks and not self.backend_info.get("supports_on_blocks", False):
-                from labd.errors import ConfigError
+                from labd.core.errors import ConfigError
 
                 raise ConfigError(f"on_blocks: backend {self.backend_name!r} cannot do on-blocks runs")
             design = validate_controllers(resolved)

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.assembly import DESIGN, MACHINE, OBSERVER_START
-from labd.errors import LabError, LogError
+from labd.core.errors import LabError, LogError
 from labd.fingerprint import machine_fingerprint
 from labd.loop.pacing import Pacing, loop_cpu
 from labd.runs import ResolvedRun, RunResult, RunState

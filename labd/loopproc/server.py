@@ -13,7 +13,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from labd.config import LabConfig
-from labd.errors import HardwareError, LabError, SafetyFault
+from labd.core.errors import HardwareError, LabError, SafetyFault
 from labd.loop import Ctl, LoopControl, LoopSignals, execute_run
 from labd.loopproc import messages as msg
 from labd.runs import ResolvedRun

@@ -15,7 +15,7 @@ from :attr:`RunSpec.profile`, not from the control law; ``balancing``: the pendu
 the pendulum angle limit applies. ``after_run=fn`` adds work on the finished log
 (``fn(config, kind, log_path) -> dict``, e.g. a fit), shown as the run's ``analysis``. ``POST /runs`` is
 a union discriminated on ``kind`` over every registered request model; ``to_spec`` raises
-:class:`~labd.errors.ConfigError` (or a subclass) naming the field and the limit, which the API answers
+:class:`~labd.core.errors.ConfigError` (or a subclass) naming the field and the limit, which the API answers
 with 422 before anything moves.
 """
 
@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar, get_args
 from pydantic import BaseModel, ConfigDict
 
 from labd.config import LabConfig, validate_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 if TYPE_CHECKING:
     from labd.runs import RunSpec

@@ -21,7 +21,7 @@ from pydantic import Field
 
 from controllers.profile import VoltageProfile
 from labd.config import LabConfig, validate_config
-from labd.errors import ConfigError, FitError, HardwareError, LabTimeoutError
+from labd.core.errors import ConfigError, FitError, HardwareError, LabTimeoutError
 from labd.runkinds.registry import RunContext, RunRequestBase, register_run_kind
 from labd.runs import RunResult, RunSpec, RunState, resolve_run
 from sysid.data import FRICTION_KIND, STEP_KIND, OnBlocksData

@@ -12,8 +12,8 @@ from controllers import registry
 from controllers.config import MAX_TABLE_ROWS
 from labd.api.trajectory_table import TABLE_NAME, check_rows, read_named_table
 from labd.config import TrajectoryConfig
-from labd.config._base import MAX_RUN_S
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
+from labd.core.section import MAX_RUN_S
 from labd.runkinds.registry import RunContext, RunRequestBase, register_run_kind
 from labd.runs import RunSpec, resolve_run
 

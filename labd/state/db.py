@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from labd.errors import LabError
+from labd.core.errors import LabError
 
 #: the database's file name inside ``state.dir``
 DB_NAME = "labd.sqlite3"

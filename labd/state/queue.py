@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.state.db import Database
 
 FINISHED = ("done", "failed", "aborted", "interrupted")

@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.state.db import Database
 
 #: scrypt cost (interactive-login strength: 16 MiB of memory per check)

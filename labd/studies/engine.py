@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from types import TracebackType
 from typing import Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 
 @contextmanager

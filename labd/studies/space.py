@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from labd.config.elements import lookup, set_element, split_key
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 #: the distribution names a random draw or a search dimension may use
 DISTRIBUTIONS = ("uniform", "log_uniform", "int", "choice", "scale")

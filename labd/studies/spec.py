@@ -17,8 +17,8 @@ from pydantic import Field, ValidationError, model_validator
 
 from controllers import registry
 from labd.config import CONFIG_MAX_BYTES, LabConfig, config_dir, format_errors, load_config
-from labd.errors import ConfigError, UnsafeFileError
-from labd.safefiles import read_file
+from labd.core.errors import ConfigError, UnsafeFileError
+from labd.core.safefiles import read_file
 from labd.studies.space import Distribution, RandomBlock, Space, Strict, check_key, flatten, is_distribution
 
 #: summary figures that are not numbers: never a metric

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.studies.engine import TrialCluster
 from labd.studies.spec import base_config_path, load_sweep, spec_digest
 from labd.studies.table import RESULTS_CSV, ResultsWriter, columns, read_rows, write_table

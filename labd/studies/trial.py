@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from labd.config import LabConfig, load_config
-from labd.errors import ConfigError, LabError
+from labd.core.errors import ConfigError, LabError
 from labd.studies.space import Space, column_value, overrides_for
 
 #: status of a trial that ran to its end / that faulted or could not run

@@ -21,7 +21,7 @@ from typing import Any
 
 from labd import __version__
 from labd.config import LabConfig, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.studies.engine import TrialCluster
 from labd.studies.space import Distribution, Space, overrides_for
 from labd.studies.spec import TuneSpec, base_config_path, load_tune, spec_digest

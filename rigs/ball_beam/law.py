@@ -5,7 +5,8 @@ from __future__ import annotations
 from typing import Literal
 
 from controllers.dla import DlaLaw
-from rigs.ball_beam.model import BallBeamPlant, BallBeamRig
+from rigs.ball_beam.config import BallBeamPlant
+from rigs.ball_beam.model import BallBeamRig
 
 #: K_Df of Table 3.3 in the axis order (θ, r); eigenvalues 3.96186 and 607.038 (Table 3.4's c1, c2)
 KDF_TABLE_3_3 = ((5.0, -25.0), (-25.0, 606.0))

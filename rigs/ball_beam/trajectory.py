@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 from controllers.trajectory import TrajectoryPeaks
-from labd.errors import TrajectoryError
-from rigs.ball_beam.model import BallBeamPlant
+from labd.core.errors import TrajectoryError
+from rigs.ball_beam.config import BallBeamPlant
 
 
 class BallCosineTrajectory:

@@ -1,6 +1,6 @@
 """The cart rigs: q = (x cart position, θ pendulum angle from upright), one input on the cart row.
 
-The physics is :class:`controllers.model.CartPendulumModel` ((5.26); the Chapter 3 cart is the same
+The physics is :class:`rigs.cart.model.CartPendulumModel` ((5.26); the Chapter 3 cart is the same
 model with A2 = A3 = 0 and A4 = 1). u₂ is (5.32). The two rigs differ only in their input: DAQ volts
 through the amplifier (A4 N/V) or an ideal force (b = 1).
 """
@@ -8,20 +8,17 @@ through the amplifier (A4 N/V) or an ideal force (b = 1).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 
-from controllers.dla import CartStabiliser
-from controllers.dla_cart import CartDla
-from controllers.linear import LinearFeedback, LqrFeedback
-from controllers.model import CartPendulumModel, CartPendulumParams
-from controllers.observer import LuenbergerObserver
+from controllers.base import Controller
+from controllers.laws import LawBuilder, ObserverBuilder
+from controllers.linear import LinearFeedback
+from controllers.pipeline import Observer
 from controllers.trajectory import SingleAxis, trajectory_from_config, validate_trajectory
-from hw.encoders import EncoderScale, SensorScale
-from hw.sim_config import InitialState, SimEncoderParams
-from labd.section import Section
+from labd.core.section import Section
 from rigs.base import (
     Axis,
     AxisKind,
@@ -35,7 +32,20 @@ from rigs.base import (
     RigModel,
     Sensor,
 )
-from rigs.config import EncoderParams, IdealCartPlant, LimitParams, PlantParams
+from rigs.cart.config import (
+    EncoderParams,
+    IdealCartPlant,
+    InitialState,
+    LimitParams,
+    PlantParams,
+    SimEncoderParams,
+)
+from rigs.cart.dla import CartDla, CartStabiliser
+from rigs.cart.linear import LqrFeedback
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
+from rigs.cart.observer import LuenbergerObserver
+from rigs.cart.sensors import EncoderScale
+from rigs.sensors import SensorScale
 
 _AXES = (
     Axis("x", AxisKind.LINEAR, True, "cart position"),
@@ -45,6 +55,24 @@ _SENSORS = (
     Sensor("cart", "x", "encoder", "cart encoder (counts/m)"),
     Sensor("pendulum", "theta", "encoder", "pendulum encoder (counts/rev)"),
 )
+
+
+# the cart's fast laws and observer (closed-form DLA, the appendix's linear feedback, its LQR, the unrolled
+# Luenberger observer), tested equal to the generic ones of controllers.laws
+def _cart_dla(rig: LabCartRig, controller: Any, period_s: float, trajectory: Any = None) -> Controller:
+    return CartDla(rig.params, controller.dla, input_gain=rig.input_gain)
+
+
+def _cart_linear(rig: LabCartRig, controller: Any, period_s: float, trajectory: Any = None) -> Controller:
+    return LinearFeedback(controller.linear.gains)
+
+
+def _cart_lqr(rig: LabCartRig, controller: Any, period_s: float, trajectory: Any = None) -> Controller:
+    return LqrFeedback(rig.model, controller.lqr.q_diag, controller.lqr.r, period_s)
+
+
+def _cart_luenberger(rig: LabCartRig, settings: Any, scales: Sequence[Any], period_s: float) -> Observer:
+    return LuenbergerObserver(rig.model, settings.poles, period_s)
 
 
 class LabCartRig(RigModel):
@@ -61,6 +89,8 @@ class LabCartRig(RigModel):
     trajectories = ("cosine", "smooth_step", "min_jerk", "csv")
     plant_model: ClassVar[type[Section]] = PlantParams
     sensors_model: ClassVar[type[Section]] = EncoderParams
+    laws: ClassVar[Mapping[str, LawBuilder]] = {"dla": _cart_dla, "linear": _cart_linear, "lqr": _cart_lqr}
+    observers: ClassVar[Mapping[str, ObserverBuilder]] = {"luenberger": _cart_luenberger}
     limits_model: ClassVar[type[Section]] = LimitParams
     initial_model: ClassVar[type[Section]] = InitialState
     sim_sensors_model: ClassVar[type[Section]] = SimEncoderParams
@@ -118,7 +148,7 @@ class LabCartRig(RigModel):
         lam: FloatArray,
         gamma: float,
     ) -> FloatArray:
-        """(5.32), the cart's stabiliser (controllers.dla.CartStabiliser) with this call's Λ and γ."""
+        """(5.32), the cart's stabiliser (rigs.cart.dla.CartStabiliser) with this call's Λ and γ."""
         return CartStabiliser(self.params, (float(lam[0]), float(lam[1])), gamma).u2(q, dq, q_d, dq_d, ddq_d)
 
     def parameters(self) -> list[Parameter]:
@@ -167,20 +197,6 @@ class LabCartRig(RigModel):
             return [cart(counts[0]), pend(counts[1])]
 
         return positions
-
-    def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
-        return LuenbergerObserver(self.model, poles, period_s)
-
-    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """The cart's fast laws: closed-form DLA, the appendix's linear feedback, LQR (tested equal to
-        the generic ones)."""
-        if kind == "dla":
-            return CartDla(self.params, controller.dla, input_gain=self.input_gain)
-        if kind == "linear":
-            return LinearFeedback(controller.linear.gains)
-        if kind == "lqr":
-            return LqrFeedback(self.model, controller.lqr.q_diag, controller.lqr.r, period_s)
-        return super().build_law(kind, controller, period_s, trajectory)
 
     def trajectory(
         self, cfg: Any, limits: Section, max_input: float, base_dir: Any = None, duration_s: float = 60.0

@@ -7,9 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from controllers.base import Controller, Desired
-from labd.errors import ConfigError
-from rigs.base import FloatArray
-from rigs.rolling_wheel.model import RollingWheelRig
+from labd.core.errors import ConfigError
+from rigs.base import FloatArray, RigModel
 from rigs.rolling_wheel.path import FigureEightPath
 
 
@@ -22,7 +21,7 @@ class WheelFeedForward:
 
     name = "feedforward"
 
-    def __init__(self, rig: RollingWheelRig, path: FigureEightPath) -> None:
+    def __init__(self, rig: RigModel, path: FigureEightPath) -> None:
         self.rig, self.path = rig, path
 
     def torques(self, t_s: float) -> FloatArray:
@@ -45,7 +44,7 @@ class FeedForwardController(Controller):
 
     name = "feedforward"
 
-    def __init__(self, rig: RollingWheelRig, path: FigureEightPath) -> None:
+    def __init__(self, rig: RigModel, path: FigureEightPath) -> None:
         if rig.desired_mode != "none":
             raise ConfigError(
                 "controller.kind: 'feedforward' needs θ_d from inverse dynamics "

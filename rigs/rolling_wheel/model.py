@@ -29,13 +29,16 @@ registry that builds rigs by name gets the right one from the config.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from hw.encoders import SensorScale
-from labd.section import Section, q
+from controllers.base import ControlLayout, Controller
+from controllers.laws import LAWS, LawBuilder
+from labd.core.errors import TrajectoryError
+from labd.core.section import Section, q
 from rigs.base import (
     AuxiliaryState,
     Axis,
@@ -48,7 +51,11 @@ from rigs.base import (
     RigModel,
     Sensor,
 )
-from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, NavigatorParams
+from rigs.rolling_wheel.feedforward import FeedForwardController, WheelFeedForward
+from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, ContactPointGuidance, NavigatorParams
+from rigs.rolling_wheel.path import FigureEightPath
+from rigs.rolling_wheel.summary import WheelRunTracker
+from rigs.sensors import SensorScale
 
 
 class RollingWheelPlant(Section):
@@ -88,6 +95,29 @@ class RollingWheelSensors(Section):
         )
 
 
+def _guided(build: LawBuilder) -> LawBuilder:
+    """Every law runs inside :class:`~rigs.rolling_wheel.navigator.ContactPointGuidance` (the contact point
+    and its desired value in the record; the navigator when ``[rig.plant.navigator]`` enables it)."""
+
+    def guided(rig: RollingWheelRig, controller: Any, period_s: float, trajectory: Any = None) -> Controller:
+        law = build(rig, controller, period_s, trajectory)
+        if trajectory is None:
+            return law
+        layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields))
+        phi = rig.axis_index("phi")
+        nav = rig.p.navigator
+        return ContactPointGuidance(law, trajectory.path, trajectory, layout, rig.specified, nav, phi)
+
+    return guided
+
+
+def _feedforward(
+    rig: RollingWheelRig, controller: Any, period_s: float, trajectory: Any = None
+) -> Controller:
+    """The inverse-dynamics torques of (4.1) along the path, no feedback."""
+    return FeedForwardController(rig, trajectory.path)
+
+
 class RollingWheelRig(RigModel):
     """The rolling wheel, scheme 1: ψ, θ, φ all specified by the figure-eight path and (4.1)."""
 
@@ -114,6 +144,9 @@ class RollingWheelRig(RigModel):
     plant_model: ClassVar[type[Section]] = RollingWheelPlant
     sensors_model: ClassVar[type[Section]] = RollingWheelSensors
     controllers = ("dla", "feedforward", "linear", "lqr")
+    laws: ClassVar[Mapping[str, LawBuilder]] = {
+        name: _guided(build) for name, build in {**LAWS, "feedforward": _feedforward}.items()
+    }
     auxiliary = (
         AuxiliaryState("contact_x_m", "m", "contact point x (4.2)"),
         AuxiliaryState("contact_y_m", "m", "contact point y (4.3)"),
@@ -248,8 +281,6 @@ class RollingWheelRig(RigModel):
     ) -> Any:
         """The figure eight (4.6)–(4.7) of ``[trajectory]`` (radius_m, omega_radps) over the run's length,
         refused where it tilts or spins the wheel beyond its limits."""
-        from labd.errors import TrajectoryError
-        from rigs.rolling_wheel.path import FigureEightPath
 
         path = FigureEightPath(cfg.radius_m, cfg.omega_radps, self.p.wheel_radius_m, duration_s + 0.5)
         pk = path.peaks()
@@ -265,8 +296,6 @@ class RollingWheelRig(RigModel):
                 f"max_rolling_rate_radps {p.max_rolling_rate_radps:g} rad/s"
             )
         # the torques (4.1) asks for along the path (inverse dynamics, as the feed-forward applies them)
-        from rigs.rolling_wheel.feedforward import WheelFeedForward
-
         ff = WheelFeedForward(RollingWheelRig(p), path)
         limit = min(p.max_torque_nm, max_input)
         for t in np.linspace(0.0, path.duration_s, 1001):
@@ -287,30 +316,8 @@ class RollingWheelRig(RigModel):
         q_d0, dq_d0, _ = trajectory.path.sample(0.0)
         return [float(q_d0[1])], [float(dq_d0[1])]
 
-    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """``feedforward``: the inverse-dynamics torques of (4.1) along the path, no feedback. Every law
-        runs inside :class:`~rigs.rolling_wheel.navigator.ContactPointGuidance` (the contact point and
-        its desired value in the record; the navigator when ``[rig.plant.navigator]`` enables it)."""
-        from controllers.base import ControlLayout
-        from rigs.rolling_wheel.navigator import ContactPointGuidance
-
-        if kind == "feedforward":
-            from rigs.rolling_wheel.feedforward import FeedForwardController
-
-            law = FeedForwardController(self, trajectory.path)
-        else:
-            law = super().build_law(kind, controller, period_s, trajectory)
-        if trajectory is None:
-            return law
-        layout = ControlLayout(self.n, self.m, len(self.extra_fields))
-        nav = self.p.navigator
-        phi = self.axis_index("phi")
-        return ContactPointGuidance(law, trajectory.path, trajectory, layout, self.specified, nav, phi)
-
     def run_tracker(self, schema: Any) -> Any:
         """The contact point's path error and the orientation errors (:mod:`.summary`)."""
-        from rigs.rolling_wheel.summary import WheelRunTracker
-
         return WheelRunTracker(schema)
 
     def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from controllers.base import ControlLayout, Controller, Desired
-from labd.section import Section, q
+from labd.core.section import Section, q
 from rigs.rolling_wheel.path import FigureEightPath
 
 #: the fields :class:`ContactPointGuidance` adds to the control block (RollingWheelRig.extra_fields)

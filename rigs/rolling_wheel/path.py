@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from controllers.trajectory import TrajectoryPeaks
-from labd.errors import TrajectoryError
+from labd.core.errors import TrajectoryError
 from rigs.base import FloatArray
 
 

@@ -18,8 +18,8 @@ from labd.api.deps import AdminAccess, CallerDep, DaemonDep, ReadAccess, WriteAc
 from labd.api.files import fd_response
 from labd.api.history import RunRecord, log_root
 from labd.api.schemas import ErrorBody, Reindexed, RunCreated, RunInfo, RunList, RunStateName, RunStopped
+from labd.core.safefiles import open_file
 from labd.runkinds import RunKind
-from labd.safefiles import open_file
 from labd.state.catalogue import MAX_PAGE, Catalogue, RunFilter
 
 _ERRORS: dict[int | str, dict[str, Any]] = {

@@ -23,6 +23,10 @@ det K_Df. ``variant = "thesis"`` runs (2.20) as printed and faults when K_D leav
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
 
 from controllers.base import (
     I_BOUND,
@@ -46,8 +50,10 @@ from controllers.base import (
     CartController,
 )
 from controllers.config import DlaParams
-from controllers.model import CartPendulumParams
-from labd.errors import ControllerFault
+from controllers.dla import DlaLaw, radial_kd_scale
+from controllers.model import FloatArray
+from labd.core.errors import ControllerFault
+from rigs.cart.model import CartPendulumModel, CartPendulumParams
 
 
 def sym2_eig(a: float, b: float, d: float) -> tuple[float, float]:
@@ -55,35 +61,6 @@ def sym2_eig(a: float, b: float, d: float) -> tuple[float, float]:
     mean = 0.5 * (a + d)
     r = math.hypot(0.5 * (a - d), b)
     return mean - r, mean + r
-
-
-def radial_kd_scale(
-    kf: tuple[float, float, float], dev: tuple[float, float, float], box_ratio: float, min_det_ratio: float
-) -> float:
-    """σ ∈ [0, 1] with K_Df + σ·dev inside the ±box_ratio·|K_Df| box and det ≥ min_det_ratio·det K_Df."""
-    sigma = 1.0
-    for f, d in zip(kf, dev, strict=True):
-        lim = box_ratio * abs(f)
-        if abs(d) > lim:
-            sigma = min(sigma, lim / abs(d))
-    f1, f2, f3 = kf
-    d1, d2, d3 = dev
-    det_f = f1 * f3 - f2 * f2
-    lin = f1 * d3 + f3 * d1 - 2.0 * f2 * d2
-    quad = d1 * d3 - d2 * d2
-    target = min_det_ratio * det_f
-    if det_f + sigma * lin + sigma * sigma * quad >= target:
-        return sigma
-    # det(K_Df + σ dev) is quadratic in σ and above target at σ = 0: take its first crossing
-    c0 = det_f - target
-    if quad == 0.0:
-        root = -c0 / lin
-    else:
-        disc = lin * lin - 4.0 * quad * c0
-        sq = math.sqrt(max(disc, 0.0))
-        roots = [r for r in ((-lin - sq) / (2.0 * quad), (-lin + sq) / (2.0 * quad)) if r > 0.0]
-        root = min(roots) if roots else 0.0
-    return max(0.0, min(sigma, root))
 
 
 class CartDla(CartController):
@@ -401,3 +378,50 @@ class CartDla(CartController):
                 f"(limit ±{lim:g}×|K_Df| per entry, positive definite)"
             )
         return n1, n2, n3
+
+
+class CartStabiliser:
+    """(5.32): u₂ = ½m_p l cosθ(ẍ_d − λ₁ė₁) + ½m_p g l sinθ − ½γ m_p l cosθ s₁ + J(γ ė₂ + λ₂θ̇)."""
+
+    def __init__(self, params: CartPendulumParams, lam: Sequence[float], gamma: float) -> None:
+        self.p = params
+        self.l1, self.l2 = float(lam[0]), float(lam[1])
+        self.gamma = gamma
+
+    def u2(
+        self, q: FloatArray, dq: FloatArray, q_d: FloatArray, dq_d: FloatArray, ddq_d_spec: FloatArray
+    ) -> FloatArray:
+        p, l1, l2, g = self.p, self.l1, self.l2, self.gamma
+        c, sn = math.cos(q[1]), math.sin(q[1])
+        de1 = dq[0] - dq_d[0]
+        s1 = de1 + l1 * (q[0] - q_d[0])
+        val = (
+            p.half_ml * c * (ddq_d_spec[0] - l1 * de1)
+            + p.half_ml * p.gravity_mps2 * sn
+            - g * p.half_ml * c * s1
+            + p.pendulum_inertia_kgm2 * (g * (dq[1] - dq_d[1]) + l2 * dq[1])
+        )
+        return np.array([val])
+
+
+def cart_law_from_config(
+    plant: CartPendulumParams, dla: DlaParams, coriolis: Literal["physical", "appendix"] | None = None
+) -> DlaLaw:
+    """The generic law on the cart model (5.26) with the cart stabiliser (5.32) and ``dla``'s constants."""
+    model = CartPendulumModel(plant, coriolis if coriolis is not None else dla.coriolis)
+    return DlaLaw(
+        model,
+        CartStabiliser(plant, dla.lambda_, dla.gamma),
+        kdf=dla.kdf,
+        lam=dla.lambda_,
+        gamma=dla.gamma,
+        alpha1=dla.alpha1,
+        beta=dla.beta,
+        integrator=dla.integrator,
+        variant=dla.variant,
+        kd_box_ratio=dla.kd_box_ratio,
+        kd_min_det_ratio=dla.kd_min_det_ratio,
+        kd_fault_ratio=dla.kd_fault_ratio,
+        singularity_margin=dla.singularity_margin,
+        bound_theta=dla.bound_theta,
+    )

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from hw.base import BackendSetup, StatusFlags
 from hw.can import protocol as proto
-from hw.can.firmware import DaqEmulator
+from hw.can.emulator import DaqEmulator
 from labd.config import backend_setup, load_config
 
 IDS = proto.FrameIds()

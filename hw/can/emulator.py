@@ -18,8 +18,8 @@ would:
   a latched fault, sets the tick period, watchdog window and on-blocks mode and restarts the simulated
   plant at ``sim.initial``. HOST_PING is answered at once.
 
-``labd daq-emulator`` runs it; ``python -m hw.can.firmware`` is the same command without the rest of the
-CLI's imports. :mod:`hw.can.harness` starts it as a child process for tests and the bench.
+``labd daq-emulator`` (the application's command line) runs it; :mod:`hw.can.harness` starts that
+command as a child process for tests and the bench.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from hw.base import Backend, BackendSetup, StatusFlags
 from hw.can import protocol as proto
 from hw.can.backend import frame_ids, open_bus
 from hw.can.config import CanConfig
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 MAX_RATE_HZ = 20000.0
 NOTES_PER_S = 20
@@ -475,8 +475,3 @@ def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO =
     print(json.dumps({"event": "stopped", **asdict(stats)}), file=out, flush=True)
     return stats
 
-
-if __name__ == "__main__":
-    from hw.can.firmware_cli import main
-
-    sys.exit(main())

@@ -25,7 +25,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path, PurePath
 
-from labd.errors import UnsafeFileError
+from labd.core.errors import UnsafeFileError
 
 _CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 _DIR = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | _CLOEXEC

@@ -1,4 +1,5 @@
-"""The rig: physical parameters the controllers use, encoders, and motion limits."""
+"""The carts' config blocks: physical parameters the controllers use, encoders, motion limits, and the
+simulated encoders' grid and the plant's initial state."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ from typing import Any, Literal
 
 from pydantic import model_validator
 
-from labd.section import Section, q
+from labd.core.section import Section, q
 
 
 class PlantParams(Section):
@@ -88,3 +89,25 @@ class RigConfig(Section):
     encoders: Any = None
     sensors: Any = None
     limits: Any = None
+
+
+class SimEncoderParams(Section):
+    """Where the simulated encoders' quantisation grid sits (fraction of a count), and noise.
+
+    counts = rig zero counts + floor(value·resolution + offset + noise): a position inside count n
+    reads n, as a quadrature counter does; an offset of 0.5 rounds to the nearest count instead.
+    """
+
+    cart_offset_counts: float = q(0.0, "counts (fractional offset of the cart grid)", ge=-1, le=1)
+    pendulum_offset_counts: float = q(0.0, "counts (fractional offset of the pendulum grid)", ge=-1, le=1)
+    noise_counts_std: float = q(0.0, "counts, standard deviation of added sensor noise", ge=0, le=1e6)
+    seed: int = q(0, "integer seed for the noise (0 … 2³² − 1)", ge=0, le=2**32 - 1)
+
+
+class InitialState(Section):
+    """State of the simulated plant when it is configured."""
+
+    cart_position_m: float = q(0.0, "m", ge=-10, le=10)
+    pendulum_angle_rad: float = q(0.0, "rad from upright", ge=-100, le=100)
+    cart_velocity_mps: float = q(0.0, "m/s", ge=-100, le=100)
+    pendulum_rate_radps: float = q(0.0, "rad/s", ge=-1000, le=1000)
