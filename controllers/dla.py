@@ -180,14 +180,13 @@ def _singular_values_2x2(a: FloatArray) -> tuple[float, float]:
 class DlaLaw:
     """Generic DLA law with explicit, resettable state (K_D, q_d and q̇_d of the unspecified axes).
 
-    ``DlaLaw(rig, kdf=…, …)`` for a rig model; ``DlaLaw(model, stabiliser, kdf=…, …)`` for a
-    MechanicalModel whose first m axes are actuated and specified (the cart's existing users).
+    ``DlaLaw(rig, kdf=…, …)`` for a rig model; a bare MechanicalModel whose first m axes are actuated
+    and specified goes in as ``StabilisedModel(model, stabiliser)``.
     """
 
     def __init__(
         self,
-        model: LawModel | MechanicalModel,
-        stabiliser: Stabiliser | None = None,
+        model: LawModel,
         *,
         kdf: Sequence[Sequence[float]] | FloatArray,
         lam: Sequence[float] | FloatArray,
@@ -207,17 +206,12 @@ class DlaLaw:
         initial_dq_d: Sequence[float] | None = None,
         compiled: bool = True,
     ) -> None:
-        rig: LawModel
-        if stabiliser is not None:
-            if not isinstance(model, MechanicalModel):
-                raise ConfigError(f"a stabiliser goes with a MechanicalModel, not {type(model).__name__}")
-            rig = StabilisedModel(model, stabiliser)
-        elif isinstance(model, MechanicalModel) and not hasattr(model, "specified_indices"):
+        if not hasattr(model, "specified_indices"):
             raise ConfigError(
-                f"{type(model).__name__} says nothing about specified axes: pass its u₂ stabiliser, or a rig"
+                f"{type(model).__name__} says nothing about specified axes: pass a rig, or "
+                "StabilisedModel(model, its u₂ stabiliser)"
             )
-        else:
-            rig = model  # type: ignore[assignment]
+        rig = model
         n, m = rig.n, rig.m
         self.rig, self.n, self.m = rig, n, m
         self.model = model
@@ -248,7 +242,7 @@ class DlaLaw:
         self.integrator, self.variant = integrator, variant
         self._rk4 = integrator == "rk4"
         self.kd_guard: Literal["box", "band"] = (
-            kd_guard if kd_guard is not None else ("box" if stabiliser is not None else "band")
+            kd_guard if kd_guard is not None else ("box" if isinstance(model, StabilisedModel) else "band")
         )
         self.kd_box_ratio, self.kd_min_det_ratio = kd_box_ratio, kd_min_det_ratio
         self.kd_fault_ratio, self.singularity_margin = kd_fault_ratio, singularity_margin

@@ -16,17 +16,17 @@ import numpy as np
 
 from controllers.base import ControlLayout, Controller
 from controllers.disturbance_observer import DisturbanceKalmanObserver, disturbance_estimate_fields
-from controllers.dla import DlaLaw
+from controllers.dla import DlaLaw, LawModel
 from controllers.dla_controller import DlaController
 from controllers.linear import LqrStateFeedback, StateFeedback
-from controllers.model import FloatArray, MechanicalModel
+from controllers.model import FloatArray
 from controllers.observer import LinearObserver
 from controllers.observer_extended import ExtendedObserver
 from controllers.observer_scheduled import ScheduledObserver
 from controllers.pipeline import Observer
 
 
-class ControlledRig(MechanicalModel, Protocol):
+class ControlledRig(LawModel, Protocol):
     """What a builder reads of a rig's description (``rigs.base.RigModel`` provides it)."""
 
     name: str

@@ -26,31 +26,28 @@ import collections
 import math
 import time
 from collections.abc import Sequence
-from typing import Any, ClassVar, Self
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hw import _plant
-from hw.base import Backend, BackendSetup, Clock, Lifecycle, Sample, StatusFlags
+from hw.base import Clock, Lifecycle, Sample
+from hw.sim_base import (
+    _ARMED,
+    _FLAGS,
+    _ON_BLOCKS,
+    _SATURATED,
+    _STUCK,
+    MAX_PERIOD_S,
+    MAX_STEPS_PER_TICK,
+    SimBackend,
+)
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, HardwareError
 from rigs.cart.config import RigConfig
 from rigs.cart.model import CartPendulumModel, CartPendulumParams
 from rigs.cart.sensors import EncoderScale
-from rigs.registry import rig_class
-
-# StatusFlags(int) goes through enum machinery (~1 µs); a sample picks its flags from this table.
-_FLAGS: tuple[StatusFlags, ...] = tuple(StatusFlags(i) for i in range(256))
-_ARMED = int(StatusFlags.ARMED)
-_SATURATED = int(StatusFlags.SATURATED)
-_ON_BLOCKS = int(StatusFlags.ON_BLOCKS)
-_STUCK = int(StatusFlags.STUCK)
-
-#: the longest tick a single read() may integrate (a longer one is surely a unit mistake)
-MAX_PERIOD_S = 10.0
-#: RK4 steps one tick may take (the default 25 µs step gives 100 a tick at 400 Hz, 400 000 at 0.1 Hz)
-MAX_STEPS_PER_TICK = 1_000_000
 
 _kernel_load_s: float | None = None
 
@@ -63,37 +60,16 @@ def warm_up_kernel() -> float:
     return _kernel_load_s
 
 
-def _true_plant(rig: RigConfig, sim: SimConfig, plant: Any | None) -> Any:
-    """The simulated rig: the given model, else the configured rig with ``sim.plant``'s numbers."""
-    if plant is not None:
-        return plant
-    return rig_class(rig.model)(sim.plant)
-
-
-class SimBackend(Backend):
-    """The simulated rig behind the :class:`hw.base.Backend` interface (registered as ``"sim"``)."""
-
-    name: ClassVar[str] = "sim"
-    hardware: ClassVar[bool] = False
-    supports_on_blocks: ClassVar[bool] = True
-
-    def __new__(
-        cls, rig: RigConfig, sim: SimConfig, plant: Any | None = None, *args: Any, **kwargs: Any
-    ) -> SimBackend:
-        """The carts run on their numba kernel; every other rig on :class:`hw.sim_rig.RigSimBackend`."""
-        if cls is SimBackend and getattr(_true_plant(rig, sim, plant), "sim_kernel", "") != "cart":
-            from hw.sim_rig import RigSimBackend
-
-            return super().__new__(RigSimBackend)
-        return super().__new__(cls)
+class CartSimBackend(SimBackend):
+    """The carts on their numba kernel (model (5.26), friction, encoders: hw._plant)."""
 
     def __init__(self, rig: RigConfig, sim: SimConfig, plant: Any | None = None, *, period_s: float) -> None:
         """The simulator of rig ``rig`` (its blocks say what the sensors are) with its own ``[sim]``
         section; ``plant`` replaces the true plant built from ``sim.plant`` (a rig model instance).
         """
-        super().__init__(period_s=period_s)
-        plant = self._set_plant(rig, sim, plant)
-        self._params = CartPendulumParams.from_config(sim.plant)
+        super().__init__(rig, sim, plant, period_s=period_s)
+        plant = self.plant
+        self._params: CartPendulumParams = plant.params  # the true plant's (5.26), built once by the rig
         self.model = CartPendulumModel(self._params)
         for d in sim.disturbances:
             if d.axis != "x":
@@ -115,12 +91,6 @@ class SimBackend(Backend):
                 f"sim.plant: (a1_kg + a2_kg)·J = {inertia_product:.6g} must exceed (m_p·l/2)² = "
                 f"{coupling:.6g} (kg²·m²): the mass matrix is not positive definite"
             )
-        # signal chain constants
-        self._daq_lsb_v = 2.0 * sim.daq.range_v / 2**sim.daq.dac_bits
-        self._daq_code_max = 2 ** (sim.daq.dac_bits - 1) - 1
-        self._daq_code_min = -(2 ** (sim.daq.dac_bits - 1))
-        self._amp_gain = sim.amplifier.gain
-        self._amp_max_v = sim.amplifier.max_output_v
         self._a4_n_per_v = self._params.a4_n_per_v  # per DAQ volt (A4 includes the amplifier gain)
 
         # encoders
@@ -174,39 +144,6 @@ class SimBackend(Backend):
         self._configure(self.period_s, sim.on_blocks)
         self.on_blocks = sim.on_blocks
 
-    @classmethod
-    def from_setup(cls, setup: BackendSetup) -> Self:
-        return cls(setup.rig, setup.sim, period_s=setup.period_s)
-
-    def _set_plant(self, rig: RigConfig, sim: SimConfig, plant: Any | None) -> Any:
-        """The parts every simulated rig shares: the true plant, its clock, step, delay, state mode."""
-        self.rig = rig
-        self.sim = sim
-        plant = _true_plant(rig, sim, plant)
-        self.plant = plant
-        self.n_inputs = plant.m
-        self._n = plant.n
-        self._clock = Clock.HOST if sim.clock == "host" else Clock.SIMULATED
-        self._internal_step_s = sim.internal_step_s
-        self._delay_ticks = sim.transport_delay_ticks
-        self._exact = sim.exact_states
-        return plant
-
-    # --- Backend interface -------------------------------------------------------------------------
-    @property
-    def clock(self) -> Clock:
-        return self._clock
-
-    def configure(self, *, period_s: float, on_blocks: bool = False) -> None:
-        """Set the tick period and on-blocks mode and reset the plant to ``sim.initial`` at t = 0.
-
-        ``sim.on_blocks = true`` in the config selects on-blocks mode as well.
-        """
-        super().configure(period_s=period_s, on_blocks=on_blocks or self.sim.on_blocks)
-
-    def check_configure(self, *, period_s: float, on_blocks: bool = False) -> None:
-        super().check_configure(period_s=period_s, on_blocks=on_blocks or self.sim.on_blocks)
-
     def _check_configure(self, period_s: float, on_blocks: bool) -> None:
         if not (math.isfinite(period_s) and period_s <= MAX_PERIOD_S):
             raise ConfigError(f"sim: period_s {period_s!r} is not <= {MAX_PERIOD_S:g} (seconds)")
@@ -249,9 +186,6 @@ class SimBackend(Backend):
         self._plant_ns = 0
         self._t0_ns = time.monotonic_ns()
         self._period_ns_exact = period_s * 1e9
-
-    def _disarm(self) -> None:
-        self._zero_output()
 
     def _zero_output(self) -> None:
         """0 V at once, transport delay or not: a delayed command must not arrive after this."""
@@ -306,30 +240,6 @@ class SimBackend(Backend):
 
     def _close(self) -> None:
         self._zero_output()
-
-    # --- the signal chain ---------------------------------------------------------------------------
-    def _signal_chain(self, volts: float) -> tuple[float, float, float, bool]:
-        """(DAQ volts, amplifier volts, motor force N, saturated) for a commanded DAQ voltage."""
-        code_f = volts / self._daq_lsb_v + 0.5  # nearest DAC code (bipolar, two's complement)
-        saturated = False
-        if code_f >= self._daq_code_max + 1:
-            code = self._daq_code_max
-            saturated = True
-        elif code_f < self._daq_code_min:
-            code = self._daq_code_min
-            saturated = True
-        else:
-            code = math.floor(code_f)
-        daq = code * self._daq_lsb_v
-        amp = self._amp_gain * daq
-        if amp > self._amp_max_v:
-            amp = self._amp_max_v
-            saturated = True
-        elif amp < -self._amp_max_v:
-            amp = -self._amp_max_v
-            saturated = True
-        # A4 is per DAQ volt (it folds in the gain), so the force per amplifier volt is A4/gain (5.31)
-        return daq, amp, (self._a4_n_per_v / self._amp_gain) * amp, saturated
 
     def _set_output(self, daq: float, amp: float, force: float) -> None:
         self._applied_daq_v = daq
@@ -406,33 +316,6 @@ class SimBackend(Backend):
         self._mode = _plant.initial_mode(float(self._y[2]), self._friction_on)
 
     @property
-    def time_s(self) -> float:
-        """Simulated time since configure, s."""
-        if self._clock is Clock.SIMULATED:
-            return self._k * self.period_s
-        return self._plant_ns * 1e-9
-
-    @property
-    def applied_volts(self) -> float:
-        """The DAQ output now driving the amplifier (after clamp, quantisation and transport delay)."""
-        return self._applied_daq_v
-
-    @property
-    def amplifier_output_v(self) -> float:
-        """The amplifier's output voltage now (gain × DAQ volts, clipped at ±max_output_v)."""
-        return self._applied_amp_v
-
-    @property
-    def motor_force_n(self) -> float:
-        """The motor's force on the cart row now, N."""
-        return self._applied_force_n
-
-    @property
-    def saturated(self) -> bool:
-        """Whether the last write was clipped by the DAQ range or the amplifier supply."""
-        return self._last_write_saturated
-
-    @property
     def stuck(self) -> bool:
         """Whether static friction holds the cart at rest."""
         return self._mode == _plant.MODE_STUCK
@@ -460,11 +343,7 @@ class SimBackend(Backend):
         """The force static friction must supply to hold the cart at rest in the present state, N."""
         return float(_plant.holding_force_n(float(self._y[1]), float(self._y[3]), self._p))
 
-    @property
-    def internal_steps_per_tick(self) -> int:
-        """Internal integration steps per loop period (simulated clock)."""
-        return self._n_sub
-
     def energy_j(self) -> float:
         """Total mechanical energy of the true plant (5.26) now, J."""
         return self.model.energy_j(self._y)
+

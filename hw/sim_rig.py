@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from controllers.model_kernels import kernels_for
 from hw.base import Clock, Lifecycle, Sample
 from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
-from hw.sim import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
+from hw.sim_base import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, HardwareError
 from rigs.cart.config import RigConfig
@@ -46,9 +46,8 @@ class RigSimBackend(SimBackend):
         period_s: float,
         compiled: bool = True,
     ) -> None:
-        # the Backend part only: the cart's set-up is not ours
-        super(SimBackend, self).__init__(period_s=period_s)
-        plant = self._set_plant(rig, sim, plant)
+        super().__init__(rig, sim, plant, period_s=period_s)
+        plant = self.plant
         self.model = plant
         self._n_aux = len(plant.auxiliary)
         model = ("mass_matrix", "accelerations", "auxiliary_rates")
@@ -62,13 +61,7 @@ class RigSimBackend(SimBackend):
         self._grids = [float(getattr(sim.encoders, f"{s.name}_offset_counts", 0.0)) for s in plant.sensors]
         self._noise_std = float(sim.encoders.noise_counts_std)
         self._rng = np.random.default_rng(sim.encoders.seed)
-        # the DAQ chain of a volts input (SimBackend._signal_chain uses these)
-        self._daq_lsb_v = 2.0 * sim.daq.range_v / 2**sim.daq.dac_bits
-        self._daq_code_max = 2 ** (sim.daq.dac_bits - 1) - 1
-        self._daq_code_min = -(2 ** (sim.daq.dac_bits - 1))
-        self._amp_gain = sim.amplifier.gain
-        self._amp_max_v = sim.amplifier.max_output_v
-        self._a4_n_per_v = self._gain
+        self._a4_n_per_v = self._gain  # the DAQ chain of a volts input (SimBackend._signal_chain)
         self._disturbances = [
             (plant.axis_index(d.axis), round(d.start_s * 1e9), round(d.end_s * 1e9), float(d.value))
             for d in getattr(sim, "disturbances", ())

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from controllers.design import Design
-from labd.config import LabConfig, apply_override, validate_config
+from labd.config import LabConfig, apply_override, validate_logged_config
 from labd.core.errors import ConfigError, ControllerFault, LogError
 from labd.fingerprint import fingerprint_differences, machine_fingerprint, parse_fingerprint
 from labd.runkinds import run_kind
@@ -114,7 +114,7 @@ def logged_config(log: RunLog, overrides: Sequence[str] = ()) -> LabConfig:
     raw = _deep_copy(raw)
     for item in overrides:
         apply_override(raw, item)
-    return validate_config(raw, where=f"{log.path} (logged config)")
+    return validate_logged_config(raw, where=f"{log.path} (logged config)")
 
 
 def _law_mask(ticks: np.ndarray, open_loop: bool) -> np.ndarray:

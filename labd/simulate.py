@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from hw.base import Sample
-from hw.sim import SimBackend
+from hw.sim import CartSimBackend
 from labd.assembly import build_pipeline, true_plant
 from labd.config import LabConfig, RigConfig, SimConfig
 from labd.core.errors import ConfigError
@@ -221,7 +221,7 @@ def simulate(
     return res
 
 
-class _RecordingSim(SimBackend):
+class _RecordingSim(CartSimBackend):
     """The simulator, keeping the plant's true state at each sample (what a study compares against)."""
 
     def __init__(self, rig: RigConfig, sim: SimConfig, plant: RigModel, n: int, *, period_s: float) -> None:

@@ -16,7 +16,7 @@ from sysid.design import FrictionTestDesign, StepTestDesign
 
 def acquire_direct(config: RunConfig, design: StepTestDesign | FrictionTestDesign) -> OnBlocksData:
     """Drive the simulator on blocks with a design's profile: read a sample, then write that tick's volts."""
-    from hw.sim import SimBackend
+    from hw.sim_base import open_sim
 
     rate = config.loop.rate_hz
     period = 1.0 / rate
@@ -26,7 +26,7 @@ def acquire_direct(config: RunConfig, design: StepTestDesign | FrictionTestDesig
     fields = [("t_ns", "i8"), ("seq", "i8"), ("cart_counts", "i8"), ("status", "i8"), ("volts_applied", "f8")]
     ticks = np.zeros(n, dtype=fields)
     saturated = int(StatusFlags.SATURATED)
-    backend = SimBackend(config.rig, config.sim, period_s=period)
+    backend = open_sim(config.rig, config.sim, period_s=period)
     with backend:
         backend.configure(period_s=period, on_blocks=True)
         backend.arm()

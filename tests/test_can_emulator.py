@@ -348,12 +348,12 @@ def test_ping_is_answered_with_its_token(rig: tuple[DaqEmulator, Node]) -> None:
 
 
 def test_the_emulated_cart_moves_under_a_command_as_the_simulator_does(rig: tuple[DaqEmulator, Node]) -> None:
-    from hw.sim import SimBackend
+    from hw.sim_base import SimBackend, open_sim
 
     emulator, node = rig
     plant = emulator.plant
     assert isinstance(plant, SimBackend)
-    reference = SimBackend(plant.rig, plant.sim, period_s=emulator.period_s)
+    reference = open_sim(plant.rig, plant.sim, period_s=emulator.period_s)
     reference.configure(period_s=emulator.period_s)
     reference.arm()
     expected = [reference.read()]

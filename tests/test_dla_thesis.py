@@ -11,7 +11,7 @@ from dla_appendix_code import appendix_dla
 from pinned import THESIS
 
 from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
-from controllers.dla import DlaLaw, radial_kd_scale
+from controllers.dla import DlaLaw, StabilisedModel, radial_kd_scale
 from labd.config import config_dir, load_config
 from labd.core.errors import ControllerFault
 from labd.simulate import simulate
@@ -174,7 +174,8 @@ def test_generic_law_runs_a_three_dof_model() -> None:
 
     kdf = np.array([[40.0, -5.0, -2.0], [-5.0, 30.0, 1.0], [-2.0, 1.0, 20.0]])
     law = DlaLaw(
-        CartDoublePendulum(), ZeroStabiliser(), kdf=kdf, lam=[1, 1, 1], gamma=0.5, alpha1=1.0, beta=-50.0
+        StabilisedModel(CartDoublePendulum(), ZeroStabiliser()),
+        kdf=kdf, lam=[1, 1, 1], gamma=0.5, alpha1=1.0, beta=-50.0,
     )
     law.kd = kdf * 1.02
     out = law.step(np.array([0.1, 0.05, -0.03]), np.array([0.2, 0.3, -0.1]), [0.0], [0.0], [0.0], 1e-3)

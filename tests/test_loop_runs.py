@@ -11,7 +11,7 @@ import pytest
 from cart_schema import CART_SCHEMA
 from pinned import THESIS
 
-from hw.sim import SimBackend
+from hw.sim import CartSimBackend
 from labd.config import backend_setup, load_config
 from labd.core.errors import ConfigError, LogError
 from labd.loop import Pacing, RunRefused, choose_pacing
@@ -135,7 +135,7 @@ class SlowControlPipeline:
         return v
 
 
-class ArmCountingSim(SimBackend):
+class ArmCountingSim(CartSimBackend):
     arms = 0
 
     def _arm(self) -> None:
@@ -163,7 +163,7 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
 
 
 def test_rate_above_the_backend_limit_is_refused(tmp_path: Path) -> None:
-    class SlowBus(SimBackend):
+    class SlowBus(CartSimBackend):
         @property
         def max_rate_hz(self) -> float:
             return 2600.0

@@ -259,7 +259,7 @@ def test_the_generic_observer_and_lqr_equal_the_carts_fast_ones() -> None:
 
 def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
     """The RK4 plant every other rig runs on, given the cart's model, follows the cart's own kernel."""
-    from hw.sim import SimBackend
+    from hw.sim_base import SimBackend, open_sim
 
     cfg = load_config(overrides=["sim.friction.enabled=false", "sim.initial.pendulum_angle_rad=0.05"])
 
@@ -267,7 +267,7 @@ def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
         sim_kernel = ""  # force the generic path
 
     fast = SimBackend.from_setup(backend_setup(cfg))
-    generic = SimBackend(cfg.rig, cfg.sim, GenericCart(cfg.sim.plant), period_s=1 / cfg.loop.rate_hz)
+    generic = open_sim(cfg.rig, cfg.sim, GenericCart(cfg.sim.plant), period_s=1 / cfg.loop.rate_hz)
     assert type(generic).__name__ == "RigSimBackend"
     for bk in (fast, generic):
         bk.configure(period_s=1e-3)

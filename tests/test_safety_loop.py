@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from hw.base import Sample, StatusFlags
-from hw.sim import SimBackend
+from hw.sim import CartSimBackend, SimBackend
 from labd.config import LabConfig, backend_setup, load_config
 from labd.core.errors import ControllerFault, HardwareError
 from labd.loop import Ctl, LoopControl, execute_run
@@ -148,7 +148,7 @@ def test_controller_fault(tmp_path: Path) -> None:
     assert applied_after == 0.0
 
 
-class StaleSim(SimBackend):
+class StaleSim(CartSimBackend):
     """From sample 200 on, the DAQ side stops updating: every read repeats the last sample."""
 
     def _read(self) -> Sample:
@@ -160,7 +160,7 @@ class StaleSim(SimBackend):
         return s
 
 
-class GapSim(SimBackend):
+class GapSim(CartSimBackend):
     """Sample 150 is lost: the sequence number skips one."""
 
     def _read(self) -> Sample:
@@ -170,7 +170,7 @@ class GapSim(SimBackend):
         return s
 
 
-class WatchdogSim(SimBackend):
+class WatchdogSim(CartSimBackend):
     """The DAQ reports its watchdog fired at sample 120."""
 
     def _read(self) -> Sample:
@@ -203,7 +203,7 @@ def test_stale_samples_allowed_by_config(tmp_path: Path) -> None:
     assert len(ticks) == 202 + 5
 
 
-class UnpluggedSim(SimBackend):
+class UnpluggedSim(CartSimBackend):
     """The DAQ's link goes while sample 150 is read: a HardwareError, as the CAN backend raises."""
 
     def _read(self) -> Sample:
@@ -213,7 +213,7 @@ class UnpluggedSim(SimBackend):
         return s
 
 
-class PortErrorSim(SimBackend):
+class PortErrorSim(CartSimBackend):
     """The port itself fails (EIO) from sample 100 on: a plain OSError, not a LabError."""
 
     def _read(self) -> Sample:
@@ -223,7 +223,7 @@ class PortErrorSim(SimBackend):
         return s
 
 
-class AmplifierGoneSim(SimBackend):
+class AmplifierGoneSim(CartSimBackend):
     """Every write from the 90th on fails with EIO, the zero command and the disarm's included."""
 
     writes = 0
@@ -255,7 +255,7 @@ def test_a_backend_that_raises_mid_run_is_a_hardware_fault_at_zero_volts(
     assert applied_after == 0.0  # the sim's output (what the amplifier would drive) is 0 V
 
 
-class ShortSampleSim(SimBackend):
+class ShortSampleSim(CartSimBackend):
     """From sample 120 on, a sample carries one encoder count for a two-encoder rig (a backend bug
     the loop's own code trips over: an exception that is nobody's named fault)."""
 
@@ -277,7 +277,7 @@ def test_an_unexpected_exception_inside_the_loop_is_an_internal_fault_at_zero_vo
     assert applied_after == 0.0
 
 
-class EstopAtSim(SimBackend):
+class EstopAtSim(CartSimBackend):
     """Raises the owner's e-stop flag while sample 80 is being read (as the daemon would)."""
 
     control: LoopControl
@@ -308,7 +308,7 @@ def test_estop_flag_gives_zero_volts_in_the_same_tick(tmp_path: Path) -> None:
     assert control[Ctl.ESTOP_DONE_NS] > 0
 
 
-class SlowReadSim(SimBackend):
+class SlowReadSim(CartSimBackend):
     """From sample 100 on, each read stalls for two periods (a stuck transport)."""
 
     def _read(self) -> Sample:

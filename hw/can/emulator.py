@@ -89,11 +89,11 @@ class DaqEmulator:
         self._fd = self.cfg.fd
         self.log = log
         if plant is None:
-            from hw.sim import SimBackend
+            from hw.sim_base import open_sim
 
             sim_config = setup.sim.model_copy(deep=True)
             sim_config.clock = "simulated"  # the emulator's loop is the clock
-            plant = SimBackend(setup.rig, sim_config, period_s=setup.period_s)
+            plant = open_sim(setup.rig, sim_config, period_s=setup.period_s)
         self.plant = plant
         self.period_s = setup.period_s
         self.watchdog_ticks = self.cfg.watchdog_ticks

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.integrate import quad
 from scipy.special import ellipk
 
-from hw.sim import SimBackend
+from hw.sim_base import SimBackend, open_sim
 from labd.cli_common import config_from_args
 from labd.config import LabConfig
 
@@ -99,7 +99,7 @@ def _sim(config: LabConfig, overrides: dict[str, Any]) -> SimBackend:
         for part in parents:
             node = getattr(node, part)
         setattr(node, last, value)
-    return SimBackend(cfg.rig, cfg.sim, period_s=1.0 / cfg.loop.rate_hz)
+    return open_sim(cfg.rig, cfg.sim, period_s=1.0 / cfg.loop.rate_hz)
 
 
 def _on_blocks_step(config: LabConfig, volts: float, friction: bool, traces: Traces) -> StepFigures:

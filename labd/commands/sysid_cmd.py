@@ -146,7 +146,7 @@ def _friction(args: argparse.Namespace) -> int:
 
 
 def _run_and_fit(args: argparse.Namespace, config: LabConfig, design: Any) -> int:
-    from labd.config import validate_config
+    from labd.config import validate_logged_config
     from labd.runkinds.sysid import plan_test, run_test
     from sysid.data import STEP_KIND, OnBlocksData
     from sysid.identify import identify_drive, identify_friction
@@ -158,7 +158,7 @@ def _run_and_fit(args: argparse.Namespace, config: LabConfig, design: Any) -> in
     result = run_test(config, plan, progress=_progress_printer(plan, design))
     assert result.log_path is not None
     log_path = Path(result.log_path)
-    data = OnBlocksData.from_log(log_path, validate_config)
+    data = OnBlocksData.from_log(log_path, validate_logged_config)
     plots_dir = (
         None if (args.no_plots or not config.sysid.plots) else log_path.with_name(f"{log_path.stem}-plots")
     )
@@ -237,7 +237,7 @@ def _progress_printer(plan: Any, design: Any) -> Any:
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from labd.config import validate_config
+    from labd.config import validate_logged_config
     from sysid.identify import identify_logs
 
     config = config_from_args(args)
@@ -248,7 +248,11 @@ def _fit(args: argparse.Namespace) -> int:
     params_dir = None if args.no_write else Path(config.params.dir)
     try:
         ident = identify_logs(
-            args.logs, read_config=validate_config, params_dir=params_dir, plots_dir=plots_dir, name=args.name
+            args.logs,
+            read_config=validate_logged_config,
+            params_dir=params_dir,
+            plots_dir=plots_dir,
+            name=args.name,
         )
     except FitError as err:
         raise FitError(f"{err} — no parameter set was written") from err

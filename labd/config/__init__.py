@@ -10,6 +10,7 @@ key is an error; a bad value names the key, the value and the unit or range it s
 
 from __future__ import annotations
 
+import copy
 import errno
 import re
 import tomllib
@@ -103,6 +104,8 @@ __all__ = [
     "load_config",
     "plugin_params",
     "q",
+    "upgrade_logged",
+    "validate_logged_config",
 ]
 
 
@@ -133,8 +136,6 @@ class LabConfig(Section):
         """Validate the blocks the rig model owns with the rig's own models (defaults where absent)."""
         from rigs.registry import rig_class
 
-        if self.rig.model == "lab-cart" and _legacy_force_plant(self.rig.plant):
-            self.rig.__dict__["model"] = "ideal-cart"  # a config from before rig models: the Chapter 3 cart
         try:
             cls = rig_class(self.rig.model)
         except ConfigError as err:
@@ -258,9 +259,24 @@ def plugin_params(controller: ControllerConfig, cls: Any) -> Any:
     return cls.Params.model_validate(raw)
 
 
-def _legacy_force_plant(plant: Any) -> bool:
-    value = plant.get("input") if isinstance(plant, dict) else getattr(plant, "input", None)
-    return value == "force"
+def upgrade_logged(raw: Mapping[str, Any]) -> dict[str, Any]:
+    """A config as a log of an earlier version recorded it, in today's form (a copy).
+
+    Logs written before rigs had models name the Chapter 3 cart ``rig.model = "lab-cart"`` with
+    ``rig.plant.input = "force"``: that is the ``ideal-cart`` rig.
+    """
+    out = copy.deepcopy(dict(raw))
+    rig = out.get("rig")
+    if isinstance(rig, dict) and rig.get("model", "lab-cart") == "lab-cart":
+        plant = rig.get("plant")
+        if isinstance(plant, dict) and plant.get("input") == "force":
+            rig["model"] = "ideal-cart"
+    return out
+
+
+def validate_logged_config(raw: Mapping[str, Any], *, where: str = "<logged config>") -> LabConfig:
+    """A log's recorded config (:func:`upgrade_logged`, then :func:`validate_config`)."""
+    return validate_config(upgrade_logged(raw), where=where)
 
 
 def backend_setup(config: LabConfig) -> BackendSetup:

@@ -50,7 +50,7 @@ from controllers.base import (
     CartController,
 )
 from controllers.config import DlaParams
-from controllers.dla import DlaLaw, radial_kd_scale
+from controllers.dla import DlaLaw, StabilisedModel, radial_kd_scale
 from controllers.model import FloatArray
 from labd.core.errors import ControllerFault
 from rigs.cart.model import CartPendulumModel, CartPendulumParams
@@ -410,8 +410,7 @@ def cart_law_from_config(
     """The generic law on the cart model (5.26) with the cart stabiliser (5.32) and ``dla``'s constants."""
     model = CartPendulumModel(plant, coriolis if coriolis is not None else dla.coriolis)
     return DlaLaw(
-        model,
-        CartStabiliser(plant, dla.lambda_, dla.gamma),
+        StabilisedModel(model, CartStabiliser(plant, dla.lambda_, dla.gamma)),
         kdf=dla.kdf,
         lam=dla.lambda_,
         gamma=dla.gamma,
