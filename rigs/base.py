@@ -338,8 +338,7 @@ class RigModel(ABC):
             b[:, j] = (self.dynamics(0.0, x0, u0 + du) - self.dynamics(0.0, x0, u0 - du)) / (2 * h)
         return a, b
 
-    # --- the law's rig-specific part ---------------------------------------------------------------
-    @abstractmethod
+    # --- the law's rig-specific part (the DLA's; a rig that does not offer the DLA leaves it) ---------
     def u2(
         self,
         q: FloatArray,
@@ -355,6 +354,7 @@ class RigModel(ABC):
         ``lam`` is the diagonal of Λ; ``ddq_d`` holds the specified axes' desired accelerations (the
         others' entries are whatever the law has so far: do not rely on them).
         """
+        raise ConfigError(f"rig {self.name}: the DLA needs the rig's u₂ stabiliser, and this rig has none")
 
     # --- sensors, limits and the parts of a run (the cart overrides these with its fast path) ----------
     @abstractmethod
@@ -519,6 +519,8 @@ def check_rig(rig: RigModel) -> None:
         raise ConfigError(
             f"{where}: desired_mode 'none' needs every axis specified, not {list(rig.specified)}"
         )
+    if "dla" in rig.controllers and type(rig).u2 is RigModel.u2:
+        raise ConfigError(f"{where}: offers the DLA (controllers) but writes no u₂ stabiliser (RigModel.u2)")
     if not (rig.input_gain > 0 and math.isfinite(rig.input_gain)):
         raise ConfigError(f"{where}: input gain b = {rig.input_gain!r} must be finite and > 0")
     q0, u0 = rig.operating_point()

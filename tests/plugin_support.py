@@ -11,13 +11,27 @@ from contextlib import contextmanager
 from pathlib import Path
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "controllers"
+EXAMPLE_RIGS = Path(__file__).resolve().parent.parent / "examples" / "rigs"
 
 
 @contextmanager
 def example_plugins_installed(tmp: Path) -> Iterator[Path]:
     """pip-install examples/controllers (from a copy: a build never writes into the checkout)."""
+    with _installed(EXAMPLES, tmp, "labd_example_controllers") as target:
+        yield target
+
+
+@contextmanager
+def example_rigs_installed(tmp: Path) -> Iterator[Path]:
+    """pip-install examples/rigs (the gantry crane, entry point group ``labd.rigs``) the same way."""
+    with _installed(EXAMPLE_RIGS, tmp, "labd_example_rigs") as target:
+        yield target
+
+
+@contextmanager
+def _installed(package: Path, tmp: Path, module: str) -> Iterator[Path]:
     src = tmp / "src"
-    shutil.copytree(EXAMPLES, src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    shutil.copytree(package, src, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     target = tmp / "site"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-build-isolation", "--no-deps",
@@ -31,7 +45,7 @@ def example_plugins_installed(tmp: Path) -> Iterator[Path]:
         yield target
     finally:
         sys.path.remove(str(target))
-        for name in [m for m in sys.modules if m.startswith("labd_example_controllers")]:
+        for name in [m for m in sys.modules if m.startswith(module)]:
             del sys.modules[name]
 
 

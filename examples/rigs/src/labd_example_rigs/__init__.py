@@ -1,0 +1,1 @@
+"""Example rig plugins for labd (entry-point group ``labd.rigs``)."""
