@@ -449,39 +449,6 @@ class RigModel(ABC):
         run summary, for figures a rig adds (the wheel's contact-point path error); None: none."""
         return None
 
-    def describe(self) -> dict[str, Any]:
-        """Plain data for the API and ``labd rigs show``."""
-        return {
-            "name": self.name,
-            "title": self.title,
-            "source": self.source,
-            "n": self.n,
-            "m": self.m,
-            "axes": [
-                {
-                    "name": a.name,
-                    "kind": a.kind.value,
-                    "unit": a.kind.unit_text[0],
-                    "actuated": a.actuated,
-                    "label": a.label,
-                }
-                for a in self.axes
-            ],
-            "inputs": [
-                {"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in self.inputs
-            ],
-            "sensors": [
-                {"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in self.sensors
-            ],
-            "specified": list(self.specified),
-            "desired_mode": self.desired_mode,
-            "trajectories": list(self.trajectories),
-            "parameters": [
-                {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source}
-                for p in self.parameters()
-            ],
-        }
-
 
 def check_rig(rig: RigModel) -> None:
     """Refuse a rig whose description is inconsistent, with one line naming the rig and what is wrong."""

@@ -16,6 +16,7 @@ from scipy.integrate import solve_ivp
 
 from controllers.dla import DlaLaw
 from labd.core.errors import TrajectoryError
+from labd.rigview import describe_rig
 from rigs.ball_beam import (
     BallBeamPlant,
     BallBeamRig,
@@ -59,7 +60,7 @@ def _closed_loop(law: DlaLaw, duration_s: float, rate_hz: float) -> tuple[Closed
 def test_rig_description_is_consistent() -> None:
     rig = BallBeamRig()
     check_rig(rig)
-    d = rig.describe()
+    d = describe_rig(rig)
     assert [a["name"] for a in d["axes"]] == ["theta", "r"] and d["specified"] == ["r"]
     assert [a["actuated"] for a in d["axes"]] == [True, False]
     assert rig.inputs[0].name == "torque_nm" and rig.input_gain == 1.0

@@ -48,10 +48,11 @@ def _show(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
+    from labd.rigview import describe_rig
     from rigs.registry import rig_class
 
     cls = rig_class(args.name)
-    d = _default_model(cls).describe()
+    d = describe_rig(_default_model(cls))
     con = Console()
     con.print(f"[bold]{d['name']}[/bold]: {d['title']}\nsource: {d['source']}")
     con.print(

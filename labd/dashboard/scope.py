@@ -13,6 +13,7 @@ from typing import Any
 from pydantic import BaseModel, Field
 
 from labd.config import LabConfig
+from labd.rigview import describe_rig
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,7 +99,7 @@ def scope_info(config: LabConfig) -> ScopeInfo:
 def rig_model(config: LabConfig, live: tuple[str, ...] = ()) -> dict[str, Any]:
     """``GET /rig``'s ``model``: the rig (``labd rigs show``), its parameter sets and what it streams."""
     rig = rig_model_of(config)
-    out = rig.describe()
+    out = describe_rig(rig)
     out.update(
         {
             "config": config.name,
