@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import create_model
 
-from controllers.laws import LawBuilder, ObserverBuilder
+from controllers.laws import LAWS, LawBuilder, ObserverBuilder
 from labd.core.errors import ConfigError
 from labd.core.section import Section, q
 from rigs.sensors import SensorScale
@@ -200,7 +200,7 @@ class RigModel(ABC):
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
     #: control laws (``controller.kind``) this rig runs
-    controllers: ClassVar[tuple[str, ...]] = ("dla", "linear", "lqr")
+    controllers: ClassVar[tuple[str, ...]] = tuple(LAWS)
     #: the rig's own builders, by kind, in place of controllers.laws' generic ones (labd.assembly asks
     #: here first): a faster closed form of the same law, or a law only this rig has
     laws: ClassVar[Mapping[str, LawBuilder]] = {}

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from controllers import registry
+from controllers.laws import LAWS
 from controllers.simplex import Reason
 from labd.cli_common import config_from_args
 from labd.core.errors import ConfigError
@@ -20,7 +21,7 @@ from labd.core.errors import ConfigError
 
 def _parameters(name: str) -> str:
     if registry.is_builtin(name):
-        return f"\\[controller.{name}] (`labd config show`)" if name in ("dla", "linear", "lqr") else "–"
+        return f"\\[controller.{name}] (`labd config show`)" if name in LAWS else "–"
     try:
         cls = registry.plugin_class(name)
     except ConfigError:
