@@ -37,7 +37,8 @@ class Registry(Generic[T]):
         key: str = "",
         missing: type[LabError] = ConfigError,
     ) -> None:
-        self.what, self.group, self.builtins, self.base = what, group, dict(builtins), base
+        self.what, self.group, self.base = what, group, base
+        self.builtins = builtins  # the table itself, not a copy: what is added to it later is found too
         self._prefix = f"{key}: " if key else ""  # the config key a wrong name came from
         self._missing = missing
 
