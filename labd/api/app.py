@@ -14,7 +14,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from starlette.concurrency import run_in_threadpool
 
 from labd import __version__
-from labd.api.auditing import AuditLayer
+from labd.api.auditing import AuditGate, AuditLayer
 from labd.api.auth import KeyCheck
 from labd.api.bodies import parse_body
 from labd.api.catalogue import CatalogueSync
@@ -35,6 +35,7 @@ from labd.state.audit import AuditTrail
 from labd.state.catalogue import Catalogue
 from labd.state.db import Database, StateError, state_dir
 from labd.state.queue import RunQueue
+from labd.state.recovery import open_state
 from labd.state.users import Users
 
 log = logging.getLogger("labd.api")
@@ -123,6 +124,7 @@ def create_app(
     app.state.catalogue = None
     app.state.catalogue_sync = None
     app.state.state_error = None
+    app.state.recovery = None
     app.state.config = config
     app.state.started = False
     install_error_handlers(app, set(kinds))
@@ -152,11 +154,11 @@ def create_app(
         current: Access = app.state.access
         return current.keys
 
+    # inside the guard (it knows who asks): a state change runs only once its audit entry is committed
+    app.add_middleware(AuditGate, trail=lambda: app.state.audit, missing=lambda: app.state.state_error)
     # stamps arrival, decides who is asking, latches an e-stop at once, caps bodies before anything
     # reads them
-    app.add_middleware(
-        RequestGuard, max_body_bytes=config.api.max_body_bytes, keys=keys, estop_now=estop_now
-    )
+    app.add_middleware(RequestGuard, max_body_bytes=config.api.max_body_bytes, keys=keys, estop_now=estop_now)
     # outermost: it only holds the response back until the entry is committed
     app.add_middleware(AuditLayer, trail=lambda: app.state.audit)
     _add_schemas(app, body_schemas)
@@ -164,12 +166,17 @@ def create_app(
 
 
 def _open_state(app: FastAPI, config: LabConfig) -> Database | None:
-    """The state database (users, audit). Without it the token file is the only key, and it says so."""
+    """The state database (users, audit), a damaged one moved aside (labd.state.recovery). Without it
+    the token file is the only key and nothing but the e-stop changes state, and it says so."""
     try:
-        db = Database.open(state_dir(config.state.dir))
+        db, app.state.recovery = open_state(state_dir(config.state.dir), max_bytes=config.state.max_bytes)
     except StateError as err:
         app.state.state_error = str(err)
-        log.error("%s; only the token file's key works and nothing is audited until it is fixed", err)
+        log.error(
+            "%s; only the token file's key works and every request but the e-stop that would change state "
+            "is refused (503) until it is fixed",
+            err,
+        )
         return None
     users = Users(db)
     app.state.access = Access(token=app.state.access.token, public_read=config.api.public_read, users=users)

@@ -15,29 +15,11 @@ from pathlib import Path
 
 from labd.api.daemon import Daemon
 from labd.api.history import RunRecord, load_history
-from labd.api.routes.runs import run_info
+from labd.api.routes.runs import entry_for
 from labd.errors import LabError
-from labd.state.catalogue import Catalogue, CatalogueEntry, metrics_of
+from labd.state.catalogue import Catalogue
 
 log = logging.getLogger("labd.catalogue")
-
-
-def entry_for(record: RunRecord) -> CatalogueEntry:
-    info = run_info(record)
-    return CatalogueEntry(
-        run_id=record.run_id,
-        rig=record.rig,
-        kind=record.kind,
-        controller=record.controller,
-        started_by=record.started_by,
-        label=record.label,
-        started_at=record.created_at,
-        ended_at=record.ended_at,
-        status=record.state.value,
-        log_state=record.log_state,
-        metrics=metrics_of(record.summary),
-        doc=info.model_dump(mode="json"),
-    )
 
 
 class CatalogueSync:

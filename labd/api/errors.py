@@ -110,7 +110,8 @@ def install_error_handlers(app: FastAPI, kind_names: set[str]) -> None:
     @app.exception_handler(StateError)
     async def _state(request: Request, exc: StateError) -> JSONResponse:
         log.error("state database on %s %s: %s", request.method, request.url.path, exc)
-        return _body(str(exc), None, status.HTTP_503_SERVICE_UNAVAILABLE)
+        detail = {"database": str(exc.path or ""), "problem": exc.problem}
+        return _body(str(exc), detail, status.HTTP_503_SERVICE_UNAVAILABLE)
 
     @app.exception_handler(LabError)
     async def _lab(request: Request, exc: LabError) -> JSONResponse:

@@ -46,6 +46,9 @@ class RunInfo(BaseModel):
 class RunList(BaseModel):
     runs: list[RunInfo] = Field(description="in the order asked for (newest first by default)")
     next_offset: int | None = Field(None, description="the offset of the next page; None: this was the last")
+    catalogue_error: str | None = Field(
+        None, description="set when the catalogue cannot be read: the list is of the runs the daemon holds"
+    )
 
 
 class Reindexed(BaseModel):
@@ -90,12 +93,27 @@ class RigInfo(BaseModel):
     scope: ScopeInfo | None = Field(None, description="what the live scope plots (GET /live's fields)")
 
 
+class StateHealth(BaseModel):
+    """The state database as the daemon found it at start-up."""
+
+    ok: bool = Field(description="opened, and not replaced at start-up")
+    error: str | None = Field(None, description="why it could not be opened (the daemon runs without it)")
+    recovered_from: str | None = Field(
+        None, description="a damaged file moved aside at start-up (a new one was started)"
+    )
+    users_recreated: bool = Field(
+        False, description="the users could not be kept: an admin must add them again (token file key only)"
+    )
+    lost: list[str] = Field(default_factory=list, description="what the damaged file held that is gone")
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"]
     loop_alive: bool
     fault_latched: bool
     uptime_s: float
     version: str
+    state_database: StateHealth
 
 
 class Ack(BaseModel):

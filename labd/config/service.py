@@ -49,3 +49,10 @@ class StateConfig(Section):
         "directory of the daemon's database; empty = $STATE_DIRECTORY (systemd StateDirectory=), "
         "else ~/.local/state/labd",
     )
+    # the audit trail grows with every request: a cap keeps the disk's room for the run logs
+    max_bytes: int = q(
+        0,
+        "bytes: largest size of the daemon's database (writes past it are refused, 503); 0 = no cap",
+        ge=0,
+        le=2**44,
+    )

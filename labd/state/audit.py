@@ -31,8 +31,14 @@ class AuditEntry:
         return asdict(self)
 
 
+#: the status of an entry written before its request ran, not yet given its outcome
+BEGUN = 0
+
+
 def outcome_of(status: int) -> str:
-    """``ok``, ``denied`` (401/403), ``refused`` (another 4xx) or ``error`` (5xx)."""
+    """``begun`` (not answered yet), ``ok``, ``denied`` (401/403), ``refused`` (another 4xx) or ``error``."""
+    if status == BEGUN:
+        return "begun"
     if status < 400:
         return "ok"
     if status in (401, 403):
@@ -62,6 +68,31 @@ class AuditTrail:
                     outcome_of(status),
                     detail[:MAX_TEXT],
                 ),
+            )
+
+    def begin(self, *, user: str, address: str, action: str, at: float | None = None) -> int:
+        """An entry for a request about to run (outcome ``begun``), committed; its id for :meth:`finish`."""
+        with self.db.write() as cur:
+            cur.execute(
+                "INSERT INTO audit (at, user, address, action, status, outcome, detail) "
+                "VALUES (?, ?, ?, ?, ?, ?, '')",
+                (
+                    time.time() if at is None else at,
+                    user[:MAX_TEXT],
+                    address[:MAX_TEXT],
+                    action[:MAX_TEXT],
+                    BEGUN,
+                    outcome_of(BEGUN),
+                ),
+            )
+            return int(cur.lastrowid or 0)
+
+    def finish(self, entry_id: int, *, status: int, detail: str = "") -> None:
+        """The begun entry given its request's status, outcome and detail."""
+        with self.db.write() as cur:
+            cur.execute(
+                "UPDATE audit SET status = ?, outcome = ?, detail = ? WHERE id = ?",
+                (status, outcome_of(status), detail[:MAX_TEXT], entry_id),
             )
 
     def query(

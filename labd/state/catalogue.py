@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -140,6 +140,37 @@ class Catalogue:
             for r in self.db.read(f"SELECT run, doc FROM run_docs WHERE run IN ({marks})", tuple(ids))
         }
         return [docs[i] for i in ids if i in docs]
+
+
+def select(entries: Sequence[CatalogueEntry], f: RunFilter) -> list[dict[str, Any]]:
+    """What :meth:`Catalogue.query` answers, over entries held in memory (the database unreadable):
+    the same filters, order and page; ties are broken by the entries' order, as the row id breaks them."""
+
+    def wanted(e: CatalogueEntry) -> bool:
+        for value, asked in (
+            (e.rig, f.rig), (e.started_by, f.user), (e.status, f.status), (e.kind, f.kind),
+            (e.controller, f.controller),
+        ):  # fmt: skip
+            if asked is not None and value != asked:
+                return False
+        if f.label is not None and f.label.lower() not in e.label.lower():
+            return False
+        if f.since is not None and e.started_at < f.since:
+            return False
+        return f.until is None or e.started_at < f.until
+
+    picked = [(i, e) for i, e in enumerate(entries) if wanted(e)]
+    if f.sort in COLUMN_SORTS:
+        field = f.sort  # NULL (a run not ended) sorts first, as SQLite sorts it
+        picked.sort(
+            key=lambda p: (getattr(p[1], field) is not None, getattr(p[1], field) or 0, p[0]),
+            reverse=f.descending,
+        )
+    else:  # runs without the metric are left out, as the SQL join leaves them out
+        picked = [(i, e) for i, e in picked if f.sort in e.metrics]
+        picked.sort(key=lambda p: (p[1].metrics[f.sort], p[0]), reverse=f.descending)
+    start = max(0, f.offset)
+    return [e.doc for _, e in picked[start : start + max(1, min(f.limit, MAX_PAGE))]]
 
 
 def _insert(cur: Any, e: CatalogueEntry) -> None:

@@ -2,7 +2,9 @@
 
 The schema is :data:`MIGRATIONS`, applied in order from ``PRAGMA user_version``: an empty file becomes the
 newest schema, a file of an earlier version is brought forward, a file from a newer labd is refused.
-Every error is a :class:`StateError` naming the file and what went wrong, never a raw ``sqlite3`` one.
+Every error is a :class:`StateError` naming the file and what went wrong (``problem``: locked,
+read-only, full, corrupt…), never a raw ``sqlite3`` one. Reads have a connection of their own, so a
+write waiting for another process's lock never holds up ``GET /runs`` or a key check.
 """
 
 from __future__ import annotations
@@ -109,8 +111,37 @@ CACHE_KIB = 65536
 BUSY_TIMEOUT_MS = 2000
 
 
+#: what went wrong, by SQLite's primary result code
+PROBLEMS = {
+    sqlite3.SQLITE_BUSY: "locked",
+    sqlite3.SQLITE_LOCKED: "locked",
+    sqlite3.SQLITE_READONLY: "read-only",
+    sqlite3.SQLITE_FULL: "full",
+    sqlite3.SQLITE_CORRUPT: "corrupt",
+    sqlite3.SQLITE_NOTADB: "corrupt",
+    sqlite3.SQLITE_CANTOPEN: "cannot open",
+    sqlite3.SQLITE_IOERR: "I/O error",
+}
+
+_WHY = {
+    "locked": f"another process holds it longer than {BUSY_TIMEOUT_MS} ms; only labd serve should open it",
+    "read-only": "the file or its folder is read-only",
+    "full": "the database is full (state.max_bytes) or the disk is",
+    "corrupt": "the file is damaged; the next labd serve moves it aside and starts a new one",
+}
+
+
 class StateError(LabError, RuntimeError):
-    """The state database cannot be opened, read or written (the message names the file)."""
+    """The state database cannot be opened, read or written (the message names the file).
+
+    ``path`` is the database file (None for a bad ``state.dir``); ``problem`` is one of
+    :data:`PROBLEMS`' values, ``not a file``, ``too new`` or ``error``.
+    """
+
+    def __init__(self, message: str, *, path: Path | None = None, problem: str = "error") -> None:
+        super().__init__(message)
+        self.path = path
+        self.problem = problem
 
 
 def state_dir(configured: str) -> Path:
@@ -135,10 +166,16 @@ class Database:
         self.path = path
         self._conn = connection
         self._lock = threading.Lock()
+        self._reader: sqlite3.Connection | None = None
+        self._read_lock = threading.Lock()
 
     @classmethod
-    def open(cls, directory: Path) -> Database:
-        """Open (creating the folder 0700 and the file if missing) and migrate to the newest schema."""
+    def open(cls, directory: Path, *, max_bytes: int = 0) -> Database:
+        """Open (creating the folder 0700 and the file if missing) and migrate to the newest schema.
+
+        ``max_bytes`` > 0 caps the file (SQLite's ``max_page_count``): past it a write is refused as
+        ``full`` and the disk keeps its room for the run logs.
+        """
         path = directory / DB_NAME
         _own_folder(directory)
         try:
@@ -146,36 +183,47 @@ class Database:
         except FileNotFoundError:
             pass
         except OSError as err:
-            raise StateError(f"state database {path}: {err.strerror}") from err
+            raise StateError(f"state database {path}: {err.strerror}", path=path) from err
         else:
             if not stat.S_ISREG(info.st_mode):
-                raise StateError(f"state database {path}: not a regular file (links are not followed)")
-        uri = f"file:{quote(str(path))}?nofollow=1"
+                raise StateError(
+                    f"state database {path}: not a regular file (links are not followed)",
+                    path=path,
+                    problem="not a file",
+                )
+        db = cls(path, _connect(path))
         try:
-            conn = sqlite3.connect(
-                uri, uri=True, isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_MS / 1e3
-            )
-        except sqlite3.Error as err:
-            raise StateError(f"state database {path}: cannot open it ({err})") from err
-        db = cls(path, conn)
-        try:
-            db._prepare()
+            db._prepare(max_bytes)
         except BaseException:
-            conn.close()
+            db.close()
             raise
         return db
 
-    def _prepare(self) -> None:
+    def _prepare(self, max_bytes: int) -> None:
         with self._errors("cannot open it"):
-            os.chmod(self.path, 0o600)
+            # private to its owner; a write bit taken away (a read-only file) is not given back
+            os.chmod(self.path, stat.S_IMODE(os.lstat(self.path).st_mode) & 0o600)
             mode = self._conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if str(mode).lower() != "wal":
-                raise StateError(f"state database {self.path}: WAL mode refused (journal_mode {mode})")
+                raise StateError(
+                    f"state database {self.path}: WAL mode refused (journal_mode {mode})", path=self.path
+                )
             self._conn.execute("PRAGMA synchronous = FULL")
             self._conn.execute("PRAGMA foreign_keys = ON")
-            self._conn.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
             self._conn.execute(f"PRAGMA cache_size = -{CACHE_KIB}")
             self._migrate()
+            if max_bytes > 0:
+                page = int(self._conn.execute("PRAGMA page_size").fetchone()[0])
+                self._conn.execute(f"PRAGMA max_page_count = {max(1, max_bytes // page)}")
+            self._reader = _connect(self.path)
+            self._reader.execute("PRAGMA query_only = ON")
+            self._reader.execute(f"PRAGMA cache_size = -{CACHE_KIB}")
+
+    def check(self) -> list[str]:
+        """SQLite's ``quick_check``: empty when every page and index is sound, else what is wrong."""
+        with self._lock, self._errors("cannot check it"):
+            rows = [str(r[0]) for r in self._conn.execute("PRAGMA quick_check(20)")]
+        return [] if rows == ["ok"] else rows
 
     @property
     def version(self) -> int:
@@ -187,7 +235,9 @@ class Database:
         if current > len(MIGRATIONS):
             raise StateError(
                 f"state database {self.path}: schema version {current} is newer than this labd's "
-                f"{len(MIGRATIONS)} (made by a later labd; upgrade, or point state.dir elsewhere)"
+                f"{len(MIGRATIONS)} (made by a later labd; upgrade, or point state.dir elsewhere)",
+                path=self.path,
+                problem="too new",
             )
         for version in range(current + 1, len(MIGRATIONS) + 1):
             # one transaction per step: a failed step leaves the database at the step before it
@@ -202,8 +252,10 @@ class Database:
                 raise
 
     def read(self, sql: str, params: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
-        with self._lock, self._errors("cannot read it"):
-            cursor = self._conn.cursor()
+        """One statement on the read connection (WAL: it never waits for a writer)."""
+        assert self._reader is not None, "read before the database was prepared"
+        with self._read_lock, self._errors("cannot read it"):
+            cursor = self._reader.cursor()
             cursor.row_factory = sqlite3.Row
             return list(cursor.execute(sql, params))
 
@@ -221,6 +273,9 @@ class Database:
             cursor.execute("COMMIT")
 
     def close(self) -> None:
+        with self._read_lock:
+            if self._reader is not None:
+                self._reader.close()
         with self._lock:
             self._conn.close()
 
@@ -229,9 +284,37 @@ class Database:
         try:
             yield
         except sqlite3.Error as err:
-            raise StateError(f"state database {self.path}: {doing} ({_reason(err)})") from err
+            problem = problem_of(err)
+            raise StateError(
+                f"state database {self.path}: {doing} ({_reason(err, problem)})",
+                path=self.path,
+                problem=problem,
+            ) from err
         except OSError as err:
-            raise StateError(f"state database {self.path}: {doing} ({err.strerror})") from err
+            raise StateError(f"state database {self.path}: {doing} ({err.strerror})", path=self.path) from err
+
+
+def problem_of(err: sqlite3.Error) -> str:
+    """``locked``, ``read-only``, ``full``, ``corrupt``… from the error's SQLite code."""
+    code = getattr(err, "sqlite_errorcode", None)
+    if isinstance(code, int) and code & 0xFF in PROBLEMS:
+        return PROBLEMS[code & 0xFF]
+    if "no such table" in str(err) or "no such column" in str(err):
+        return "corrupt"  # a table of the schema is missing: the file is not what its version says
+    return "error"
+
+
+def _connect(path: Path) -> sqlite3.Connection:
+    uri = f"file:{quote(str(path))}?nofollow=1"
+    try:
+        return sqlite3.connect(
+            uri, uri=True, isolation_level=None, check_same_thread=False, timeout=BUSY_TIMEOUT_MS / 1e3
+        )
+    except sqlite3.Error as err:
+        problem = problem_of(err)
+        raise StateError(
+            f"state database {path}: cannot open it ({_reason(err, problem)})", path=path, problem=problem
+        ) from err
 
 
 def _own_folder(directory: Path) -> None:
@@ -242,21 +325,15 @@ def _own_folder(directory: Path) -> None:
     except OSError as err:
         raise StateError(f"state.dir: {directory}: {err.strerror}") from err
     if not stat.S_ISDIR(info.st_mode):
-        raise StateError(f"state.dir: {directory} is not a directory (links are not followed)")
+        raise StateError(
+            f"state.dir: {directory} is not a directory (links are not followed)", problem="not a file"
+        )
 
 
 def _statements(script: str) -> list[str]:
     return [s.strip() for s in script.split(";") if s.strip()]
 
 
-def _reason(err: sqlite3.Error) -> str:
-    text = str(err)
-    if "locked" in text or "busy" in text:
-        return f"{text}: another process holds it; only labd serve should open it"
-    if "readonly" in text or "read-only" in text:
-        return f"{text}: the file or its folder is read-only"
-    if "full" in text:
-        return f"{text}: the disk is full"
-    if "not a database" in text or "malformed" in text:
-        return f"{text}: the file is damaged; move it aside and the daemon starts a new one"
-    return text
+def _reason(err: sqlite3.Error, problem: str) -> str:
+    why = _WHY.get(problem)
+    return f"{err}: {why}" if why else str(err)

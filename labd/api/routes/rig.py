@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 from pydantic import BaseModel, Field
 
@@ -14,8 +14,9 @@ from controllers import registry
 from labd.api.deps import DaemonDep, ReadAccess
 from labd.api.history import format_fault
 from labd.api.metrics import CONTENT_TYPE, render_metrics
-from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo
+from labd.api.schemas import ErrorBody, Health, LatenessInfo, RigInfo, StateHealth
 from labd.dashboard.scope import rig_model, scope_info
+from labd.state.recovery import Recovery
 
 router = APIRouter(tags=["rig"])
 
@@ -66,17 +67,34 @@ def rig_info(daemon: DaemonDep) -> RigInfo:
 
 
 @router.get("/health", response_model=Health, summary="Liveness of the daemon and its loop process")
-def health(daemon: DaemonDep) -> Health:
-    """Always open (no token): ``ok`` while the loop process is alive and no fault is latched."""
+def health(daemon: DaemonDep, request: Request) -> Health:
+    """Always open (no token): ``ok`` while the loop process is alive, no fault is latched and the state
+    database opened as it was left (``state_database`` says what was wrong with it)."""
     rig = daemon.rig
     alive = rig.alive
     latched = bool(daemon.faults())
+    state = _state_health(request)
     return Health(
-        status="ok" if alive and not latched else "degraded",
+        status="ok" if alive and not latched and state.ok else "degraded",
         loop_alive=alive,
         fault_latched=latched,
         uptime_s=daemon.uptime_s,
         version=daemon.version,
+        state_database=state,
+    )
+
+
+def _state_health(request: Request) -> StateHealth:
+    error: str | None = getattr(request.app.state, "state_error", None)
+    recovery: Recovery | None = getattr(request.app.state, "recovery", None)
+    if recovery is None:
+        return StateHealth(ok=error is None, error=error)
+    return StateHealth(
+        ok=False,
+        error=error,
+        recovered_from=str(recovery.moved_to),
+        users_recreated=recovery.users_recreated,
+        lost=list(recovery.lost),
     )
 
 

@@ -3,6 +3,7 @@
 # No ``from __future__ import annotations`` here: the request body type is built at app creation
 # from the registered run kinds, and FastAPI must see it as an object, not a string.
 
+import logging
 from typing import Annotated, Any, Literal, Union
 from urllib.parse import quote
 
@@ -20,7 +21,10 @@ from labd.api.history import RunRecord, log_root
 from labd.api.schemas import ErrorBody, Reindexed, RunCreated, RunInfo, RunList, RunStateName, RunStopped
 from labd.runkinds import RunKind
 from labd.safefiles import open_file
-from labd.state.catalogue import MAX_PAGE, Catalogue, RunFilter
+from labd.state.catalogue import MAX_PAGE, Catalogue, CatalogueEntry, RunFilter, metrics_of, select
+from labd.state.db import StateError
+
+log = logging.getLogger("labd.api")
 
 _ERRORS: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorBody, "description": "no bearer token"},
@@ -45,6 +49,25 @@ def run_info(record: RunRecord) -> RunInfo:
         analysis=None if record.analysis is None else _jsonable(record.analysis),
         analysis_pending=record.analysis_pending,
         started_by=record.started_by or None,
+    )
+
+
+def entry_for(record: RunRecord) -> CatalogueEntry:
+    """A run as the catalogue indexes it."""
+    info = run_info(record)
+    return CatalogueEntry(
+        run_id=record.run_id,
+        rig=record.rig,
+        kind=record.kind,
+        controller=record.controller,
+        started_by=record.started_by,
+        label=record.label,
+        started_at=record.created_at,
+        ended_at=record.ended_at,
+        status=record.state.value,
+        log_state=record.log_state,
+        metrics=metrics_of(record.summary),
+        doc=info.model_dump(mode="json"),
     )
 
 
@@ -136,13 +159,26 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> tuple[APIRouter, dict[s
     ) -> RunList:
         catalogue: Catalogue | None = getattr(request.app.state, "catalogue", None)
         page = limit or min(daemon.config.api.max_runs_listed, MAX_PAGE)
-        if catalogue is None:  # no state database: the runs the daemon holds, newest first
-            return RunList(runs=[run_info(r) for r in daemon.runs()][offset : offset + page])
         wanted = RunFilter(
             rig=rig, user=user, status=status, kind=kind, controller=controller, label=label,
             since=since, until=until, sort=sort, descending=order == "desc", limit=page, offset=offset,
         )  # fmt: skip
-        docs = catalogue.query(wanted)
+        unavailable: str | None = None
+        if catalogue is None:
+            unavailable = getattr(request.app.state, "state_error", None) or "the daemon runs without one"
+        else:
+            try:
+                docs = catalogue.query(wanted)
+            except StateError as err:  # locked, damaged…: the list still answers, from memory
+                log.error("GET /runs from the runs the daemon holds: %s", err)
+                unavailable = str(err)
+        if unavailable is not None:  # the runs the daemon holds (oldest first, as the row ids run)
+            docs = select([entry_for(r) for r in reversed(daemon.runs())], wanted)
+            return RunList(
+                runs=[RunInfo.model_validate(d) for d in docs],
+                next_offset=offset + len(docs) if len(docs) == page else None,
+                catalogue_error=f"no run catalogue, the runs the daemon holds: {unavailable}",
+            )
         runs = []
         for doc in docs:  # what the daemon holds is newer than the catalogue (a run that just ended)
             try:
