@@ -8,7 +8,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,13 +66,16 @@ class Served:
 
 
 @contextmanager
-def labd_serve(tmp: Path, *extra: str, foxglove: bool = False) -> Iterator[Served]:
-    """`labd serve` on a free loopback port with logs and the token under ``tmp``; killed on exit."""
+def labd_serve(
+    tmp: Path, *extra: str, foxglove: bool = False, prefix: Sequence[str] = ()
+) -> Iterator[Served]:
+    """`labd serve` on a free loopback port with logs and the token under ``tmp``; killed on exit.
+    ``prefix`` runs it under another command (``setpriv …``, to drop root's file permission bypass)."""
     new_token(tmp / "token")
     port = free_port()
     fox = free_port() if foxglove else None
     cmd = [
-        sys.executable, "-m", "labd.cli", "serve",
+        *prefix, sys.executable, "-m", "labd.cli", "serve",
         "--set", f"log.dir={json.dumps(str(tmp / 'runs'))}",
         "--set", f"api.token_file={json.dumps(str(tmp / 'token'))}",
         "--set", f"state.dir={json.dumps(str(tmp / 'state'))}",

@@ -279,17 +279,20 @@ def test_users_and_audit_survive_a_restart(tmp_path: Path) -> None:
         second.stop()
 
 
-def test_a_damaged_database_leaves_the_token_file_and_the_estop_working(tmp_path: Path) -> None:
-    (tmp_path / "state").mkdir(mode=0o700)
-    (tmp_path / "state" / "labd.sqlite3").write_bytes(b"not a database " * 200)
+def test_without_a_database_the_token_file_and_the_estop_work_and_nothing_changes(tmp_path: Path) -> None:
+    (tmp_path / "state").write_text("a file where the state folder should be")
     live = start_server(lab_config(tmp_path))
     try:
         with live.client() as c:
             r = c.get("/users")
-            assert r.status_code == 503 and "damaged" in r.json()["message"]
+            assert r.status_code == 503 and f"state.dir: {tmp_path / 'state'}" in r.json()["message"]
             assert c.post("/estop").status_code == 200
             assert c.get("/rig").json()["faults"]
-            assert c.post("/reset").status_code == 200
+            # nothing can be put on the audit trail: a reset is refused and the fault stays latched
+            r = c.post("/reset")
+            assert r.status_code == 503 and "audit trail cannot be written" in r.json()["message"]
+            assert c.get("/rig").json()["faults"]
             assert c.get("/audit").status_code == 503
+            assert c.get("/health").json()["state_database"]["ok"] is False
     finally:
         live.stop()

@@ -125,6 +125,7 @@ def create_app(
     app.state.catalogue_sync = None
     app.state.state_error = None
     app.state.recovery = None
+    app.state.state_failure = None
     app.state.config = config
     app.state.started = False
     install_error_handlers(app, set(kinds))
@@ -155,7 +156,7 @@ def create_app(
         return current.keys
 
     # inside the guard (it knows who asks): a state change runs only once its audit entry is committed
-    app.add_middleware(AuditGate, trail=lambda: app.state.audit, missing=lambda: app.state.state_error)
+    app.add_middleware(AuditGate, trail=lambda: app.state.audit, missing=lambda: app.state.state_failure)
     # stamps arrival, decides who is asking, latches an e-stop at once, caps bodies before anything
     # reads them
     app.add_middleware(RequestGuard, max_body_bytes=config.api.max_body_bytes, keys=keys, estop_now=estop_now)
@@ -171,7 +172,7 @@ def _open_state(app: FastAPI, config: LabConfig) -> Database | None:
     try:
         db, app.state.recovery = open_state(state_dir(config.state.dir), max_bytes=config.state.max_bytes)
     except StateError as err:
-        app.state.state_error = str(err)
+        app.state.state_error, app.state.state_failure = str(err), err
         log.error(
             "%s; only the token file's key works and every request but the e-stop that would change state "
             "is refused (503) until it is fixed",

@@ -42,7 +42,7 @@ class AuditGate:
     """ASGI middleware inside the request guard: no state change without its audit entry committed."""
 
     def __init__(
-        self, app: Any, *, trail: Callable[[], AuditTrail | None], missing: Callable[[], str | None]
+        self, app: Any, *, trail: Callable[[], AuditTrail | None], missing: Callable[[], StateError | None]
     ) -> None:
         self.app = app
         self.trail = trail
@@ -54,9 +54,10 @@ class AuditGate:
             return
         trail = self.trail()
         if trail is None:
-            why = self.missing() or "the daemon runs without a state database"
+            failure = self.missing()
+            why = failure or "the daemon runs without a state database"
             scope[AUDIT_ENTRY] = REFUSED
-            await _unavailable(send, f"not done, the audit trail cannot be written: {why}", None)
+            await _unavailable(send, f"not done, the audit trail cannot be written: {why}", failure)
             return
         begun = _entry(scope, 0, b"")
         try:

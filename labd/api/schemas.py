@@ -45,7 +45,12 @@ class RunInfo(BaseModel):
 
 class RunList(BaseModel):
     runs: list[RunInfo] = Field(description="in the order asked for (newest first by default)")
-    next_offset: int | None = Field(None, description="the offset of the next page; None: this was the last")
+    next_offset: int | None = Field(
+        None, description="the offset of the next page; None: this was the last (or past the deepest offset)"
+    )
+    next_after: int | None = Field(
+        None, description="`after` of the next page (as fast as the first, at any depth); None: the last"
+    )
     catalogue_error: str | None = Field(
         None, description="set when the catalogue cannot be read: the list is of the runs the daemon holds"
     )

@@ -21,6 +21,8 @@ from labd.state.db import Database
 COLUMN_SORTS = {"started_at": "r.started_at", "ended_at": "r.ended_at", "run_id": "r.run_id"}
 # ties are broken by the row's id, which every index holds: a page is one walk down an index
 MAX_PAGE = 500
+#: the deepest ``offset``: an offset is walked past, row by row; deeper pages go on from ``after``
+MAX_OFFSET = 10_000
 
 
 @dataclass(frozen=True)
@@ -57,6 +59,12 @@ class RunFilter:
     descending: bool = True
     limit: int = 50
     offset: int = 0
+    after: int | None = None  # the ``next_after`` of the page before: go on after that run
+
+
+#: key of each page's run doc holding its place in the catalogue (what ``after`` takes), not shown
+CURSOR = "_row"
+_GONE = object()
 
 
 def metrics_of(summary: dict[str, Any]) -> dict[str, float]:
@@ -99,7 +107,29 @@ class Catalogue:
         return int(self.db.read("SELECT COUNT(*) AS n FROM runs")[0]["n"])
 
     def query(self, f: RunFilter) -> list[dict[str, Any]]:
-        """One page of runs (their ``doc``), in the order asked for."""
+        """One page of runs (their ``doc``, with its place at :data:`CURSOR`), in the order asked for."""
+        page = self._page_sql(f)
+        if page is None:
+            return []
+        ids = [int(r["id"]) for r in self.db.read(*page)]
+        if not ids:
+            return []
+        marks = ", ".join("?" * len(ids))
+        docs = {
+            int(r["run"]): json.loads(r["doc"])
+            for r in self.db.read(f"SELECT run, doc FROM run_docs WHERE run IN ({marks})", tuple(ids))
+        }
+        return [{**docs[i], CURSOR: i} for i in ids if i in docs]
+
+    def plan(self, f: RunFilter) -> list[str]:
+        """SQLite's plan of the page's query (``EXPLAIN QUERY PLAN``), one line per step."""
+        page = self._page_sql(f)
+        if page is None:
+            return []
+        return [str(r["detail"]) for r in self.db.read(f"EXPLAIN QUERY PLAN {page[0]}", page[1])]
+
+    def _page_sql(self, f: RunFilter) -> tuple[str, tuple[Any, ...]] | None:
+        """The statement of a page's row ids and its parameters; None when ``after`` names no run."""
         where: list[str] = []
         params: list[Any] = []
         for column, value in (
@@ -121,25 +151,45 @@ class Catalogue:
         direction = "DESC" if f.descending else "ASC"
         join = ""
         if f.sort in COLUMN_SORTS:
-            order = f"{COLUMN_SORTS[f.sort]} {direction}, r.id {direction}"
+            key, tie = COLUMN_SORTS[f.sort], "r.id"
         else:  # a summary metric: runs without it are left out of a page sorted on it
             join = "JOIN run_metrics m ON m.run = r.id AND m.name = ?"
             params.insert(0, f.sort)
-            order = f"m.value {direction}, m.run {direction}"
+            key, tie = "m.value", "m.run"
+        if f.after is not None:  # keyset: the rows past that run's (key, id), a range of the same index
+            edge = self._key_of(f.after, f.sort)
+            if edge is _GONE:
+                return None
+            # NULL (a run not ended) sorts first ascending, last descending, among themselves by id
+            if edge is None and f.descending:
+                where.append(f"({key} IS NULL AND {tie} < ?)")
+                params.append(f.after)
+            elif edge is None:
+                where.append(f"(({key} IS NULL AND {tie} > ?) OR {key} IS NOT NULL)")
+                params.append(f.after)
+            elif f.descending:
+                where.append(f"(({key}, {tie}) < (?, ?) OR {key} IS NULL)")
+                params += [edge, f.after]
+            else:
+                where.append(f"({key}, {tie}) > (?, ?)")
+                params += [edge, f.after]
         clause = f"WHERE {' AND '.join(where)}" if where else ""
-        rows = self.db.read(
-            f"SELECT r.id FROM runs r {join} {clause} ORDER BY {order} LIMIT ? OFFSET ?",
-            (*params, max(1, min(f.limit, MAX_PAGE)), max(0, f.offset)),
+        return (
+            f"SELECT r.id FROM runs r {join} {clause} ORDER BY {key} {direction}, {tie} {direction} "
+            "LIMIT ? OFFSET ?",
+            (*params, max(1, min(f.limit, MAX_PAGE)), max(0, min(f.offset, MAX_OFFSET))),
         )
-        ids = [int(r["id"]) for r in rows]
-        if not ids:
-            return []
-        marks = ", ".join("?" * len(ids))
-        docs = {
-            int(r["run"]): json.loads(r["doc"])
-            for r in self.db.read(f"SELECT run, doc FROM run_docs WHERE run IN ({marks})", tuple(ids))
-        }
-        return [docs[i] for i in ids if i in docs]
+
+    def _key_of(self, row_id: int, sort: str) -> object:
+        """The sort key of the run a page goes on after (:data:`_GONE` if it is not in the catalogue)."""
+        if sort in COLUMN_SORTS:
+            column = COLUMN_SORTS[sort].removeprefix("r.")
+            rows = self.db.read(f"SELECT {column} AS v FROM runs WHERE id = ?", (row_id,))
+        else:
+            rows = self.db.read(
+                "SELECT value AS v FROM run_metrics WHERE run = ? AND name = ?", (row_id, sort)
+            )
+        return rows[0]["v"] if rows else _GONE
 
 
 def select(entries: Sequence[CatalogueEntry], f: RunFilter) -> list[dict[str, Any]]:

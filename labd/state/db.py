@@ -14,7 +14,7 @@ import sqlite3
 import stat
 import threading
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -102,6 +102,14 @@ MIGRATIONS: tuple[str, ...] = (
         PRIMARY KEY (run, name)
     ) WITHOUT ROWID;
     CREATE INDEX run_metrics_name_value ON run_metrics (name, value, run);
+    """,
+    # 5: an index for every filter and every column sort, each ending in the row id (the tie-break), so a
+    # page is a walk down one index and never a sort of the whole table
+    """
+    DROP INDEX runs_started;
+    CREATE INDEX runs_started ON runs (started_at, id, label);
+    CREATE INDEX runs_ended ON runs (ended_at);
+    CREATE INDEX runs_controller_started ON runs (controller, started_at);
     """,
 )
 
@@ -248,7 +256,7 @@ class Database:
                 self._conn.execute(f"PRAGMA user_version = {version}")
                 self._conn.execute("COMMIT")
             except BaseException:
-                self._conn.execute("ROLLBACK")
+                self._rollback()
                 raise
 
     def read(self, sql: str, params: tuple[Any, ...] = ()) -> list[sqlite3.Row]:
@@ -267,10 +275,17 @@ class Database:
             cursor.execute("BEGIN IMMEDIATE")
             try:
                 yield cursor
+                cursor.execute("COMMIT")
             except BaseException:
-                cursor.execute("ROLLBACK")
+                self._rollback()
                 raise
-            cursor.execute("COMMIT")
+
+    def _rollback(self) -> None:
+        """Undo the open transaction, if SQLite has not already (it does on a full disk): the error that
+        ended it is the one to report, not this."""
+        if self._conn.in_transaction:
+            with suppress(sqlite3.Error):
+                self._conn.execute("ROLLBACK")
 
     def close(self) -> None:
         with self._read_lock:

@@ -141,13 +141,15 @@ class RunQueue:
     def interrupt_running(self) -> list[QueueItem]:
         """At start-up: what was running when the daemon stopped is ``interrupted`` (never rerun)."""
         was = self.running()
+        if was is None:  # nothing to mark: no write (a read-only database still lists its queue)
+            return []
         with self.db.write() as cur:
             cur.execute(
                 "UPDATE queue SET state = 'interrupted', ended_at = ?, "
                 "error = COALESCE(error, 'the daemon stopped while it ran') WHERE state = 'running'",
                 (time.time(),),
             )
-        return [] if was is None else [self.get(was.id)]
+        return [self.get(was.id)]
 
 
 def _item(row: Any) -> QueueItem:

@@ -21,7 +21,16 @@ from labd.api.history import RunRecord, log_root
 from labd.api.schemas import ErrorBody, Reindexed, RunCreated, RunInfo, RunList, RunStateName, RunStopped
 from labd.runkinds import RunKind
 from labd.safefiles import open_file
-from labd.state.catalogue import MAX_PAGE, Catalogue, CatalogueEntry, RunFilter, metrics_of, select
+from labd.state.catalogue import (
+    CURSOR,
+    MAX_OFFSET,
+    MAX_PAGE,
+    Catalogue,
+    CatalogueEntry,
+    RunFilter,
+    metrics_of,
+    select,
+)
 from labd.state.db import StateError
 
 log = logging.getLogger("labd.api")
@@ -155,13 +164,19 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> tuple[APIRouter, dict[s
         limit: Annotated[
             int | None, Query(ge=1, le=MAX_PAGE, description="default: api.max_runs_listed")
         ] = None,
-        offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
+        offset: Annotated[
+            int, Query(ge=0, le=MAX_OFFSET, description="skip this many; deeper pages go on with `after`")
+        ] = 0,
+        after: Annotated[
+            int | None, Query(ge=1, description="the previous page's `next_after`: the runs past its last")
+        ] = None,
     ) -> RunList:
         catalogue: Catalogue | None = getattr(request.app.state, "catalogue", None)
         page = limit or min(daemon.config.api.max_runs_listed, MAX_PAGE)
         wanted = RunFilter(
             rig=rig, user=user, status=status, kind=kind, controller=controller, label=label,
             since=since, until=until, sort=sort, descending=order == "desc", limit=page, offset=offset,
+            after=after,
         )  # fmt: skip
         unavailable: str | None = None
         if catalogue is None:
@@ -173,19 +188,28 @@ def build_runs_router(kinds: dict[str, RunKind[Any]]) -> tuple[APIRouter, dict[s
                 log.error("GET /runs from the runs the daemon holds: %s", err)
                 unavailable = str(err)
         if unavailable is not None:  # the runs the daemon holds (oldest first, as the row ids run)
-            docs = select([entry_for(r) for r in reversed(daemon.runs())], wanted)
+            # no row ids to go on from: a page asked for `after` one is the end of the list
+            held = [entry_for(r) for r in reversed(daemon.runs())]
+            docs = [] if after is not None else select(held, wanted)
             return RunList(
                 runs=[RunInfo.model_validate(d) for d in docs],
                 next_offset=offset + len(docs) if len(docs) == page else None,
                 catalogue_error=f"no run catalogue, the runs the daemon holds: {unavailable}",
             )
         runs = []
+        last: int | None = None
         for doc in docs:  # what the daemon holds is newer than the catalogue (a run that just ended)
+            last = int(doc.pop(CURSOR))
             try:
                 runs.append(run_info(daemon.run(doc["run_id"])))
             except RunNotFound:
                 runs.append(RunInfo.model_validate(doc))
-        return RunList(runs=runs, next_offset=offset + len(runs) if len(runs) == page else None)
+        full = len(runs) == page
+        return RunList(
+            runs=runs,
+            next_offset=offset + len(runs) if full and offset + len(runs) <= MAX_OFFSET else None,
+            next_after=last if full else None,
+        )
 
     @router.get(
         "/{run_id}",
