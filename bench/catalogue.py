@@ -3,11 +3,14 @@
 The catalogue (``labd.state.catalogue``) of a temporary state database is filled with 100 000
 synthetic runs (8 users, 3 rigs, 3 controllers, statuses and labels spread like a busy lab's, a
 summary of 12 numbers each, the run as the API shows it ~1 KB), then each query is timed
-``REPEATS`` times. The target is the issue's: under 50 ms for a filtered page.
+``REPEATS`` times (p99 of that many is a figure, not the slowest one). The target is the issue's: under
+50 ms for a filtered page. Each row notes the machine's 1-minute load average when it was measured, and
+the start-up check of the full file (``quick_check``, labd.state.recovery) is timed too.
 """
 
 from __future__ import annotations
 
+import os
 import random
 import tempfile
 import time
@@ -17,12 +20,12 @@ from typing import Any
 import numpy as np
 
 from bench.common import Row
-from labd.state.catalogue import Catalogue, CatalogueEntry, RunFilter
+from labd.state.catalogue import CURSOR, Catalogue, CatalogueEntry, RunFilter
 from labd.state.db import Database
 
 AREA = "catalogue"
 RUNS = 100_000
-REPEATS = 30
+REPEATS = 300
 USERS = [f"user{i}" for i in range(8)]
 RIGS = ["lab-cart", "ball-beam", "rolling-wheel"]
 CONTROLLERS = ["dla", "lqr", "linear"]
@@ -90,10 +93,18 @@ def run() -> list[Row]:
                 ("user, sorted by a metric, page 20", RunFilter(
                     user="user5", sort="max_abs_volts", limit=50, offset=950)),
             ]  # fmt: skip
+            deep = RunFilter(user="user5", sort="max_abs_volts", limit=50, offset=900)
+            cases.append(("user, sorted by a metric, page 20 by after", RunFilter(
+                user="user5", sort="max_abs_volts", limit=50, after=int(catalogue.query(deep)[-1][CURSOR]))))
             for name, wanted in cases:
                 med, p99, n = _time(catalogue, wanted)
                 rows.append(Row(AREA, f"GET /runs page: {name}", f"{med:.1f} ms", "< 50 ms",
-                                f"p99 {p99:.1f} ms, {n} runs, of {RUNS:,}"))
+                                f"p99 {p99:.1f} ms, {n} runs, of {RUNS:,}; load {os.getloadavg()[0]:.1f}"))
+            t = time.perf_counter()
+            damage = db.check()
+            took = time.perf_counter() - t
+            rows.append(Row(AREA, "start-up check of the file (quick_check)", f"{took:.1f} s", "",
+                            "sound" if not damage else f"damaged: {damage[0]}"))
         finally:
             db.close()
     return rows

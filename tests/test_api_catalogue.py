@@ -108,6 +108,17 @@ def test_the_catalogue_filters_sorts_pages_and_rebuilds(
                 seen += [r["run_id"] for r in page["runs"]]
                 offset = page["next_offset"]
             assert seen == newest and len(seen) == len(set(seen)) == len(old) + 3
+            # and by keyset: each page goes on after the last run of the one before
+            seen = []
+            after: int | None = None
+            while True:
+                page = c.get("/runs", params={"limit": 2, **({"after": after} if after else {})}).json()
+                seen += [r["run_id"] for r in page["runs"]]
+                if page["next_after"] is None:
+                    break
+                after = page["next_after"]
+            assert seen == newest
+            assert c.get("/runs", params={"offset": 10_001}).status_code == 422  # deeper: by after
             assert c.get("/runs", params={"sort": "x; DROP TABLE runs"}).status_code == 422
             assert c.get("/runs", params={"limit": 0}).status_code == 422
             # the CLI reads the same catalogue

@@ -28,7 +28,7 @@ def _entries(n: int, rng: random.Random) -> list[CatalogueEntry]:
         started = 1.7e9 + rng.randrange(n // 3) * 60.0  # many runs share a start: ties to break
         status = rng.choice(STATUSES)
         metrics = {"rms_volts": round(rng.random(), 2)} if rng.random() < 0.9 else {}  # some lack it
-        label = f"{rng.choice(['night', 'course', 'Tune'])}-{rng.randrange(50)}"
+        label = f"{rng.choice(['night', 'course', 'Tune', 'Ärger_50%'])}-{rng.randrange(50)}"
         run_id = f"run-{i:05d}"
         out.append(
             CatalogueEntry(
@@ -119,7 +119,7 @@ def test_the_in_memory_answer_agrees_with_sql(filled: tuple[Catalogue, list[Cata
         f = RunFilter(
             rig=rng.choice([None, *RIGS]), user=rng.choice([None, *USERS]),
             status=rng.choice([None, *STATUSES]), controller=rng.choice([None, *CONTROLLERS]),
-            label=rng.choice([None, "night", "TUNE-1", "e-4"]),
+            label=rng.choice([None, "night", "TUNE-1", "e-4", "_5", "%", "0%-", "ä", "ÄRGER"]),
             since=rng.choice([None, 1.7e9 + rng.randrange(60_000)]),
             sort=rng.choice(["started_at", "ended_at", "run_id", "rms_volts", "no_such_metric"]),
             descending=rng.random() < 0.5, limit=rng.choice([1, 7, 50]), offset=rng.choice([0, 3, 40]),
