@@ -306,3 +306,32 @@ def test_garbage_over_the_whole_header_starts_anew_and_says_users_must_be_added(
     finally:
         server.stop()
     assert _rows(db, "PRAGMA integrity_check") == [("ok",)]
+
+
+def test_garbage_written_while_the_daemon_runs_leaves_the_lists_answering(tmp_path: Path) -> None:
+    key, ids = _a_lab(tmp_path)
+    db = tmp_path / "state" / DB_NAME
+    page_size = int(_rows(db, "PRAGMA page_size")[0][0])
+    server = start_server(lab_config(tmp_path))
+    try:
+        with _as(server, key) as olga:
+            with db.open("r+b") as f:  # the run documents' page, never read since this daemon opened it
+                f.seek((_page_of(db, "run_docs") - 1) * page_size)
+                f.write(os.urandom(page_size))
+            listed = olga.get("/runs", params={"label": "first"})
+            assert listed.status_code == 200, listed.text
+            body = listed.json()
+            assert [r["run_id"] for r in body["runs"]] == [ids[0]]  # from what the daemon holds
+            assert "malformed" in body["catalogue_error"] and str(db) in body["catalogue_error"]
+            assert olga.post("/estop").status_code == 200 and olga.get("/rig").json()["faults"]
+            assert olga.get("/rig").status_code == 200
+    finally:
+        server.stop()
+    # the next start moves the file aside and rebuilds the catalogue; olga's key is kept
+    server = start_server(lab_config(tmp_path))
+    try:
+        with _as(server, key) as olga:
+            assert olga.get("/health").json()["state_database"]["recovered_from"]
+            assert {r["run_id"] for r in _wait_listed(olga, 2)} == set(ids)
+    finally:
+        server.stop()
