@@ -24,7 +24,7 @@ from typing import Any
 
 from labd.api.auth import AUTH, SAFE_METHODS, Principal, Refusal
 from labd.api.guard import Message, Receive, Scope, Send
-from labd.errors import LabError
+from labd.core.errors import LabError
 from labd.state.audit import AuditTrail
 from labd.state.db import StateError
 
