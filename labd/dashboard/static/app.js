@@ -804,6 +804,14 @@
       state.me = me;
       $("#who").textContent = `${me.name} · ${me.role}`;
       document.body.dataset.role = me.role;
+      // the state database not as it was left: said at sign-in, until it is read and dismissed
+      const db = ((await api("GET", "/health").catch(() => null)) || {}).state_database;
+      if (db && !db.ok) {
+        banner(db.recovered_from
+          ? `the state database was damaged and moved aside to ${db.recovered_from}` +
+            (db.users_recreated ? ": its users are lost, an admin must add them again" : "")
+          : `no state database (nothing but the e-stop changes state): ${db.error}`, "danger");
+      }
     } catch (err) {
       $("#who").textContent = "";
       delete document.body.dataset.role;
