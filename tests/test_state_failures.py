@@ -335,3 +335,19 @@ def test_garbage_written_while_the_daemon_runs_leaves_the_lists_answering(tmp_pa
             assert {r["run_id"] for r in _wait_listed(olga, 2)} == set(ids)
     finally:
         server.stop()
+
+
+def test_a_catalogue_gone_from_the_schema_is_rebuilt_and_the_users_kept(tmp_path: Path) -> None:
+    key, ids = _a_lab(tmp_path)
+    db = tmp_path / "state" / DB_NAME
+    with sqlite3.connect(db) as conn:  # the tables dropped by hand: the file is sound, its schema is not
+        conn.executescript("DROP TABLE run_metrics; DROP TABLE run_docs; DROP TABLE runs;")
+    server = start_server(lab_config(tmp_path))
+    try:
+        with _as(server, key) as olga:
+            state = olga.get("/health").json()["state_database"]
+            assert state["recovered_from"] and state["users_recreated"] is False and state["lost"] == []
+            listed = {r["run_id"]: r for r in _wait_listed(olga, 2)}
+            assert set(listed) == set(ids) and {r["started_by"] for r in listed.values()} == {"olga"}
+    finally:
+        server.stop()

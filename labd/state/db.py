@@ -10,6 +10,7 @@ write waiting for another process's lock never holds up ``GET /runs`` or a key c
 from __future__ import annotations
 
 import os
+import re
 import sqlite3
 import stat
 import threading
@@ -112,6 +113,9 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX runs_controller_started ON runs (controller, started_at);
     """,
 )
+
+#: the tables and indexes the newest schema has
+SCHEMA_NAMES = frozenset(re.findall(r"CREATE (?:TABLE|INDEX) (\w+)", "".join(MIGRATIONS)))
 
 #: the page cache (KiB): the catalogue's indexes of 100 000 runs stay in memory
 CACHE_KIB = 65536
@@ -228,10 +232,14 @@ class Database:
             self._reader.execute(f"PRAGMA cache_size = -{CACHE_KIB}")
 
     def check(self) -> list[str]:
-        """SQLite's ``quick_check``: empty when every page and index is sound, else what is wrong."""
+        """SQLite's ``quick_check`` and the schema's tables and indexes all there: empty when the file
+        is sound, else what is wrong."""
         with self._lock, self._errors("cannot check it"):
             rows = [str(r[0]) for r in self._conn.execute("PRAGMA quick_check(20)")]
-        return [] if rows == ["ok"] else rows
+            present = {str(r[0]) for r in self._conn.execute("SELECT name FROM sqlite_master")}
+        damage = [] if rows == ["ok"] else rows
+        missing = sorted(SCHEMA_NAMES - present)
+        return damage + ([f"missing from the schema: {', '.join(missing)}"] if missing else [])
 
     @property
     def version(self) -> int:
@@ -314,7 +322,7 @@ def problem_of(err: sqlite3.Error) -> str:
     code = getattr(err, "sqlite_errorcode", None)
     if isinstance(code, int) and code & 0xFF in PROBLEMS:
         return PROBLEMS[code & 0xFF]
-    if "no such table" in str(err) or "no such column" in str(err):
+    if any(f"no such {what}" in str(err) for what in ("table", "column", "index")):
         return "corrupt"  # a table of the schema is missing: the file is not what its version says
     return "error"
 

@@ -1,7 +1,7 @@
 """Opening the state database at start-up, and what happens when it is damaged.
 
-A file SQLite cannot read, or one whose ``quick_check`` finds damage (garbage written over a page, a
-table of its schema missing), is moved aside as ``labd.sqlite3.corrupt-<UTC time>`` (its WAL with it)
+A file SQLite cannot read, or one whose check finds damage (garbage written over a page, a table or
+index of its schema missing), is moved aside as ``labd.sqlite3.corrupt-<UTC time>`` (its WAL with it)
 and a new one is started. The users, the audit trail and the queue are copied into the new file when
 their tables still read whole; the run catalogue is not copied (the daemon rebuilds it from the log
 folder). :class:`Recovery` says what was kept and what was lost, for the log and ``GET /health``.
