@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from labd.core.errors import ConfigError
+from labd.state.db import StateError
 from labd.state.users import Role, Users
 
 #: bytes of randomness in a new token (256 bits, URL-safe base64)
@@ -130,7 +131,10 @@ class KeyCheck:
 
     def accepts_viewer_key(self, key: str) -> bool:
         """True for the key of any active user (every role may watch): what the Foxglove server asks."""
-        return self.user_for_key(key) is not None
+        try:
+            return self.user_for_key(key) is not None
+        except StateError:  # the users cannot be read: a key not seen before is not accepted
+            return False
 
     def quick(self, key: str) -> bool:
         """True when checking ``key`` costs no KDF (the token file's, a key seen before, or malformed)."""
@@ -155,7 +159,10 @@ def authenticate(keys: KeyCheck, headers: Iterable[tuple[bytes, bytes]]) -> Prin
     key = bearer_key(headers)
     if key is None or isinstance(key, Refusal):
         return key
-    principal = keys.user_for_key(key)
+    try:
+        principal = keys.user_for_key(key)
+    except StateError as err:  # a key not seen before, and the users cannot be read: 503, not a 500
+        return Refusal(503, f"the key cannot be checked: {err}")
     if principal is None:
         return Refusal(403, "the bearer token is not valid", failed_sign_in=True)
     return principal
