@@ -127,6 +127,11 @@ def test_the_catalogue_filters_sorts_pages_and_rebuilds(
             assert main(["runs", "list", "--user", "otto", "--json"]) == 0
             listed_by_cli = {r["run_id"] for r in json.loads(capsys.readouterr().out)}
             assert listed_by_cli == {ids["night-a"], ids["day-c"]}
+            assert main(["runs", "list", "--limit", "2"]) == 0
+            hint = capsys.readouterr().out.strip().splitlines()[-1]
+            assert hint.startswith("next page: --after ")
+            assert main(["runs", "list", "--limit", "2", "--after", hint.split()[-1], "--json"]) == 0
+            assert [r["run_id"] for r in json.loads(capsys.readouterr().out)] == newest[2:4]
     finally:
         server.stop()
     # the index goes missing: the next daemon rebuilds it from the logs, who started each run kept

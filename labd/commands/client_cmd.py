@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -65,6 +66,7 @@ def register(sub: Any) -> None:
     lst.add_argument("--asc", action="store_true", help="smallest first (default: largest, newest first)")
     lst.add_argument("--limit", type=int, help="runs per page (default: api.max_runs_listed)")
     lst.add_argument("--offset", type=int, default=0, help="skip this many (the previous page's next_offset)")
+    lst.add_argument("--after", type=int, help="go on after this run (the previous page's next_after)")
     lst.set_defaults(func=_runs_list)
 
     reindex = runs_sub.add_parser(
@@ -295,14 +297,17 @@ def _runs_watch(args: argparse.Namespace) -> int:
 
 def _runs_list(args: argparse.Namespace) -> int:
     params: dict[str, Any] = {"offset": args.offset, "order": "asc" if args.asc else "desc"}
-    for key in ("rig", "user", "status", "kind", "controller", "label", "sort", "limit"):
+    for key in ("rig", "user", "status", "kind", "controller", "label", "sort", "limit", "after"):
         if getattr(args, key) is not None:
             params[key] = getattr(args, key)
     for key in ("since", "until"):
         if getattr(args, key) is not None:
             params[key] = parse_time(getattr(args, key), f"--{key}")
     with client_from_args(args) as client:
-        runs = client.json("GET", "/runs", params=params)["runs"]
+        page = client.json("GET", "/runs", params=params)
+    runs = page["runs"]
+    if page.get("catalogue_error"):
+        print(f"labd: {page['catalogue_error']}", file=sys.stderr)
     if args.as_json:
         print(json.dumps(runs, indent=2))
         return 0
@@ -326,6 +331,8 @@ def _runs_list(args: argparse.Namespace) -> int:
             "yes" if run["log_available"] else "",
         )
     _console().print(table)
+    if page.get("next_after") is not None:
+        print(f"next page: --after {page['next_after']}")
     return 0
 
 
