@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import create_model
 
-from controllers.laws import LawBuilder, ObserverBuilder
+from controllers.laws import LAWS, LawBuilder, ObserverBuilder
 from labd.core.errors import ConfigError
 from labd.core.section import Section, q
 from rigs.sensors import SensorScale
@@ -200,7 +200,7 @@ class RigModel(ABC):
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
     #: control laws (``controller.kind``) this rig runs
-    controllers: ClassVar[tuple[str, ...]] = ("dla", "linear", "lqr")
+    controllers: ClassVar[tuple[str, ...]] = tuple(LAWS)
     #: the rig's own builders, by kind, in place of controllers.laws' generic ones (labd.assembly asks
     #: here first): a faster closed form of the same law, or a law only this rig has
     laws: ClassVar[Mapping[str, LawBuilder]] = {}
@@ -338,8 +338,7 @@ class RigModel(ABC):
             b[:, j] = (self.dynamics(0.0, x0, u0 + du) - self.dynamics(0.0, x0, u0 - du)) / (2 * h)
         return a, b
 
-    # --- the law's rig-specific part ---------------------------------------------------------------
-    @abstractmethod
+    # --- the law's rig-specific part (the DLA's; a rig that does not offer the DLA leaves it) ---------
     def u2(
         self,
         q: FloatArray,
@@ -355,6 +354,7 @@ class RigModel(ABC):
         ``lam`` is the diagonal of Λ; ``ddq_d`` holds the specified axes' desired accelerations (the
         others' entries are whatever the law has so far: do not rely on them).
         """
+        raise ConfigError(f"rig {self.name}: the DLA needs the rig's u₂ stabiliser, and this rig has none")
 
     # --- sensors, limits and the parts of a run (the cart overrides these with its fast path) ----------
     @abstractmethod
@@ -449,39 +449,6 @@ class RigModel(ABC):
         run summary, for figures a rig adds (the wheel's contact-point path error); None: none."""
         return None
 
-    def describe(self) -> dict[str, Any]:
-        """Plain data for the API and ``labd rigs show``."""
-        return {
-            "name": self.name,
-            "title": self.title,
-            "source": self.source,
-            "n": self.n,
-            "m": self.m,
-            "axes": [
-                {
-                    "name": a.name,
-                    "kind": a.kind.value,
-                    "unit": a.kind.unit_text[0],
-                    "actuated": a.actuated,
-                    "label": a.label,
-                }
-                for a in self.axes
-            ],
-            "inputs": [
-                {"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in self.inputs
-            ],
-            "sensors": [
-                {"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in self.sensors
-            ],
-            "specified": list(self.specified),
-            "desired_mode": self.desired_mode,
-            "trajectories": list(self.trajectories),
-            "parameters": [
-                {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source}
-                for p in self.parameters()
-            ],
-        }
-
 
 def check_rig(rig: RigModel) -> None:
     """Refuse a rig whose description is inconsistent, with one line naming the rig and what is wrong."""
@@ -519,6 +486,8 @@ def check_rig(rig: RigModel) -> None:
         raise ConfigError(
             f"{where}: desired_mode 'none' needs every axis specified, not {list(rig.specified)}"
         )
+    if "dla" in rig.controllers and type(rig).u2 is RigModel.u2:
+        raise ConfigError(f"{where}: offers the DLA (controllers) but writes no u₂ stabiliser (RigModel.u2)")
     if not (rig.input_gain > 0 and math.isfinite(rig.input_gain)):
         raise ConfigError(f"{where}: input gain b = {rig.input_gain!r} must be finite and > 0")
     q0, u0 = rig.operating_point()
