@@ -168,7 +168,8 @@ def state_dir(configured: str) -> Path:
 
 
 class Database:
-    """One connection to the state database, shared by the daemon's threads under a lock.
+    """The state database: a write connection and a read connection, each shared by the daemon's
+    threads under a lock of its own (in WAL mode a read never waits for a write).
 
     Writes run in ``BEGIN IMMEDIATE`` transactions that are committed (``synchronous = FULL``) before
     :meth:`write` returns, so what a request changed is on disk before the request is answered.
