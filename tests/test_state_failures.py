@@ -353,7 +353,7 @@ def test_a_catalogue_gone_from_the_schema_is_rebuilt_and_the_users_kept(tmp_path
         server.stop()
 
 
-def test_users_unreadable_while_the_daemon_runs_is_a_503_for_an_unchecked_key(tmp_path: Path) -> None:
+def test_users_unreadable_while_running_503_an_unchecked_key_but_not_its_estop(tmp_path: Path) -> None:
     key, _ = _a_lab(tmp_path)
     db = tmp_path / "state" / DB_NAME
     page_size = int(_rows(db, "PRAGMA page_size")[0][0])
@@ -363,12 +363,14 @@ def test_users_unreadable_while_the_daemon_runs_is_a_503_for_an_unchecked_key(tm
             f.seek((_page_of(db, "users") - 1) * page_size)
             f.write(os.urandom(page_size))
         with _as(server, key) as olga, server.client() as admin:
-            for r in (olga.get("/rig"), olga.post("/estop")):
-                assert r.status_code == 503, r.text
-                message = r.json()["message"]
-                assert message.startswith("the key cannot be checked: ") and str(db) in message
-                assert "\n" not in message
-            # the token file's key needs no database: its e-stop latches
-            assert admin.post("/estop").status_code == 200 and admin.get("/rig").json()["faults"]
+            r = olga.get("/rig")
+            assert r.status_code == 503, r.text
+            message = r.json()["message"]
+            assert message.startswith("the key cannot be checked: ") and str(db) in message
+            assert "\n" not in message
+            # the e-stop does not wait for a readable database: an unchecked key presses it, and it latches
+            assert olga.post("/estop").status_code == 200 and admin.get("/rig").json()["faults"]
+            # the token file's key needs no database: its e-stop latches too
+            assert admin.post("/estop").status_code == 200
     finally:
         server.stop()

@@ -92,6 +92,8 @@ SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 NO_TOKEN = "a bearer token is required (Authorization: Bearer <token>)"
 #: the name the audit trail gives whoever signs in with the token file
 TOKEN_FILE_USER = "token-file"
+#: who pressed the e-stop with a key that could not be checked (the users could not be read)
+UNVERIFIED_USER = "unverified-key"
 
 
 @dataclass(frozen=True)
@@ -109,6 +111,7 @@ class Refusal:
     status: int
     message: str
     failed_sign_in: bool = False
+    unverifiable: bool = False  # a key offered while the users cannot be read: neither good nor bad
 
 
 class KeyCheck:
@@ -162,10 +165,18 @@ def authenticate(keys: KeyCheck, headers: Iterable[tuple[bytes, bytes]]) -> Prin
     try:
         principal = keys.user_for_key(key)
     except StateError as err:  # a key not seen before, and the users cannot be read: 503, not a 500
-        return Refusal(503, f"the key cannot be checked: {err}")
+        return Refusal(503, f"the key cannot be checked: {err}", unverifiable=True)
     if principal is None:
         return Refusal(403, "the bearer token is not valid", failed_sign_in=True)
     return principal
+
+
+def estop_caller(who: Principal | Refusal | None) -> Principal | Refusal | None:
+    """Who may press the e-stop: anyone who may see the rig, and while the users cannot be read, anyone
+    offering a key (stopping is never the dangerous direction; the audit trail says it was unverified)."""
+    if isinstance(who, Refusal) and who.unverifiable:
+        return Principal(UNVERIFIED_USER, Role.VIEWER)
+    return who
 
 
 def authorize(

@@ -29,7 +29,17 @@ import time
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
-from labd.api.auth import AUTH, NO_TOKEN, SAFE_METHODS, KeyCheck, Principal, Refusal, authenticate, bearer_key
+from labd.api.auth import (
+    AUTH,
+    NO_TOKEN,
+    SAFE_METHODS,
+    KeyCheck,
+    Principal,
+    Refusal,
+    authenticate,
+    bearer_key,
+    estop_caller,
+)
 
 log = logging.getLogger("labd.api")
 
@@ -66,6 +76,8 @@ class RequestGuard:
             return
         scope[ARRIVED_NS] = time.monotonic_ns()
         who = scope[AUTH] = await self._who(scope)
+        if scope["method"] == "POST" and scope["path"] == "/estop":
+            who = scope[AUTH] = estop_caller(who)  # the e-stop does not wait for a readable database
         if scope["method"] in SAFE_METHODS:
             await self.app(scope, receive, send)
             return
