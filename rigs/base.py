@@ -23,16 +23,18 @@ from __future__ import annotations
 import enum
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import create_model
 
-from hw.encoders import SensorScale
-from labd.errors import ConfigError
-from labd.section import Section
+from controllers.laws import LAWS, LawBuilder, ObserverBuilder
+from labd.core.errors import ConfigError
+from labd.core.section import Section, q
+from rigs.sensors import SensorScale
 
 FloatArray = NDArray[np.float64]
 
@@ -198,7 +200,11 @@ class RigModel(ABC):
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
     #: control laws (``controller.kind``) this rig runs
-    controllers: ClassVar[tuple[str, ...]] = ("dla", "linear", "lqr")
+    controllers: ClassVar[tuple[str, ...]] = tuple(LAWS)
+    #: the rig's own builders, by kind, in place of controllers.laws' generic ones (labd.assembly asks
+    #: here first): a faster closed form of the same law, or a law only this rig has
+    laws: ClassVar[Mapping[str, LawBuilder]] = {}
+    observers: ClassVar[Mapping[str, ObserverBuilder]] = {}
     #: pydantic models of its config blocks: ``[rig.plant]`` (also ``[sim.plant]``, the true plant),
     #: the sensors block ``[rig.<sensors_key>]``, ``[rig.limits]``; ``[sim.initial]`` and ``[sim.encoders]``
     #: (grid offsets, noise) are generated from the axes and sensors unless the rig gives its own
@@ -332,8 +338,7 @@ class RigModel(ABC):
             b[:, j] = (self.dynamics(0.0, x0, u0 + du) - self.dynamics(0.0, x0, u0 - du)) / (2 * h)
         return a, b
 
-    # --- the law's rig-specific part ---------------------------------------------------------------
-    @abstractmethod
+    # --- the law's rig-specific part (the DLA's; a rig that does not offer the DLA leaves it) ---------
     def u2(
         self,
         q: FloatArray,
@@ -349,6 +354,7 @@ class RigModel(ABC):
         ``lam`` is the diagonal of Λ; ``ddq_d`` holds the specified axes' desired accelerations (the
         others' entries are whatever the law has so far: do not rely on them).
         """
+        raise ConfigError(f"rig {self.name}: the DLA needs the rig's u₂ stabiliser, and this rig has none")
 
     # --- sensors, limits and the parts of a run (the cart overrides these with its fast path) ----------
     @abstractmethod
@@ -411,93 +417,6 @@ class RigModel(ABC):
             rates[i] = float(v)
         return rates
 
-    def build_observer(self, poles: Sequence[float], period_s: float) -> Any:
-        """The state observer (a ``controllers.pipeline.Observer``): Luenberger on :meth:`linearized`."""
-        from controllers.observer import LinearObserver
-
-        a, b = self.linearized()
-        return LinearObserver(a, b, self.measurement_matrix(), poles, period_s)
-
-    def build_disturbance_observer(self, kalman: Any, sensors: Section, period_s: float) -> Any:
-        """The disturbance-estimating observer (controllers.disturbance_observer) on :meth:`linearized`:
-        a bias per input, the Kalman gain from the sensors' count sizes and ``[observer.kalman]``."""
-        from controllers.disturbance_observer import DisturbanceKalmanObserver
-        from rigs.schema import disturbance_estimate_fields
-
-        a, b = self.linearized()
-        names = [ax.estimate_fields[0] for ax in self.axes] + [ax.estimate_fields[1] for ax in self.axes]
-        return DisturbanceKalmanObserver(
-            a,
-            b,
-            self.measurement_matrix(),
-            [1.0 / abs(s.counts_per_unit) for s in self.sensor_scales(sensors)],
-            input_noise=kalman.input_noise,
-            acceleration_noise=kalman.acceleration_noise,
-            disturbance_walk=kalman.disturbance_walk,
-            period_s=period_s,
-            state_names=[*names, *disturbance_estimate_fields(self)],
-        )
-
-    def build_observer_kind(self, settings: Any, sensors: Section, period_s: float) -> Any:
-        """The observer ``[observer] kind`` names: ``luenberger`` (:meth:`build_observer`),
-        ``disturbance-kalman`` (:meth:`build_disturbance_observer`), ``scheduled`` (its gain rescheduled
-        on one axis) or ``extended`` (an EKF on the nonlinear model)."""
-        if settings.kind == "scheduled":
-            from controllers.observer_scheduled import ScheduledObserver
-
-            return ScheduledObserver.for_rig(self, settings.poles, period_s, settings.scheduled, sensors)
-        if settings.kind == "extended":
-            from controllers.observer_extended import ExtendedObserver
-
-            return ExtendedObserver.for_rig(self, sensors, period_s, settings.extended)
-        if settings.kind == "disturbance-kalman":
-            return self.build_disturbance_observer(settings.kalman, sensors, period_s)
-        return self.build_observer(settings.poles, period_s)
-
-    def build_law(self, kind: str, controller: Any, period_s: float, trajectory: Any = None) -> Any:
-        """The control law ``kind`` (a ``controllers.base.Controller``) from the ``[controller]`` block.
-
-        ``dla`` is the generic law (controllers.dla) with the eigenvalue-band K_D guard; the desired
-        history of the unspecified axes starts at :meth:`initial_desired`.
-        """
-        from controllers.base import ControlLayout
-        from controllers.linear import LqrStateFeedback, StateFeedback
-        from labd.errors import ConfigError
-
-        if kind == "dla":
-            from controllers.dla import DlaLaw
-            from controllers.dla_controller import DlaController
-
-            d = controller.dla
-            q0, dq0 = self.initial_desired(trajectory)
-            law = DlaLaw(
-                self,
-                kdf=d.kdf,
-                lam=d.lambda_,
-                gamma=d.gamma,
-                alpha1=d.alpha1,
-                beta=d.beta,
-                integrator=d.integrator,
-                variant=d.variant,
-                kd_guard="band",
-                kd_fault_ratio=d.kd_fault_ratio,
-                singularity_margin=d.singularity_margin,
-                bound_theta=d.bound_theta,
-                initial_q_d=q0,
-                initial_dq_d=dq0,
-            )
-            return DlaController(law, ControlLayout(self.n, self.m))
-        if kind == "linear":
-            return StateFeedback(np.asarray([controller.linear.gains]), self.specified_indices)
-        if kind == "lqr":
-            a, b = self.linearized()
-            lq = controller.lqr
-            return LqrStateFeedback(a, b, lq.q_diag, lq.r, period_s, self.specified_indices)
-        raise ConfigError(
-            f"controller.kind: unknown controller {kind!r} for rig {self.name}: choose one of "
-            f"{', '.join(self.controllers)}"
-        )
-
     # --- description -------------------------------------------------------------------------------
     @abstractmethod
     def parameters(self) -> list[Parameter]:
@@ -529,39 +448,6 @@ class RigModel(ABC):
         """An object the loop hands every tick's row (``add(row)``) and whose ``summary()`` dict joins the
         run summary, for figures a rig adds (the wheel's contact-point path error); None: none."""
         return None
-
-    def describe(self) -> dict[str, Any]:
-        """Plain data for the API and ``labd rigs show``."""
-        return {
-            "name": self.name,
-            "title": self.title,
-            "source": self.source,
-            "n": self.n,
-            "m": self.m,
-            "axes": [
-                {
-                    "name": a.name,
-                    "kind": a.kind.value,
-                    "unit": a.kind.unit_text[0],
-                    "actuated": a.actuated,
-                    "label": a.label,
-                }
-                for a in self.axes
-            ],
-            "inputs": [
-                {"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in self.inputs
-            ],
-            "sensors": [
-                {"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in self.sensors
-            ],
-            "specified": list(self.specified),
-            "desired_mode": self.desired_mode,
-            "trajectories": list(self.trajectories),
-            "parameters": [
-                {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source}
-                for p in self.parameters()
-            ],
-        }
 
 
 def check_rig(rig: RigModel) -> None:
@@ -600,6 +486,8 @@ def check_rig(rig: RigModel) -> None:
         raise ConfigError(
             f"{where}: desired_mode 'none' needs every axis specified, not {list(rig.specified)}"
         )
+    if "dla" in rig.controllers and type(rig).u2 is RigModel.u2:
+        raise ConfigError(f"{where}: offers the DLA (controllers) but writes no u₂ stabiliser (RigModel.u2)")
     if not (rig.input_gain > 0 and math.isfinite(rig.input_gain)):
         raise ConfigError(f"{where}: input gain b = {rig.input_gain!r} must be finite and > 0")
     q0, u0 = rig.operating_point()
@@ -647,9 +535,6 @@ def generated_model(attr: str) -> type[Section]:
 
 def _generated_initial(cls: type[RigModel]) -> type[Section]:
     """``[sim.initial]`` for a rig: each axis's position and velocity, named like its tick fields."""
-    from pydantic import create_model
-
-    from labd.section import q
 
     key = (cls, "initial")
     if key not in _GENERATED:
@@ -667,9 +552,6 @@ def _generated_initial(cls: type[RigModel]) -> type[Section]:
 
 def _generated_sim_sensors(cls: type[RigModel]) -> type[Section]:
     """``[sim.encoders]`` for a rig: each sensor's quantisation-grid offset, plus noise and its seed."""
-    from pydantic import create_model
-
-    from labd.section import q
 
     key = (cls, "sensors")
     if key not in _GENERATED:

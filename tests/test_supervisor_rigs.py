@@ -19,7 +19,7 @@ from controllers.simplex import Mode, Reason
 from labd.assembly import build_pipeline, rig_model
 from labd.cli import main
 from labd.config import config_dir, load_config
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 from labd.loopproc import run_in_process
 from labd.runs import RunSpec
 from logs.reader import open_log

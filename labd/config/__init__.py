@@ -1,6 +1,6 @@
 """labd's one configuration format: TOML, validated by pydantic, with named, unit-bearing errors.
 
-Each package owns its sections (``controllers.config``, ``rigs.config``, ``hw.sim_config``,
+Each package owns its sections (``controllers.config``, ``rigs.cart.config``, ``hw.sim_config``,
 ``hw.can.config``, ``sysid.config``; the loop, safety, log and API blocks live here): this module
 composes them into :class:`LabConfig` and re-exports them, so ``from labd.config import X`` works for all.
 
@@ -10,6 +10,7 @@ key is an error; a bad value names the key, the value and the unit or range it s
 
 from __future__ import annotations
 
+import copy
 import errno
 import re
 import tomllib
@@ -39,18 +40,24 @@ from hw.sim_config import (
     DaqParams,
     Disturbance,
     FrictionParams,
-    InitialState,
     SimConfig,
-    SimEncoderParams,
 )
 from labd.config.elements import is_element_item, whole_items
 from labd.config.paramsets import apply_parameter_sets
 from labd.config.run import LogConfig, LoopConfig, SafetyConfig
 from labd.config.service import ApiConfig, StateConfig
-from labd.errors import ConfigError, UnsafeFileError
-from labd.safefiles import read_file
-from labd.section import LARGE, MAX_RUN_S, Section, q
-from rigs.config import EncoderParams, IdealCartPlant, LimitParams, PlantParams, RigConfig
+from labd.core.errors import ConfigError, UnsafeFileError
+from labd.core.safefiles import read_file
+from labd.core.section import LARGE, MAX_RUN_S, Section, q
+from rigs.cart.config import (
+    EncoderParams,
+    IdealCartPlant,
+    InitialState,
+    LimitParams,
+    PlantParams,
+    RigConfig,
+    SimEncoderParams,
+)
 from sysid.config import FrictionTestConfig, ParamsConfig, StepTestConfig, SysidConfig
 
 __all__ = [
@@ -97,6 +104,8 @@ __all__ = [
     "load_config",
     "plugin_params",
     "q",
+    "upgrade_logged",
+    "validate_logged_config",
 ]
 
 
@@ -127,8 +136,6 @@ class LabConfig(Section):
         """Validate the blocks the rig model owns with the rig's own models (defaults where absent)."""
         from rigs.registry import rig_class
 
-        if self.rig.model == "lab-cart" and _legacy_force_plant(self.rig.plant):
-            self.rig.__dict__["model"] = "ideal-cart"  # a config from before rig models: the Chapter 3 cart
         try:
             cls = rig_class(self.rig.model)
         except ConfigError as err:
@@ -252,9 +259,24 @@ def plugin_params(controller: ControllerConfig, cls: Any) -> Any:
     return cls.Params.model_validate(raw)
 
 
-def _legacy_force_plant(plant: Any) -> bool:
-    value = plant.get("input") if isinstance(plant, dict) else getattr(plant, "input", None)
-    return value == "force"
+def upgrade_logged(raw: Mapping[str, Any]) -> dict[str, Any]:
+    """A config as a log of an earlier version recorded it, in today's form (a copy).
+
+    Logs written before rigs had models name the Chapter 3 cart ``rig.model = "lab-cart"`` with
+    ``rig.plant.input = "force"``: that is the ``ideal-cart`` rig.
+    """
+    out = copy.deepcopy(dict(raw))
+    rig = out.get("rig")
+    if isinstance(rig, dict) and rig.get("model", "lab-cart") == "lab-cart":
+        plant = rig.get("plant")
+        if isinstance(plant, dict) and plant.get("input") == "force":
+            rig["model"] = "ideal-cart"
+    return out
+
+
+def validate_logged_config(raw: Mapping[str, Any], *, where: str = "<logged config>") -> LabConfig:
+    """A log's recorded config (:func:`upgrade_logged`, then :func:`validate_config`)."""
+    return validate_config(upgrade_logged(raw), where=where)
 
 
 def backend_setup(config: LabConfig) -> BackendSetup:

@@ -14,6 +14,7 @@ from pydantic import BaseModel, Field
 
 from labd.assembly import supervised
 from labd.config import LabConfig
+from labd.rigview import describe_rig
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +107,7 @@ def scope_info(config: LabConfig) -> ScopeInfo:
 def rig_model(config: LabConfig, live: tuple[str, ...] = ()) -> dict[str, Any]:
     """``GET /rig``'s ``model``: the rig (``labd rigs show``), its parameter sets and what it streams."""
     rig = rig_model_of(config)
-    out = rig.describe()
+    out = describe_rig(rig)
     out.update(
         {
             "config": config.name,
