@@ -33,7 +33,7 @@ def _check(args: argparse.Namespace) -> int:
     built and configured at the run's period. A hardware backend is named, not opened."""
     from hw.registry import backend_class
     from labd.config import backend_setup
-    from labd.loop.tick import preflight
+    from labd.loop.runloop import preflight
     from labd.runs import RunSpec, resolve_run
 
     cfg = config_from_args(args)

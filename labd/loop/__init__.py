@@ -7,8 +7,8 @@ process tuned; ``signals`` — SIGTERM/SIGINT/SIGUSR1 in the loop's process; ``t
 
 from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl, live_fields
 from labd.loop.pacing import Pacing, ProcessTuning, choose_pacing, tune_process, untune_process
+from labd.loop.runloop import LoopOutcome, RunRefused, execute_run, measure_work_ns
 from labd.loop.signals import LoopSignals
-from labd.loop.tick import LoopOutcome, RunRefused, execute_run, measure_work_ns
 
 __all__ = [
     "LATENESS_BUCKETS_NS",

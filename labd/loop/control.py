@@ -1,10 +1,12 @@
-"""The loop's shared control block: requests in (e-stop, stop, abort), live words and counters out."""
+"""The loop's shared control block: requests in (e-stop, stop, abort), live words and counters out;
+the loop writes the live words through :class:`LiveWriter`."""
 
 from __future__ import annotations
 
 import ctypes
 import enum
 import math
+from collections.abc import Sequence
 from multiprocessing.sharedctypes import RawArray
 from typing import Any
 
@@ -58,6 +60,7 @@ LIVE_BASE = int(Ctl.HIST) + len(LATENESS_BUCKETS_NS) + 1
 LIVE_CAPACITY = 64
 _CTL_WORDS = LIVE_BASE + LIVE_CAPACITY
 RUN_STATES: tuple[RunState, ...] = tuple(RunState)
+_LIVE_SEQ, _T_S = int(Ctl.LIVE_SEQ), int(Ctl.T_S)
 
 
 def live_fields(schema: TickSchema, layout: Any) -> tuple[str, ...]:
@@ -147,3 +150,19 @@ class LoopControl:
         w[Ctl.T_S] = math.nan
         w[Ctl.LIVE_SEQ] += 1.0
         w[Ctl.ATTENTION] = 1.0 if w[Ctl.ESTOP] else 0.0
+
+
+class LiveWriter:
+    """The loop's side of the live words' seqlock: a tick's time and live fields, odd while written."""
+
+    def __init__(self, control: LoopControl, schema: TickSchema) -> None:
+        self.words = control.words
+        self.slots = tuple(control.live_slots(schema))  # (live word, tick-record index)
+
+    def publish(self, t_s: float, row: Sequence[float | int]) -> None:
+        words = self.words
+        words[_LIVE_SEQ] += 1.0
+        words[_T_S] = t_s
+        for w, i in self.slots:
+            words[w] = row[i]
+        words[_LIVE_SEQ] += 1.0
