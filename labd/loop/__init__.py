@@ -1,8 +1,11 @@
 """The fixed-rate loop: the only caller of the backend and the controllers during a run.
 
-``control`` — the words shared with the loop's owner; ``pacing`` — how ticks are waited for and the
-process tuned; ``signals`` — SIGTERM/SIGINT/SIGUSR1 in the loop's process; ``tick`` — one run's ticks
-(:func:`execute_run`). docs/architecture.md follows one tick through the code.
+``runloop`` — one run, from the checks before arming to the outcome, and its ticks (:func:`execute_run`);
+``pacing`` — the run's pacing mode and how the process is tuned for it; ``pacers`` — one pacer per mode
+(how a tick is waited for and how late it was); ``requests``, ``stopramp``, ``housekeeping``, ``stats``
+and ``tickrow`` — the state the tick keeps beside its stages; ``control`` — the words shared with the
+loop's owner; ``signals`` — SIGTERM/SIGINT/SIGUSR1 in the loop's process. docs/architecture.md follows
+one tick through the code.
 """
 
 from labd.loop.control import LATENESS_BUCKETS_NS, RUN_STATES, Ctl, LoopControl, live_fields

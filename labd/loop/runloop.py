@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from controllers.profile import VoltageProfile
 from hw.base import Backend, Clock
 from labd.errors import ConfigError, ControllerFault, LabError, LogError
 from labd.loop.control import RUN_STATES, Ctl, LiveWriter, LoopControl
@@ -172,16 +171,16 @@ class _RunLoop:
         fault or a stop. Everything touched per tick is a local."""
         run, pipeline, safety, stats, pacer = self.run_, self.pipeline, self.safety, self.stats, self.pacer
         read, write, push = self.backend.read, self.backend.write, self.ring.push
-        observe, observe_state, control_law = pipeline.observe, pipeline.observe_state, pipeline.control
+        observe, observe_state = pipeline.observe, pipeline.observe_state
+        command = _commands(run, pipeline, safety)
         check_sample, check_state, latch = safety.check_sample, safety.check_state, safety.latch
         limit, serve, housekeeping = safety.limit, self.requests.serve, self.housekeeping.run
         wait, pace, keep_up, work_from_read = pacer.wait, pacer.lateness, pacer.keep_up, pacer.work_from_read
         late, tally, progress = stats.late, stats.tally, stats.progress
         ramp, ramp_step, fill, publish = self.ramp, self.ramp.step, self.row.fill, self.live.publish
         track = self.tracker.add if self.tracker is not None else None
-        profile_volts = _profile_command(run.spec.profile, run.rig.m)
         perf, words, record, row = time.perf_counter_ns, self.control.words, pipeline.record, self.row.row
-        open_loop, n_ticks, last_tick, n_axes = run.kind.open_loop, run.n_ticks, run.n_ticks - 1, run.rig.n
+        n_ticks, last_tick, n_axes = run.n_ticks, run.n_ticks - 1, run.rig.n
         q_slice, dq_slice = slice(0, n_axes), slice(n_axes + 1, 3 * n_axes, 2)  # controllers.base layout
         half_period_ns = run.period_ns // 2
         live_mask = 15 if self.pacing is Pacing.SIMULATED else 0  # fast runs outpace any viewer
@@ -216,16 +215,8 @@ class _RunLoop:
                 code = check_state(record[q_slice], record[dq_slice], t_s)
             t_obs = perf()
             # --- control --------------------------------------------------------------------------
-            if open_loop:
-                volts_cmd = profile_volts(t_s)
-            elif code:
-                volts_cmd = zero_cmd
-            else:
-                try:
-                    volts_cmd = control_law(t_s)
-                except ControllerFault as err:
-                    volts_cmd = zero_cmd
-                    code = latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}")
+            volts_cmd = command(t_s, code)
+            code = safety.code  # a ControllerFault latched
             # --- safety: the owner's requests, the checks due, the stop ramp, the limits ----------
             if words[ATT]:
                 code = serve(t_s, code, applied)
@@ -268,11 +259,10 @@ class _RunLoop:
             if not k & live_mask:
                 publish(t_s, row)
                 progress(k, lateness, work_ns)
-            if code:
-                self.verdict.fault(code)
+            if code or (stopping and ramp.done):
                 break
-            if stopping and ramp.done:
-                break
+        if safety.code:
+            self.verdict.fault(safety.code)
         self.ticks = k
         self.stats.finish(k)
         if k:  # the last tick's values, whatever the publishing rate
@@ -358,13 +348,27 @@ class _RunLoop:
         return out
 
 
-def _profile_command(profile: VoltageProfile | None, n_inputs: int) -> Callable[[float], list[float]]:
-    """An open-loop run's commands at t_s: the profile on the first input, 0 on the others."""
-    rest = [0.0] * (n_inputs - 1)
-    if profile is None:
-        return lambda t_s: [0.0, *rest]
-    volts_at = profile.volts_at
-    return lambda t_s: [volts_at(t_s), *rest]
+def _commands(run: ResolvedRun, pipeline: Any, safety: SafetyMonitor) -> Callable[[float, int], list[float]]:
+    """The tick's commands at t_s, given its fault code so far: an open-loop run's profile on the first
+    input (0 on the others, fault or not: the limits make it 0 V); the law, 0 on a faulted tick, and a
+    ``ControllerFault`` latched (singularity, runaway) with 0 on every input."""
+    zero = [0.0] * run.rig.m
+    if run.kind.open_loop:
+        profile = run.spec.profile
+        volts_at = profile.volts_at if profile is not None else lambda t_s: 0.0
+        return lambda t_s, code: [volts_at(t_s), *zero[1:]]
+    law, latch = pipeline.control, safety.latch
+
+    def closed_loop(t_s: float, code: int) -> list[float]:
+        if code:
+            return zero
+        try:
+            return law(t_s)
+        except ControllerFault as err:
+            latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}")
+            return zero
+
+    return closed_loop
 
 
 def preflight(run: ResolvedRun, backend: Backend, pipeline: Any | None = None) -> tuple[Pacing, Any]:
