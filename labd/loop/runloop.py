@@ -241,8 +241,21 @@ class _RunLoop:
             if code and words[ESTOP] and not words[ESTOP_DONE]:
                 words[ESTOP_DONE] = float(time.monotonic_ns())
             # --- record ---------------------------------------------------------------------------
-            times = (t_wake, t_read, t_obs, t_ctrl, t_write)
-            fill(sample, t_ns, status, volts_cmd, applied, code, lateness, times, log_ns)
+            fill(
+                sample,
+                t_ns,
+                status,
+                volts_cmd,
+                applied,
+                code,
+                lateness,
+                t_wake,
+                t_read,
+                t_obs,
+                t_ctrl,
+                t_write,
+                log_ns,
+            )
             if track is not None:
                 track(row)
             if not k & 63:

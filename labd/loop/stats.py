@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import array
 import bisect
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from labd.loop.control import LATENESS_BUCKETS_NS, Ctl
@@ -54,11 +54,50 @@ class TickStats:
         self.late_run = 0
         self.last_late = -2
         self.overrun_events = 0
-        self.max_lateness = 0
-        self.sum_sq_err = 0.0
-        self.max_abs_err = 0.0
         self.max_abs_q = [0.0] * n_axes
         self.max_abs_cmd = [0.0] * n_inputs
+        self.tally = self._tally()
+
+    @property
+    def sum_sq_err(self) -> float:
+        return self._errors[0]
+
+    @property
+    def max_abs_err(self) -> float:
+        return self._errors[1]
+
+    @property
+    def max_lateness(self) -> int:
+        return self._max_lateness[0]
+
+    def _tally(self) -> Callable[[int, int, int, Sequence[float]], None]:
+        """``tally(k, lateness, work_ns, applied)``: tick ``k``'s lateness, work, histogram bucket,
+        tracking error and maxima. A closure, like the tick row's writer: cell loads, not attributes."""
+        lateness_arr, work_arr, words, record = self.lateness, self.work, self.words, self.record
+        hist, bucket, errors, q_slice = self._hist, self._bucket, self.errors, self.q_slice
+        max_q, max_cmd = self.max_abs_q, self.max_abs_cmd
+        err = self._errors = [0.0, 0.0]  # sum of squares, max |error|
+        max_late = self._max_lateness = [0]
+
+        def tally(k: int, lateness: int, work_ns: int, applied: Sequence[float]) -> None:
+            lateness_arr[k] = lateness
+            work_arr[k] = work_ns
+            if lateness > max_late[0]:
+                max_late[0] = lateness
+            words[hist + bucket(LATENESS_BUCKETS_NS, lateness)] += 1.0
+            for iq, iqd in errors:
+                e = record[iq] - record[iqd]
+                err[0] += e * e
+                if abs(e) > err[1]:
+                    err[1] = abs(e)
+            for i, v in enumerate(record[q_slice]):
+                if v > max_q[i] or -v > max_q[i]:
+                    max_q[i] = abs(v)
+            for j, v in enumerate(applied):
+                if v > max_cmd[j] or -v > max_cmd[j]:
+                    max_cmd[j] = abs(v)
+
+        return tally
 
     def late(self, k: int, lateness: int, t_s: float, code: int) -> int:
         """Tick ``k`` was more than half a period late: count it, and apply the overrun policy when it
@@ -78,28 +117,6 @@ class TickStats:
                 "overrun", {"t_s": t_s, "consecutive_late": self.late_run, "lateness_us": lateness / 1000}
             )
         return code
-
-    def tally(self, k: int, lateness: int, work_ns: int, applied: Sequence[float]) -> None:
-        """Tick ``k``'s lateness, work, histogram bucket, tracking error and maxima."""
-        self.lateness[k] = lateness
-        self.work[k] = work_ns
-        if lateness > self.max_lateness:
-            self.max_lateness = lateness
-        self.words[self._hist + self._bucket(LATENESS_BUCKETS_NS, lateness)] += 1.0
-        record = self.record
-        for iq, iqd in self.errors:
-            err_q = record[iq] - record[iqd]
-            self.sum_sq_err += err_q * err_q
-            if abs(err_q) > self.max_abs_err:
-                self.max_abs_err = abs(err_q)
-        max_q = self.max_abs_q
-        for i, v in enumerate(record[self.q_slice]):
-            if v > max_q[i] or -v > max_q[i]:
-                max_q[i] = abs(v)
-        max_cmd = self.max_abs_cmd
-        for j, v in enumerate(applied):
-            if v > max_cmd[j] or -v > max_cmd[j]:
-                max_cmd[j] = abs(v)
 
     def progress(self, k: int, lateness: int, work_ns: int) -> None:
         """The owner's view of the run so far (written when the live words are)."""
