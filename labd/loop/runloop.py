@@ -215,7 +215,7 @@ class _RunLoop:
                 code = check_state(record[q_slice], record[dq_slice], t_s)
             t_obs = perf()
             # --- control --------------------------------------------------------------------------
-            volts_cmd = command(t_s, code)
+            cmd = command(t_s, code)
             code = safety.code  # a ControllerFault latched
             # --- safety: the owner's requests, the checks due, the stop ramp, the limits ----------
             if words[ATT]:
@@ -224,9 +224,9 @@ class _RunLoop:
             if k >= due and not code:
                 due, code = housekeeping(k, t_s)
             if stopping and not code:
-                applied = ramp_step(volts_cmd, t_s)
+                applied = ramp_step(cmd, t_s)
             else:
-                applied = limit(volts_cmd, t_s)
+                applied = limit(cmd, t_s)
                 if k == last_tick:
                     applied = safety.zero()  # the run's last command is 0 V, and the log shows it
             code = safety.code
@@ -241,21 +241,7 @@ class _RunLoop:
             if code and words[ESTOP] and not words[ESTOP_DONE]:
                 words[ESTOP_DONE] = float(time.monotonic_ns())
             # --- record ---------------------------------------------------------------------------
-            fill(
-                sample,
-                t_ns,
-                status,
-                volts_cmd,
-                applied,
-                code,
-                lateness,
-                t_wake,
-                t_read,
-                t_obs,
-                t_ctrl,
-                t_write,
-                log_ns,
-            )
+            fill(sample, t_ns, status, cmd, applied, lateness, t_wake, t_read, t_obs, t_ctrl, t_write, log_ns)
             if track is not None:
                 track(row)
             if not k & 63:

@@ -73,7 +73,6 @@ class TickRow:
             status: int,
             commands: Sequence[float],
             applied: Sequence[float],
-            code: int,
             lateness: int,
             t_wake: int,
             t_read: int,
@@ -98,7 +97,7 @@ class TickRow:
                     row[i_cmd] = commands[j]
             row[applied_slice] = applied
             row[i_sat] = safety.saturated
-            row[i_fault] = code
+            row[i_fault] = safety.code  # the tick's: a fault latched this tick ends the run
             row[i_late] = lateness
             row[i_read] = t_read - t_wake
             row[i_obs] = t_obs - t_read
