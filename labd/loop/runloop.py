@@ -38,7 +38,7 @@ from labd.loop.requests import OwnerRequests, Verdict
 from labd.loop.signals import LoopSignals, _Wake
 from labd.loop.stats import TickStats
 from labd.loop.stopramp import StopRamp
-from labd.loop.tickrow import TickRow
+from labd.loop.tickrow import TickRow, _sim_values
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
 from logs.ring import TickRing
@@ -151,7 +151,7 @@ class _RunLoop:
             max_late=cfg.loop.max_consecutive_late,
             overrun_fault=cfg.loop.overrun_policy == "fault",
         )
-        self.row = TickRow(schema, layout, pipeline.record, self.safety, open_loop=run.kind.open_loop)
+        self.row = TickRow(schema, layout, open_loop=run.kind.open_loop)
         self.live = LiveWriter(control, schema)
         self.tracker = None if run.kind.open_loop else rig.run_tracker(schema)
         self.pacer = pacer_for(
@@ -177,7 +177,7 @@ class _RunLoop:
         limit, serve, housekeeping = safety.limit, self.requests.serve, self.housekeeping.run
         wait, pace, keep_up, work_from_read = pacer.wait, pacer.lateness, pacer.keep_up, pacer.work_from_read
         late, tally, progress = stats.late, stats.tally, stats.progress
-        ramp, ramp_step, fill, publish = self.ramp, self.ramp.step, self.row.fill, self.live.publish
+        ramp, ramp_step, publish = self.ramp, self.ramp.step, self.live.publish
         track = self.tracker.add if self.tracker is not None else None
         perf, words, record, row = time.perf_counter_ns, self.control.words, pipeline.record, self.row.row
         n_ticks, last_tick, n_axes = run.n_ticks, run.n_ticks - 1, run.rig.n
@@ -187,6 +187,10 @@ class _RunLoop:
         ATT, ESTOP, ESTOP_DONE = int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.ESTOP_DONE_NS)
         zero_cmd = applied = [0.0] * run.rig.m
         t0_sample, log_ns, due, stopping, k = None, 0, 0, False, 0
+        # the tick record's parts, in its schema's order (the indices inline: a method or a closure
+        # that writes the row costs 0.5 µs a tick more at the median, and 15 % at the 5 kHz p99)
+        head, control, n_sim, sim, cmd_at, law_ff, ff_zero, applied_at, tail = self.row.parts
+        open_loop = run.kind.open_loop
         pacer.start()
         while k < n_ticks:
             t_wake = wait()
@@ -241,7 +245,17 @@ class _RunLoop:
             if code and words[ESTOP] and not words[ESTOP_DONE]:
                 words[ESTOP_DONE] = float(time.monotonic_ns())
             # --- record ---------------------------------------------------------------------------
-            fill(sample, t_ns, status, cmd, applied, lateness, t_wake, t_read, t_obs, t_ctrl, t_write, log_ns)
+            row[head] = (t_ns, sample.seq, *sample.counts, status)
+            row[control] = record
+            if n_sim:
+                row[sim] = _sim_values(sample.sim, n_sim)
+            for i, v in zip(cmd_at, cmd, strict=False):
+                row[i] = v
+            if open_loop:
+                row[law_ff] = [*cmd, *ff_zero]
+            row[applied_at] = applied
+            timing = (t_read - t_wake, t_obs - t_read, t_ctrl - t_obs, t_write - t_ctrl, log_ns)
+            row[tail] = (safety.saturated, code, lateness, *timing)
             if track is not None:
                 track(row)
             if not k & 63:
