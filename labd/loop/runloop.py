@@ -187,9 +187,11 @@ class _RunLoop:
         ATT, ESTOP, ESTOP_DONE = int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.ESTOP_DONE_NS)
         zero_cmd = applied = [0.0] * run.rig.m
         t0_sample, log_ns, due, stopping, k = None, 0, 0, False, 0
-        # the tick record's parts, in its schema's order (the indices inline: a method or a closure
-        # that writes the row costs 0.5 µs a tick more at the median, and 15 % at the 5 kHz p99)
-        head, control, n_sim, sim, cmd_at, law_ff, ff_zero, applied_at, tail = self.row.parts
+        # the tick record's fields, written inline (a method or a closure writing the row, or slices of
+        # tuples built per tick, cost 0.5 to 1.2 µs a tick more at the median, 5 to 14 % at the 5 kHz p99)
+        I_T, I_SEQ, counts_at, I_STATUS, control, n_sim, sim_at = self.row.sample_parts
+        cmd_at, law_ff, ff_zero, applied_at = self.row.command_parts
+        I_SAT, I_FAULT, I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = self.row.tail
         open_loop = run.kind.open_loop
         pacer.start()
         while k < n_ticks:
@@ -245,17 +247,26 @@ class _RunLoop:
             if code and words[ESTOP] and not words[ESTOP_DONE]:
                 words[ESTOP_DONE] = float(time.monotonic_ns())
             # --- record ---------------------------------------------------------------------------
-            row[head] = (t_ns, sample.seq, *sample.counts, status)
+            row[I_T] = t_ns
+            row[I_SEQ] = sample.seq
+            row[counts_at] = sample.counts
+            row[I_STATUS] = status
             row[control] = record
             if n_sim:
-                row[sim] = _sim_values(sample.sim, n_sim)
+                row[sim_at] = _sim_values(sample.sim, n_sim)
             for i, v in zip(cmd_at, cmd, strict=False):
                 row[i] = v
             if open_loop:
                 row[law_ff] = [*cmd, *ff_zero]
             row[applied_at] = applied
-            timing = (t_read - t_wake, t_obs - t_read, t_ctrl - t_obs, t_write - t_ctrl, log_ns)
-            row[tail] = (safety.saturated, code, lateness, *timing)
+            row[I_SAT] = safety.saturated
+            row[I_FAULT] = code
+            row[I_LATE] = lateness
+            row[I_READ] = t_read - t_wake
+            row[I_OBS] = t_obs - t_read
+            row[I_CTRL] = t_ctrl - t_obs
+            row[I_WRITE] = t_write - t_ctrl
+            row[I_LOG] = log_ns
             if track is not None:
                 track(row)
             if not k & 63:

@@ -5,17 +5,17 @@ from __future__ import annotations
 
 from typing import Any
 
-from logs.record import TickSchema
+from logs.record import TIMING_FIELDS, TickSchema
 
 
 class TickRow:
-    """The row and where each part of it sits, found once per run; the loop writes the parts itself.
+    """The row and where each of its fields sits, found once per run; the loop writes the fields.
 
-    The parts, in the schema's order: the sample (``t_ns``, ``seq``, the counts, ``status``), the
-    pipeline's control record as it stands after the law, the simulator's fields (``n_sim`` of them),
-    the command fields — what the loop got from the law (NaN included, also on a tick the law was
-    skipped), or from the open-loop profile (then law and command alike, no feed-forward) — the applied
-    commands, and the tail: ``saturated``, ``fault`` and the tick's times.
+    In the schema's order: the sample (``t_ns``, ``seq``, the counts, ``status``), the pipeline's
+    control record as it stands after the law, the simulator's fields (``n_sim`` of them); the command
+    fields — what the loop got from the law (NaN included, also on a tick the law was skipped), or from
+    the open-loop profile (then law and command alike, no feed-forward) — and the applied commands; the
+    tail: ``saturated``, ``fault`` and the tick's times (logs.record.TIMING_FIELDS).
     """
 
     def __init__(self, schema: TickSchema, layout: Any, *, open_loop: bool) -> None:
@@ -29,17 +29,24 @@ class TickRow:
         a0 = idx(schema.applied[0])
         self.applied = slice(a0, a0 + len(schema.applied))
         self.i_sat, self.i_fault = idx("saturated"), idx("fault")
-        timing = ("lateness_ns", "read_ns", "observe_ns", "control_ns", "write_ns")
-        self.i_timing = tuple(idx(k) for k in timing)
-        tail = slice(self.i_sat, idx("log_ns") + 1)
+        self.tail = tuple(idx(name) for name, _ in TIMING_FIELDS)  # saturated, fault, lateness … log_ns
+        self.i_timing = self.tail[2:-1]  # lateness … write_ns
         n_sim = len(schema.sim_fields)
-        sim = slice(len(schema.names) - n_sim, len(schema.names))
+        c0 = idx(schema.counts[0])
+        self.sample_parts = (
+            self.i_t,
+            idx("seq"),
+            slice(c0, c0 + len(schema.counts)),
+            self.i_status,
+            cs,
+            n_sim,
+            slice(len(schema.names) - n_sim, len(schema.names)),
+        )
         # an open-loop run's law and feed-forward fields: its commands, then 0 (no feed-forward)
         law_ff = slice(i_law[0], i_law[0] + len(i_law) + len(i_ff))
         if list(range(law_ff.start, law_ff.stop)) != [*i_law, *i_ff]:
             raise ValueError(f"tick schema {schema.rig!r}: the law and feed-forward fields are not adjacent")
-        head = slice(0, self.i_status + 1)
-        self.parts = (head, cs, n_sim, sim, self.i_cmd, law_ff, [0.0] * len(i_ff), self.applied, tail)
+        self.command_parts = (self.i_cmd, law_ff, [0.0] * len(i_ff), self.applied)
         self.open_loop = open_loop
 
     def read_failed(self, t_ns: int | None, code: int) -> list[float | int]:
