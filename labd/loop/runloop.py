@@ -192,7 +192,7 @@ class _RunLoop:
         I_T, I_SEQ, counts_at, I_STATUS, control, n_sim, sim_at = self.row.sample_parts
         cmd_at, law_ff, ff_zero, applied_at = self.row.command_parts
         I_SAT, I_FAULT, I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = self.row.tail
-        open_loop = run.kind.open_loop
+        open_loop, n_inputs = run.kind.open_loop, run.rig.m
         pacer.start()
         while k < n_ticks:
             t_wake = wait()
@@ -254,8 +254,8 @@ class _RunLoop:
             row[control] = record
             if n_sim:
                 row[sim_at] = _sim_values(sample.sim, n_sim)
-            for i, v in zip(cmd_at, cmd, strict=False):
-                row[i] = v
+            for j in range(n_inputs):
+                row[cmd_at[j]] = cmd[j]
             if open_loop:
                 row[law_ff] = [*cmd, *ff_zero]
             row[applied_at] = applied
