@@ -72,7 +72,7 @@ class TickStats:
 
     def _tally(self) -> Callable[[int, int, int, Sequence[float]], None]:
         """``tally(k, lateness, work_ns, applied)``: tick ``k``'s lateness, work, histogram bucket,
-        tracking error and maxima. A closure, like the tick row's writer: cell loads, not attributes."""
+        tracking error and maxima. A closure: its state is in cells, not attributes looked up per tick."""
         lateness_arr, work_arr, words, record = self.lateness, self.work, self.words, self.record
         hist, bucket, errors, q_slice = self._hist, self._bucket, self.errors, self.q_slice
         max_q, max_cmd = self.max_abs_q, self.max_abs_cmd
