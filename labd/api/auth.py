@@ -21,7 +21,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
+from labd.state.db import StateError
 from labd.state.users import Role, Users
 
 #: bytes of randomness in a new token (256 bits, URL-safe base64)
@@ -91,6 +92,8 @@ SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 NO_TOKEN = "a bearer token is required (Authorization: Bearer <token>)"
 #: the name the audit trail gives whoever signs in with the token file
 TOKEN_FILE_USER = "token-file"
+#: who pressed the e-stop with a key that could not be checked (the users could not be read)
+UNVERIFIED_USER = "unverified-key"
 
 
 @dataclass(frozen=True)
@@ -108,6 +111,7 @@ class Refusal:
     status: int
     message: str
     failed_sign_in: bool = False
+    unverifiable: bool = False  # a key offered while the users cannot be read: neither good nor bad
 
 
 class KeyCheck:
@@ -130,7 +134,10 @@ class KeyCheck:
 
     def accepts_viewer_key(self, key: str) -> bool:
         """True for the key of any active user (every role may watch): what the Foxglove server asks."""
-        return self.user_for_key(key) is not None
+        try:
+            return self.user_for_key(key) is not None
+        except StateError:  # the users cannot be read: a key not seen before is not accepted
+            return False
 
     def quick(self, key: str) -> bool:
         """True when checking ``key`` costs no KDF (the token file's, a key seen before, or malformed)."""
@@ -155,10 +162,21 @@ def authenticate(keys: KeyCheck, headers: Iterable[tuple[bytes, bytes]]) -> Prin
     key = bearer_key(headers)
     if key is None or isinstance(key, Refusal):
         return key
-    principal = keys.user_for_key(key)
+    try:
+        principal = keys.user_for_key(key)
+    except StateError as err:  # a key not seen before, and the users cannot be read: 503, not a 500
+        return Refusal(503, f"the key cannot be checked: {err}", unverifiable=True)
     if principal is None:
         return Refusal(403, "the bearer token is not valid", failed_sign_in=True)
     return principal
+
+
+def estop_caller(who: Principal | Refusal | None) -> Principal | Refusal | None:
+    """Who may press the e-stop: anyone who may see the rig, and while the users cannot be read, anyone
+    offering a key (stopping is never the dangerous direction; the audit trail says it was unverified)."""
+    if isinstance(who, Refusal) and who.unverifiable:
+        return Principal(UNVERIFIED_USER, Role.VIEWER)
+    return who
 
 
 def authorize(

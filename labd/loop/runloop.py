@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from hw.base import Backend, Clock
-from labd.errors import ConfigError, ControllerFault, LabError, LogError
+from labd.core.errors import ConfigError, ControllerFault, LabError, LogError
 from labd.loop.control import RUN_STATES, Ctl, LiveWriter, LoopControl
 from labd.loop.housekeeping import Housekeeping
 from labd.loop.pacers import pacer_for
