@@ -37,10 +37,10 @@ browser:
 	fi
 
 # Two phases: the CPU-bound tests spread over every core (pytest-xdist, a module per worker so module
-# fixtures are built once), then the tests paced by the host clock (`realtime`) alone, so that their
-# timing figures are not the other worker's load.
+# fixtures are built once, the longest modules handed out first: tests/conftest.py), then the tests paced
+# by the host clock (`realtime`) alone, so that their timing figures are not the other worker's load.
 test: lint browser
-	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile
+	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile --no-loadscope-reorder
 	$(BIN)/pytest -m realtime
 
 bench: $(STAMP)

@@ -77,6 +77,43 @@ def no_leaked_threads_or_processes() -> Iterator[None]:
     pytest.fail(f"test module leaked threads {names} and child processes {sorted(leaked_children)}")
 
 
+# --- Balancing the parallel phase -----------------------------------------------------------------
+# `make test` hands whole modules to the xdist workers (`--dist loadfile`, so module fixtures are built
+# once) in collection order (`--no-loadscope-reorder`). Handing the longest modules out first keeps the
+# tail short: the last module a worker picks up is a quick one, so neither waits long on the other.
+# Measured with `pytest -m "not realtime" -n auto --dist loadfile --durations=0`, summed per module,
+# longest first; a module missing from the list only runs later, nothing else depends on it.
+LONGEST_MODULES_FIRST = (
+    "test_rigs_on_sensors.py",
+    "test_rig_ball_beam.py",
+    "test_studies.py",
+    "test_studies_cluster.py",
+    "test_dla_lab.py",
+    "test_api_queue.py",
+    "test_tuning.py",
+    "test_can_security.py",
+    "test_rigs_thesis.py",
+    "test_controller_plugins.py",
+    "test_install_wheel.py",
+    "test_replay_machines.py",
+    "test_rig_rolling_wheel_runs.py",
+    "test_api_roles.py",
+    "test_api_catalogue.py",
+    "test_observer_nonlinear.py",
+    "test_dla_thesis.py",
+    "test_sysid_api.py",
+)
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own grouping by fixture
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """In an xdist worker, the longest modules first (a stable sort: each module's own order stays)."""
+    if not hasattr(config, "workerinput"):
+        return
+    rank = {name: i for i, name in enumerate(LONGEST_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 # --- Hypothesis profiles ---------------------------------------------------------------------------
 # "ci" (selected when CI is set): derandomised, so a fresh clone's run is repeatable; no example
 # database; no deadline on a loaded machine. "dev": random, its database of failures kept in the user's
