@@ -5,6 +5,8 @@ Rows, each against its target:
 - work per tick p50 / p99 of a fast run of each shipped rig with its shipped default (the run's own
   summary: read, observer, law, safety, write and the log hand-off), target ≤ 30 / ≤ 80 µs;
 - replay ``--rerun`` of that run's log, ticks/s, target ≥ 100 k;
+- the same two rows with each rig on its sensors (``sim.exact_states = false``): the shipped observer
+  (the extended Kalman filter, the Luenberger or the disturbance observer) is then part of every tick;
 - a 240 s fast run of the shipped lab cart, loop wall time, this tree against the previous revision
   (``LABD_BENCH_BASELINE``, default c36f5ce, exported as bench/baseline.py does) in the same bench run,
   target no slower;
@@ -64,21 +66,23 @@ def _config(rig: str) -> Path:
     return REPO / "configs" / f"{rig}.toml"
 
 
-def _fast_rows(rig: str, out_dir: Path, seconds: float) -> list[Row]:
-    cfg = load_config(str(_config(rig)))
-    res = run_in_process(cfg, RunSpec(duration_s=seconds, realtime=False, out=out_dir / f"{rig}.mcap"))
+def _fast_rows(rig: str, out_dir: Path, seconds: float, sensors: bool = False) -> list[Row]:
+    cfg = load_config(str(_config(rig)), overrides=["sim.exact_states=false"] if sensors else [])
+    name = f"{rig} on its sensors" if sensors else rig
+    out = out_dir / f"{rig}{'-sensors' if sensors else ''}.mcap"
+    res = run_in_process(cfg, RunSpec(duration_s=seconds, realtime=False, out=out))
     s = res.summary
     p50, p99 = float(s["work_p50_us"]), float(s["work_p99_us"])
     ok = "met" if p50 <= 30.0 and p99 <= 80.0 else "NOT met"
     rows = [
-        Row(AREA, f"{rig}: work per tick p50 / p99 (fast mode)", f"{p50:.1f} / {p99:.1f} µs",
+        Row(AREA, f"{name}: work per tick p50 / p99 (fast mode)", f"{p50:.1f} / {p99:.1f} µs",
             "≤ 30 / ≤ 80 µs",
             f"{ok}; {seconds:g} s at {s['rate_hz']:g} Hz, shipped default, {s['ticks']} ticks"),
     ]  # fmt: skip
     assert res.log_path is not None
     rr = rerun(open_log(res.log_path))
     rows.append(
-        Row(AREA, f"{rig}: replay --rerun", f"{rr.ticks_per_s:,.0f} ticks/s", "≥ 100,000 ticks/s",
+        Row(AREA, f"{name}: replay --rerun", f"{rr.ticks_per_s:,.0f} ticks/s", "≥ 100,000 ticks/s",
             f"{'met' if rr.ticks_per_s >= 1e5 else 'NOT met'}; {rr.ticks} ticks, bit-exact={rr.exact}")
     )  # fmt: skip
     return rows
@@ -161,6 +165,8 @@ def run() -> list[Row]:
         fast_s = _seconds("LABD_BENCH_SPEED_S", 20.0)
         for rig in RIGS:
             rows.extend(_fast_rows(rig, tmp, fast_s))
+        for rig in RIGS:
+            rows.extend(_fast_rows(rig, tmp, fast_s, sensors=True))
         rows.extend(_cart_rows(tmp))
         rows.extend(_rt_rows(tmp, _seconds("LABD_BENCH_RT_S", 10.0)))
     return rows

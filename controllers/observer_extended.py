@@ -14,6 +14,10 @@ The stated noise: per axis, white acceleration noise of density σ (axis units/s
 Q = σ² [[T³/3, T²/2], [T²/2, T]] on (q_i, q̇_i); per sensor, R = σ_y², by default the quantisation's
 Δ²/12 with Δ one count. A reading is the last edge passed (hw/encoders.py floors), so the true
 coordinate is on average half a count above it: the filter measures from the middle of the count.
+
+For a rig with model kernels the tick after the first is one compiled call
+(:mod:`controllers.observer_extended_kernel`, tested equal to the methods here); ``compiled=False``
+keeps the readable methods.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ class ExtendedObserver:
         measurement_noise: Sequence[float],
         count_steps: Sequence[float] | None = None,  # one count per sensor: measure from its middle
         substeps: int = 1,
+        compiled: bool = True,
     ) -> None:
         n = rig.n
         self.rig = rig
@@ -73,7 +78,23 @@ class ExtendedObserver:
         self._eye = np.eye(2 * n)
         self._n = n
         self._cov0 = self._start_covariance()  # the exact-states mode re-initialises every tick
+        self._kernel: Any = None
+        if compiled and hasattr(rig, "model_kernels"):
+            from controllers.model_kernels import kernels_for  # numba loads only where a rig has kernels
+
+            kernels = kernels_for(rig)
+            if kernels is not None:
+                from controllers import observer_extended_kernel
+                from controllers.kernel_build import bind
+
+                self._kernel = bind(observer_extended_kernel, {"accelerations": kernels.accelerations})
+                self._params = kernels.params
         self.reset()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether a tick is the compiled call (the rig has model kernels and ``compiled`` was asked)."""
+        return self._kernel is not None
 
     @classmethod
     def for_rig(cls, rig: Any, sensors: Any, period_s: float, settings: Any) -> ExtendedObserver:
@@ -152,6 +173,13 @@ class ExtendedObserver:
             self.estimate = x.tolist()
             return self.estimate
         force = self._b @ np.asarray(model_input, dtype=float)
+        if self._kernel is not None:
+            self._x, self.covariance = self._kernel.step(
+                self._x, self.covariance, force, y, self.c, self.q_noise, self.r_noise, self._eye, self._n,
+                self.period_s, self._h, self.substeps, self._params,
+            )  # fmt: skip
+            self.estimate = self._x.tolist()
+            return self.estimate
         x0 = self._x
         x_pred, f0 = self._advance(x0, force)
         phi = self._transition(x0, force, f0)

@@ -147,6 +147,50 @@ def test_extended_observer_covariance_stays_positive_definite(errors: dict[str, 
     assert cov[1, 1] < (1.0 / SENSORS.ball_counts_per_m) ** 2 / 12.0
 
 
+@pytest.mark.parametrize("substeps", [1, 2])
+def test_the_compiled_ekf_is_the_readable_one_to_1e_12_and_repeats_bit_for_bit(
+    travel: ClosedLoop, substeps: int
+) -> None:
+    """The compiled tick (controllers.observer_extended_kernel) against the reference methods on the
+    ball's travel (3 s of counts): estimates and covariance within 1e-12; a second compiled pass after a
+    reset, bit for bit the first."""
+    ekf = ExtendedObserverParams(process_noise=[1.0, 0.01], substeps=substeps)
+    compiled = ExtendedObserver.for_rig(RIG, SENSORS, PERIOD_S, ekf)
+    steps = [1.0 / s.counts_per_unit for s in RIG.sensor_scales(SENSORS)]
+    reference = ExtendedObserver(
+        RIG, PERIOD_S, [1.0, 0.01], [s / math.sqrt(12.0) for s in steps], steps, substeps, compiled=False
+    )
+    assert compiled.compiled and not reference.compiled
+    k = 3000
+    part = ClosedLoop(travel.t_s[:k], travel.q[:k], travel.dq[:k], travel.u[:k], travel.aux[:k])
+    fast, slow = _estimates(compiled, part), _estimates(reference, part)
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(compiled.covariance, reference.covariance, rtol=0, atol=1e-12)
+    cov = compiled.covariance.copy()
+    np.testing.assert_array_equal(_estimates(compiled, part), fast)
+    np.testing.assert_array_equal(compiled.covariance, cov)
+
+
+def test_the_compiled_ekf_of_the_rolling_wheel_is_its_readable_one() -> None:
+    """Any rig with model kernels, three axes and two inputs here: the wheel rolling upright at
+    ψ̇ = v/R (Table 4.1) with a small wobble and torques, measured on its encoders, 1 s at 500 Hz."""
+    from rigs.rolling_wheel import RollingWheelRig, RollingWheelSensors
+
+    rig, period = RollingWheelRig(), 2e-3
+    step = 2.0 * math.pi / RollingWheelSensors().counts_per_rev
+    args = (rig, period, [1.0, 1.0, 1.0], [step / math.sqrt(12.0)] * 3, [step] * 3)
+    compiled, reference = ExtendedObserver(*args), ExtendedObserver(*args, compiled=False)
+    assert compiled.compiled
+    rate = 10.0 * 0.5 * math.sqrt(2.0) / 0.5
+    for k in range(500):
+        t = k * period
+        y = [step * math.floor(v / step) for v in (rate * t, 0.01 * math.sin(3.0 * t), math.pi / 4 + 0.1 * t)]
+        u = [0.05 * math.cos(2.0 * t), 0.02 * math.sin(t)]
+        fast, slow = compiled.step(y, u), reference.step(y, u)
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(compiled.covariance, reference.covariance, rtol=0, atol=1e-12)
+
+
 def test_observer_kind_is_chosen_in_the_config_and_bad_settings_name_the_key() -> None:
     from labd.assembly import build_pipeline
     from labd.config import config_dir
