@@ -18,12 +18,13 @@ would:
   a latched fault, sets the tick period, watchdog window and on-blocks mode and restarts the simulated
   plant at ``sim.initial``. HOST_PING is answered at once.
 
-``labd daq-emulator`` runs it; ``python -m hw.can.firmware`` is the same command without the rest of the
-CLI's imports. :mod:`hw.can.harness` starts it as a child process for tests and the bench.
+``labd daq-emulator`` (the application's command line) runs it; :mod:`hw.can.harness` starts that
+command as a child process for tests and the bench.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import signal
 import sys
@@ -40,7 +41,7 @@ from hw.base import Backend, BackendSetup, StatusFlags
 from hw.can import protocol as proto
 from hw.can.backend import frame_ids, open_bus
 from hw.can.config import CanConfig
-from labd.errors import ConfigError
+from labd.core.errors import ConfigError
 
 MAX_RATE_HZ = 20000.0
 NOTES_PER_S = 20
@@ -88,11 +89,11 @@ class DaqEmulator:
         self._fd = self.cfg.fd
         self.log = log
         if plant is None:
-            from hw.sim import SimBackend
+            from hw.sim_base import open_sim
 
             sim_config = setup.sim.model_copy(deep=True)
             sim_config.clock = "simulated"  # the emulator's loop is the clock
-            plant = SimBackend(setup.rig, sim_config, period_s=setup.period_s)
+            plant = open_sim(setup.rig, sim_config, period_s=setup.period_s)
         self.plant = plant
         self.period_s = setup.period_s
         self.watchdog_ticks = self.cfg.watchdog_ticks
@@ -352,6 +353,10 @@ class DaqEmulator:
         rate_hz = 1.0 / self.period_s
         self._heartbeat_every = max(1, round(rate_hz / self.heartbeat_hz)) if self.heartbeat_hz else 0
         self.output_volts = 0.0
+        # firmware has no collector pauses: what exists now (the plant, its kernels, the imports) is
+        # moved out of the collector's reach, so a later full collection scans only what ticks leave
+        gc.collect()
+        gc.freeze()
 
     # --- helpers ---------------------------------------------------------------------------------
     def _latch(self, code: proto.FaultCode) -> None:
@@ -450,6 +455,8 @@ def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO =
         from hw.sim import warm_up_kernel
 
         warm_up_kernel()  # compile or load the simulator's kernel before the first tick is due
+        gc.collect()
+        gc.freeze()  # as at each plant restart: no full collection rescans the start-up's objects
         ready: dict[str, Any] = {
             "event": "ready",
             "interface": setup.can.interface,
@@ -468,8 +475,3 @@ def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO =
     print(json.dumps({"event": "stopped", **asdict(stats)}), file=out, flush=True)
     return stats
 
-
-if __name__ == "__main__":
-    from hw.can.firmware_cli import main
-
-    sys.exit(main())
