@@ -17,25 +17,28 @@ from typing import Any, NoReturn
 
 from labd.core.errors import LabError
 
-#: modules that add sub-commands; each defines register(subparsers) and sets ``func`` on its parser
-COMMAND_MODULES: list[str] = [
-    "labd.commands.config_cmd",
-    "labd.commands.rigs_cmd",
-    "labd.commands.controllers_cmd",
-    "labd.commands.daq_cmd",
-    "labd.commands.run_cmd",
-    "labd.commands.serve_cmd",
-    "labd.commands.client_cmd",
-    "labd.commands.users_cmd",
-    "labd.commands.queue_cmd",
-    "labd.commands.sysid_cmd",
-    "labd.commands.logs_cmd",
-    "labd.commands.replay_cmd",
-    "labd.commands.sim_cmd",
-    "labd.commands.sweep_cmd",
-    "labd.commands.tune_cmd",
-    "labd.commands.tune_linear_cmd",
-]
+#: modules that add sub-commands, each with the commands its ``register(subparsers)`` adds (it sets
+#: ``func`` on each parser). A command line that names one of them builds only that module's parsers:
+#: building all of them is most of a small command's start (argparse looks up a translation for every
+#: string); ``labd --help``, no command or an unknown one build the whole parser.
+COMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    "labd.commands.config_cmd": ("config", "backends"),
+    "labd.commands.rigs_cmd": ("rigs",),
+    "labd.commands.controllers_cmd": ("controllers",),
+    "labd.commands.daq_cmd": ("daq-emulator",),
+    "labd.commands.run_cmd": ("run",),
+    "labd.commands.serve_cmd": ("serve", "token", "install-service"),
+    "labd.commands.client_cmd": ("runs", "estop", "reset", "status"),
+    "labd.commands.users_cmd": ("users", "audit"),
+    "labd.commands.queue_cmd": ("queue",),
+    "labd.commands.sysid_cmd": ("sysid", "params"),
+    "labd.commands.logs_cmd": ("logs",),
+    "labd.commands.replay_cmd": ("replay",),
+    "labd.commands.sim_cmd": ("sim",),
+    "labd.commands.sweep_cmd": ("sweep",),
+    "labd.commands.tune_cmd": ("tune",),
+    "labd.commands.tune_linear_cmd": ("tune-linear",),
+}
 
 
 class _Version(argparse.Action):
@@ -58,19 +61,24 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"labd: error: {self.prog.removeprefix('labd ')}: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser for ``argv``: only the named command's module's parsers, or all of them."""
     parser = _Parser(
         prog="labd", description="Hardware-in-the-loop lab service for underactuated rigs."
     )
     parser.add_argument("--version", action=_Version, help="show the installed version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    command = argv[0] if argv else None  # an option first (``labd -h run``) is the whole parser's
+    named = [module for module, commands in COMMAND_MODULES.items() if command in commands]
+    for name in named or COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    if argv is None:
+        argv = sys.argv[1:]
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
         parser.print_help()

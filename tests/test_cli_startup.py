@@ -4,11 +4,15 @@ a fresh interpreter runs the command and reports which modules it ended up with.
 
 from __future__ import annotations
 
+import argparse
+import importlib
 import json
 import subprocess
 import sys
 
 import pytest
+
+from labd import cli
 
 #: libraries that cost tenths of a second each to import and that no ``labd --help`` needs
 HEAVY = ("numba", "scipy", "matplotlib", "fastapi", "dask", "distributed", "optuna", "uvicorn", "httpx")
@@ -71,3 +75,45 @@ def test_version_is_the_installed_distributions() -> None:
     rc, out, packages = _imported_by("--version")
     assert rc == 0 and out == f"labd {version('labd')}\n"
     assert not packages & {*HEAVY, *CONFIG_STACK}
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+def _help_tree(parser: argparse.ArgumentParser) -> list[str]:
+    """A parser's help and, depth first, every sub-command's: what it accepts, option by option."""
+    out = [parser.format_help()]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                out.extend(_help_tree(sub))
+    return out
+
+
+def test_each_module_adds_the_commands_the_cli_lists_for_it() -> None:
+    """The map a command line is built from is what each module's ``register`` really adds."""
+    for name, commands in cli.COMMAND_MODULES.items():
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(name).register(sub)
+        assert tuple(sub.choices) == commands, name
+
+
+def test_a_command_line_builds_only_its_command_and_parses_as_the_whole_parser() -> None:
+    """``labd CMD …`` builds CMD's module alone; its parsers are the whole parser's, help and options
+    alike, and command lines parse to the same arguments through either."""
+    whole = cli.build_parser()
+    full = _subcommands(whole)
+    for commands in cli.COMMAND_MODULES.values():
+        for command in commands:
+            one = _subcommands(cli.build_parser([command]))
+            assert set(one) == set(commands), command
+            assert _help_tree(one[command]) == _help_tree(full[command]), command
+    for argv in (["config", "check", "--set", "loop.rate_hz=500"], ["rigs", "show", "ball-beam"],
+                 ["run", "trajectory", "--fast", "--duration", "1"], ["replay", "x.mcap", "--rerun"],
+                 ["estop"], ["status"]):
+        assert vars(cli.build_parser(argv).parse_args(argv)) == vars(whole.parse_args(argv)), argv
+    # an option first, or no known command: the whole parser (so `labd -h run` lists every command)
+    for argv in (["-h", "run"], ["--version"], ["nosuch"], []):
+        assert set(_subcommands(cli.build_parser(argv))) == set(full), argv

@@ -1,7 +1,8 @@
 """The ``labd`` commands, found by name (see :mod:`labd.cli`).
 
 Each command module is light: it defines ``register(subparsers)`` with argparse and the standard library,
-so that every ``labd`` start builds the whole parser in a few milliseconds. What a command needs to run
+so that building the parser costs milliseconds (``labd CMD`` builds only CMD's module's parsers:
+:data:`labd.cli.COMMAND_MODULES`). What a command needs to run
 (the simulator, numba, scipy, the web stack, dask) is imported when it runs: in its handler, or, for a
 handler whose module is itself heavy, through :func:`lazy`, as python-can imports a bus interface only
 when it is asked for.
