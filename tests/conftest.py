@@ -82,29 +82,29 @@ def no_leaked_threads_or_processes() -> Iterator[None]:
 # once) in collection order (`--no-loadscope-reorder`). Handing the longest modules out first keeps the
 # tail short: the last module a worker picks up is a quick one, so neither waits long on the other.
 # Measured with `pytest -m "not realtime" -n auto --dist loadfile --durations=0`, summed per module
-# (setup, call and teardown), longest first; a module missing from the list only runs later, after
+# (setup, call and teardown), the mean of two runs, longest first; a module missing from the list only runs later, after
 # these, nothing else depends on it.
 LONGEST_MODULES_FIRST = (
     "test_studies.py",
-    "test_cli_fuzz.py",
     "test_rigs_on_sensors.py",
-    "test_dla_lab.py",
-    "test_studies_cluster.py",
-    "test_dla_thesis.py",
-    "test_config_check.py",
-    "test_sysid_fit.py",
+    "test_rig_plugin.py",
     "test_tuning.py",
-    "test_api_roles.py",
-    "test_safety_loop.py",
+    "test_cli_fuzz.py",
     "test_rig_rolling_wheel_runs.py",
-    "test_rig_rolling_wheel.py",
+    "test_api_roles.py",
+    "test_dla_lab.py",
+    "test_dla_thesis.py",
+    "test_sysid_fit.py",
+    "test_studies_cluster.py",
     "test_daemon_files.py",
+    "test_safety_loop.py",
     "test_can_security.py",
-    "test_api_queue.py",
     "test_rig_ball_beam.py",
+    "test_api_queue.py",
     "test_controller_plugins.py",
+    "test_rig_rolling_wheel.py",
     "test_rigs.py",
-    "test_sysid_params.py",
+    "test_dashboard_api.py",
 )
 
 
