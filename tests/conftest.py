@@ -82,8 +82,8 @@ def no_leaked_threads_or_processes() -> Iterator[None]:
 # once) in collection order (`--no-loadscope-reorder`). Handing the longest modules out first keeps the
 # tail short: the last module a worker picks up is a quick one, so neither waits long on the other.
 # Measured with `pytest -m "not realtime" -n auto --dist loadfile --durations=0`, summed per module
-# (setup, call and teardown), the mean of two runs, longest first; a module missing from the list only runs later, after
-# these, nothing else depends on it.
+# (setup, call and teardown), the mean of two runs, longest first; a module missing from the list only
+# runs later, after these, nothing else depends on it.
 LONGEST_MODULES_FIRST = (
     "test_studies.py",
     "test_rigs_on_sensors.py",
