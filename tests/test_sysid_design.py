@@ -46,8 +46,7 @@ class NoBlocksBackend(Backend):
 
 @pytest.fixture
 def noblocks(monkeypatch: pytest.MonkeyPatch) -> str:
-    # the registry keeps its own copy of the built-ins: the test's backend goes there
-    monkeypatch.setitem(hw.registry.BACKENDS.builtins, "noblocks", f"{__name__}:NoBlocksBackend")
+    monkeypatch.setitem(hw.registry.BUILTIN_BACKENDS, "noblocks", f"{__name__}:NoBlocksBackend")
     return "noblocks"
 
 
