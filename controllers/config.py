@@ -177,6 +177,9 @@ class ExtendedObserverParams(Section):
     )
     substeps: int = q(1, "RK4 steps of the prediction per tick", ge=1, le=100)
     mid_count: bool = q(True, "bool: measure from the middle of the count (a reading is its last edge)")
+    compiled: bool = q(
+        True, "bool: the compiled tick where the rig has model kernels (false: the readable numpy one)"
+    )
 
 
 class KalmanObserverParams(Section):

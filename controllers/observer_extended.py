@@ -102,7 +102,8 @@ class ExtendedObserver:
         steps = [1.0 / s.counts_per_unit for s in scales]
         r = settings.measurement_noise or [s / np.sqrt(12.0) for s in steps]
         q = settings.process_noise or [1.0] * rig.n
-        return cls(rig, period_s, q, r, steps if settings.mid_count else None, settings.substeps)
+        mid = steps if settings.mid_count else None
+        return cls(rig, period_s, q, r, mid, settings.substeps, compiled=settings.compiled)
 
     def reset(self) -> None:
         self.estimate = [0.0] * (2 * self._n)

@@ -34,6 +34,9 @@ from rigs.schema import observer_fields, sim_fields, tick_schema
 #: a log's run-metadata key saying its observer started at the run's rates (:func:`observer_start_rates`);
 #: a log without it was written when observers started at rest, and its rerun starts them there
 OBSERVER_START = "observer_start"
+#: beside it: which observers ran compiled (the EKF's compiled tick rounds apart from the numpy one by
+#: ~1e-12); a log without it ran the numpy EKF, and its rerun does the same
+OBSERVER_KERNELS = "observer_kernels"
 #: beside it: the pipeline's design products (controllers.design, exact) and the machine that computed
 #: them (labd.fingerprint); a rerun builds from the former, and says whether this machine matches the latter
 DESIGN = "design"

@@ -133,7 +133,7 @@ def rerun(
 
     A supervised plugin run replays the plugin's logged answers (its code is not needed); the
     supervisor's decisions are recomputed, with any overrides (another margin, rho, dwell…)."""
-    from labd.assembly import DESIGN, MACHINE, OBSERVER_START, build_pipeline, rig_model
+    from labd.assembly import DESIGN, MACHINE, OBSERVER_KERNELS, OBSERVER_START, build_pipeline, rig_model
 
     md = log.run_metadata
     implied: list[str] = []
@@ -141,6 +141,9 @@ def rerun(
     if OBSERVER_START not in md and asked.observer.initial_rates is None:
         # a log written before observers started at the run's rates: its observer started at rest
         implied.append(f"observer.initial_rates={[0.0] * rig_model(asked).n}")
+    compiled_asked = any(o.startswith("observer.extended.compiled") for o in overrides)
+    if "extended" not in md.get(OBSERVER_KERNELS, "").split(",") and not compiled_asked:
+        implied.append("observer.extended.compiled=false")  # it ran the numpy EKF: rerun that one
     config = logged_config(log, [*overrides, *implied])
     kind = md.get("kind", "trajectory")
     open_loop = _is_open_loop(kind)
