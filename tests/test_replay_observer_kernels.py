@@ -23,7 +23,8 @@ def _run(out: Path, *overrides: str) -> Path:
     sets = [arg for o in ("sim.exact_states=false", *overrides) for arg in ("--set", o)]
     done = subprocess.run(
         [sys.executable, "-m", "labd.cli", "run", "trajectory",
-         "--config", str(config_dir() / "ball-beam.toml"), "--fast", "--duration", "1.5", "--json", "--out", str(out), *sets],
+         "--config", str(config_dir() / "ball-beam.toml"), "--fast", "--duration", "1.5", "--json",
+         "--out", str(out), *sets],
         capture_output=True, text=True, timeout=300, cwd=out.parent, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
