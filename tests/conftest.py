@@ -77,6 +77,46 @@ def no_leaked_threads_or_processes() -> Iterator[None]:
     pytest.fail(f"test module leaked threads {names} and child processes {sorted(leaked_children)}")
 
 
+# --- Balancing the parallel phase -----------------------------------------------------------------
+# `make test` hands whole modules to the xdist workers (`--dist loadfile`, so module fixtures are built
+# once) in collection order (`--no-loadscope-reorder`). Handing the longest modules out first keeps the
+# tail short: the last module a worker picks up is a quick one, so neither waits long on the other.
+# Measured with `pytest -m "not realtime" -n auto --dist loadfile --durations=0`, summed per module
+# (setup, call and teardown), the mean of two runs, longest first; a module missing from the list only
+# runs later, after these, nothing else depends on it.
+LONGEST_MODULES_FIRST = (
+    "test_studies.py",
+    "test_rigs_on_sensors.py",
+    "test_rig_plugin.py",
+    "test_tuning.py",
+    "test_cli_fuzz.py",
+    "test_rig_rolling_wheel_runs.py",
+    "test_api_roles.py",
+    "test_dla_lab.py",
+    "test_dla_thesis.py",
+    "test_sysid_fit.py",
+    "test_studies_cluster.py",
+    "test_daemon_files.py",
+    "test_safety_loop.py",
+    "test_can_security.py",
+    "test_rig_ball_beam.py",
+    "test_api_queue.py",
+    "test_controller_plugins.py",
+    "test_rig_rolling_wheel.py",
+    "test_rigs.py",
+    "test_dashboard_api.py",
+)
+
+
+@pytest.hookimpl(trylast=True)  # after pytest's own grouping by fixture
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """In an xdist worker, the longest modules first (a stable sort: each module's own order stays)."""
+    if not hasattr(config, "workerinput"):
+        return
+    rank = {name: i for i, name in enumerate(LONGEST_MODULES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+
+
 # --- Hypothesis profiles ---------------------------------------------------------------------------
 # "ci" (selected when CI is set): derandomised, so a fresh clone's run is repeatable; no example
 # database; no deadline on a loaded machine. "dev": random, its database of failures kept in the user's
