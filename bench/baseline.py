@@ -120,7 +120,9 @@ def run() -> list[Row]:
             ("rt5k", "work_p99_us", "5 kHz real time: work per tick p99 (µs)", min, "within 10 %"),
         ):
             sides: list[tuple[str, Path, list[str]]] = [
-                ("old", old, []), ("new", REPO, SAME_WORK), ("shipped", REPO, [])
+                ("old", old, []),
+                ("new", REPO, SAME_WORK),
+                ("shipped", REPO, []),
             ]
             got: dict[str, list[float]] = {side: [] for side, _, _ in sides}
             late: dict[str, list[float]] = {side: [] for side, _, _ in sides}

@@ -31,7 +31,10 @@ DEFAULTS_RUNS, DEFAULTS_RUN_S = 20, 15.0
 # a wide watchdog and a receive-timeout floor, so that a stall of this shared host shows up as late
 # ticks (the figure) rather than ending the run
 LINK_SETTINGS = [
-    "can.fd=true", "can.data_bitrate=5000000", "can.receive_timeout_min_s=0.1", "can.watchdog_ticks=50"
+    "can.fd=true",
+    "can.data_bitrate=5000000",
+    "can.receive_timeout_min_s=0.1",
+    "can.watchdog_ticks=50",
 ]
 
 

@@ -80,8 +80,15 @@ def run() -> list[Row]:
             catalogue.upsert(_entries(random.Random(0)))
             fill_s = time.perf_counter() - t
             size_mib = sum(p.stat().st_size for p in Path(d).iterdir()) / 2**20
-            rows.append(Row(AREA, f"index {RUNS:,} runs (one transaction)", f"{fill_s:.1f} s", "",
-                            f"{size_mib:.0f} MiB: database and WAL"))
+            rows.append(
+                Row(
+                    AREA,
+                    f"index {RUNS:,} runs (one transaction)",
+                    f"{fill_s:.1f} s",
+                    "",
+                    f"{size_mib:.0f} MiB: database and WAL",
+                )
+            )
             cases = [
                 ("newest page, no filter", RunFilter(limit=50)),
                 ("user + status, newest first", RunFilter(user="user3", status="done", limit=50)),
@@ -94,17 +101,40 @@ def run() -> list[Row]:
                     user="user5", sort="max_abs_volts", limit=50, offset=950)),
             ]  # fmt: skip
             deep = RunFilter(user="user5", sort="max_abs_volts", limit=50, offset=900)
-            cases.append(("user, sorted by a metric, page 20 by after", RunFilter(
-                user="user5", sort="max_abs_volts", limit=50, after=int(catalogue.query(deep)[-1][CURSOR]))))
+            cases.append(
+                (
+                    "user, sorted by a metric, page 20 by after",
+                    RunFilter(
+                        user="user5",
+                        sort="max_abs_volts",
+                        limit=50,
+                        after=int(catalogue.query(deep)[-1][CURSOR]),
+                    ),
+                )
+            )
             for name, wanted in cases:
                 med, p99, n = _time(catalogue, wanted)
-                rows.append(Row(AREA, f"GET /runs page: {name}", f"{med:.1f} ms", "< 50 ms",
-                                f"p99 {p99:.1f} ms, {n} runs, of {RUNS:,}; load {os.getloadavg()[0]:.1f}"))
+                rows.append(
+                    Row(
+                        AREA,
+                        f"GET /runs page: {name}",
+                        f"{med:.1f} ms",
+                        "< 50 ms",
+                        f"p99 {p99:.1f} ms, {n} runs, of {RUNS:,}; load {os.getloadavg()[0]:.1f}",
+                    )
+                )
             t = time.perf_counter()
             damage = db.check()
             took = time.perf_counter() - t
-            rows.append(Row(AREA, "start-up check of the file (quick_check)", f"{took:.1f} s", "",
-                            "sound" if not damage else f"damaged: {damage[0]}"))
+            rows.append(
+                Row(
+                    AREA,
+                    "start-up check of the file (quick_check)",
+                    f"{took:.1f} s",
+                    "",
+                    "sound" if not damage else f"damaged: {damage[0]}",
+                )
+            )
         finally:
             db.close()
     return rows

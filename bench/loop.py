@@ -66,17 +66,36 @@ def _realtime_rows(rig: LoopProcess, out_dir: Path, rate: float, fifo: bool, sec
     ) / 1000.0  # this tick's work before its own log hand-off
     target_late = "< 0.1 %" if rate == 5000.0 else ""
     rows = [
-        Row(area, f"lateness p50 / p99 / p99.9 / max ({tag})",
+        Row(
+            area,
+            f"lateness p50 / p99 / p99.9 / max ({tag})",
             f"{np.percentile(lat, 50):.1f} / {np.percentile(lat, 99):.1f} / {np.percentile(lat, 99.9):.1f} / "
-            f"{lat.max():.0f} µs", "", note),
-        Row(area, f"late ticks ({tag})", f"{int(late.sum())} of {n} ({100.0 * late.sum() / n:.3f} %)",
-            target_late, f"ticks_logged {s['ticks_logged']} of {s['ticks']}"),
-        Row(area, f"work per tick p99 ({tag})", f"{s['work_p99_us']:.1f} µs",
+            f"{lat.max():.0f} µs",
+            "",
+            note,
+        ),
+        Row(
+            area,
+            f"late ticks ({tag})",
+            f"{int(late.sum())} of {n} ({100.0 * late.sum() / n:.3f} %)",
+            target_late,
+            f"ticks_logged {s['ticks_logged']} of {s['ticks']}",
+        ),
+        Row(
+            area,
+            f"work per tick p99 ({tag})",
+            f"{s['work_p99_us']:.1f} µs",
             "< 100 µs" if rate == 5000.0 else "",
             f"read→write p99 {np.percentile(work, 99):.1f} µs; log hand-off p99 "
-            f"{np.percentile(ticks['log_ns'], 99) / 1000:.1f} µs"),
-        Row(area, f"late ticks after a slow log hand-off ({tag})", str(late_after_log), "0",
-            "late ticks whose previous hand-off took > ¼ period"),
+            f"{np.percentile(ticks['log_ns'], 99) / 1000:.1f} µs",
+        ),
+        Row(
+            area,
+            f"late ticks after a slow log hand-off ({tag})",
+            str(late_after_log),
+            "0",
+            "late ticks whose previous hand-off took > ¼ period",
+        ),
     ]
     return rows
 
@@ -91,20 +110,39 @@ def _fast_rows(out_dir: Path) -> list[Row]:
     assert result.log_path is not None
     events = open_log(result.log_path).events()
     loop_wall = (events[-1].wall_ns - events[0].wall_ns) * 1e-9
-    rows.append(Row("loop", "fast mode speed, 400 Hz (loop only)", f"{seconds / loop_wall:.0f}× real time",
-                    "≥ 50×", f"{seconds:g} s simulated in {loop_wall:.2f} s, every tick logged"))
-    rows.append(Row("loop", "fast mode speed, 400 Hz (whole run, in-process)",
-                    f"{seconds / wall:.0f}× real time", "",
-                    f"{wall:.2f} s including the writer start and finish (what `make run` does)"))
+    rows.append(
+        Row(
+            "loop",
+            "fast mode speed, 400 Hz (loop only)",
+            f"{seconds / loop_wall:.0f}× real time",
+            "≥ 50×",
+            f"{seconds:g} s simulated in {loop_wall:.2f} s, every tick logged",
+        )
+    )
+    rows.append(
+        Row(
+            "loop",
+            "fast mode speed, 400 Hz (whole run, in-process)",
+            f"{seconds / wall:.0f}× real time",
+            "",
+            f"{wall:.2f} s including the writer start and finish (what `make run` does)",
+        )
+    )
     t0 = time.perf_counter()
     with LoopProcess(cfg) as rig:
         t_started = time.perf_counter()
         rig.wait(rig.submit(RunSpec(duration_s=seconds, realtime=False, out=out_dir / "fast-rig.mcap")))
         t_done = time.perf_counter()
-    rows.append(Row("loop", "fast mode speed, 400 Hz (whole run, rig process)",
-                    f"{seconds / (t_done - t0):.0f}× real time", "",
-                    f"{t_done - t0:.2f} s, of which {t_started - t0:.2f} s starting the loop process; "
-                    f"run {t_done - t_started:.2f} s"))
+    rows.append(
+        Row(
+            "loop",
+            "fast mode speed, 400 Hz (whole run, rig process)",
+            f"{seconds / (t_done - t0):.0f}× real time",
+            "",
+            f"{t_done - t0:.2f} s, of which {t_started - t0:.2f} s starting the loop process; "
+            f"run {t_done - t_started:.2f} s",
+        )
+    )
     return rows
 
 
@@ -138,14 +176,21 @@ def _machine_floor_rows(seconds: float = 3.0) -> list[Row]:
 
     out = subprocess.run(
         [sys.executable, "-c", _SPIN_PROBE.format(seconds=seconds)],
-        capture_output=True, text=True, check=True, timeout=seconds + 30,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=seconds + 30,
     ).stdout.split()
     over_20, over_100, worst = (int(v) for v in out)
     return [
-        Row("loop", "machine floor: stalls of a bare spin loop",
-            f"{over_100 / seconds:.0f} /s > 100 µs", "",
+        Row(
+            "loop",
+            "machine floor: stalls of a bare spin loop",
+            f"{over_100 / seconds:.0f} /s > 100 µs",
+            "",
             f"{over_20 / seconds:.0f} /s > 20 µs, worst {worst / 1000:.0f} µs in {seconds:g} s "
-            "(no labd code: what the VM takes)"),
+            "(no labd code: what the VM takes)",
+        ),
     ]
 
 
@@ -161,8 +206,9 @@ def run() -> list[Row]:
                     rows.extend(_realtime_rows(rig, out_dir, rate, fifo, seconds))
             latency = []
             for _ in range(10):
-                rid = rig.submit(RunSpec(duration_s=5.0, rate_hz=1000.0, realtime=True,
-                                         out=out_dir / "estop.mcap"))
+                rid = rig.submit(
+                    RunSpec(duration_s=5.0, rate_hz=1000.0, realtime=True, out=out_dir / "estop.mcap")
+                )
                 time.sleep(0.05)
                 lat = rig.estop(wait_s=2.0)
                 rig.wait(rid, timeout=10)
@@ -170,7 +216,13 @@ def run() -> list[Row]:
                 if lat is not None:
                     latency.append(lat * 1e6)
             if latency:
-                rows.append(Row("loop", "e-stop latency p50 / max (LoopProcess.estop → 0 V written, 1 kHz)",
-                                f"{np.percentile(latency, 50):.0f} / {max(latency):.0f} µs", "",
-                                f"{len(latency)} e-stops; SIGUSR1 wakes the loop, no wait for a deadline"))
+                rows.append(
+                    Row(
+                        "loop",
+                        "e-stop latency p50 / max (LoopProcess.estop → 0 V written, 1 kHz)",
+                        f"{np.percentile(latency, 50):.0f} / {max(latency):.0f} µs",
+                        "",
+                        f"{len(latency)} e-stops; SIGUSR1 wakes the loop, no wait for a deadline",
+                    )
+                )
     return rows

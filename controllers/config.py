@@ -120,9 +120,7 @@ class LinearParams(Section):
 class LqrParams(Section):
     """LQR designed on the model linearised about upright; state order (x, θ, ẋ, θ̇)."""
 
-    q_diag: list[WeightEntry] = q(
-        [2500.0, 100.0, 0.0, 0.0], "weights on (x, θ, ẋ, θ̇)"
-    )
+    q_diag: list[WeightEntry] = q([2500.0, 100.0, 0.0, 0.0], "weights on (x, θ, ẋ, θ̇)")
     r: float = q(1.0, "weight on volts²", gt=0, le=LARGE)
 
 
@@ -222,9 +220,7 @@ class ObserverConfig(Section):
         "gain), scheduled (gain on a grid of one axis), extended (EKF)",
     )
     kalman: KalmanObserverParams = KalmanObserverParams()
-    poles: list[PoleEntry] = q(
-        [-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0"
-    )
+    poles: list[PoleEntry] = q([-10.0, -11.0, -12.0, -13.0], "1/s, continuous-time, all < 0")
     scheduled: ScheduledObserverParams = ScheduledObserverParams()
     extended: ExtendedObserverParams = ExtendedObserverParams()
     use_estimated_positions: bool = q(
@@ -348,8 +344,10 @@ class SupervisorConfig(Section):
         "(none: in the loop's process, for speed; the built-ins always run there)",
     )
     deadline_fraction: float = q(
-        0.4, "fraction of the tick period an isolated plugin has to answer (a missed answer: fallback)",
-        gt=0, le=0.8,
+        0.4,
+        "fraction of the tick period an isolated plugin has to answer (a missed answer: fallback)",
+        gt=0,
+        le=0.8,
     )
     memory_limit_mb: float = q(
         256.0,

@@ -52,8 +52,15 @@ class IntegralAction(Controller):
 
     @classmethod
     def from_dla(
-        cls, law: Controller, dla: Any, *, layout: ControlLayout, specified: Sequence[int],
-        saturation: float, slots: Sequence[int], rest_fraction: float | None = None,
+        cls,
+        law: Controller,
+        dla: Any,
+        *,
+        layout: ControlLayout,
+        specified: Sequence[int],
+        saturation: float,
+        slots: Sequence[int],
+        rest_fraction: float | None = None,
     ) -> IntegralAction:
         """From the ``[controller.dla]`` block's ``integral_gain_per_s``, ``integral_clamp_m`` and
         ``integral_rest_fraction`` (``rest_fraction`` given: that instead)."""

@@ -106,9 +106,7 @@ def linearise(
     desired = ([float(q0[i]) for i in spec], [0.0] * len(spec), [0.0] * len(spec))
     record = [0.0] * ControlLayout(n, m, n_int).size
     ctrl.reset()
-    z0 = np.concatenate(
-        [np.zeros(2 * n), inner.q_d_u, inner.dq_d_u, np.zeros(n_int)]
-    )
+    z0 = np.concatenate([np.zeros(2 * n), inner.q_d_u, inner.dq_d_u, np.zeros(n_int)])
 
     def tick(z: FloatArray) -> tuple[FloatArray, FloatArray]:
         ctrl.reset()

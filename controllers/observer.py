@@ -125,10 +125,10 @@ class LinearObserver:
         if not self._started:
             return self._start(measured)
         x = np.asarray(self.estimate)
-        est = self._fm @ x + self._gm @ np.asarray(model_input, dtype=float) + self._lm @ np.asarray(
-            measured, dtype=float
+        est = (
+            self._fm @ x
+            + self._gm @ np.asarray(model_input, dtype=float)
+            + self._lm @ np.asarray(measured, dtype=float)
         )
         self.estimate = est.tolist()
         return self.estimate
-
-

@@ -201,8 +201,12 @@ class SimplexSupervisor(Controller):
         m_c = cert.a_d.T @ cert.p @ cert.a_d / c
         # both forms are symmetric: one pass over the upper triangle gives eᵀPe/c and eᵀMe/c
         self._tri = tuple(
-            (i, j, float(p_c[i, j] + p_c[j, i]) if i != j else float(p_c[i, i]),
-             float(m_c[i, j] + m_c[j, i]) if i != j else float(m_c[i, i]))
+            (
+                i,
+                j,
+                float(p_c[i, j] + p_c[j, i]) if i != j else float(p_c[i, i]),
+                float(m_c[i, j] + m_c[j, i]) if i != j else float(m_c[i, i]),
+            )
             for i in range(2 * self.n)
             for j in range(i, 2 * self.n)
         )

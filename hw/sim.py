@@ -78,9 +78,7 @@ class CartSimBackend(SimBackend):
                     "row only (axis 'x', newtons)"
                 )
         # (start ns, end ns, newtons) on the cart row
-        self._pushes = [
-            (round(d.start_s * 1e9), round(d.end_s * 1e9), d.value) for d in sim.disturbances
-        ]
+        self._pushes = [(round(d.start_s * 1e9), round(d.end_s * 1e9), d.value) for d in sim.disturbances]
         self.encoder_scale = EncoderScale.from_config(rig.encoders)
         self._force_input = plant.inputs[0].unit != "V"
         coupling = self._params.half_ml**2
@@ -346,4 +344,3 @@ class CartSimBackend(SimBackend):
     def energy_j(self) -> float:
         """Total mechanical energy of the true plant (5.26) now, J."""
         return self.model.energy_j(self._y)
-

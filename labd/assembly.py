@@ -43,6 +43,7 @@ OBSERVER_KERNELS = "observer_kernels"
 DESIGN = "design"
 MACHINE = "machine"
 
+
 def rig_model(config: LabConfig) -> RigModel:
     """The rig as the controllers believe it (``[rig.plant]``), checked for consistency."""
     rig = rig_class(config.rig.model)(config.rig.plant)

@@ -63,9 +63,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The parser for ``argv``: only the named command's module's parsers, or all of them."""
-    parser = _Parser(
-        prog="labd", description="Hardware-in-the-loop lab service for underactuated rigs."
-    )
+    parser = _Parser(prog="labd", description="Hardware-in-the-loop lab service for underactuated rigs.")
     parser.add_argument("--version", action=_Version, help="show the installed version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     command = argv[0] if argv else None  # an option first (``labd -h run``) is the whole parser's

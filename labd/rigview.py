@@ -25,17 +25,12 @@ def describe_rig(rig: RigModel) -> dict[str, Any]:
             }
             for a in rig.axes
         ],
-        "inputs": [
-            {"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in rig.inputs
-        ],
-        "sensors": [
-            {"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in rig.sensors
-        ],
+        "inputs": [{"name": u.name, "unit": u.unit, "axis": u.axis, "label": u.label} for u in rig.inputs],
+        "sensors": [{"name": s.name, "axis": s.axis, "kind": s.kind, "label": s.label} for s in rig.sensors],
         "specified": list(rig.specified),
         "desired_mode": rig.desired_mode,
         "trajectories": list(rig.trajectories),
         "parameters": [
-            {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source}
-            for p in rig.parameters()
+            {"name": p.name, "value": p.value, "unit": p.unit, "source": p.source} for p in rig.parameters()
         ],
     }

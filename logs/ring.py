@@ -61,9 +61,11 @@ _EVENT_SLOT_SIZE = 4096
 _EVENT_HEAD = struct.Struct("<Iiqqq")  # json length, reserved, tick index, t_ns, wall-clock ns
 _EVENT_MAX_JSON = _EVENT_SLOT_SIZE - _EVENT_HEAD.size
 
+
 def record_struct(schema: TickSchema) -> struct.Struct:
     """The packed layout of one record (the schema's dtype, field by field)."""
     return struct.Struct("<" + "".join("q" if t == "i8" else "d" for _, t in schema.fields))
+
 
 #: seconds of ticks the default ring holds; the writer drains every few ms, so this is a wide margin
 DEFAULT_RING_SECONDS = 4.0

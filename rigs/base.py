@@ -425,9 +425,7 @@ class RigModel(ABC):
     def plots(self) -> list[PlotSpec]:
         """The overview plot's panels (default: each axis against its desired history, and the inputs)."""
         out = [PlotSpec(ax.label, (ax.position_field, ax.desired_fields[0]), ax.unit) for ax in self.axes]
-        out.append(
-            PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit)
-        )
+        out.append(PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit))
         return out
 
     @property
@@ -510,7 +508,6 @@ def check_rig(rig: RigModel) -> None:
 def vector_fields(stem: str, k: int) -> tuple[str, ...]:
     """Names of a k-vector's fields: ``u1`` for one entry, ``u1_1, u1_2 …`` for more."""
     return (stem,) if k == 1 else tuple(f"{stem}_{i}" for i in range(1, k + 1))
-
 
 
 _GENERATED: dict[tuple[type[RigModel], str], type[Section]] = {}

@@ -22,6 +22,7 @@ from sysid.config import ParamsConfig, SysidConfig
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
+
 class _Loop(Protocol):
     @property
     def rate_hz(self) -> float: ...

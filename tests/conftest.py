@@ -209,6 +209,8 @@ _LEAKED_BY_WORKERS: list[str] = []
 def pytest_testnodedown(node: object, error: object) -> None:
     """An xdist worker is done: keep what it found left behind."""
     _LEAKED_BY_WORKERS.extend(getattr(node, "workeroutput", {}).get(_LEAKED_KEY, []))
+
+
 @pytest.fixture(scope="session")
 def dask_cluster() -> Iterator[ExternalCluster]:
     """One scheduler and two workers for every ``--address`` test of the session (each start costs the

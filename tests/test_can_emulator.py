@@ -118,7 +118,7 @@ def test_a_bad_crc_never_reaches_the_output_and_is_reported(rig: tuple[DaqEmulat
     node.frames()
     _step(emulator)
     assert emulator.output_volts == 0.5 and emulator.stats.bad_crc == 1
-    (_, status, _, _), = node.samples()
+    ((_, status, _, _),) = node.samples()
     assert status & StatusFlags.BAD_FRAME
 
 
@@ -315,7 +315,7 @@ def test_configuration_disarms_clears_a_latch_and_sets_rate_watchdog_and_on_bloc
     (ack,) = [m for m in node.frames() if m.arbitration_id == IDS.config_ack]
     assert proto.unpack_config_ack(ack.data)[:4] == (7, 1000, 5, proto.ConfigResult.OK)
     emulator.tick()
-    (_, status, _, _), = node.samples()
+    ((_, status, _, _),) = node.samples()
     assert status & StatusFlags.ON_BLOCKS and not status & StatusFlags.FAULT
     # while armed, a configuration frame is refused and changes nothing: the host disarms first
     node.command(1.0)
@@ -366,7 +366,5 @@ def test_the_emulated_cart_moves_under_a_command_as_the_simulator_does(rig: tupl
         expected.append(reference.read())
     reference.close()
     got = node.samples()
-    assert [(c, p & 0xFFFF) for _, _, c, p in got] == [
-        (s.counts[0], s.counts[1] & 0xFFFF) for s in expected
-    ]
+    assert [(c, p & 0xFFFF) for _, _, c, p in got] == [(s.counts[0], s.counts[1] & 0xFFFF) for s in expected]
     assert got[-1][2] > 0

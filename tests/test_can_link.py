@@ -262,9 +262,7 @@ def test_garbage_on_the_bus_is_counted_flagged_and_never_acted_on(shared: Shared
 
 
 # --- python-can's logger and the DBC -----------------------------------------------------------------
-def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(
-    shared: Shared, tmp_path: Path
-) -> None:
+def test_traffic_recorded_by_python_cans_logger_decodes_with_the_dbc(shared: Shared, tmp_path: Path) -> None:
     link, _ = shared
     cfg = _config(link).can
     path = tmp_path / "traffic.asc"

@@ -110,13 +110,21 @@ def test_config_and_ack_frames_match_the_dbc(
     data = proto.pack_config(IDS.config, counter, period_us, watchdog, on_blocks, hb)
     d = DB.decode_message(IDS.config, bytes(data))
     assert (d["Counter"], d["PeriodUs"], d["WatchdogTicks"], d["OnBlocks"], d["HeartbeatHz"]) == (
-        counter, period_us, watchdog, int(on_blocks), hb
+        counter,
+        period_us,
+        watchdog,
+        int(on_blocks),
+        hb,
     )
     assert proto.unpack_config(data) == (counter, period_us, watchdog, on_blocks, hb)
     ack = proto.pack_config_ack(IDS.config_ack, counter, period_us, watchdog, 0)
     a = DB.decode_message(IDS.config_ack, bytes(ack), decode_choices=False)
     assert (a["Counter"], a["PeriodUs"], a["WatchdogTicks"], a["Result"], a["FirmwareVersion"]) == (
-        counter, period_us, watchdog, 0, proto.FIRMWARE_VERSION
+        counter,
+        period_us,
+        watchdog,
+        0,
+        proto.FIRMWARE_VERSION,
     )
     assert proto.crc_ok(IDS.config_ack, ack)
 

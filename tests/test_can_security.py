@@ -293,8 +293,9 @@ def test_a_daq_that_acks_another_period_or_watchdog_is_a_protocol_error(
     daq = _LyingDaq(link, period_offset_us=offsets[0], watchdog_offset=offsets[1])
     try:
         expected = rf"the DAQ acknowledged {acked}, not 2500 µs / 80 ticks"
-        with CanBackend.from_setup(backend_setup(_config(link, *TOLERANT))) as backend, pytest.raises(
-            ProtocolError, match=expected
+        with (
+            CanBackend.from_setup(backend_setup(_config(link, *TOLERANT))) as backend,
+            pytest.raises(ProtocolError, match=expected),
         ):
             backend.configure(period_s=PERIOD_S)
     finally:
@@ -388,4 +389,3 @@ def test_a_run_with_a_second_sender_ends_in_a_fault_naming_the_frame(link: list[
     reasons = " ".join(str(f) for f in summary["faults"])
     assert "HOST_COMMAND 0x110" in reasons and "not sent by it" in reasons, summary["faults"]
     assert summary["ticks"] < 20 * 400  # ended by the fault, not by the trajectory
-

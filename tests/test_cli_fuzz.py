@@ -127,9 +127,20 @@ def test_the_schema_walk_covers_every_section() -> None:
     assert len(keys) > 120
     kinds = {_kind(a) for _, a in LEAVES}
     assert {"number", "bool", "text", "list"} <= kinds, kinds
-    for key in ("loop.ring_seconds", "sim.encoders.seed", "rig.plant.a4_n_per_v", "controller.dla.kdf",
-                "controller.dla.lambda", "observer.poles", "trajectory.amplitude_m", "api.max_body_bytes",
-                "can.ids.sample", "sysid.step.volts", "safety.max_volts", "controller.runaway_factor"):
+    for key in (
+        "loop.ring_seconds",
+        "sim.encoders.seed",
+        "rig.plant.a4_n_per_v",
+        "controller.dla.kdf",
+        "controller.dla.lambda",
+        "observer.poles",
+        "trajectory.amplitude_m",
+        "api.max_body_bytes",
+        "can.ids.sample",
+        "sysid.step.volts",
+        "safety.max_volts",
+        "controller.runaway_factor",
+    ):
         assert key in keys, key
 
 

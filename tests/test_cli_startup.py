@@ -52,9 +52,26 @@ def test_help_imports_no_heavy_library(argv: tuple[str, ...]) -> None:
 def test_help_lists_every_command() -> None:
     """The light parser is the whole parser: every command is listed, none was dropped to save time."""
     _, out, _ = _imported_by("--help")
-    for command in ("config", "rigs", "daq-emulator", "run", "serve", "token", "install-service", "runs",
-                    "estop", "reset", "status", "sysid", "logs", "replay", "sim", "sweep", "tune",
-                    "tune-linear"):
+    for command in (
+        "config",
+        "rigs",
+        "daq-emulator",
+        "run",
+        "serve",
+        "token",
+        "install-service",
+        "runs",
+        "estop",
+        "reset",
+        "status",
+        "sysid",
+        "logs",
+        "replay",
+        "sim",
+        "sweep",
+        "tune",
+        "tune-linear",
+    ):
         assert f"    {command} " in out or f"    {command}\n" in out, command
 
 
@@ -110,9 +127,14 @@ def test_a_command_line_builds_only_its_command_and_parses_as_the_whole_parser()
             one = _subcommands(cli.build_parser([command]))
             assert set(one) == set(commands), command
             assert _help_tree(one[command]) == _help_tree(full[command]), command
-    for argv in (["config", "check", "--set", "loop.rate_hz=500"], ["rigs", "show", "ball-beam"],
-                 ["run", "trajectory", "--fast", "--duration", "1"], ["replay", "x.mcap", "--rerun"],
-                 ["estop"], ["status"]):
+    for argv in (
+        ["config", "check", "--set", "loop.rate_hz=500"],
+        ["rigs", "show", "ball-beam"],
+        ["run", "trajectory", "--fast", "--duration", "1"],
+        ["replay", "x.mcap", "--rerun"],
+        ["estop"],
+        ["status"],
+    ):
         assert vars(cli.build_parser(argv).parse_args(argv)) == vars(whole.parse_args(argv)), argv
     # an option first, or no known command: the whole parser (so `labd -h run` lists every command)
     for argv in (["-h", "run"], ["--version"], ["nosuch"], []):

@@ -57,7 +57,7 @@ def test_plugin_parameters_are_validated_by_the_plugins_model_in_one_line() -> N
     assert "controller.pd.kp_x: 'stiff'" in text and "(V/m on the cart's position error)" in text
     assert "(plugin pd)" in text
     with pytest.raises(ConfigError, match=r"controller\.pd\.gain: unknown key"):
-        _cfg('controller.pd.gain=1.0')
+        _cfg("controller.pd.gain=1.0")
     with pytest.raises(ConfigError, match=r"controller\.nosuch: unknown key"):
         _cfg("controller.nosuch.k=1.0")
     cfg = _cfg('controller.kind="pd"', "controller.pd.kp_x=9.5")
@@ -178,8 +178,18 @@ def test_labd_controllers_lists_and_runs_a_file_from_the_command_line(
     out = capsys.readouterr().out
     assert "lqr-plugin" in out and "built-in" in out
     rc = main(
-        ["run", "trajectory", "--controller", f"{bad_file}:TwiceTheLimit", "--fast", "--duration", "2",
-         "--set", "log.dir='runs'", "--json"]
+        [
+            "run",
+            "trajectory",
+            "--controller",
+            f"{bad_file}:TwiceTheLimit",
+            "--fast",
+            "--duration",
+            "2",
+            "--set",
+            "log.dir='runs'",
+            "--json",
+        ]
     )
     summary = json.loads(capsys.readouterr().out)
     assert rc == 0 and summary["status"] == "done" and summary["faults"] == []

@@ -159,7 +159,7 @@ def test_a_bad_client_message_is_one_log_line_without_its_content(served: Served
     expected = before.count(b"foxglove:") + 3
     while time.monotonic() < deadline and log_file.read_bytes().count(b"foxglove:") < expected:
         time.sleep(0.05)
-    added = log_file.read_bytes()[len(before):].decode("utf-8", "replace")
+    added = log_file.read_bytes()[len(before) :].decode("utf-8", "replace")
     assert marker not in added and "Traceback" not in added, added[:2000]
     lines = [ln for ln in added.splitlines() if "foxglove:" in ln]
     assert len(lines) >= 3 and all(len(ln) < 300 for ln in lines), lines

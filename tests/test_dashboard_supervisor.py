@@ -64,9 +64,7 @@ def page(served: Served, tmp_path_factory: pytest.TempPathFactory) -> Iterator[P
         assert not errors, errors
 
 
-def test_the_scope_and_the_run_page_show_who_drives_live(
-    page: Page, served: Served, tmp_path: Path
-) -> None:
+def test_the_scope_and_the_run_page_show_who_drives_live(page: Page, served: Served, tmp_path: Path) -> None:
     page.goto(served.url + "/")
     page.fill("#login-token", served.token)
     page.click("#login-go")

@@ -43,7 +43,8 @@ def test_robust_dla_survives_seven_friction_runs_with_median_rms_at_most_6_mm() 
     rms = []
     for cart_off, pend_off in OFFSETS:
         cfg = load_config(
-            overrides=[*THESIS,
+            overrides=[
+                *THESIS,
                 FAST_POLES,
                 f"sim.encoders.cart_offset_counts={cart_off}",
                 f"sim.encoders.pendulum_offset_counts={pend_off}",

@@ -175,7 +175,11 @@ def test_generic_law_runs_a_three_dof_model() -> None:
     kdf = np.array([[40.0, -5.0, -2.0], [-5.0, 30.0, 1.0], [-2.0, 1.0, 20.0]])
     law = DlaLaw(
         StabilisedModel(CartDoublePendulum(), ZeroStabiliser()),
-        kdf=kdf, lam=[1, 1, 1], gamma=0.5, alpha1=1.0, beta=-50.0,
+        kdf=kdf,
+        lam=[1, 1, 1],
+        gamma=0.5,
+        alpha1=1.0,
+        beta=-50.0,
     )
     law.kd = kdf * 1.02
     out = law.step(np.array([0.1, 0.05, -0.03]), np.array([0.2, 0.3, -0.1]), [0.0], [0.0], [0.0], 1e-3)

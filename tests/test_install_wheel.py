@@ -23,12 +23,25 @@ from logs.reader import open_log
 
 ROOT = Path(__file__).resolve().parents[1]
 #: what a wheel build needs of the checkout (not .git, .venv, caches, logs, tests)
-_SKIP = {".git", ".venv", "runs", "params", "build", "dist", "tests", "bench", "__pycache__",
-         ".pytest_cache", ".mypy_cache", ".ruff_cache"}
+_SKIP = {
+    ".git",
+    ".venv",
+    "runs",
+    "params",
+    "build",
+    "dist",
+    "tests",
+    "bench",
+    "__pycache__",
+    ".pytest_cache",
+    ".mypy_cache",
+    ".ruff_cache",
+}
 
 
 def _copy_source(dst: Path) -> Path:
     """A copy of the checkout to build from, so that the build leaves nothing in the real one."""
+
     def ignore(_: str, names: list[str]) -> list[str]:
         return [n for n in names if n in _SKIP or n.endswith(".egg-info")]
 
@@ -69,8 +82,12 @@ def test_a_wheel_install_runs_from_an_empty_directory(tmp_path: Path) -> None:
     (wheel,) = dist.glob("labd-*.whl")
     with zipfile.ZipFile(wheel) as zf:
         names = set(zf.namelist())
-    assert {"labd/configs/lab-cart.toml", "labd/configs/chapter3-cart.toml", "hw/can/daq.dbc",
-            "labd/packaging/labd.service"} <= names
+    assert {
+        "labd/configs/lab-cart.toml",
+        "labd/configs/chapter3-cart.toml",
+        "hw/can/daq.dbc",
+        "labd/packaging/labd.service",
+    } <= names
     assert not any(n.startswith(("configs/", "tests/")) for n in names)
 
     venv = tmp_path / "venv"
@@ -80,8 +97,21 @@ def test_a_wheel_install_runs_from_an_empty_directory(tmp_path: Path) -> None:
     site = Path(_run([str(py), "-c", purelib], tmp_path).stdout.strip())
     deps = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
     (site / "_labd_test_deps.pth").write_text("\n".join(sorted(deps)) + "\n")
-    _run([sys.executable, "-m", "pip", "--python", str(py), "install", "--quiet", "--no-deps", "--no-index",
-          str(wheel)], tmp_path)
+    _run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "--python",
+            str(py),
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-index",
+            str(wheel),
+        ],
+        tmp_path,
+    )
 
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -546,6 +546,8 @@ def test_recover_refuses_to_write_over_its_source_by_any_name(tmp_path: Path, ca
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and "other than the source" in err, err
     assert path.read_bytes() == before  # untouched
+
+
 def test_a_full_log_disk_is_refused_naming_the_32_mib_margin(tmp_path: Path) -> None:
     """A run whose estimated log fits in the free space but not with the margin: the message says so."""
     free = shutil.disk_usage(tmp_path).free

@@ -14,8 +14,22 @@ from logs.reader import open_log
 
 def test_run_trajectory_json_and_plots(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli.mcap"
-    rc = main(["run", "trajectory", "--duration", "2", "--fast", "--controller", "lqr", "--json",
-               "--out", str(out), "--plots", str(tmp_path / "plots")])
+    rc = main(
+        [
+            "run",
+            "trajectory",
+            "--duration",
+            "2",
+            "--fast",
+            "--controller",
+            "lqr",
+            "--json",
+            "--out",
+            str(out),
+            "--plots",
+            str(tmp_path / "plots"),
+        ]
+    )
     assert rc == 0
     captured = capsys.readouterr()
     assert captured.out, captured.err

@@ -60,10 +60,8 @@ class StallingDaq(Backend):
 
 @pytest.mark.realtime
 def test_a_daq_stall_costs_its_ticks_once_and_the_lateness_floor_follows_the_grid(tmp_path: Path) -> None:
-    cfg = load_config(overrides=["sim.friction.enabled=false", "loop.pacing=\"daq\""])
-    run = resolve_run(
-        cfg, RunSpec(duration_s=3.0, rate_hz=RATE_HZ, realtime=True, out=tmp_path / "daq.mcap")
-    )
+    cfg = load_config(overrides=["sim.friction.enabled=false", 'loop.pacing="daq"'])
+    run = resolve_run(cfg, RunSpec(duration_s=3.0, rate_hz=RATE_HZ, realtime=True, out=tmp_path / "daq.mcap"))
     bk = StallingDaq(period_s=1 / run.config.loop.rate_hz, stall_at=400, stall_periods=3)
     ring, writer = open_run_log(run, backend_name=bk.name)
     try:

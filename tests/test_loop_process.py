@@ -103,7 +103,10 @@ def test_bad_requests_are_refused_with_nothing_moving(rig: LoopProcess, tmp_path
         rig.submit(RunSpec(duration_s=-1.0))
     # a plant integrated at a 20 ns step costs ~2500 steps per 20 kHz tick: far more than 50 µs
     slow_plant = RunSpec(
-        duration_s=1.0, rate_hz=20000.0, realtime=True, out=tmp_path / "no.mcap",
+        duration_s=1.0,
+        rate_hz=20000.0,
+        realtime=True,
+        out=tmp_path / "no.mcap",
         overrides=["sim.internal_step_s=2e-8"],
     )
     with pytest.raises(ConfigError, match=r"impossible here: the period \(50 µs\) is shorter than the"):

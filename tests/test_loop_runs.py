@@ -153,8 +153,9 @@ def test_impossible_rate_is_refused_before_arming(tmp_path: Path) -> None:
     ring = TickRing.create(4096, CART_SCHEMA)
     try:
         with pytest.raises(RunRefused, match=r"5000 Hz is impossible here: the period \(200 µs\) is shorter"):
-            execute_run(run, bk, ring, LoopControl(), pipeline=SlowControlPipeline(
-                build_pipeline(run.config)))
+            execute_run(
+                run, bk, ring, LoopControl(), pipeline=SlowControlPipeline(build_pipeline(run.config))
+            )
         assert ArmCountingSim.arms == 0 and ring.produced == 0
     finally:
         bk.close()

@@ -63,7 +63,8 @@ def test_independent_ackermann_design_gives_the_same_characteristic_polynomial()
 def test_estimation_error_of_a_simulated_run_decays_at_the_designed_rate() -> None:
     """Fine encoders, no friction, LQR in the loop: the error follows (A_d − L C A_d)^k e₁ of the design."""
     cfg = load_config(
-        overrides=[*THESIS,
+        overrides=[
+            *THESIS,
             "sim.friction.enabled=false",
             "rig.encoders.cart_counts_per_m=1e8",
             "rig.encoders.pendulum_counts_per_rev=1073741824",

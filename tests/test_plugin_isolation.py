@@ -22,6 +22,7 @@ from logs.reader import open_log
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
+
 @pytest.fixture(scope="module")
 def laws(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     tmp = tmp_path_factory.mktemp("iso")

@@ -28,8 +28,19 @@ def _run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], config: str, name: str, *args: str
 ) -> tuple[dict[str, Any], RunLog]:
     out = tmp_path / f"{name}.mcap"
-    argv = ["run", "trajectory", "--config", str(config_dir() / config), "--fast", "--json",
-            "--out", str(out), "--set", "sim.exact_states=false", *args]
+    argv = [
+        "run",
+        "trajectory",
+        "--config",
+        str(config_dir() / config),
+        "--fast",
+        "--json",
+        "--out",
+        str(out),
+        "--set",
+        "sim.exact_states=false",
+        *args,
+    ]
     rc = main(argv)
     captured = capsys.readouterr()
     assert rc == 0, captured.err
@@ -119,18 +130,39 @@ def test_the_lab_cart_on_its_encoders_tracks_as_docs_tuning_says(
 @pytest.mark.parametrize(
     ("config", "override", "message"),
     [
-        ("rolling-wheel.toml", "sim.initial.dpsi_radps=0.0",
-         "starts at dpsi_hat_radps = 14.1421 rad/s, the run at sim.initial.dpsi_radps = 0 rad/s"),
-        ("lab-cart.toml", "sim.initial.pendulum_rate_radps=2.0",
-         "starts at dtheta_hat_radps = 0 rad/s, the run at sim.initial.pendulum_rate_radps = 2 rad/s"),
+        (
+            "rolling-wheel.toml",
+            "sim.initial.dpsi_radps=0.0",
+            "starts at dpsi_hat_radps = 14.1421 rad/s, the run at sim.initial.dpsi_radps = 0 rad/s",
+        ),
+        (
+            "lab-cart.toml",
+            "sim.initial.pendulum_rate_radps=2.0",
+            "starts at dtheta_hat_radps = 0 rad/s, the run at sim.initial.pendulum_rate_radps = 2 rad/s",
+        ),
     ],
 )
 def test_a_start_the_observer_does_not_know_is_refused_in_one_line(
     config: str, override: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "x.mcap"
-    rc = main(["run", "trajectory", "--config", str(config_dir() / config), "--fast", "--duration", "1",
-               "--out", str(out), "--set", "sim.exact_states=false", "--set", override])
+    rc = main(
+        [
+            "run",
+            "trajectory",
+            "--config",
+            str(config_dir() / config),
+            "--fast",
+            "--duration",
+            "1",
+            "--out",
+            str(out),
+            "--set",
+            "sim.exact_states=false",
+            "--set",
+            override,
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("labd: error: observer: ") and err.count("\n") == 1, err
     assert message in err and "set observer.initial_rates = [" in err
@@ -140,9 +172,21 @@ def test_a_start_the_observer_does_not_know_is_refused_in_one_line(
 def test_initial_rates_of_the_wrong_size_are_refused_naming_the_axes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rc = main(["run", "trajectory", "--config", str(config_dir() / "chapter3-cart.toml"), "--fast",
-               "--duration", "1", "--out", str(tmp_path / "x.mcap"),
-               "--set", "observer.initial_rates=[15.0]"])
+    rc = main(
+        [
+            "run",
+            "trajectory",
+            "--config",
+            str(config_dir() / "chapter3-cart.toml"),
+            "--fast",
+            "--duration",
+            "1",
+            "--out",
+            str(tmp_path / "x.mcap"),
+            "--set",
+            "observer.initial_rates=[15.0]",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "observer.initial_rates: [15.0] has 1 values; rig ideal-cart needs 2" in err
     assert "(x m/s, theta rad/s)" in err
@@ -154,8 +198,9 @@ def test_every_observer_kind_starts_the_wheel_rolling_at_the_paths_speed(kind: s
     from labd.assembly import build_pipeline
     from labd.config import load_config
 
-    cfg = load_config(config_dir() / "rolling-wheel.toml",
-                      overrides=["sim.exact_states=false", f'observer.kind="{kind}"'])
+    cfg = load_config(
+        config_dir() / "rolling-wheel.toml", overrides=["sim.exact_states=false", f'observer.kind="{kind}"']
+    )
     pipe = build_pipeline(cfg)
     pipe.reset()
     phi0 = round(math.pi / 4 * 8000 / (2 * math.pi))  # counts of φ(0) = π/4 (4.6)–(4.7)

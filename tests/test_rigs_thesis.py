@@ -85,6 +85,8 @@ def test_a_ball_path_off_the_beam_is_refused_naming_the_limit() -> None:
 def test_the_can_daq_refuses_rigs_it_does_not_carry() -> None:
     from hw.can.backend import check_rig_fits
 
-    with pytest.raises(ConfigError, match=r"backend 'can': rig ball-beam has sensors \['encoder', 'analog'\]"):  # noqa: E501
+    with pytest.raises(
+        ConfigError, match=r"backend 'can': rig ball-beam has sensors \['encoder', 'analog'\]"
+    ):
         check_rig_fits("ball-beam")
     check_rig_fits("lab-cart")

@@ -98,8 +98,6 @@ def test_tiny_tune_writes_a_parameter_set_that_params_use_applies(
     assert float(report["tuned"]["mean_rms_tracking_error_m"]) == float(held["rms_tracking_error_m"])
 
 
-
-
 @pytest.mark.slow
 def test_address_sends_the_study_to_an_existing_cluster(
     tmp_path: Path, dask_cluster: ExternalCluster
@@ -107,8 +105,7 @@ def test_address_sends_the_study_to_an_existing_cluster(
     """A scheduler and two workers started apart from labd (``dask scheduler`` / ``dask worker``)."""
     spec = _spec(
         tmp_path / "a.toml",
-        '[study]\nname = "addr"\nduration_s = 1.0\n[zip]\n'
-        '"sim.encoders.cart_offset_counts" = [0.0, 0.5]\n',
+        '[study]\nname = "addr"\nduration_s = 1.0\n[zip]\n"sim.encoders.cart_offset_counts" = [0.0, 0.5]\n',
     )
     done = _labd(
         "sweep", str(spec), "--out", str(tmp_path / "study"), "--address", dask_cluster.address, "--no-plots"

@@ -62,9 +62,7 @@ def open_bus(cfg: CanConfig, *, who: str = "can") -> can.BusABC:
     except can.CanInterfaceNotImplementedError as err:
         raise ConfigError(f"can.interface: {interface!r} cannot be used here: {err}") from err
     except (can.CanError, OSError, ValueError, TypeError) as err:
-        raise HardwareError(
-            f"{who}: cannot open {interface} channel {cfg.channel!r}: {err}"
-        ) from err
+        raise HardwareError(f"{who}: cannot open {interface} channel {cfg.channel!r}: {err}") from err
 
 
 def check_rig_fits(rig_name: str) -> None:

@@ -211,9 +211,7 @@ class DaqEmulator:
             self._bad_frame_pending = False
         self._send(
             self.ids.sample,
-            proto.pack_sample(
-                self.ids.sample, self._seq, int(status), sample.counts[0], sample.counts[1]
-            ),
+            proto.pack_sample(self.ids.sample, self._seq, int(status), sample.counts[0], sample.counts[1]),
         )
         self._seq = (self._seq + 1) & 0xFF
         self._last_sample_ns = now_ns
@@ -474,4 +472,3 @@ def run_emulator(setup: BackendSetup, *, out: TextIO = sys.stdout, log: TextIO =
         emulator.close()
     print(json.dumps({"event": "stopped", **asdict(stats)}), file=out, flush=True)
     return stats
-

@@ -41,8 +41,10 @@ def register(sub: Any) -> None:
     move.add_argument("index", type=int)
     move.set_defaults(func=_move)
 
-    for name, text in (("pause", "nothing new starts (a running run goes on)"),
-                       ("resume", "go on with the next pending item (refused while a fault is latched)")):
+    for name, text in (
+        ("pause", "nothing new starts (a running run goes on)"),
+        ("resume", "go on with the next pending item (refused while a fault is latched)"),
+    ):
         action = queue_sub.add_parser(name, help=text)
         _client_args(action)
         action.set_defaults(func=_pause if name == "pause" else _resume)

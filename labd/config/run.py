@@ -16,9 +16,7 @@ class LoopConfig(Section):
 
     rate_hz: float = q(400.0, "Hz", gt=0, le=20000)
     duration_s: float = q(60.0, "s (at most a week)", gt=0, le=MAX_RUN_S)
-    pacing: Literal["auto", "host", "daq", "simulated"] = q(
-        "auto", "'auto' follows the backend's clock"
-    )
+    pacing: Literal["auto", "host", "daq", "simulated"] = q("auto", "'auto' follows the backend's clock")
     overrun_policy: Literal["warn", "fault"] = q("warn", "what repeated late ticks do")
     max_consecutive_late: int = q(10, "ticks (fault policy)", ge=1)
     # Measured on a 2-core VM: waking from a sleep costs 100 µs-scale stalls, spinning the last

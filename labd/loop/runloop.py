@@ -417,8 +417,10 @@ def preflight(run: ResolvedRun, backend: Backend, pipeline: Any | None = None) -
         pipeline = build_pipeline(cfg)
     # a simulated run that starts moving where the observer starts at rest, or outside the supervisor's
     # certificate, is refused, before arming
-    refusal = None if backend.name != "sim" or run.kind.open_loop else (
-        observer_start_refusal(cfg, pipeline) or certificate_start_refusal(cfg, pipeline)
+    refusal = (
+        None
+        if backend.name != "sim" or run.kind.open_loop
+        else (observer_start_refusal(cfg, pipeline) or certificate_start_refusal(cfg, pipeline))
     )
     if refusal is not None:
         raise RunRefused(refusal)

@@ -349,9 +349,7 @@ class LoopProcess:
             lifecycle = "running"
         live = c.live()
         ticks = int(c[Ctl.TICKS])
-        sample = (
-            live if ticks or self._results else None
-        )
+        sample = live if ticks or self._results else None
         hist = c.lateness_histogram()
         return LoopStatus(
             backend=self.backend_name,

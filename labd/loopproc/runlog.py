@@ -104,8 +104,10 @@ def open_run_log(
         writer = start_writer_process(
             resolved.log_path,
             ring.name,
-            metadata={k: json.dumps(v) if not isinstance(v, str) else v
-                      for k, v in run_metadata(resolved, backend_name, design).items()},
+            metadata={
+                k: json.dumps(v) if not isinstance(v, str) else v
+                for k, v in run_metadata(resolved, backend_name, design).items()
+            },
             config=resolved.config.to_toml_dict(),
             params=resolved.config.rig.plant.model_dump(mode="json"),
             expected_ticks=resolved.n_ticks,

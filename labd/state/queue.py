@@ -95,9 +95,10 @@ class RunQueue:
     def move(self, item_id: int, index: int) -> list[QueueItem]:
         """Put a pending item at ``index`` (0 = next to run; past the end = last); the new order."""
         with self.db.write() as cur:
-            ids = [r[0] for r in cur.execute(
-                "SELECT id FROM queue WHERE state = 'pending' ORDER BY position, id"
-            )]
+            ids = [
+                r[0]
+                for r in cur.execute("SELECT id FROM queue WHERE state = 'pending' ORDER BY position, id")
+            ]
             if item_id not in ids:
                 raise QueueError(f"queue: no pending item {item_id} (only pending items can be moved)")
             ids.remove(item_id)

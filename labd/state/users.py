@@ -208,9 +208,7 @@ class Users:
 
 def _check_name(name: str) -> None:
     if not NAME.fullmatch(name):
-        raise UserError(
-            f"name: {name!r} is not a user name (1-32 of a-z 0-9 . _ -, starting with a letter)"
-        )
+        raise UserError(f"name: {name!r} is not a user name (1-32 of a-z 0-9 . _ -, starting with a letter)")
 
 
 def _user(row: Any) -> User:

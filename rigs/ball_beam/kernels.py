@@ -83,4 +83,3 @@ def u2(
         - p[P_M75] * (ddq_d[1] - l2 * de_r)
     )
     return out
-

@@ -115,4 +115,3 @@ def u2_zero(
 ) -> FloatArray:
     """Scheme 2: u₂ = 0."""
     return np.zeros(1)
-

@@ -55,8 +55,16 @@ async def live(daemon: DaemonDep, request: Request) -> StreamingResponse:
             frames.close()
 
     async def _samples(frames: LiveFrames) -> AsyncIterator[bytes]:
-        yield _event("run", {"run_id": record.run_id, "kind": record.kind, "rate_hz": record.rate_hz,
-                             "rig": daemon.config.rig.model, "fields": list(frames.fields)})
+        yield _event(
+            "run",
+            {
+                "run_id": record.run_id,
+                "kind": record.kind,
+                "rate_hz": record.rate_hz,
+                "rig": daemon.config.rig.model,
+                "fields": list(frames.fields),
+            },
+        )
         last_t = math.nan
         loop = asyncio.get_running_loop()
         next_at = loop.time()

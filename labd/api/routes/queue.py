@@ -71,13 +71,21 @@ def build_queue_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
     body_schema.pop("$defs", None)  # the same models as POST /runs, already in the components
     router = APIRouter(prefix="/queue", tags=["queue"])
 
-    @router.get("", response_model=QueueInfo, dependencies=[ViewerAccess], responses=_ERRORS,
-                summary="The queue: paused or not, the running item, the pending ones in order")
+    @router.get(
+        "",
+        response_model=QueueInfo,
+        dependencies=[ViewerAccess],
+        responses=_ERRORS,
+        summary="The queue: paused or not, the running item, the pending ones in order",
+    )
     def get_queue(request: Request) -> QueueInfo:
         return QueueInfo.model_validate(_runner(request).status())
 
     @router.post(
-        "", response_model=QueueItemInfo, status_code=status.HTTP_201_CREATED, dependencies=[OperatorAccess],
+        "",
+        response_model=QueueItemInfo,
+        status_code=status.HTTP_201_CREATED,
+        dependencies=[OperatorAccess],
         responses={**_ERRORS, 422: {"model": ErrorBody, "description": "bad request: the field is named"}},
         summary="Queue a run (the body of POST /runs); it starts when its turn comes and the rig is ready",
         openapi_extra={
@@ -93,9 +101,13 @@ def build_queue_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
         request.scope[AUDIT_DETAIL] = f"queue item {item.id} ({body.get('kind', '?')})"
         return QueueItemInfo.model_validate(item.as_dict())
 
-    @router.delete("/{item_id}", response_model=QueueItemInfo, dependencies=[OperatorAccess],
-                   responses={**_ERRORS, 404: {"model": ErrorBody, "description": "no such pending item"}},
-                   summary="Remove a pending item")
+    @router.delete(
+        "/{item_id}",
+        response_model=QueueItemInfo,
+        dependencies=[OperatorAccess],
+        responses={**_ERRORS, 404: {"model": ErrorBody, "description": "no such pending item"}},
+        summary="Remove a pending item",
+    )
     def remove(request: Request, item_id: int) -> QueueItemInfo:
         try:
             item = _runner(request).queue.remove(item_id)
@@ -104,9 +116,13 @@ def build_queue_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
         request.scope[AUDIT_DETAIL] = f"queue item {item_id} removed"
         return QueueItemInfo.model_validate(item.as_dict())
 
-    @router.post("/{item_id}/move", response_model=list[QueueItemInfo], dependencies=[OperatorAccess],
-                 responses={**_ERRORS, 404: {"model": ErrorBody, "description": "no such pending item"}},
-                 summary="Move a pending item to another place; the pending items in their new order")
+    @router.post(
+        "/{item_id}/move",
+        response_model=list[QueueItemInfo],
+        dependencies=[OperatorAccess],
+        responses={**_ERRORS, 404: {"model": ErrorBody, "description": "no such pending item"}},
+        summary="Move a pending item to another place; the pending items in their new order",
+    )
     def move(request: Request, item_id: int, body: Move) -> list[QueueItemInfo]:
         try:
             items = _runner(request).queue.move(item_id, body.index)
@@ -115,16 +131,25 @@ def build_queue_router(kinds: dict[str, RunKind[Any]]) -> APIRouter:
         request.scope[AUDIT_DETAIL] = f"queue item {item_id} moved to {body.index}"
         return [QueueItemInfo.model_validate(i.as_dict()) for i in items]
 
-    @router.post("/pause", response_model=QueueInfo, dependencies=[OperatorAccess], responses=_ERRORS,
-                 summary="Pause the queue (the running run goes on; nothing new starts)")
+    @router.post(
+        "/pause",
+        response_model=QueueInfo,
+        dependencies=[OperatorAccess],
+        responses=_ERRORS,
+        summary="Pause the queue (the running run goes on; nothing new starts)",
+    )
     def pause(request: Request, who: CallerDep) -> QueueInfo:
         runner = _runner(request)
         runner.pause(f"paused by {who.name if who else 'nobody'}")
         return QueueInfo.model_validate(runner.status())
 
-    @router.post("/resume", response_model=QueueInfo, dependencies=[OperatorAccess],
-                 responses={**_ERRORS, 409: {"model": ErrorBody, "description": "a fault is latched"}},
-                 summary="Resume the queue: the next pending item starts when the rig is ready")
+    @router.post(
+        "/resume",
+        response_model=QueueInfo,
+        dependencies=[OperatorAccess],
+        responses={**_ERRORS, 409: {"model": ErrorBody, "description": "a fault is latched"}},
+        summary="Resume the queue: the next pending item starts when the rig is ready",
+    )
     def resume(request: Request) -> QueueInfo:
         runner = _runner(request)
         runner.resume()
