@@ -146,10 +146,17 @@ def test_a_replay_into_a_full_log_folder_is_a_one_line_refusal_not_a_500(served:
             r = c.post(f"/runs/{run_id}/replay", json={"set": {"controller.dla.gamma": 2.0}})
     finally:
         resource.prlimit(served.proc.pid, resource.RLIMIT_FSIZE, (soft, hard))
-    assert r.status_code == 409, r.text
+    # a full disk fails whichever write comes first: the audit trail's, written before anything is done
+    # (503, naming the state database), or, where the database still had room, the plot's (409)
+    assert r.status_code in (409, 503), r.text
     message = r.json()["message"]
-    assert "cannot write the replay's plot in log.dir" in message and "\n" not in message
+    assert "\n" not in message
+    if r.status_code == 409:
+        assert "cannot write the replay's plot in log.dir" in message
+    else:
+        assert "the audit trail cannot be written" in message and "labd.sqlite3" in message
     assert "Traceback" not in _serve_log(served)
+    assert not list(served.runs_dir.rglob("*replay*.png.tmp*"))  # no partial plot left behind
     with served.client() as c:  # the daemon goes on, and the log stays readable
         assert c.get(f"/runs/{run_id}/log").content == LAB_LOG.read_bytes()
 
