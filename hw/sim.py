@@ -122,20 +122,9 @@ class CartSimBackend(SimBackend):
 
         # output chain state: what the last write asked for, and what drives the plant now
         self._external_force_n = 0.0
-        self._last_write_saturated = False
-        self._applied_daq_v = 0.0
-        self._applied_amp_v = 0.0
-        self._applied_force_n = 0.0
         self._pending: tuple[float, float, float] | None = None  # simulated clock, delay 1
         self._scheduled: collections.deque[tuple[int, tuple[float, float, float]]] = collections.deque()
 
-        # time
-        self._k = 0
-        self._seq = 0
-        self._first_read = True
-        self._t0_ns = 0
-        self._plant_ns = 0
-        self._n_sub = 1
         self._status_bits = 0
 
         warm_up_kernel()

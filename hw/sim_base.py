@@ -68,10 +68,13 @@ class SimBackend(Backend):
         self._amp_gain = sim.amplifier.gain
         self._amp_max_v = sim.amplifier.max_output_v
         self._a4_n_per_v = 1.0  # N per DAQ volt: the subclass sets its plant's
-        # the output chain now, and the clock (each subclass's _configure starts them again)
+        # the output chain now, and the clock (each subclass's _configure starts them again at t = 0)
         self._applied_daq_v = self._applied_amp_v = self._applied_force_n = 0.0
         self._last_write_saturated = False
         self._k = 0
+        self._seq = 0
+        self._first_read = True
+        self._t0_ns = 0
         self._plant_ns = 0
         self._n_sub = 1
 

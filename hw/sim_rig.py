@@ -68,18 +68,10 @@ class RigSimBackend(SimBackend):
         ]
         self._pushed_axes = disturbed_axes(plant, [d.axis for d in getattr(sim, "disturbances", ())])
         self._reports = bool(self._n_aux or self._pushed_axes)
-        self._last_write_saturated = False
         self._forces = [0.0] * plant.m  # generalised forces of the inputs now
         self._pending_forces: list[float] | None = None
         self._scheduled_forces: collections.deque[tuple[int, list[float]]] = collections.deque()
         self._external = np.zeros(plant.n)
-        self._applied_daq_v = self._applied_amp_v = self._applied_force_n = 0.0
-        self._k = 0
-        self._seq = 0
-        self._first_read = True
-        self._t0_ns = 0
-        self._plant_ns = 0
-        self._n_sub = 1
         self._configure(self.period_s, False)
 
     # --- Backend hooks --------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 from labd.api.auth import new_token
 
@@ -31,6 +32,17 @@ def chromium_path() -> str | None:
         if Path(path).is_file():
             return path
     return shutil.which("chromium")
+
+
+def require_chromium() -> str:
+    """Chromium's path, or the calling test module is skipped, saying how to get it."""
+    path = chromium_path()
+    if path is None:
+        pytest.skip(
+            "no Chromium here: `make browser` installs Debian's chromium (it needs root and apt-get)",
+            allow_module_level=True,
+        )
+    return path
 
 
 def free_port() -> int:

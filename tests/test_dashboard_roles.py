@@ -8,16 +8,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from dashboard_support import CHROMIUM_ARGS, Served, chromium_path, labd_serve
+from dashboard_support import CHROMIUM_ARGS, Served, labd_serve, require_chromium
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-CHROMIUM = chromium_path()
-if CHROMIUM is None:
-    pytest.skip(
-        "no Chromium here: `make browser` installs Debian's chromium (it needs root and apt-get)",
-        allow_module_level=True,
-    )
+CHROMIUM = require_chromium()
 
 from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
 
