@@ -85,7 +85,13 @@ def test_a_viewer_sees_who_they_are_and_only_what_they_may_do(
             page.wait_for_timeout(100)
             deadline_rig = admin.get("/rig").json()
         assert any("estop" in f for f in deadline_rig["faults"]), deadline_rig
+        # the e-stop is answered first and put on the trail just after: give that write a moment
         audit = admin.get("/audit", params={"user": "vera"}).json()["entries"]
+        for _ in range(50):
+            if audit:
+                break
+            page.wait_for_timeout(100)
+            audit = admin.get("/audit", params={"user": "vera"}).json()["entries"]
         assert [(e["action"], e["status"]) for e in audit] == [("POST /estop", 200)]
 
 

@@ -123,3 +123,17 @@ def test_keys_are_stored_hashed_and_checked(tmp_path: Path) -> None:
             users.disable("nobody")
     finally:
         db.close()
+
+
+def test_the_trail_lists_requests_in_the_order_they_arrived_not_written(tmp_path: Path) -> None:
+    # the e-stop is answered before it is recorded: a later request's entry can be written first
+    db = Database.open(tmp_path)
+    try:
+        trail = AuditTrail(db)
+        trail.begin(user="ada", address="127.0.0.1", action="POST /reset", at=1000.5)
+        trail.record(user="vera", address="127.0.0.1", action="POST /estop", status=200, at=1000.0)
+        trail.record(user="ada", address="127.0.0.1", action="POST /runs", status=201, at=1001.0)
+        assert [e.action for e in trail.query()] == ["POST /runs", "POST /reset", "POST /estop"]
+        assert [e.action for e in trail.query(until=1000.5)] == ["POST /estop"]
+    finally:
+        db.close()

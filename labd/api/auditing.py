@@ -36,6 +36,8 @@ AUDIT_DETAIL = "labd.audit_detail"
 AUDIT_ENTRY = "labd.audit_entry"
 #: the gate refused the request because the trail cannot be written: nothing more to record
 REFUSED = -1
+#: scope key of the time the request arrived: an entry is dated by it, not by when it was written
+AUDIT_AT = "labd.audit_at"
 
 
 class AuditGate:
@@ -63,7 +65,9 @@ class AuditGate:
         try:
             entry_id = await asyncio.get_running_loop().run_in_executor(
                 None,
-                lambda: trail.begin(user=begun["user"], address=begun["address"], action=begun["action"]),
+                lambda: trail.begin(
+                    user=begun["user"], address=begun["address"], action=begun["action"], at=begun["at"]
+                ),
             )
         except StateError as err:
             log.error("refused %s by %s: audit trail not written: %s", begun["action"], begun["user"], err)
@@ -85,6 +89,7 @@ class AuditLayer:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        scope.setdefault(AUDIT_AT, time.time())
         held: Message | None = None
         recorded = False
 
@@ -176,7 +181,8 @@ def _entry(scope: Scope, status: int, body: bytes) -> dict[str, Any]:
     if status >= 400 and not detail:
         detail = _message(body)
     return {
-        "at": time.time(),
+        # the e-stop's entry is written after its answer: dated on arrival, it stays in order
+        "at": float(scope.get(AUDIT_AT) or time.time()),
         "user": who.name if isinstance(who, Principal) else "-",
         "address": str(client[0]) if client else "",
         "action": f"{scope['method']} {scope.get('path', '')}",

@@ -105,7 +105,7 @@ class AuditTrail:
         until: float | None = None,
         limit: int = 100,
     ) -> list[AuditEntry]:
-        """Newest first. ``action`` matches as a substring (``/estop``, ``POST /runs``)."""
+        """Newest first (by arrival, then by id). ``action`` matches as a substring (``/estop``, ``POST /runs``)."""
         where: list[str] = []
         params: list[Any] = []
         if user is not None:
@@ -126,7 +126,7 @@ class AuditTrail:
         clause = f"WHERE {' AND '.join(where)}" if where else ""
         rows = self.db.read(
             f"SELECT id, at, user, address, action, status, outcome, detail FROM audit {clause} "
-            "ORDER BY id DESC LIMIT ?",
+            "ORDER BY at DESC, id DESC LIMIT ?",
             (*params, max(1, min(limit, MAX_LIMIT))),
         )
         return [AuditEntry(**dict(r)) for r in rows]
