@@ -2,10 +2,10 @@
 
 A law is pure computation: given the state the loop believes (measured positions, observer velocities),
 the specified axes' desired trajectory sample and the tick period, :meth:`Controller.update` returns one
-command per input in input units (DAQ volts, newtons, N·m) and writes its internals into the per-tick
-control record (:class:`ControlLayout` order). Its own state is explicit and reset by
-:meth:`Controller.reset`; there are no clocks, no I/O and no globals, so the same inputs always give
-bit-identical outputs.
+command per input in input units (DAQ volts, newtons, N·m) and writes its internals, the fields it
+declares in :attr:`Controller.record`, into the per-tick control record (:class:`ControlLayout` order).
+Its own state is explicit and reset by :meth:`Controller.reset`; there are no clocks, no I/O and no
+globals, so the same inputs always give bit-identical outputs.
 """
 
 from __future__ import annotations
@@ -19,21 +19,63 @@ from functools import cached_property
 Desired = tuple[Sequence[float], Sequence[float], Sequence[float]]
 
 
+#: the groups of per-tick quantities a law may declare it writes (its record fields), in record order:
+#: K_D's upper triangle (2.20), s (2.4), u₁ (2.35), u₂, F₁, F₂ (2.22), ‖s‖ and the Lemma 2.1 bound (2.53),
+#: and a state feedback's gain terms (K_jk·e_k, one per input and state, in input units)
+LAW_GROUPS = ("kd", "s", "u1", "u2", "f1", "f2", "bound", "terms")
+#: what the DLA declares (every log before laws declared their fields had these, whatever the law)
+DLA_RECORD: tuple[str, ...] = ("kd", "s", "u1", "u2", "f1", "f2", "bound")
+#: what a state feedback (linear, LQR) declares
+GAIN_TERMS: tuple[str, ...] = ("terms",)
+
+
+def group_size(group: str, n: int, m: int) -> int:
+    """How many fields ``group`` has on an n-axis, m-input rig."""
+    sizes = {"kd": n * (n + 1) // 2, "s": n, "u1": m, "u2": n - m, "f1": m, "f2": m, "bound": 6}
+    return sizes[group] if group in sizes else 2 * n * m
+
+
+def check_record(record: Sequence[str], where: str) -> tuple[str, ...]:
+    """``record`` as a tuple, refused (ValueError, one line) unless its groups are known and in order."""
+    groups = tuple(record)
+    if any(g not in LAW_GROUPS for g in groups) or list(groups) != sorted(groups, key=LAW_GROUPS.index):
+        raise ValueError(
+            f"{where}: record fields {list(groups)} must be groups of {list(LAW_GROUPS)}, in order"
+        )
+    return groups
+
+
 @dataclass(frozen=True)
 class ControlLayout:
     """Where each quantity sits in the control record of an n-axis, m-input rig (``rigs.schema`` order).
 
-    positions (n) · per axis (estimate, its rate) · per axis (desired, rate, acceleration) · K_D upper
-    triangle · s (n) · u1 (m) · u2 (n − m) · f1 (m) · f2 (m) · ‖s‖ and the Lemma 2.1 bound (6) · per
-    input law, anti-stiction, command · ``n_extra`` fields the observer and controller add.
+    positions (n) · per axis (estimate, its rate) · per axis (desired, rate, acceleration) · the fields
+    the law declares (``record``: groups of :data:`LAW_GROUPS`; the DLA's by default) · per input law,
+    anti-stiction, command · ``n_extra`` fields the observer and controller add. A group the law does
+    not declare has no fields (its index tuple is empty).
     """
 
     n: int
     m: int
     n_extra: int = 0
+    record: tuple[str, ...] = DLA_RECORD
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "record", check_record(self.record, "ControlLayout"))
 
     def _at(self, start: int, k: int) -> tuple[int, ...]:
         return tuple(range(start, start + k))
+
+    @cached_property
+    def groups(self) -> dict[str, tuple[int, ...]]:
+        """Each of :data:`LAW_GROUPS` → its indices (empty when the law does not declare it)."""
+        out: dict[str, tuple[int, ...]] = {}
+        at = 6 * self.n
+        for g in LAW_GROUPS:
+            k = group_size(g, self.n, self.m) if g in self.record else 0
+            out[g] = self._at(at, k)
+            at += k
+        return out
 
     @cached_property
     def position(self) -> tuple[int, ...]:
@@ -59,39 +101,44 @@ class ControlLayout:
     def desired_acceleration(self) -> tuple[int, ...]:
         return tuple(3 * self.n + 3 * i + 2 for i in range(self.n))
 
-    @cached_property
+    @property
     def kd(self) -> tuple[int, ...]:
         """K_D's upper triangle, row by row (kd11, kd12, …, kd22, …)."""
-        return self._at(6 * self.n, self.n * (self.n + 1) // 2)
+        return self.groups["kd"]
 
-    @cached_property
+    @property
     def s(self) -> tuple[int, ...]:
-        return self._at(self.kd[-1] + 1, self.n)
+        return self.groups["s"]
 
-    @cached_property
+    @property
     def u1(self) -> tuple[int, ...]:
-        return self._at(self.s[-1] + 1, self.m)
+        return self.groups["u1"]
 
-    @cached_property
+    @property
     def u2(self) -> tuple[int, ...]:
-        return self._at(self.u1[-1] + 1, self.n - self.m)
+        return self.groups["u2"]
 
-    @cached_property
+    @property
     def f1(self) -> tuple[int, ...]:
-        return self._at(self.u1[-1] + 1 + self.n - self.m, self.m)
+        return self.groups["f1"]
 
-    @cached_property
+    @property
     def f2(self) -> tuple[int, ...]:
-        return self._at(self.f1[-1] + 1, self.m)
+        return self.groups["f2"]
 
-    @cached_property
+    @property
     def bound(self) -> tuple[int, ...]:
         """‖s‖, c1, c2, c3, δ, B."""
-        return self._at(self.f2[-1] + 1, 6)
+        return self.groups["bound"]
+
+    @property
+    def terms(self) -> tuple[int, ...]:
+        """A state feedback's K_jk·e_k, input by input, states in (q, q̇) order."""
+        return self.groups["terms"]
 
     @cached_property
     def law(self) -> tuple[int, ...]:
-        return self._at(self.bound[-1] + 1, self.m)
+        return self._at(6 * self.n + sum(len(v) for v in self.groups.values()), self.m)
 
     @cached_property
     def feedforward(self) -> tuple[int, ...]:
@@ -111,9 +158,20 @@ class ControlLayout:
 
 
 class Controller(ABC):
-    """A control law behind one interface (DLA, linear state feedback, LQR, feed-forward)."""
+    """A control law behind one interface (DLA, linear state feedback, LQR, feed-forward).
+
+    :attr:`record` declares the fields it writes (groups of :data:`LAW_GROUPS`, at the indices
+    ``ControlLayout(n, m, record=...)`` gives them); the run's control record is laid out from it.
+    """
 
     name: str
+    #: the record fields this law writes (a wrapper declares its inner law's)
+    record: tuple[str, ...] = ()
+
+    def unrecorded(self) -> Controller:
+        """This law writing nothing into the record: a fallback beside a candidate whose record it is."""
+        self.record = ()
+        return self
 
     @abstractmethod
     def reset(self) -> None:
@@ -182,5 +240,3 @@ I_S_NORM, I_C1, I_C2, I_C3, I_DELTA, I_BOUND = CART.bound
 (I_VOLTS_LAW,) = CART.law
 (I_VOLTS_FF,) = CART.feedforward
 (I_VOLTS_CMD,) = CART.command
-#: the slice of the cart's record a law owns (θ_d … bound_b); a law without these quantities leaves them 0
-LAW_FIELDS = slice(I_THETA_D, I_BOUND + 1)

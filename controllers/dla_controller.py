@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from controllers.base import ControlLayout, Controller, Desired
+from controllers.base import DLA_RECORD, ControlLayout, Controller, Desired
 from controllers.dla import DlaLaw
 
 
@@ -23,6 +23,7 @@ class DlaController(Controller):
     """One rig's DLA law with its record layout."""
 
     name = "dla"
+    record = DLA_RECORD
 
     def __init__(self, law: DlaLaw, layout: ControlLayout) -> None:
         self.law = law

@@ -39,6 +39,7 @@ class IntegralAction(Controller):
             raise ValueError(f"integral action needs k_I > 0 and a clamp > 0, got {gain_per_s}, {clamp}")
         self.law = law
         self.name = law.name
+        self.record = law.record
         self.layout = layout
         self.specified = tuple(specified)
         self.k_i = float(gain_per_s)

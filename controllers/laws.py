@@ -1,5 +1,10 @@
 """The laws and observers labd ships, built for any rig: two registries of design functions over a model.
 
+:data:`LAWS` is the one list of the controller kinds labd ships: each with its line for the user, the
+record fields it declares (``controllers.base.LAW_GROUPS``: a run's control record is laid out from
+them) and its generic builder (none for a kind only some rigs build, the rolling wheel's feed-forward).
+The config, the API, the CLI and the studies read it through :mod:`controllers.registry`.
+
 Each builder is a function of the rig's description (its model (2.1), its specified axes, its sensors)
 and its own config block, like python-control's ``lqr(sys, Q, R)``: nothing here knows a particular
 rig. A rig package may put its own faster builder under the same name (the cart's closed-form DLA and
@@ -10,11 +15,12 @@ rig's table first, then these.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
-from controllers.base import ControlLayout, Controller
+from controllers.base import DLA_RECORD, GAIN_TERMS, ControlLayout, Controller, check_record
 from controllers.disturbance_observer import DisturbanceKalmanObserver, disturbance_estimate_fields
 from controllers.dla import DlaLaw, LawModel
 from controllers.dla_controller import DlaController
@@ -80,8 +86,35 @@ def lqr_law(rig: ControlledRig, controller: Any, period_s: float, trajectory: An
     return LqrStateFeedback(a, b, lq.q_diag, lq.r, period_s, rig.specified_indices)
 
 
-#: the laws every rig has, by ``controller.kind`` (controllers.registry lists them for the user)
-LAWS: Mapping[str, LawBuilder] = {"dla": dla_law, "linear": linear_law, "lqr": lqr_law}
+@dataclass(frozen=True)
+class LawKind:
+    """One built-in controller kind: what it is, the record fields it writes, its generic builder."""
+
+    title: str
+    record: tuple[str, ...]
+    build: LawBuilder | None = None  # None: only a rig's own builder (``rig.laws``) makes it
+
+    def __post_init__(self) -> None:
+        check_record(self.record, self.title)
+
+
+#: the built-in laws by ``controller.kind``; a rig runs those with a builder here, and any of its own
+LAWS: Mapping[str, LawKind] = {
+    "dla": LawKind("Direct Lyapunov Approach tracking law (thesis Chapter 2)", DLA_RECORD, dla_law),
+    "linear": LawKind(
+        "linear state feedback on the tracking error (the appendix's gains on the lab cart)",
+        GAIN_TERMS,
+        linear_law,
+    ),
+    "lqr": LawKind("discrete LQR on the rig linearised about its operating point", GAIN_TERMS, lqr_law),
+    "feedforward": LawKind("inverse-dynamics torques without feedback (where the rig has them)", ()),
+}
+
+
+def law_record(kind: str) -> tuple[str, ...]:
+    """The record fields the law ``kind`` declares (a plugin's: none; its commands are the law fields)."""
+    found = LAWS.get(kind)
+    return found.record if found is not None else ()
 
 
 def luenberger_observer(

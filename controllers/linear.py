@@ -1,8 +1,9 @@
 """The baselines behind the same interface: the appendix's linear state feedback and an LQR, for any rig.
 
-They act on the tracking error and record no DLA quantities (those fields stay 0). The LQR is designed
-on the rig's model linearised about its operating point, discretised at the tick period; the cart's own
-LQR on (x, θ, ẋ, θ̇) is :mod:`rigs.cart.linear`.
+They act on the tracking error and declare one record group, their gain terms (``<input>_term_<state>``,
+K_jk·e_k in input units, states in (q, q̇) order: the command is their sum); no DLA quantities. The LQR
+is designed on the rig's model linearised about its operating point, discretised at the tick period; the
+cart's own LQR on (x, θ, ẋ, θ̇) is :mod:`rigs.cart.linear`.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from controllers.base import CartController, Controller, Desired
+from controllers.base import GAIN_TERMS, CartController, ControlLayout, Controller, Desired
 from controllers.model import FloatArray
 from controllers.observer import discretize
 from labd.core.errors import ConfigError
@@ -21,11 +22,13 @@ class LinearFeedback(CartController):
     """V = g·(x − x_d, ẋ − ẋ_d, θ, θ̇); the appendix's gains are (10.5502, 15.7776, −100.3822, −31.3320)."""
 
     name = "linear"
+    record = GAIN_TERMS
 
     def __init__(self, gains_x_dx_th_dth: Sequence[float]) -> None:
         if len(gains_x_dx_th_dth) != 4:
             raise ConfigError(f"linear gains need 4 values (x, ẋ, θ, θ̇), got {list(gains_x_dx_th_dth)}")
         self.gains = tuple(float(g) for g in gains_x_dx_th_dth)
+        self._term = ControlLayout(2, 1, record=GAIN_TERMS).terms[0]
 
     def reset(self) -> None:
         """No internal state."""
@@ -43,12 +46,14 @@ class LinearFeedback(CartController):
         record: list[float],
     ) -> float:
         g = self.gains
-        return (
-            g[0] * (cart_position_m - x_d_m)
-            + g[1] * (cart_velocity_mps - dx_d_mps)
-            + g[2] * pendulum_angle_rad
-            + g[3] * pendulum_rate_radps
-        )
+        t_x = g[0] * (cart_position_m - x_d_m)
+        t_dx = g[1] * (cart_velocity_mps - dx_d_mps)
+        t_th = g[2] * pendulum_angle_rad
+        t_dth = g[3] * pendulum_rate_radps
+        if self.record:  # the terms in (x, θ, ẋ, θ̇) order; the sum in the order it has always had
+            i = self._term
+            record[i], record[i + 1], record[i + 2], record[i + 3] = t_x, t_th, t_dx, t_dth
+        return t_x + t_dx + t_th + t_dth
 
 
 class StateFeedback(Controller):
@@ -58,11 +63,14 @@ class StateFeedback(Controller):
     """
 
     name = "linear"
+    record = GAIN_TERMS
 
     def __init__(self, gains: np.ndarray, specified: Sequence[int]) -> None:
         self.gains = np.atleast_2d(np.asarray(gains, dtype=float))
         self.specified = tuple(specified)
         self.n = self.gains.shape[1] // 2
+        terms = ControlLayout(self.n, self.gains.shape[0], record=GAIN_TERMS).terms
+        self._terms = slice(terms[0], terms[-1] + 1)
 
     def reset(self) -> None:
         """No internal state."""
@@ -75,6 +83,8 @@ class StateFeedback(Controller):
         for j, i in enumerate(self.specified):
             e[i] -= pos[j]
             e[self.n + i] -= vel[j]
+        if self.record:
+            record[self._terms] = (self.gains * e).ravel().tolist()
         return [float(v) for v in self.gains @ e]
 
 

@@ -19,18 +19,14 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 
+from controllers.laws import LAWS
 from controllers.plugin import ControllerPlugin
 from labd.core.errors import ConfigError
 
 ENTRY_POINT_GROUP = "labd.controllers"
 
-#: the laws labd ships (built by :func:`labd.assembly.build_law`), name → one line
-BUILTIN_CONTROLLERS: dict[str, str] = {
-    "dla": "Direct Lyapunov Approach tracking law (thesis Chapter 2)",
-    "linear": "linear state feedback on the tracking error (the appendix's gains on the lab cart)",
-    "lqr": "discrete LQR on the rig linearised about its operating point",
-    "feedforward": "inverse-dynamics torques without feedback (where the rig has them)",
-}
+#: the laws labd ships (:data:`controllers.laws.LAWS`, built by :func:`labd.assembly.build_law`): name → line
+BUILTIN_CONTROLLERS: dict[str, str] = {name: kind.title for name, kind in LAWS.items()}
 
 #: what an installed plugin's name may look like (never a path or a module string)
 NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_-]{0,47}$")

@@ -186,6 +186,7 @@ class SimplexSupervisor(Controller):
         self.fallback = fallback
         self.certificate = certificate
         self.name = candidate.name
+        self.record = candidate.record  # the candidate's record: the fallback writes none of its own
         self.specified = tuple(specified)
         self.input_limit = input_limit
         self.rho = rho

@@ -20,7 +20,7 @@ from controllers.antistiction import FrictionFeedForward
 from controllers.base import ControlLayout, Controller
 from controllers.integral import IntegralAction, integral_fields
 from controllers.isolation import IsolatedLaw
-from controllers.laws import LAWS, OBSERVERS
+from controllers.laws import LAWS, OBSERVERS, law_record
 from controllers.linear import holding_gain
 from controllers.pipeline import ControlPipeline, Observer
 from controllers.plugin import AxisInfo, InputInfo, PluginLaw, RigInfo
@@ -42,6 +42,9 @@ OBSERVER_KERNELS = "observer_kernels"
 #: them (labd.fingerprint); a rerun builds from the former, and says whether this machine matches the latter
 DESIGN = "design"
 MACHINE = "machine"
+#: beside them: the law whose declared fields (``controllers.base.Controller.record``) lay out the log's
+#: control record; a log without it was written when every law wrote the DLA's fields (0 where it had none)
+RECORD_LAW = "record_law"
 
 
 def rig_model(config: LabConfig) -> RigModel:
@@ -63,13 +66,20 @@ def build_law(
 ) -> Controller:
     """The built-in law ``kind`` for ``rig``: the rig's own builder (``rig.laws``) or the generic one
     (:data:`controllers.laws.LAWS`), from the ``[controller]`` block."""
-    build = rig.laws.get(kind) or (LAWS.get(kind) if kind in rig.controllers else None)
+    generic = LAWS.get(kind)
+    build = rig.laws.get(kind) or (generic.build if generic is not None and kind in rig.controllers else None)
     if build is None:
         raise ConfigError(
             f"controller.kind: unknown controller {kind!r} for rig {rig.name}: choose one of "
             f"{', '.join(rig.controllers)}"
         )
-    return build(rig, controller, period_s, trajectory)
+    law = build(rig, controller, period_s, trajectory)
+    if generic is not None and law.record != generic.record:
+        raise ConfigError(  # a rig's own builder must write what the kind declares: the log's layout says so
+            f"controller.kind: rig {rig.name}'s {kind!r} writes record fields {list(law.record)}, the kind "
+            f"declares {list(generic.record)}"
+        )
+    return law
 
 
 def build_observer_for(rig: RigModel, settings: Any, sensors: Any, period_s: float) -> Observer:
@@ -215,7 +225,8 @@ def build_supervisor(
         raise ConfigError(
             f"{err} on rig {rig.name}; a plugin on it needs supervisor.enabled = false"
         ) from err
-    fallback = build_law(rig, "lqr", config.controller, period_s, trajectory)
+    fallback = build_law(rig, "lqr", config.controller, period_s, trajectory).unrecorded()  # the record is
+    # the candidate's: the fallback's gain terms have no fields in it
     return SimplexSupervisor(
         candidate,
         fallback,
@@ -245,15 +256,20 @@ def sim_fields_for(config: LabConfig, rig: RigModel) -> tuple[str, ...]:
     return sim_fields(rig, [d.axis for d in config.sim.disturbances])
 
 
-def schema_for(config: LabConfig) -> TickSchema:
-    """The tick layout of runs of the configured rig (with what its observer and law add)."""
-    return run_schema(rig_model(config), config)
+def schema_for(config: LabConfig, kind: str | None = None) -> TickSchema:
+    """The tick layout of runs of the configured rig under law ``kind`` (default: the configured one),
+    with what its observer and law add."""
+    return run_schema(rig_model(config), config, kind)
 
 
-def run_schema(rig: RigModel, config: LabConfig) -> TickSchema:
-    """The tick layout of ``rig`` under ``config``: the rig's fields, then the observer's (d̂ per input)
-    and the law's (z_I), and a simulated run's own fields after the timing block."""
-    return tick_schema(rig, extra_fields(rig, config), sim=sim_fields_for(config, rig))
+def run_schema(rig: RigModel, config: LabConfig, kind: str | None = None) -> TickSchema:
+    """The tick layout of ``rig`` under ``config`` and law ``kind`` (default ``controller.kind``): the
+    rig's fields with those the law declares, then the observer's (d̂ per input) and the law's (z_I),
+    and a simulated run's own fields after the timing block."""
+    kind = kind if kind is not None else config.controller.kind
+    return tick_schema(
+        rig, extra_fields(rig, config, kind), sim=sim_fields_for(config, rig), record=law_record(kind)
+    )
 
 
 def build_observer(config: LabConfig, rig: RigModel, period_s: float) -> Observer:
@@ -357,7 +373,7 @@ def build_pipeline(
     extra = observer_fields(rig, config.observer.kind)
     own = len(rig.extra_fields)  # the rig's own extra fields come first (rigs.schema)
     fields = extra_fields(rig, config, kind)
-    layout = ControlLayout(rig.n, rig.m, own + len(fields))
+    layout = ControlLayout(rig.n, rig.m, own + len(fields), record=law_record(kind))
     if registry.is_builtin(kind):
         law = build_law(rig, kind, config.controller, period_s, trajectory)
     elif candidate is not None:
@@ -379,6 +395,11 @@ def build_pipeline(
         n_sup = len(supervisor_fields([u.name for u in rig.inputs]))
         law = build_supervisor(
             config, rig, law, trajectory, period_s, layout.extra[own + len(fields) - n_sup :]
+        )
+    if law.record != layout.record:  # the record is laid out from the kind's declaration
+        raise ConfigError(
+            f"controller.kind: {kind!r} writes record fields {list(law.record)}, its layout has "
+            f"{list(layout.record)}"
         )
     observer = build_observer(config, rig, period_s)
     start = observer_start_rates(config, rig, trajectory)
@@ -410,5 +431,6 @@ def live_fields_for(config: LabConfig) -> tuple[str, ...]:
 
     rig = rig_model(config)
     extra = extra_fields(rig, config)
-    layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields) + len(extra))
-    return live_fields(tick_schema(rig, extra), layout)
+    record = law_record(config.controller.kind)
+    layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields) + len(extra), record=record)
+    return live_fields(tick_schema(rig, extra, record=record), layout)

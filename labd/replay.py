@@ -174,7 +174,7 @@ def rerun(
         differences = fingerprint_differences(parse_fingerprint(md.get(MACHINE)), machine_fingerprint())
         return _rerun(
             log, pipeline, config, ticks, open_loop, overrides, replayed, progress,
-            (design, design_note, differences),
+            (design, design_note, differences), None if open_loop else controller,
         )  # fmt: skip
     finally:
         pipeline.close()
@@ -202,12 +202,15 @@ def _rerun(
     replayed: Any,
     progress: Callable[[int, int], None] | None,
     provenance: tuple[str, str, list[str]],
+    kind: str | None = None,
 ) -> RerunResult:
     from labd.assembly import schema_for
 
     design, design_note, differences = provenance
     schema = log.schema
-    names = schema_for(config).control_fields  # the new pipeline's record layout
+    # the new pipeline's record layout (its law's declared fields); an older log's law wrote the DLA's
+    # fields whatever it was (0 where it had none): only the fields both layouts have are compared
+    names = schema_for(config, kind).control_fields
     n = len(ticks)
     law = _law_mask(ticks, open_loop)
     out = ticks.copy()

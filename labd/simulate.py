@@ -96,8 +96,9 @@ class ClosedLoopResult:
         ax[2].plot(t, self.field(f"{stem}_law"), lw=0.8, label="law")
         ax[2].plot(t, self.field(f"{stem}_antistiction"), lw=0.8, label="anti-stiction")
         ax[2].set_ylabel("command (V)")
-        for name in ("kd11", "kd12", "kd22"):
-            ax[3].plot(t, self.field(name), label=name)
+        for name in ("kd11", "kd12", "kd22"):  # the DLA's own fields: another law declares none
+            if name in self.control_fields:
+                ax[3].plot(t, self.field(name), label=name)
         ax[3].set_ylabel("K_D")
         ax[3].set_xlabel("t (s)")
         for a in ax:

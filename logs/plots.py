@@ -126,8 +126,10 @@ def write_run_plots(
 
     # --- sliding vector and the Lemma 2.1 bound ------------------------------------------------------
     fig, ax = plt.subplots(figsize=_SIZE)
-    s_norm = np.asarray(ticks["s_norm"], dtype=float)
-    bound = np.asarray(ticks["bound_b"], dtype=float)
+    # a law that does not declare the DLA's fields has no s_norm column (an older log has zeros)
+    has_s = "s_norm" in schema.names and "bound_b" in schema.names
+    s_norm = np.asarray(ticks["s_norm"] if has_s else np.zeros(len(ticks)), dtype=float)
+    bound = np.asarray(ticks["bound_b"] if has_s else np.zeros(len(ticks)), dtype=float)
     if np.any(s_norm > 0) or np.any(bound > 0):
         floor = _positive_floor(s_norm, bound)
         ax.semilogy(t, np.maximum(s_norm, floor), color="tab:blue", lw=0.9, label=r"$\|s\|$ (2.4)")

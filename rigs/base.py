@@ -200,7 +200,7 @@ class RigModel(ABC):
     #: trajectory kinds (``trajectory.kind``) this rig accepts
     trajectories: ClassVar[tuple[str, ...]]
     #: control laws (``controller.kind``) this rig runs
-    controllers: ClassVar[tuple[str, ...]] = tuple(LAWS)
+    controllers: ClassVar[tuple[str, ...]] = tuple(k for k, law in LAWS.items() if law.build is not None)
     #: the rig's own builders, by kind, in place of controllers.laws' generic ones (labd.assembly asks
     #: here first): a faster closed form of the same law, or a law only this rig has
     laws: ClassVar[Mapping[str, LawBuilder]] = {}
@@ -483,6 +483,11 @@ def check_rig(rig: RigModel) -> None:
     if rig.desired_mode == "none" and len(rig.specified) != n:
         raise ConfigError(
             f"{where}: desired_mode 'none' needs every axis specified, not {list(rig.specified)}"
+        )
+    unknown = [k for k in rig.controllers if k not in LAWS]
+    if unknown:
+        raise ConfigError(
+            f"{where}: runs controllers {unknown} that are not built-in kinds ({', '.join(LAWS)})"
         )
     if "dla" in rig.controllers and type(rig).u2 is RigModel.u2:
         raise ConfigError(f"{where}: offers the DLA (controllers) but writes no u₂ stabiliser (RigModel.u2)")

@@ -5,9 +5,8 @@ from __future__ import annotations
 import control
 import numpy as np
 import pytest
-from cart_schema import CONTROL_FIELDS
 
-from controllers.base import LAW_FIELDS
+from controllers.base import GAIN_TERMS, ControlLayout
 from controllers.linear import LinearFeedback
 from controllers.observer import discretize
 from labd.assembly import build_pipeline
@@ -40,14 +39,17 @@ def test_lqr_gain_matches_python_control() -> None:
 
 
 def test_baselines_use_the_tracking_error() -> None:
-    rec = [0.0] * len(CONTROL_FIELDS)
+    lay = ControlLayout(2, 1, record=GAIN_TERMS)
+    rec = [0.0] * lay.size
     lin = LinearFeedback([1.0, 2.0, 3.0, 4.0])
     assert lin.command(0.3, 0.1, 0.5, 0.2, 0.1, 0.4, 9.0, 1 / 400, rec) == pytest.approx(
         1.0 * 0.2 + 2.0 * 0.1 + 3.0 * 0.1 + 4.0 * 0.2
     )
+    # its gain terms in (x, θ, ẋ, θ̇) order: g_x (x − x_d), g_θ θ, g_ẋ (ẋ − ẋ_d), g_θ̇ θ̇
+    np.testing.assert_allclose([rec[i] for i in lay.terms], [1.0 * 0.2, 3.0 * 0.1, 2.0 * 0.1, 4.0 * 0.2])
     lqr = LqrFeedback(MODEL, [2500.0, 100.0, 0.0, 0.0], 1.0, 1 / 400)
     assert lqr.command(0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 1 / 400, rec) == 0.0
-    assert all(v == 0.0 for v in rec[LAW_FIELDS])
+    assert all(rec[i] == 0.0 for i in lay.terms)  # on the reference at rest: every term 0
 
 
 @pytest.mark.parametrize("controller", ["linear", "lqr"])

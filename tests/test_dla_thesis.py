@@ -10,7 +10,7 @@ from cart_schema import CONTROL_FIELDS
 from dla_appendix_code import appendix_dla
 from pinned import THESIS
 
-from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2, LAW_FIELDS
+from controllers.base import I_C3, I_DDTHETA_D, I_DELTA, I_F1, I_F2, I_U1, I_U2
 from controllers.dla import DlaLaw, StabilisedModel, radial_kd_scale
 from labd.config import config_dir, load_config
 from labd.core.errors import ControllerFault
@@ -267,13 +267,18 @@ def test_chapter3_robust_to_50_percent_pendulum_mass_error(mass_factor: float) -
     assert np.max(np.abs(res.theta_rad[last])) < 1e-3
 
 
-def test_linear_law_leaves_dla_fields_zero() -> None:
+def test_linear_law_has_no_dla_fields() -> None:
     from labd.assembly import build_pipeline
 
     pipe = build_pipeline(LAB, controller="linear")
     pipe.observe((100, 3), (0.0,))
     pipe.control(0.5)
-    assert all(v == 0.0 for v in pipe.record[LAW_FIELDS])
+    lay = pipe.layout
+    assert lay.kd == lay.s == lay.u1 == lay.u2 == lay.f1 == lay.f2 == lay.bound == ()
+    # its gain terms, (x, θ, ẋ, θ̇) order, sum to its command (to rounding: the law sums them itself)
+    terms = [pipe.record[i] for i in lay.terms]
+    assert len(terms) == 4 and terms[0] != 0.0
+    assert sum(terms) == pytest.approx(pipe.record[lay.law[0]], rel=1e-12)
 
 
 def test_rk4_integrates_the_controller_state_more_accurately_than_euler() -> None:

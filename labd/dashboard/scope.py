@@ -12,6 +12,7 @@ from typing import Any
 
 from pydantic import BaseModel, Field
 
+from controllers.laws import law_record
 from labd.assembly import supervised
 from labd.config import LabConfig
 from labd.rigview import describe_rig
@@ -50,11 +51,15 @@ def live_scope(config: LabConfig) -> list[ScopePanel]:
     ]
     for u in rig.inputs:
         panels.append(ScopePanel(u.label, u.unit, (f"{u.name}_applied", f"{u.name}_law")))
-    panels.append(
-        ScopePanel(
-            "sliding vector ‖s‖ (2.4) and its ultimate bound B (2.53)", "SI", ("s_norm", "bound_b"), log=True
+    if "bound" in law_record(config.controller.kind):  # the DLA's fields: another law declares none
+        panels.append(
+            ScopePanel(
+                "sliding vector ‖s‖ (2.4) and its ultimate bound B (2.53)",
+                "SI",
+                ("s_norm", "bound_b"),
+                log=True,
+            )
         )
-    )
     return panels
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from labd.assembly import DESIGN, MACHINE, OBSERVER_KERNELS, OBSERVER_START
+from labd.assembly import DESIGN, MACHINE, OBSERVER_KERNELS, OBSERVER_START, RECORD_LAW
 from labd.core.errors import LabError, LogError
 from labd.fingerprint import machine_fingerprint
 from labd.loop.pacing import Pacing, loop_cpu
@@ -87,6 +87,7 @@ def run_metadata(resolved: ResolvedRun, backend_name: str, design: str | None = 
         "profile": [list(s) for s in spec.profile.segments] if spec.profile is not None else None,
         OBSERVER_START: "run-rates",  # the observer started at the run's rates (labd.assembly)
         OBSERVER_KERNELS: "extended",  # the EKF ran its compiled tick where the rig has kernels
+        RECORD_LAW: resolved.config.controller.kind,  # whose declared fields the control record holds
         **({DESIGN: design} if design is not None else {}),
         MACHINE: json.dumps(machine_fingerprint(), separators=(",", ":")),
         **{f"user.{k}": v for k, v in spec.metadata.items()},

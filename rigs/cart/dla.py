@@ -29,6 +29,7 @@ from typing import Literal
 import numpy as np
 
 from controllers.base import (
+    DLA_RECORD,
     I_BOUND,
     I_C1,
     I_C2,
@@ -67,6 +68,7 @@ class CartDla(CartController):
     """Fast DLA law for the cart (the one the loop uses)."""
 
     name = "dla"
+    record = DLA_RECORD
 
     def __init__(self, plant: CartPendulumParams, dla: DlaParams, input_gain: float | None = None) -> None:
         b = plant.a4_n_per_v if input_gain is None else input_gain

@@ -103,7 +103,7 @@ def _guided(build: LawBuilder) -> LawBuilder:
         law = build(rig, controller, period_s, trajectory)
         if trajectory is None:
             return law
-        layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields))
+        layout = ControlLayout(rig.n, rig.m, len(rig.extra_fields), record=law.record)
         phi = rig.axis_index("phi")
         nav = rig.p.navigator
         return ContactPointGuidance(law, trajectory.path, trajectory, layout, rig.specified, nav, phi)
@@ -145,7 +145,11 @@ class RollingWheelRig(RigModel):
     sensors_model: ClassVar[type[Section]] = RollingWheelSensors
     controllers = ("dla", "feedforward", "linear", "lqr")
     laws: ClassVar[Mapping[str, LawBuilder]] = {
-        name: _guided(build) for name, build in {**LAWS, "feedforward": _feedforward}.items()
+        name: _guided(build)
+        for name, build in {
+            **{k: law.build for k, law in LAWS.items() if law.build},
+            "feedforward": _feedforward,
+        }.items()
     }
     auxiliary = (
         AuxiliaryState("contact_x_m", "m", "contact point x (4.2)"),

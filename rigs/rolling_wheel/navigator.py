@@ -59,6 +59,7 @@ class ContactPointGuidance(Controller):
     ) -> None:
         self.law = law
         self.name = law.name
+        self.record = law.record
         self.path = path
         self.wheel_path = wheel_path  # the pipeline's trajectory: it keeps the time of its last sample
         self.navigator = navigator
