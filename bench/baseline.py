@@ -9,7 +9,9 @@ measured beside it, as a third column.
 The previous revision (``LABD_BENCH_BASELINE``, default c36f5ce: the last cart-only labd) is exported
 with ``git archive`` into a scratch directory and imported from there (``PYTHONPATH`` comes before the
 editable install), with the same interpreter and libraries. Old and new alternate, best of
-``LABD_BENCH_REPEATS`` (default 3) each, so a noisy neighbour on the VM hits both alike.
+``LABD_BENCH_REPEATS`` (default 3) each, so a noisy neighbour on the VM hits both alike. A previous
+revision that knows this tree's settings (``LABD_BENCH_SAME_SETTINGS=1``: a recent one, to measure a
+change to the loop alone) runs with ``SAME_WORK`` too.
 """
 
 from __future__ import annotations
@@ -113,6 +115,7 @@ def run() -> list[Row]:
         if not _export(BASELINE, old):
             return [Row(area, "previous revision", "not available", "", f"git archive {BASELINE} failed")]
         repeats = int(os.environ.get("LABD_BENCH_REPEATS", "3"))
+        old_overrides = SAME_WORK if os.environ.get("LABD_BENCH_SAME_SETTINGS") == "1" else []
         rows: list[Row] = []
         for what, key, label, better, target in (
             ("fast", "x_real_time", "loop fast mode, 400 Hz, loop only (× real time)", max, "within 10 %"),
@@ -120,7 +123,7 @@ def run() -> list[Row]:
             ("rt5k", "work_p99_us", "5 kHz real time: work per tick p99 (µs)", min, "within 10 %"),
         ):
             sides: list[tuple[str, Path, list[str]]] = [
-                ("old", old, []),
+                ("old", old, old_overrides),
                 ("new", REPO, SAME_WORK),
                 ("shipped", REPO, []),
             ]

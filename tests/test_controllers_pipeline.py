@@ -11,7 +11,7 @@ from pinned import THESIS
 
 from controllers.pipeline import ControlPipeline
 from hw.sim import SimBackend
-from labd.assembly import build_pipeline
+from labd.assembly import build_pipeline, schema_for
 from labd.config import backend_setup, load_config
 from labd.core.errors import ConfigError, ControllerFault, TrajectoryError
 from rigs.cart.dla import CartDla
@@ -57,10 +57,11 @@ def test_same_inputs_give_bit_identical_records(controller: str) -> None:
     again = _run(a, 800, kick)
     fresh = _run(build_pipeline(cfg, controller=controller), 800, kick)
     assert first == again == fresh  # exact equality of every float
-    # and the run did something: the cart moved and the law commanded voltage
-    x = [r[FIELD_INDEX["x_m"]] for r in first]
+    # and the run did something: the cart moved and the law commanded voltage (in its own layout)
+    index = {name: i for i, name in enumerate(schema_for(cfg, controller).control_fields)}
+    x = [r[index["x_m"]] for r in first]
     assert max(abs(v) for v in x) > 1e-3
-    assert max(abs(r[FIELD_INDEX["volts_cmd"]]) for r in first) > 0.01
+    assert max(abs(r[index["volts_cmd"]]) for r in first) > 0.01
 
 
 def test_replay_from_logged_inputs_reproduces_the_records() -> None:
@@ -104,15 +105,16 @@ def test_antistiction_feedforward_and_observer_input() -> None:
     """The command is law + V_ff; the observer sees the previous applied volts minus the previous V_ff."""
     cfg = load_config(overrides=THESIS)
     pipe = build_pipeline(cfg, controller="linear", antistiction=True)
+    lin = {name: i for i, name in enumerate(schema_for(cfg, "linear").control_fields)}  # its own layout
     pipe.observe((0, 0), (0.0,))
     pipe.observer.initialize([0.0, 0.0, 0.02, 0.0])  # moving forward at 2 cm/s
-    pipe.record[FIELD_INDEX["dx_hat_mps"]] = 0.02
+    pipe.record[lin["dx_hat_mps"]] = 0.02
     (cmd,) = pipe.control(0.0)
-    ff = pipe.record[FIELD_INDEX["volts_antistiction"]]
+    ff = pipe.record[lin["volts_antistiction"]]
     a = cfg.antistiction
     want = (a.coulomb_pos_n + (a.static_pos_n - a.coulomb_pos_n) * math.exp(-4.0)) / cfg.rig.plant.a4_n_per_v
     assert ff == pytest.approx(want, rel=1e-12)
-    assert cmd == pipe.record[FIELD_INDEX["volts_law"]] + ff
+    assert cmd == pipe.record[lin["volts_law"]] + ff
     # next observe: the model input is applied − V_ff
     est_before = list(pipe.observer.estimate)
     pipe.observe((0, 0), (cmd,))
@@ -141,8 +143,6 @@ def test_at_standstill_the_feedforward_ramps_to_breakaway_with_the_command() -> 
     assert ff.volts(0.02, -1.0) == ff.volts(0.02, 1.0) > 0.0
     assert FrictionFeedForward(a.model_copy(update={"standstill_knee_v": 0.0}), a4).volts(0.0, 1.0) == 0.0
     # in the pipeline the ramp follows law − d̂, the command it is added to: a cart 1 mm off at rest
-    from labd.assembly import schema_for
-
     pipe = build_pipeline(cfg)
     slot = schema_for(cfg).control_fields.index("disturbance_v")
     pipe.observe((20, 0), (0.0,))
