@@ -167,8 +167,11 @@ class _RunLoop:
         return self.verdict.reason
 
     def run(self) -> None:
-        """The ticks: wait, read, observe, control, safety, write, record — until the run's last tick, a
-        fault or a stop. Everything touched per tick is a local."""
+        """The ticks: read → observe → control → safety → write → record, until the run's last tick, a
+        fault or a stop. The pacer, the owner's requests, the stop ramp, the housekeeping, the statistics
+        and the live words are bound once, here; everything touched per tick is a local (a method or a
+        closure per phase, or per-tick slices of tuples, cost 0.5 to 1.2 µs a tick at the median, 5 to
+        14 % at the 5 kHz p99)."""
         run, pipeline, safety, stats, pacer = self.run_, self.pipeline, self.safety, self.stats, self.pacer
         read, write, push = self.backend.read, self.backend.write, self.ring.push
         observe, observe_state = pipeline.observe, pipeline.observe_state
@@ -176,7 +179,7 @@ class _RunLoop:
         check_sample, check_state, latch = safety.check_sample, safety.check_state, safety.latch
         limit, serve, housekeeping = safety.limit, self.requests.serve, self.housekeeping.run
         wait, pace, keep_up, work_from_read = pacer.wait, pacer.lateness, pacer.keep_up, pacer.work_from_read
-        late, tally, progress = stats.late, stats.tally, stats.progress
+        late = stats.late
         ramp, ramp_step, publish = self.ramp, self.ramp.step, self.live.publish
         track = self.tracker.add if self.tracker is not None else None
         perf, words, record, row = time.perf_counter_ns, self.control.words, pipeline.record, self.row.row
@@ -186,33 +189,27 @@ class _RunLoop:
         live_mask = 15 if self.pacing is Pacing.SIMULATED else 0  # fast runs outpace any viewer
         ATT, ESTOP, ESTOP_DONE = int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.ESTOP_DONE_NS)
         zero_cmd = applied = [0.0] * run.rig.m
-        t0_sample, log_ns, due, stopping, k = None, 0, 0, False, 0
-        # the tick record's fields, written inline (a method or a closure writing the row, or slices of
-        # tuples built per tick, cost 0.5 to 1.2 µs a tick more at the median, 5 to 14 % at the 5 kHz p99)
-        I_T, I_SEQ, counts_at, I_STATUS, control, n_sim, sim_at = self.row.sample_parts
-        cmd_at, law_ff, ff_zero, applied_at = self.row.command_parts
-        I_SAT, I_FAULT, I_LATE, I_READ, I_OBS, I_CTRL, I_WRITE, I_LOG = self.row.tail
-        open_loop, n_inputs = run.kind.open_loop, run.rig.m
+        t0_sample, log_ns, due, stopping, k = 0, 0, 0, False, 0
+        head, control, n_sim, sim_at, cmd_at, applied_at, tail = self.row.parts
+        done = _after_tick(stats.tally, publish, stats.progress, live_mask)
         pacer.start()
         while k < n_ticks:
+            # --- read -------------------------------------------------------------------------------
             t_wake = wait()
             try:
                 sample = read()
             except Exception as err:  # whatever the backend raises (a LabError, an OSError of its port …)
-                row = self._read_failed(err, after_a_tick=k > 0)
-                k += 1
+                row, k = self._read_failed(err, after_a_tick=k > 0), k + 1
                 break
             t_read = perf()
-            if t0_sample is None:
-                t0_sample = sample.t_ns
+            t0_sample = t0_sample if k else sample.t_ns
             t_ns = sample.t_ns - t0_sample
             t_s = t_ns * 1e-9
             lateness = pace(t_wake, t_read, sample.t_ns, t_s)
-            status = int(sample.status)
-            code = check_sample(sample.seq, sample.t_ns, status, t_s)
+            code = check_sample(sample.seq, sample.t_ns, status := int(sample.status), t_s)
             if lateness > half_period_ns:
                 code = late(k, lateness, t_s, code)
-            # --- observe --------------------------------------------------------------------------
+            # --- observe ----------------------------------------------------------------------------
             if sample.state is None:
                 observe(sample.counts, applied)
             else:  # a simulator in exact-state mode: the law sees the plant's true state
@@ -220,53 +217,36 @@ class _RunLoop:
             if not code:
                 code = check_state(record[q_slice], record[dq_slice], t_s)
             t_obs = perf()
-            # --- control --------------------------------------------------------------------------
+            # --- control, then safety: the owner's requests, the checks due, the stop ramp, the limits
             cmd = command(t_s, code)
             code = safety.code  # a ControllerFault latched
-            # --- safety: the owner's requests, the checks due, the stop ramp, the limits ----------
             if words[ATT]:
                 code = serve(t_s, code, applied)
                 stopping = ramp.active
             if k >= due and not code:
                 due, code = housekeeping(k, t_s)
-            if stopping and not code:
-                applied = ramp_step(cmd, t_s)
-            else:
-                applied = limit(cmd, t_s)
-                if k == last_tick:
-                    applied = safety.zero()  # the run's last command is 0 V, and the log shows it
+            ramping = stopping and not code
+            applied = ramp_step(cmd, t_s) if ramping else limit(cmd, t_s)
+            if k == last_tick and not ramping:
+                applied = safety.zero()  # the run's last command is 0 V, and the log shows it
             code = safety.code
             t_ctrl = perf()
-            # --- write ----------------------------------------------------------------------------
+            # --- write ------------------------------------------------------------------------------
             try:
                 write(applied)
             except Exception as err:  # whatever the backend raises: a hardware fault, never "internal"
-                code = latch(FaultCode.HARDWARE, t_s, f"write failed: {err}")
-                applied = zero_cmd
+                code, applied = latch(FaultCode.HARDWARE, t_s, f"write failed: {err}"), zero_cmd
             t_write = perf()
             if code and words[ESTOP] and not words[ESTOP_DONE]:
                 words[ESTOP_DONE] = float(time.monotonic_ns())
-            # --- record ---------------------------------------------------------------------------
-            row[I_T] = t_ns
-            row[I_SEQ] = sample.seq
-            row[counts_at] = sample.counts
-            row[I_STATUS] = status
+            # --- record: the row in schema order (tickrow.TickRow), then the log's ring -------------
+            row[head] = (t_ns, sample.seq, *sample.counts, status)
             row[control] = record
             if n_sim:
                 row[sim_at] = _sim_values(sample.sim, n_sim)
-            for j in range(n_inputs):
-                row[cmd_at[j]] = cmd[j]
-            if open_loop:
-                row[law_ff] = [*cmd, *ff_zero]
-            row[applied_at] = applied
-            row[I_SAT] = safety.saturated
-            row[I_FAULT] = code
-            row[I_LATE] = lateness
-            row[I_READ] = t_read - t_wake
-            row[I_OBS] = t_obs - t_read
-            row[I_CTRL] = t_ctrl - t_obs
-            row[I_WRITE] = t_write - t_ctrl
-            row[I_LOG] = log_ns
+            row[cmd_at], row[applied_at] = cmd, applied
+            row[tail] = (safety.saturated, code, lateness, t_read - t_wake, t_obs - t_read, t_ctrl - t_obs,
+                         t_write - t_ctrl, log_ns)  # fmt: skip
             if track is not None:
                 track(row)
             if not k & 63:
@@ -277,12 +257,8 @@ class _RunLoop:
                 code, applied = self._hand_off_failed(err, t_s, applied)
             t_end = perf()
             log_ns = t_end - t_write
-            work_ns = t_end - (t_read if work_from_read else t_wake)  # a DAQ read is mostly waiting
-            tally(k, lateness, work_ns, applied)
+            done(k, lateness, t_end - (t_read if work_from_read else t_wake), applied, t_s, row)
             k += 1
-            if not k & live_mask:
-                publish(t_s, row)
-                progress(k, lateness, work_ns)
             if code or (stopping and ramp.done):
                 break
         if safety.code:
@@ -372,6 +348,26 @@ class _RunLoop:
         return out
 
 
+def _after_tick(
+    tally: Callable[[int, int, int, list[float]], None],
+    publish: Callable[[float, list[float | int]], None],
+    progress: Callable[[int, int, int], None],
+    live_mask: int,
+) -> Callable[[int, int, int, list[float], float, list[float | int]], None]:
+    """``done(k, lateness, work_ns, applied, t_s, row)``: after tick ``k`` is handed to the log (outside
+    its measured work), its statistics, and the live words every ``live_mask + 1`` ticks."""
+
+    def done(
+        k: int, lateness: int, work_ns: int, applied: list[float], t_s: float, row: list[float | int]
+    ) -> None:
+        tally(k, lateness, work_ns, applied)
+        if not (k + 1) & live_mask:
+            publish(t_s, row)
+            progress(k + 1, lateness, work_ns)
+
+    return done
+
+
 def _commands(run: ResolvedRun, pipeline: Any, safety: SafetyMonitor) -> Callable[[float, int], list[float]]:
     """The tick's commands at t_s, given its fault code so far: an open-loop run's profile on the first
     input (0 on the others, fault or not: the limits make it 0 V); the law, 0 on a faulted tick, and a
@@ -380,7 +376,15 @@ def _commands(run: ResolvedRun, pipeline: Any, safety: SafetyMonitor) -> Callabl
     if run.kind.open_loop:
         profile = run.spec.profile
         volts_at = profile.volts_at if profile is not None else lambda t_s: 0.0
-        return lambda t_s, code: [volts_at(t_s), *zero[1:]]
+        record, law_at = pipeline.record, pipeline.layout.law  # the profile is the law, no feed-forward
+
+        def open_loop(t_s: float, code: int) -> list[float]:
+            cmd = [volts_at(t_s), *zero[1:]]
+            for i, v in zip(law_at, cmd, strict=True):
+                record[i] = v
+            return cmd
+
+        return open_loop
     law, latch = pipeline.control, safety.latch
 
     def closed_loop(t_s: float, code: int) -> list[float]:

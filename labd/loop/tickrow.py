@@ -11,11 +11,12 @@ from logs.record import TIMING_FIELDS, TickSchema
 class TickRow:
     """The row and where each of its fields sits, found once per run; the loop writes the fields.
 
-    In the schema's order: the sample (``t_ns``, ``seq``, the counts, ``status``), the pipeline's
-    control record as it stands after the law, the simulator's fields (``n_sim`` of them); the command
-    fields — what the loop got from the law (NaN included, also on a tick the law was skipped), or from
-    the open-loop profile (then law and command alike, no feed-forward) — and the applied commands; the
-    tail: ``saturated``, ``fault`` and the tick's times (logs.record.TIMING_FIELDS).
+    In the schema's order (:attr:`parts`): the sample (``t_ns``, ``seq``, the counts, ``status``), the
+    pipeline's control record as it stands after the law (an open-loop run's profile in its law
+    fields, no feed-forward), the simulator's fields (``n_sim`` of them); the command fields — what
+    the loop got from the law (NaN included, also on a tick the law was skipped) or the profile — and
+    the applied commands; the tail: ``saturated``, ``fault`` and the tick's times
+    (logs.record.TIMING_FIELDS).
     """
 
     def __init__(self, schema: TickSchema, layout: Any, *, open_loop: bool) -> None:
@@ -24,8 +25,6 @@ class TickRow:
         self.i_t, self.i_status = idx("t_ns"), idx("status")
         cs = schema.control_slice
         self.i_cmd = tuple(cs.start + i for i in layout.command)
-        i_law = tuple(cs.start + i for i in layout.law)
-        i_ff = [cs.start + i for i in layout.feedforward]
         a0 = idx(schema.applied[0])
         self.applied = slice(a0, a0 + len(schema.applied))
         self.i_sat, self.i_fault = idx("saturated"), idx("fault")
@@ -33,20 +32,13 @@ class TickRow:
         self.i_timing = self.tail[2:-1]  # lateness … write_ns
         n_sim = len(schema.sim_fields)
         c0 = idx(schema.counts[0])
-        self.sample_parts = (
-            self.i_t,
-            idx("seq"),
-            slice(c0, c0 + len(schema.counts)),
-            self.i_status,
-            cs,
-            n_sim,
-            slice(len(schema.names) - n_sim, len(schema.names)),
-        )
-        # an open-loop run's law and feed-forward fields: its commands, then 0 (no feed-forward)
-        law_ff = slice(i_law[0], i_law[0] + len(i_law) + len(i_ff))
-        if list(range(law_ff.start, law_ff.stop)) != [*i_law, *i_ff]:
-            raise ValueError(f"tick schema {schema.rig!r}: the law and feed-forward fields are not adjacent")
-        self.command_parts = (self.i_cmd, law_ff, [0.0] * len(i_ff), self.applied)
+        # the loop writes each part in one slice: they must be runs of adjacent fields
+        head = _run_of(schema, [self.i_t, idx("seq"), *range(c0, c0 + len(schema.counts)), self.i_status])
+        commands = _run_of(schema, list(self.i_cmd))
+        tail = _run_of(schema, list(self.tail))
+        #: (sample head, control block, n_sim, the simulator's fields, commands, applied, safety and timing)
+        sim = slice(len(schema.names) - n_sim, len(schema.names))
+        self.parts = (head, cs, n_sim, sim, commands, self.applied, tail)
         self.open_loop = open_loop
 
     def read_failed(self, t_ns: int | None, code: int) -> list[float | int]:
@@ -65,6 +57,14 @@ class TickRow:
         for i in self.i_timing:
             row[i] = 0
         return row
+
+
+def _run_of(schema: TickSchema, indices: list[int]) -> slice:
+    """The slice of adjacent fields ``indices`` (ValueError, one line, when they are not adjacent)."""
+    if indices != list(range(indices[0], indices[0] + len(indices))):
+        names = [schema.names[i] for i in indices]
+        raise ValueError(f"tick schema {schema.rig!r}: fields {names} are not adjacent")
+    return slice(indices[0], indices[0] + len(indices))
 
 
 def _sim_values(values: tuple[float, ...] | None, n: int) -> tuple[float, ...]:
