@@ -170,8 +170,8 @@ class _RunLoop:
         """The ticks: read → observe → control → safety → write → record, until the run's last tick, a
         fault or a stop. The pacer, the owner's requests, the stop ramp, the housekeeping, the statistics
         and the live words are bound once, here; everything touched per tick is a local (a method or a
-        closure per phase, or per-tick slices of tuples, cost 0.5 to 1.2 µs a tick at the median, 5 to
-        14 % at the 5 kHz p99)."""
+        closure per phase cost 0.5 to 1.2 µs a tick at the median, 5 to 14 % at the 5 kHz p99; writing
+        the row one slice per part is no slower than field by field: ``python -m bench baseline``)."""
         run, pipeline, safety, stats, pacer = self.run_, self.pipeline, self.safety, self.stats, self.pacer
         read, write, push = self.backend.read, self.backend.write, self.ring.push
         observe, observe_state = pipeline.observe, pipeline.observe_state
