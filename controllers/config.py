@@ -132,8 +132,8 @@ class ControllerConfig(Section):
 
     kind: str = q(
         "dla",
-        "control law: a built-in (dla, linear, lqr, feedforward where the rig has it) or an installed "
-        "plugin's name (`labd controllers`)",
+        "control law: a built-in kind (controllers.laws.LAWS) or an installed plugin's name; "
+        "`labd controllers` lists them",
         min_length=1,
         max_length=400,
     )

@@ -62,7 +62,7 @@ class RunSpec:
     kind: str = "trajectory"
     duration_s: float | None = None  # default: loop.duration_s, or the profile's duration
     rate_hz: float | None = None  # default: loop.rate_hz
-    controller: str | None = None  # dla | linear | lqr (default: controller.kind)
+    controller: str | None = None  # a kind of controllers.registry (default: controller.kind)
     antistiction: bool | None = None  # default: antistiction.enabled
     overrides: list[str] = field(default_factory=list)  # section.key=value, as --set
     realtime: bool | None = None  # None: the backend's own clock; True: host-paced; False: fast

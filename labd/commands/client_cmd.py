@@ -13,6 +13,7 @@ import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from controllers.laws import LAWS
 from labd.cli_common import add_config_args, parse_time
 from labd.core.errors import ConfigError
 
@@ -55,7 +56,7 @@ def register(sub: Any) -> None:
         "user": "only runs this user started",
         "status": "only runs that ended so (done, failed, aborted) or are running",
         "kind": "only runs of this kind",
-        "controller": "only runs of this control law (dla, linear, lqr)",
+        "controller": f"only runs of this control law ({', '.join(LAWS)}, or a plugin's name)",
         "label": "only runs whose label holds this text",
         "since": "started from: Unix seconds, an ISO time (UTC unless it says), or 2h, 1d ago",
         "until": "started before: the same forms as --since",
