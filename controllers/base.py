@@ -169,8 +169,12 @@ class Controller(ABC):
     record: tuple[str, ...] = ()
 
     def unrecorded(self) -> Controller:
-        """This law writing nothing into the record: a fallback beside a candidate whose record it is."""
-        self.record = ()
+        """This law writing nothing into the record: a fallback beside a candidate whose record it is.
+
+        A law that writes its declared fields on every tick refuses (TypeError); the state feedbacks
+        (the supervisor's LQR fallback) and the wrappers around them do not."""
+        if self.record:
+            raise TypeError(f"{self.name}: writes its record fields {list(self.record)} on every tick")
         return self
 
     @abstractmethod

@@ -33,6 +33,10 @@ class LinearFeedback(CartController):
     def reset(self) -> None:
         """No internal state."""
 
+    def unrecorded(self) -> Controller:
+        self.record = ()  # the gain terms are written only while it declares them
+        return self
+
     def command(
         self,
         cart_position_m: float,
@@ -74,6 +78,10 @@ class StateFeedback(Controller):
 
     def reset(self) -> None:
         """No internal state."""
+
+    def unrecorded(self) -> Controller:
+        self.record = ()  # the gain terms are written only while it declares them
+        return self
 
     def update(
         self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]

@@ -225,8 +225,8 @@ def build_supervisor(
         raise ConfigError(
             f"{err} on rig {rig.name}; a plugin on it needs supervisor.enabled = false"
         ) from err
-    fallback = build_law(rig, "lqr", config.controller, period_s, trajectory).unrecorded()  # the record is
-    # the candidate's: the fallback's gain terms have no fields in it
+    # the record is the candidate's: the fallback's gain terms have no fields in it
+    fallback = build_law(rig, "lqr", config.controller, period_s, trajectory).unrecorded()
     return SimplexSupervisor(
         candidate,
         fallback,

@@ -17,7 +17,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from controllers import registry
 from controllers.base import DLA_RECORD, GAIN_TERMS, ControlLayout, group_size
 from controllers.laws import LAWS
-from labd.assembly import RECORD_LAW, build_pipeline
+from labd.assembly import RECORD_LAW, build_pipeline, schema_for
 from labd.cli import main as labd_main
 from labd.config import config_dir, load_config
 from labd.core.errors import ConfigError
@@ -191,3 +191,22 @@ def test_the_command_line_refuses_an_unknown_kind_in_one_line(capsys: pytest.Cap
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "Traceback" not in err
     assert "'pid'" in err and f"available: {', '.join(registry.installed_names())}" in err
+
+
+def test_the_supervisors_fallback_writes_nothing_into_a_plugins_record(tmp_path: Path) -> None:
+    plugin = tmp_path / "hold_law.py"
+    plugin.write_text(PLUGIN)
+    kind = registry.load_file(f"{plugin}:Hold")
+    cfg = load_config(overrides=["supervisor.enabled=true", "supervisor.isolation='none'"])
+    pipe = build_pipeline(cfg, controller=kind)
+    sup = pipe.supervisor
+    assert sup is not None and pipe.layout.record == sup.record == () == sup.fallback.record
+    names = schema_for(cfg, kind).control_fields
+    assert not [n for n in names if "_term_" in n or n.startswith("kd")]
+    for k in range(40):  # the fallback computes every tick; its terms have no slots to land in
+        pipe.observe((k, 3), (0.0,))
+        pipe.control(k / 400)
+    mode = pipe.record[names.index("supervisor_mode")]
+    assert mode in (0.0, 1.0) and pipe.record[names.index("volts_cmd")] != 0.0
+    with pytest.raises(TypeError, match="writes its record fields"):
+        build_pipeline(load_config(), controller="dla").law.unrecorded()

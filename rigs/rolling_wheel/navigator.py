@@ -70,6 +70,11 @@ class ContactPointGuidance(Controller):
         self._extra = layout.extra
         self.reset()
 
+    def unrecorded(self) -> Controller:
+        self.law.unrecorded()
+        self.record = ()
+        return self
+
     def reset(self) -> None:
         self.law.reset()
         self._x, self._y = self.path.xy(0.0)
