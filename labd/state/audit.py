@@ -105,7 +105,7 @@ class AuditTrail:
         until: float | None = None,
         limit: int = 100,
     ) -> list[AuditEntry]:
-        """Newest first (by arrival, then by id). ``action`` matches as a substring (``/estop``, ``POST /runs``)."""
+        """Newest first, by arrival. ``action`` matches as a substring (``/estop``, ``POST /runs``)."""
         where: list[str] = []
         params: list[Any] = []
         if user is not None:
