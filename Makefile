@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test lint bench clean browser architecture
+.PHONY: install run test test-realtime lint bench clean browser architecture
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -38,11 +38,15 @@ browser:
 			|| echo "make: chromium could not be installed; the browser test will be skipped"; \
 	fi
 
-# Two phases: the CPU-bound tests spread over every core (pytest-xdist, a module per worker so module
-# fixtures are built once, the longest modules handed out first: tests/conftest.py), then the tests paced
-# by the host clock (`realtime`) alone, so that their timing figures are not the other worker's load.
+# `make test`: lint, then every test not paced by the host clock, spread over every core (pytest-xdist, a
+# module per worker so module fixtures are built once, the longest modules handed out first:
+# tests/conftest.py). Under 5 minutes on 2 cores with a warm venv.
 test: lint browser
 	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile --no-loadscope-reorder
+
+# `make test-realtime`: the tests paced by the host clock (`realtime`), one at a time and alone, so that
+# their timing figures are not another test's load. CI (.ci/run) runs it after `make test`.
+test-realtime: $(STAMP)
 	$(BIN)/pytest -m realtime
 
 # docs/architecture.md's package graphs, measured from the code (make lint fails when they are stale)

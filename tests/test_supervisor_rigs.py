@@ -7,7 +7,7 @@ is refused before arming, in one line."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +94,20 @@ def test_the_lqr_plugin_tracks_bit_identically_to_the_built_in_and_is_never_take
     assert built_in["rms_tracking_error_m"] < 0.01, built_in
 
 
+@pytest.fixture(scope="module")
+def baselines(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], tuple[dict, np.ndarray]]:
+    """Each rig's real-time run with the built-in LQR, once a module: the late ticks to compare with."""
+    done: dict[str, tuple[dict, np.ndarray]] = {}
+
+    def baseline(rig: str) -> tuple[dict, np.ndarray]:
+        if rig not in done:
+            done[rig] = _run(rig, "lqr", tmp_path_factory.mktemp("base"), 3.0, realtime=True)
+        return done[rig]
+
+    return baseline
+
+
+@pytest.mark.realtime  # paced by the host clock: alone on the machine, as a rig's loop would be
 @pytest.mark.parametrize("rig", list(RIGS))
 @pytest.mark.parametrize(
     ("law", "t_bad", "reason"),
@@ -107,11 +121,17 @@ def test_the_lqr_plugin_tracks_bit_identically_to_the_built_in_and_is_never_take
     ],
 )
 def test_a_misbehaving_isolated_plugin_in_real_time_on_the_rig_ends_done_with_the_rig_safe(
-    laws: Path, tmp_path: Path, rig: str, law: str, t_bad: float | None, reason: Reason
+    laws: Path,
+    baselines: Callable[[str], tuple[dict, np.ndarray]],
+    tmp_path: Path,
+    rig: str,
+    law: str,
+    t_bad: float | None,
+    reason: Reason,
 ) -> None:
     kind = registry.load_file(f"{laws}:{law}")
     summary, ticks = _run(rig, kind, tmp_path / "law", 3.0, realtime=True)
-    baseline, ticks0 = _run(rig, "lqr", tmp_path / "base", 3.0, realtime=True)
+    baseline, ticks0 = baselines(rig)
     assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]  # no fault latches
     assert baseline["status"] == "done", baseline["faults"]
     cfg = _config(rig, tmp_path)
