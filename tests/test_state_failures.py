@@ -62,7 +62,7 @@ def _wait_listed(c: httpx.Client, n: int, timeout_s: float = 60.0) -> list[dict[
         time.sleep(0.05)
 
 
-def _a_lab(tmp: Path) -> tuple[str, list[str]]:
+def _build_lab(tmp: Path) -> tuple[str, list[str]]:
     """A daemon's life before the trouble: an operator, two runs logged by her, one item queued."""
     server = start_server(lab_config(tmp))
     try:
@@ -78,6 +78,21 @@ def _a_lab(tmp: Path) -> tuple[str, list[str]]:
             assert len(_wait_listed(olga, 2)) == 2
     finally:
         server.stop()
+    return key, ids
+
+
+@pytest.fixture(scope="module")
+def lab_template(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str, list[str]]:
+    tmp = tmp_path_factory.mktemp("lab")
+    key, ids = _build_lab(tmp)
+    return tmp, key, ids
+
+
+@pytest.fixture
+def a_lab(lab_template: tuple[Path, str, list[str]], tmp_path: Path) -> tuple[str, list[str]]:
+    """The lab's folders (logs, state, token) copied into the test's own: built once a module."""
+    src, key, ids = lab_template
+    shutil.copytree(src, tmp_path, dirs_exist_ok=True)
     return key, ids
 
 
@@ -109,10 +124,10 @@ class _Locker:
 
 
 def test_a_locked_database_refuses_changes_but_not_the_estop(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    a_lab: tuple[str, list[str]], tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     db = tmp_path / "state" / DB_NAME
-    key, ids = _a_lab(tmp_path)
+    key, ids = a_lab
     server = start_server(lab_config(tmp_path))
     locker: _Locker | None = None
     try:
@@ -199,10 +214,12 @@ def test_a_full_database_refuses_what_it_cannot_keep(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("what", ["file", "folder"])
-def test_a_read_only_database_is_read_and_never_written(tmp_path: Path, what: str) -> None:
+def test_a_read_only_database_is_read_and_never_written(
+    a_lab: tuple[str, list[str]], tmp_path: Path, what: str
+) -> None:
     if os.geteuid() == 0 and shutil.which("setpriv") is None:
         pytest.skip("running as root, and setpriv is not here to drop root's bypass of file modes")
-    key, ids = _a_lab(tmp_path)
+    key, ids = a_lab
     state = tmp_path / "state"
     db = state / DB_NAME
     before = hashlib.sha256(db.read_bytes()).hexdigest()
@@ -243,9 +260,9 @@ def _page_of(db: Path, table: str) -> int:
 
 
 def test_garbage_over_the_catalogue_rebuilds_it_and_keeps_users_audit_and_queue(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    a_lab: tuple[str, list[str]], tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    key, ids = _a_lab(tmp_path)
+    key, ids = a_lab
     db = tmp_path / "state" / DB_NAME
     audit_before = _rows(db, "SELECT id, user, action, status FROM audit ORDER BY id")
     page_size = int(_rows(db, "PRAGMA page_size")[0][0])
@@ -283,8 +300,10 @@ def test_garbage_over_the_catalogue_rebuilds_it_and_keeps_users_audit_and_queue(
     assert len(loud) == 1 and "kept: users, audit, queue" in loud[0] and "\n" not in loud[0]
 
 
-def test_garbage_over_the_whole_header_starts_anew_and_says_users_must_be_added(tmp_path: Path) -> None:
-    key, ids = _a_lab(tmp_path)
+def test_garbage_over_the_whole_header_starts_anew_and_says_users_must_be_added(
+    a_lab: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    key, ids = a_lab
     db = tmp_path / "state" / DB_NAME
     with db.open("r+b") as f:
         f.write(b"\xde\xad" * 2048)
@@ -308,8 +327,10 @@ def test_garbage_over_the_whole_header_starts_anew_and_says_users_must_be_added(
     assert _rows(db, "PRAGMA integrity_check") == [("ok",)]
 
 
-def test_garbage_written_while_the_daemon_runs_leaves_the_lists_answering(tmp_path: Path) -> None:
-    key, ids = _a_lab(tmp_path)
+def test_garbage_written_while_the_daemon_runs_leaves_the_lists_answering(
+    a_lab: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    key, ids = a_lab
     db = tmp_path / "state" / DB_NAME
     page_size = int(_rows(db, "PRAGMA page_size")[0][0])
     server = start_server(lab_config(tmp_path))
@@ -337,8 +358,10 @@ def test_garbage_written_while_the_daemon_runs_leaves_the_lists_answering(tmp_pa
         server.stop()
 
 
-def test_a_catalogue_gone_from_the_schema_is_rebuilt_and_the_users_kept(tmp_path: Path) -> None:
-    key, ids = _a_lab(tmp_path)
+def test_a_catalogue_gone_from_the_schema_is_rebuilt_and_the_users_kept(
+    a_lab: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    key, ids = a_lab
     db = tmp_path / "state" / DB_NAME
     with sqlite3.connect(db) as conn:  # the tables dropped by hand: the file is sound, its schema is not
         conn.executescript("DROP TABLE run_metrics; DROP TABLE run_docs; DROP TABLE runs;")
@@ -353,8 +376,10 @@ def test_a_catalogue_gone_from_the_schema_is_rebuilt_and_the_users_kept(tmp_path
         server.stop()
 
 
-def test_users_unreadable_while_running_503_an_unchecked_key_but_not_its_estop(tmp_path: Path) -> None:
-    key, _ = _a_lab(tmp_path)
+def test_users_unreadable_while_running_503_an_unchecked_key_but_not_its_estop(
+    a_lab: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    key, _ = a_lab
     db = tmp_path / "state" / DB_NAME
     page_size = int(_rows(db, "PRAGMA page_size")[0][0])
     server = start_server(lab_config(tmp_path))
