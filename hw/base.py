@@ -19,7 +19,7 @@ from typing import Any, ClassVar, Self
 from hw.can.config import CanConfig
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, LifecycleError
-from rigs.cart.config import RigConfig
+from rigs.config import RigConfig
 
 
 class Lifecycle(enum.Enum):

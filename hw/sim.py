@@ -45,9 +45,9 @@ from hw.sim_base import (
 )
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, HardwareError
-from rigs.cart.config import RigConfig
 from rigs.cart.model import CartPendulumModel, CartPendulumParams
 from rigs.cart.sensors import EncoderScale
+from rigs.config import RigConfig
 
 _kernel_load_s: float | None = None
 

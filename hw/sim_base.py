@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from hw.base import Backend, BackendSetup, Clock, StatusFlags
 from hw.sim_config import SimConfig
-from rigs.cart.config import RigConfig
+from rigs.config import RigConfig
 from rigs.registry import rig_class
 
 # StatusFlags(int) goes through enum machinery (~1 µs); a sample picks its flags from this table.

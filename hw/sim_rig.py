@@ -28,7 +28,7 @@ from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
 from hw.sim_base import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, HardwareError
-from rigs.cart.config import RigConfig
+from rigs.config import RigConfig
 from rigs.schema import disturbed_axes
 
 

@@ -16,7 +16,7 @@ from controllers.config import AntistictionConfig
 from hw.base import StatusFlags
 from hw.sim_config import SimConfig
 from labd.core.errors import ConfigError, FitError, LabError
-from rigs.cart.config import RigConfig
+from rigs.config import RigConfig
 from sysid.config import ParamsConfig, SysidConfig
 
 FloatArray = NDArray[np.float64]

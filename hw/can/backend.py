@@ -26,7 +26,7 @@ from hw.can import busload
 from hw.can import protocol as proto
 from hw.can.config import CanConfig
 from labd.core.errors import ConfigError, HardwareError, LabTimeoutError, ProtocolError
-from rigs.cart.config import RigConfig
+from rigs.config import RigConfig
 from rigs.registry import rig_class
 
 _FAULT_NAMES = {int(c): c.name.lower() for c in proto.FaultCode}

@@ -55,9 +55,9 @@ from rigs.cart.config import (
     InitialState,
     LimitParams,
     PlantParams,
-    RigConfig,
     SimEncoderParams,
 )
+from rigs.config import RigConfig
 from sysid.config import FrictionTestConfig, ParamsConfig, StepTestConfig, SysidConfig
 
 __all__ = [

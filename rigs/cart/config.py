@@ -3,7 +3,7 @@ simulated encoders' grid and the plant's initial state."""
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import model_validator
 
@@ -74,21 +74,6 @@ class LimitParams(Section):
     travel_m: float = q(0.45, "m either side of the centre", gt=0, le=10)
     max_velocity_mps: float = q(1.0, "m/s", gt=0, le=100)
     max_acceleration_mps2: float = q(5.0, "m/s^2", gt=0, le=1000)
-
-
-class RigConfig(Section):
-    """What the controllers and the loop believe about the rig: which rig model, and its own blocks.
-
-    ``plant``, the sensors block (``encoders`` for the carts, ``sensors`` for other rigs) and ``limits``
-    are validated by the models the rig declares (see ``rigs.base.RigModel``); a block the rig does
-    not have is an error.
-    """
-
-    model: str = q("lab-cart", "rig model name (see `labd rigs`)")
-    plant: Any = None
-    encoders: Any = None
-    sensors: Any = None
-    limits: Any = None
 
 
 class SimEncoderParams(Section):
