@@ -1,6 +1,6 @@
 """The runtime-assurance supervisor: its decision's cost per tick on the cart, and an isolated plugin's
-round trip through shared memory at 1 kHz (the example plugins must be installed:
-``pip install --no-build-isolation --no-deps examples/controllers``)."""
+round trip through shared memory at 1 kHz, woken each time and with the default spin, back to back (the
+example plugins must be installed: ``pip install --no-build-isolation --no-deps examples/controllers``)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import numpy as np
 
 from bench.common import Row
 from controllers import registry
+from controllers.config import SupervisorConfig
 from labd.assembly import build_pipeline
 from labd.config import load_config
 
@@ -47,17 +48,23 @@ def _decision_rows() -> list[Row]:
     ]
 
 
-def _round_trip_rows() -> list[Row]:
-    cfg = load_config(overrides=['controller.kind="lqr-plugin"', "loop.rate_hz=1000.0"])
+def _round_trip(spin_us: float) -> dict[str, float]:
+    """One 1 kHz stretch of round trips as a real-time run makes them: this process tuned like the loop,
+    the plugin's process following it and warmed (``follow_loop``), ``supervisor.spin_us`` as given."""
+    cfg = load_config(
+        overrides=['controller.kind="lqr-plugin"', "loop.rate_hz=1000.0", f"supervisor.spin_us={spin_us}"]
+    )
     pipe = build_pipeline(cfg)
     iso = pipe.supervisor.candidate
     pipe.start()
     tuned = _tune_like_the_loop()
     try:
         pipe.reset()
+        pipe.follow_loop()
         args = ([0.05, 0.01], [0.1, -0.05], ([0.04], [0.09], [0.0]), 1e-3, pipe.record)
         n = int(ROUND_TRIP_S * 1000)
         late = 0
+        cpu0 = _cpu_s(iso._proc.pid)
         t0 = time.perf_counter()
         for i in range(n):
             try:
@@ -66,28 +73,49 @@ def _round_trip_rows() -> list[Row]:
                 late += 1
             while time.perf_counter() < t0 + (i + 1) * 1e-3:
                 pass
+        cpu = (_cpu_s(iso._proc.pid) - cpu0) / (time.perf_counter() - t0)
         deadline_us = iso.deadline_ns / 1000
         # a call past the deadline counts at the deadline (at least): the percentiles are of every call
         rt = np.concatenate([np.asarray(iso.round_trips_ns, dtype=float) / 1000, np.full(late, deadline_us)])
     finally:
         pipe.close()
         _untune(tuned)
-    how = "pinned to the last CPU, SCHED_FIFO" if tuned else "not pinned (SCHED_FIFO refused)"
+    p50, p99 = np.percentile(rt, [50, 99])
+    return {
+        "p50": p50, "p99": p99, "max": float(rt.max()), "late": late, "n": n, "cpu": cpu,
+        "deadline": deadline_us, "tuned": tuned is not None,
+    }  # fmt: skip
+
+
+def _round_trip_rows() -> list[Row]:
+    """Waiting to be woken (spin_us = 0) and the default spin, back to back under the same load."""
+    spin_us = float(SupervisorConfig().spin_us)
+    blocked, spun = _round_trip(0.0), _round_trip(spin_us)
+    how = "pinned to the last CPU, SCHED_FIFO" if spun["tuned"] else "not pinned (SCHED_FIFO refused)"
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    note = (
-        f"{ROUND_TRIP_S:g} s at 1 kHz, spin-paced, {how}; {late} of {n} past the {deadline_us:.0f} µs "
-        f"deadline (counted at it); load average {load}"
-    )
+
+    def note(r: dict[str, float], what: str) -> str:
+        return (
+            f"{what}; max {r['max']:.0f} µs, {r['late']:.0f} of {r['n']:.0f} past the {r['deadline']:.0f} µs "
+            f"deadline (counted at it); the plugin's process used {100 * r['cpu']:.0f} % of a CPU"
+        )
+
+    waits = note(blocked, "spin_us = 0 (always woken through the pipe)")
+    spins = note(spun, f"spin_us = {spin_us:g} (the default)")
+    common = f"{ROUND_TRIP_S:g} s each at 1 kHz, spin-paced, {how}; load average {load}"
     return [
-        Row("supervisor", "isolated plugin round trip p50", f"{np.percentile(rt, 50):.1f} µs", "", note),
-        Row(
-            "supervisor",
-            "isolated plugin round trip p99",
-            f"{np.percentile(rt, 99):.1f} µs",
-            "< 100 µs",
-            note,
-        ),
+        Row("supervisor", "isolated round trip p50, woken", f"{blocked['p50']:.1f} µs", "", waits),
+        Row("supervisor", "isolated round trip p99, woken", f"{blocked['p99']:.1f} µs", "", common),
+        Row("supervisor", "isolated round trip p50", f"{spun['p50']:.1f} µs", "", spins),
+        Row("supervisor", "isolated round trip p99", f"{spun['p99']:.1f} µs", "< 100 µs", common),
     ]
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` has used, from /proc."""
+    with open(f"/proc/{pid}/stat", "rb") as f:
+        fields = f.read().rsplit(b")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _tune_like_the_loop() -> tuple[set[int], int, int] | None:

@@ -349,6 +349,14 @@ class SupervisorConfig(Section):
         gt=0,
         le=0.8,
     )
+    spin_us: float = q(
+        100.0,
+        "µs an isolated plugin's process watches for the next request on either side of when it is due "
+        "in a real-time run, instead of waiting to be woken (a faster answer for a share of a CPU: about "
+        "spin_us × rate_hz / 1e6; 0: it always waits to be woken)",
+        ge=0,
+        le=10_000,
+    )
     memory_limit_mb: float = q(
         256.0,
         "MB of address space an isolated plugin may add once built (RLIMIT_AS on its process); at the "

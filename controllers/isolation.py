@@ -1,18 +1,26 @@
 """A plugin in a process of its own (``supervisor.isolation = "process"``), fed each tick through shared
 memory and answered within a deadline inside the period.
 
-The loop writes the tick's inputs and a request number into a few shared float64 words and wakes the
-plugin's process with one byte on a pipe; it then waits for the answer's number to match, but never
-past the deadline. A missing answer is :class:`~controllers.plugin.PluginLate` (the supervisor's
+The loop writes the tick's inputs, its clock and a request number into a few shared float64 words and
+wakes the plugin's process with one byte on a pipe; it then waits for the answer's number to match, but
+never past the deadline. A missing answer is :class:`~controllers.plugin.PluginLate` (the supervisor's
 fallback tick); a process that is gone is :class:`~controllers.plugin.PluginDead` (the fallback for the
 rest of the run). The plugin's process can hang, crash, leak or call ``os._exit``: the loop only ever
 reads words it owns a copy of, and the safety layer below never depends on it. A leak ends at the
 process's address-space limit (``RLIMIT_AS``, set once the plugin is built): the allocation that
 crosses it fails, and the process leaves at once, so the loop finds it gone.
+
+A woken process answers late now and then on a shared VM (its CPU is handed over after a wake-up
+latency that has a long tail), so in a real-time run (:meth:`IsolatedLaw.follow_loop`, before arming)
+the plugin's process is put beside the loop, warmed, and from then on blocks only until ``spin_us``
+before the next request is due (one period after the last), then watches the request word itself
+until that long after, and blocks again if none came. Its garbage is collected after it answers, never
+while it computes.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import mmap
 import os
@@ -30,9 +38,11 @@ from controllers.base import Controller, Desired
 from controllers.plugin import PluginDead, PluginLate, RigInfo
 from labd.core.errors import ConfigError, ControllerFault
 
-# word indices (_OP: 0 a command, 1 a reset: the plugin rebuilt as new)
-_REQ, _ANS, _STATUS, _READY, _T, _OP = 0, 1, 2, 3, 4, 5
-_IN = 6
+# word indices (_OP: 0 a command, 1 a reset: the plugin rebuilt as new, 2 a warm-up call on a spare
+# instance; _SENT: the loop's perf_counter_ns at the request; _SPIN: ns the plugin spins around the next
+# request's due time, 0 while the loop is not tuned)
+_REQ, _ANS, _STATUS, _READY, _T, _OP, _SENT, _SPIN = 0, 1, 2, 3, 4, 5, 6, 7
+_IN = 8
 #: the deadline in simulated-clock runs: nothing is real-time there, so a run does not depend on load,
 #: and a plugin that hangs still cannot hang the run
 SIMULATED_DEADLINE_S = 1.0
@@ -40,6 +50,12 @@ SIMULATED_DEADLINE_S = 1.0
 START_TIMEOUT_S = 60.0
 #: the exit code of a plugin's process that reached its memory limit
 EXIT_MEMORY = 70
+#: warm-up round trips before the rig is armed, one period apart (spare instance, answers unused)
+WARM_CALLS = 20
+#: seconds the owner waits for one warm-up answer before it leaves warming to the run's ticks
+WARM_TIMEOUT_S = 0.1
+#: seconds the plugin's process blocks at most before it checks that its owner is still there
+IDLE_S = 0.5
 
 
 def _layout(rig: RigInfo) -> tuple[int, int]:
@@ -53,9 +69,17 @@ class IsolatedLaw(Controller):
     """The plugin ``kind`` behind shared memory in a spawned process; ``deadline_s`` after each request."""
 
     def __init__(
-        self, kind: str, rig: RigInfo, params: Any, deadline_s: float, name: str, memory_limit_mb: float
+        self,
+        kind: str,
+        rig: RigInfo,
+        params: Any,
+        deadline_s: float,
+        name: str,
+        memory_limit_mb: float,
+        spin_us: float = 0.0,
     ) -> None:
         self.kind = kind
+        self.spin_ns = float(round(spin_us * 1000))
         self.memory_limit_bytes = int(memory_limit_mb * 1e6)
         self.rig = rig
         self.params = params
@@ -110,6 +134,36 @@ class IsolatedLaw(Controller):
             self.close()
             raise ConfigError(f"controller.kind: plugin {self.name} could not be built in its process")
         self._dead = False
+
+    def follow_loop(self) -> None:
+        """Once the loop's process is tuned, before the rig is armed: the plugin's process off the loop's
+        CPU (when it is pinned to one) and one SCHED_FIFO step below it (when it runs so), where
+        permitted; then :data:`WARM_CALLS` round trips on a spare instance one period apart, so that
+        the run's first answers are not its warm-up; then it spins ``spin_us`` around each request."""
+        if self._proc is None or self._dead or self._proc.poll() is not None:
+            return
+        _place(self._proc.pid)
+        w, perf = self._words, time.perf_counter_ns
+        w[_SPIN] = self.spin_ns
+        period_ns = int(self.rig.period_s * 1e9)
+        w[_OP] = 2.0
+        try:
+            for _ in range(WARM_CALLS):
+                t0 = perf()
+                self._seq += 1
+                w[_SENT] = float(t0)
+                w[_REQ] = float(self._seq)
+                os.write(self._wake, b"\x01")
+                give_up = t0 + int(WARM_TIMEOUT_S * 1e9)
+                while w[_ANS] != self._seq:
+                    if perf() > give_up:
+                        return  # stuck or gone: the run's ticks find out (a late or a dead tick)
+                    time.sleep(0.0001)
+                time.sleep(max(0.0, (t0 + period_ns - perf()) * 1e-9))
+        except OSError:
+            return  # gone: the first tick finds it so
+        finally:
+            w[_OP] = 0.0
 
     def close(self) -> None:
         """Stop the plugin's process (safe to call twice)."""
@@ -187,6 +241,7 @@ class IsolatedLaw(Controller):
                 i += 1
         self._seq += 1
         seq = float(self._seq)
+        w[_SENT] = float(t0)
         w[_REQ] = seq
         try:
             os.write(self._wake, b"\x01")
@@ -221,42 +276,35 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
             kind = registry.load_file(kind)
         cls = registry.plugin_class(kind)
         p = cls.Params.model_validate(params) if cls.Params is not None else None
-        command = cls(rig, p).command
+        command = spare = cls(rig, p).command
     except Exception:
         words[_READY] = -1.0
         return
     n, s = rig.n, len(rig.specified)
     out, _ = _layout(rig)
+    period_ns = int(rig.period_s * 1e9)
     _limit_memory(limit)
+    _quiet_gc()
     words[_READY] = 1.0
     done = 0.0
-    followed = False
     while True:
-        ready, _, _ = select.select([fd], [], [], 0.5)
-        if not ready:
-            if os.getppid() != owner:
-                return
-            continue
-        if not os.read(fd, 4096):
-            return  # the owner closed the pipe
+        if not _wait(words, fd, done, owner, period_ns):
+            return
         seq = words[_REQ]
-        if seq == done:
-            continue
-        if words[_OP]:
+        op = words[_OP]
+        if op == 1.0:
             try:
                 _warm(cls(rig, p).command, rig)  # first calls are slow (imports, caches): not on a tick
                 command = cls(rig, p).command
+                spare = cls(rig, p).command
                 words[_STATUS] = 0.0
             except MemoryError:
                 os._exit(EXIT_MEMORY)
             except Exception:
                 words[_STATUS] = 1.0
+            _quiet_gc()
             words[_ANS] = done = seq
-            followed = False
             continue
-        if not followed:
-            _follow(owner)  # the loop tunes itself just before its first tick: follow it each run
-            followed = True
         while True:  # a consistent copy: the owner may post the next request meanwhile
             t_s = words[_T]
             vals = list(words[_IN:out])
@@ -267,7 +315,7 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         k = 2 * n
         desired = (vals[k : k + s], vals[k + s : k + 2 * s], vals[k + 2 * s : k + 3 * s])
         try:
-            u = [float(v) for v in command(t_s, q, dq, desired)]
+            u = [float(v) for v in (spare if op == 2.0 else command)(t_s, q, dq, desired)]
             status = 0.0 if len(u) == rig.m else 1.0
         except MemoryError:
             os._exit(EXIT_MEMORY)  # at the limit: gone, so the loop's fallback drives from now on
@@ -278,6 +326,55 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         words[_STATUS] = status
         words[_ANS] = seq
         done = seq
+        _collect_young()  # answered: the next request is a period away
+
+
+def _wait(words: Any, fd: int, done: float, owner: int, period_ns: int) -> bool:
+    """Until a request other than ``done`` is posted (True), or the owner is gone (False).
+
+    Blocked on the wake pipe, but with ``words[_SPIN]`` set only until that long before the next request
+    is due (one period after the last), then watching the request word until that long after it: a
+    request posted meanwhile is seen at once instead of after a wake-up; one that comes later still
+    wakes the pipe. A wake byte whose request was already seen is read and passed over."""
+    perf = time.perf_counter_ns
+    while words[_REQ] == done:
+        spin = words[_SPIN]
+        idle = True
+        timeout = IDLE_S
+        if spin > 0.0:
+            due = words[_SENT] + period_ns
+            now = perf()
+            if now < due - spin:
+                timeout, idle = (due - spin - now) * 1e-9, False
+            elif now < due + spin:
+                end = due + spin
+                while words[_REQ] == done and perf() < end:
+                    pass
+                if words[_REQ] != done:
+                    return True
+        ready, _, _ = select.select([fd], [], [], timeout)
+        if ready:
+            if not os.read(fd, 4096):
+                return False  # the owner closed the pipe
+        elif idle and os.getppid() != owner:
+            return False
+    return True
+
+
+def _quiet_gc() -> None:
+    """What the plugin built so far out of the collector's way (frozen), automatic collection off: a
+    collection would otherwise start inside whichever call crosses its threshold."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+
+def _collect_young() -> None:
+    """The collection the automatic one would have made by now, after an answer instead of during one."""
+    counts, thresholds = gc.get_count(), gc.get_threshold()
+    if counts[0] >= thresholds[0]:
+        older = counts[1] >= thresholds[1]
+        gc.collect((2 if counts[2] >= thresholds[2] else 1) if older else 0)
 
 
 def _limit_memory(extra_bytes: int) -> None:
@@ -297,19 +394,18 @@ def _warm(command: Any, rig: RigInfo) -> None:
             return
 
 
-def _follow(owner: int) -> None:
-    """Off the loop's CPU when it is pinned to one, and just below it when it runs SCHED_FIFO: woken, the
-    plugin then runs at once on the other core instead of queueing behind every ordinary process."""
+def _place(pid: int) -> None:
+    """The plugin's process ``pid`` off this (the loop's) CPU when it is pinned to one, and just below it
+    when it runs SCHED_FIFO: woken, the plugin then runs at once on the other core instead of queueing
+    behind every ordinary process. Set from here, so it does not wait for the plugin's own next turn."""
     try:
-        mine = os.sched_getaffinity(owner)
-        every = set(range(os.cpu_count() or 1))
-        if len(mine) == 1 and len(every) > 1:
-            os.sched_setaffinity(0, every - mine)
-        if os.sched_getscheduler(owner) == os.SCHED_FIFO:
-            prio = os.sched_getparam(owner).sched_priority
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
-        else:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        mine = os.sched_getaffinity(0)
+        others = os.sched_getaffinity(pid) - mine
+        if len(mine) == 1 and others:
+            os.sched_setaffinity(pid, others)
+        if os.sched_getscheduler(0) == os.SCHED_FIFO:
+            prio = os.sched_getparam(0).sched_priority
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
     except OSError:
         pass  # not permitted here: the plugin answers as an ordinary process
 

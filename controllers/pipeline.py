@@ -150,6 +150,13 @@ class ControlPipeline:
         if start is not None:
             start()
 
+    def follow_loop(self) -> None:
+        """The loop's process is tuned for a real-time run (before the rig is armed): what the law runs
+        beside the loop (an isolated plugin's process) is put beside it and warmed."""
+        follow = getattr(self.law, "follow_loop", None)
+        if follow is not None:
+            follow()
+
     def close(self) -> None:
         """Release what the law holds (an isolated plugin's process); safe to call twice."""
         close = getattr(self.law, "close", None)

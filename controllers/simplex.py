@@ -242,6 +242,12 @@ class SimplexSupervisor(Controller):
         if start is not None:
             start()
 
+    def follow_loop(self) -> None:
+        """The loop's process is tuned for a real-time run: an isolated candidate's process follows it."""
+        follow = getattr(self.candidate, "follow_loop", None)
+        if follow is not None:
+            follow()
+
     def simulated_clock(self) -> None:
         """Tell an isolated candidate the run's clock is simulated (its deadline need not be real-time)."""
         relax = getattr(self.candidate, "simulated_clock", None)

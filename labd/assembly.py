@@ -143,7 +143,8 @@ def build_plugin(config: LabConfig, rig: RigModel, kind: str, period_s: float) -
     if config.supervisor.isolation == "process":
         params = (config.controller.__pydantic_extra__ or {}).get(cls.name, {})
         deadline = config.supervisor.deadline_fraction * period_s
-        return IsolatedLaw(kind, info, params, deadline, cls.name, config.supervisor.memory_limit_mb)
+        sup = config.supervisor
+        return IsolatedLaw(kind, info, params, deadline, cls.name, sup.memory_limit_mb, sup.spin_us)
     return PluginLaw(plugin)
 
 

@@ -503,6 +503,8 @@ def _execute_prepared(
         sched_fifo=loop_sched_fifo(cfg.loop.sched_fifo, cpu, pacing),
         priority=cfg.loop.sched_priority,
     )
+    if pacing is not Pacing.SIMULATED:
+        pipeline.follow_loop()  # an isolated plugin's process beside the tuned loop, warmed, before arming
     gc_was_enabled = gc.isenabled()
     # collect and freeze now, before arming: a full collection can take tens of ms
     gc.collect()
