@@ -63,14 +63,20 @@ def _round_trip(spin_us: float) -> dict[str, float]:
         pipe.follow_loop()
         args = ([0.05, 0.01], [0.1, -0.05], ([0.04], [0.09], [0.0]), 1e-3, pipe.record)
         n = int(ROUND_TRIP_S * 1000)
-        late = 0
+        late = held = 0
+        perf = time.perf_counter_ns
+        held_ns = 3 * iso.deadline_ns // 2
         cpu0 = _cpu_s(iso._proc.pid)
         t0 = time.perf_counter()
         for i in range(n):
+            a = perf()
             try:
                 iso.update(*args)
             except Exception:
                 late += 1
+                # a call that gives up at the deadline returns just after it: much later, and this
+                # (the loop's) process was itself held off its CPU, whatever the plugin did
+                held += perf() - a > held_ns
             while time.perf_counter() < t0 + (i + 1) * 1e-3:
                 pass
         cpu = (_cpu_s(iso._proc.pid) - cpu0) / (time.perf_counter() - t0)
@@ -82,7 +88,7 @@ def _round_trip(spin_us: float) -> dict[str, float]:
         _untune(tuned)
     p50, p99 = np.percentile(rt, [50, 99])
     return {
-        "p50": p50, "p99": p99, "max": float(rt.max()), "late": late, "n": n, "cpu": cpu,
+        "p50": p50, "p99": p99, "max": float(rt.max()), "late": late, "held": held, "n": n, "cpu": cpu,
         "deadline": deadline_us, "tuned": tuned is not None,
     }  # fmt: skip
 
@@ -96,8 +102,9 @@ def _round_trip_rows() -> list[Row]:
 
     def note(r: dict[str, float], what: str) -> str:
         return (
-            f"{what}; max {r['max']:.0f} µs, {r['late']:.0f} of {r['n']:.0f} past the {r['deadline']:.0f} µs "
-            f"deadline (counted at it); the plugin's process used {100 * r['cpu']:.0f} % of a CPU"
+            f"{what}; max {r['max']:.0f} µs; {r['late']:.0f} of {r['n']:.0f} past the {r['deadline']:.0f} µs "
+            f"deadline (counted at it), {r['held']:.0f} with the loop itself held off its CPU; the "
+            f"plugin's process used {100 * r['cpu']:.0f} % of a CPU"
         )
 
     waits = note(blocked, "spin_us = 0 (always woken through the pipe)")

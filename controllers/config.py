@@ -350,7 +350,7 @@ class SupervisorConfig(Section):
         le=0.8,
     )
     spin_us: float = q(
-        100.0,
+        50.0,
         "µs an isolated plugin's process watches for the next request on either side of when it is due "
         "in a real-time run, instead of waiting to be woken (a faster answer for a share of a CPU: about "
         "spin_us × rate_hz / 1e6; 0: it always waits to be woken)",
