@@ -38,11 +38,12 @@ from controllers.base import Controller, Desired
 from controllers.plugin import PluginDead, PluginLate, RigInfo
 from labd.core.errors import ConfigError, ControllerFault
 
-# word indices (_OP: 0 a command, 1 a reset: the plugin rebuilt as new, 2 a warm-up call on a spare
-# instance; _SENT: the loop's perf_counter_ns at the request; _SPIN: ns the plugin spins around the next
-# request's due time, 0 while the loop is not tuned)
-_REQ, _ANS, _STATUS, _READY, _T, _OP, _SENT, _SPIN = 0, 1, 2, 3, 4, 5, 6, 7
-_IN = 8
+# word indices (_OP: 0 a command, 1 a reset: the plugin rebuilt as new; _WARM: the number of the last
+# warm-up request, answered by a spare instance (a number, not a mode, so that a warm-up answered late
+# cannot be taken for a tick); _SENT: the loop's perf_counter_ns at the request; _SPIN: ns the plugin
+# spins around the next request's due time, 0 while the loop is not tuned)
+_REQ, _ANS, _STATUS, _READY, _T, _OP, _SENT, _SPIN, _WARM = 0, 1, 2, 3, 4, 5, 6, 7, 8
+_IN = 9
 #: the deadline in simulated-clock runs: nothing is real-time there, so a run does not depend on load,
 #: and a plugin that hangs still cannot hang the run
 SIMULATED_DEADLINE_S = 1.0
@@ -146,12 +147,12 @@ class IsolatedLaw(Controller):
         w, perf = self._words, time.perf_counter_ns
         w[_SPIN] = self.spin_ns
         period_ns = int(self.rig.period_s * 1e9)
-        w[_OP] = 2.0
         try:
             for _ in range(WARM_CALLS):
                 t0 = perf()
                 self._seq += 1
                 w[_SENT] = float(t0)
+                w[_WARM] = float(self._seq)
                 w[_REQ] = float(self._seq)
                 os.write(self._wake, b"\x01")
                 give_up = t0 + int(WARM_TIMEOUT_S * 1e9)
@@ -162,8 +163,6 @@ class IsolatedLaw(Controller):
                 time.sleep(max(0.0, (t0 + period_ns - perf()) * 1e-9))
         except OSError:
             return  # gone: the first tick finds it so
-        finally:
-            w[_OP] = 0.0
 
     def close(self) -> None:
         """Stop the plugin's process (safe to call twice)."""
@@ -291,8 +290,7 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         if not _wait(words, fd, done, owner, period_ns):
             return
         seq = words[_REQ]
-        op = words[_OP]
-        if op == 1.0:
+        if words[_OP]:
             try:
                 _warm(cls(rig, p).command, rig)  # first calls are slow (imports, caches): not on a tick
                 command = cls(rig, p).command
@@ -315,7 +313,8 @@ def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int
         k = 2 * n
         desired = (vals[k : k + s], vals[k + s : k + 2 * s], vals[k + 2 * s : k + 3 * s])
         try:
-            u = [float(v) for v in (spare if op == 2.0 else command)(t_s, q, dq, desired)]
+            law = spare if words[_WARM] == seq else command
+            u = [float(v) for v in law(t_s, q, dq, desired)]
             status = 0.0 if len(u) == rig.m else 1.0
         except MemoryError:
             os._exit(EXIT_MEMORY)  # at the limit: gone, so the loop's fallback drives from now on
