@@ -405,6 +405,8 @@ def _place(pid: int) -> None:
         if os.sched_getscheduler(0) == os.SCHED_FIFO:
             prio = os.sched_getparam(0).sched_priority
             os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+        else:
+            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass  # not permitted here: the plugin answers as an ordinary process
 
