@@ -74,8 +74,8 @@ def _round_trip(spin_us: float) -> dict[str, float]:
                 iso.update(*args)
             except Exception:
                 late += 1
-                # a call that gives up at the deadline returns just after it: much later, and this
-                # (the loop's) process was itself held off its CPU, whatever the plugin did
+                # a late call returns just after the deadline; one that returns much later says that
+                # this process (the loop's stand-in) was itself held off its CPU, whatever the plugin did
                 held += perf() - a > held_ns
             while time.perf_counter() < t0 + (i + 1) * 1e-3:
                 pass
@@ -87,10 +87,8 @@ def _round_trip(spin_us: float) -> dict[str, float]:
         pipe.close()
         _untune(tuned)
     p50, p99 = np.percentile(rt, [50, 99])
-    return {
-        "p50": p50, "p99": p99, "max": float(rt.max()), "late": late, "held": held, "n": n, "cpu": cpu,
-        "deadline": deadline_us, "tuned": tuned is not None,
-    }  # fmt: skip
+    out = {"p50": p50, "p99": p99, "max": float(rt.max()), "late": late, "held": held, "n": n, "cpu": cpu}
+    return {**out, "deadline": deadline_us, "tuned": tuned is not None}
 
 
 def _round_trip_rows() -> list[Row]:
@@ -109,7 +107,9 @@ def _round_trip_rows() -> list[Row]:
 
     waits = note(blocked, "spin_us = 0 (always woken through the pipe)")
     spins = note(spun, f"spin_us = {spin_us:g} (the default)")
-    common = f"{ROUND_TRIP_S:g} s each at 1 kHz, spin-paced, {how}; load average {load}"
+    common = (
+        f"{ROUND_TRIP_S:g} s each at 1 kHz, spin-paced (as the loop is at 1 kHz), {how}; load average {load}"
+    )
     return [
         Row("supervisor", "isolated round trip p50, woken", f"{blocked['p50']:.1f} µs", "", waits),
         Row("supervisor", "isolated round trip p99, woken", f"{blocked['p99']:.1f} µs", "", common),
