@@ -53,8 +53,8 @@ START_TIMEOUT_S = 60.0
 EXIT_MEMORY = 70
 #: warm-up round trips before the rig is armed, one period apart (spare instance, answers unused)
 WARM_CALLS = 20
-#: seconds the owner waits for one warm-up answer before it leaves warming to the run's ticks
-WARM_TIMEOUT_S = 0.1
+#: seconds the warm-up may take in all (a slow plugin is warm sooner; a stuck one is left to the ticks)
+WARM_BUDGET_S = 0.25
 #: seconds the plugin's process blocks at most before it checks that its owner is still there
 IDLE_S = 0.5
 
@@ -147,6 +147,7 @@ class IsolatedLaw(Controller):
         w, perf = self._words, time.perf_counter_ns
         w[_SPIN] = self.spin_ns
         period_ns = int(self.rig.period_s * 1e9)
+        give_up = perf() + int(WARM_BUDGET_S * 1e9)
         try:
             for _ in range(WARM_CALLS):
                 t0 = perf()
@@ -155,10 +156,9 @@ class IsolatedLaw(Controller):
                 w[_WARM] = float(self._seq)
                 w[_REQ] = float(self._seq)
                 os.write(self._wake, b"\x01")
-                give_up = t0 + int(WARM_TIMEOUT_S * 1e9)
                 while w[_ANS] != self._seq:
                     if perf() > give_up:
-                        return  # stuck or gone: the run's ticks find out (a late or a dead tick)
+                        return  # slow, stuck or gone: the run's ticks find out (late or dead ticks)
                     time.sleep(0.0001)
                 time.sleep(max(0.0, (t0 + period_ns - perf()) * 1e-9))
         except OSError:
