@@ -168,8 +168,12 @@ def evaluate(
     dq_d_s: FloatArray,
     ddq_d_s: FloatArray,
     period_s: float,
+    rates_only: bool = False,
 ) -> tuple[Any, ...]:
-    """(status, info, τ/b, then DlaStep's fields from kd_dot on); ``law``: DlaLaw's compiled constants."""
+    """(status, info, τ/b, then DlaStep's fields from kd_dot on); ``law``: DlaLaw's compiled constants.
+
+    ``rates_only``: an integrator stage, which reads only the status, K̇_D and the desired history: the
+    command and the Lemma 2.1 bound (two eigenvalue problems, a solve) are left at zero, not computed."""
     (
         m, b, kdf, lam, gamma, alpha1, beta, mode, spec, unspec, lower,
         lin, n_eq, n_unk, exact, n_f, c_rows, c_cols, eq_rows, eq_cols, margin, bound_theta,
@@ -256,6 +260,10 @@ def evaluate(
             return _fault_out(status, info, n, m)
         for j in range(unspec.shape[0]):
             ddq_d[unspec[j]] = acc_u[j]
+    if rates_only:
+        zm = np.zeros(m)
+        return (OK, 0.0, zm, kd_dot, q_d, dq_d, ddq_d, s, zm, u2, zm, zm, f1m, cbar, cbar, 0.0, 0.0, 0.0,
+                0.0, 0.0, ratio, residual)  # fmt: skip
     ddq_r = ddq_d - lam * de
     p1 = np.ascontiguousarray(p[:, :m])
     p2 = np.ascontiguousarray(p[:, m:])
@@ -407,7 +415,7 @@ def _stage(
 ) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:  # fmt: skip
     """d/dt of (K_D, q_d,U, q̇_d,U) at controller state z (DlaLaw._rates)."""
     out = evaluate(p_model, damping, law, z0, z1, z2, q, dq, qs, dqs, ddqs,
-                   period_s)  # fmt: skip
+                   period_s, True)  # fmt: skip
     unspec = law[9]
     k = unspec.shape[0]
     dqd_u = np.empty(k)

@@ -59,6 +59,10 @@ class RigSimBackend(SimBackend):
         self._scales = plant.sensor_scales(getattr(rig, type(plant).sensors_key))
         self._sensor_axes = [plant.axis_index(s.axis) for s in plant.sensors]
         self._grids = [float(getattr(sim.encoders, f"{s.name}_offset_counts", 0.0)) for s in plant.sensors]
+        self._channels = [
+            (scale.counts, axis, grid)
+            for scale, axis, grid in zip(self._scales, self._sensor_axes, self._grids, strict=True)
+        ]
         self._noise_std = float(sim.encoders.noise_counts_std)
         self._rng = np.random.default_rng(sim.encoders.seed)
         self._a4_n_per_v = self._gain  # the DAQ chain of a volts input (SimBackend._signal_chain)
@@ -68,6 +72,7 @@ class RigSimBackend(SimBackend):
         ]
         self._pushed_axes = disturbed_axes(plant, [d.axis for d in getattr(sim, "disturbances", ())])
         self._reports = bool(self._n_aux or self._pushed_axes)
+        self._m = plant.m
         self._forces = [0.0] * plant.m  # generalised forces of the inputs now
         self._pending_forces: list[float] | None = None
         self._scheduled_forces: collections.deque[tuple[int, list[float]]] = collections.deque()
@@ -120,13 +125,13 @@ class RigSimBackend(SimBackend):
         return self._sample(t_ns)
 
     def _write(self, command: Sequence[float]) -> None:
-        m = self.plant.m
+        m = self._m
         try:
             values = [float(command[j]) for j in range(m)]
         except (TypeError, ValueError, IndexError) as err:
             self._zero_output()
             raise HardwareError(f"sim: write({command!r}) is not {m} numbers; output set to 0") from err
-        if not all(math.isfinite(v) for v in values):
+        if not all(map(math.isfinite, values)):
             self._zero_output()
             raise HardwareError(f"sim: write({values!r}) is not finite; output set to 0")
         saturated = False
@@ -171,6 +176,12 @@ class RigSimBackend(SimBackend):
 
     def _step_ns(self, t_ns: int) -> None:
         """Integrate to ``t_ns``, splitting the interval where a disturbance starts or ends."""
+        if not self._disturbances:  # the force is what the last write set: nothing to split or refresh
+            if self._plant_ns < t_ns:
+                dt_s = (t_ns - self._plant_ns) * 1e-9
+                self._gen.advance(self._y, dt_s, max(1, math.ceil(dt_s / self._internal_step_s - 1e-9)))
+                self._plant_ns = t_ns
+            return
         while self._plant_ns < t_ns:
             stop = t_ns
             for _, start, end, _ in self._disturbances:
@@ -192,17 +203,18 @@ class RigSimBackend(SimBackend):
         self._step_ns(t_ns)
 
     def _sample(self, t_ns: int) -> Sample:
-        y = self._y
-        if not np.all(np.isfinite(y)):
-            raise HardwareError(f"sim: the simulated plant diverged (state {y.tolist()})")
-        q = y[: 2 * self._n].tolist()
-        counts = []
-        noise = self._rng.normal(0.0, self._noise_std, len(self._scales)) if self._noise_std > 0 else None
-        for i, (scale, axis, grid) in enumerate(
-            zip(self._scales, self._sensor_axes, self._grids, strict=True)
-        ):
-            g = grid + (float(noise[i]) if noise is not None else 0.0)
-            counts.append(scale.counts(q[axis], g))
+        # on plain floats: numpy's isfinite and a per-sensor loop over arrays cost more than the plant step
+        y = self._y.tolist()
+        if not all(map(math.isfinite, y)):
+            raise HardwareError(f"sim: the simulated plant diverged (state {y})")
+        q = y[: 2 * self._n]
+        if self._noise_std > 0:
+            noise = self._rng.normal(0.0, self._noise_std, len(self._scales)).tolist()
+            counts = [
+                count(q[axis], grid + e) for (count, axis, grid), e in zip(self._channels, noise, strict=True)
+            ]
+        else:
+            counts = [count(q[axis], grid + 0.0) for count, axis, grid in self._channels]
         bits = 0
         if self._state is Lifecycle.ARMED:
             bits |= _ARMED

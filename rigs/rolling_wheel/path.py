@@ -136,6 +136,11 @@ class FigureEightPath:
 
     def sample(self, t_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(q_d, q̇_d, q̈_d) of (ψ, θ, φ) in rad, rad/s, rad/s² at t_s."""
+        q, dq, ddq = self.sample_values(t_s)
+        return np.array(q), np.array(dq), np.array(ddq)
+
+    def sample_values(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
+        """:meth:`sample` as plain float lists (the tick's form: three small arrays cost more than the path)."""
         self._check(t_s)
         psi, phi, vel = self._planar(t_s)
         z = self._table(t_s)
@@ -143,11 +148,7 @@ class FigureEightPath:
         # φ_d = atan2(ẏ_d, ẋ_d) on the branch the integral of φ̇_d has reached (continuous)
         a = math.atan2(vel[1], vel[0])
         phi_d = a + 2.0 * math.pi * round((z[1] - a) / (2.0 * math.pi))
-        return (
-            np.array([z[0], z[2], phi_d]),
-            np.array([psi[0], dth, phi[0]]),
-            np.array([psi[1], ddth, phi[1]]),
-        )
+        return [z[0], z[2], phi_d], [psi[0], dth, phi[0]], [psi[1], ddth, phi[1]]
 
     def _table(self, t_s: float) -> tuple[float, float, float]:
         """(ψ_d, φ_d integral, θ_d) at t_s by cubic Hermite interpolation of the table."""
