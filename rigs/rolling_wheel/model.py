@@ -358,7 +358,8 @@ class WheelPath:
     def sample(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
         self.last_t_s = t_s  # the tick's time, for the contact point's desired value (navigator)
         q, dq, ddq = self.path.sample_values(t_s)
-        return [q[i] for i in self.specified], [dq[i] for i in self.specified], [ddq[i] for i in self.specified]
+        s = self.specified
+        return [q[i] for i in s], [dq[i] for i in s], [ddq[i] for i in s]
 
 
 class RollingWheelThetaLawRig(RollingWheelRig):

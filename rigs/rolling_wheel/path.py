@@ -140,7 +140,7 @@ class FigureEightPath:
         return np.array(q), np.array(dq), np.array(ddq)
 
     def sample_values(self, t_s: float) -> tuple[list[float], list[float], list[float]]:
-        """:meth:`sample` as plain float lists (the tick's form: three small arrays cost more than the path)."""
+        """:meth:`sample` as float lists (the tick's form: three small arrays cost more than the path)."""
         self._check(t_s)
         psi, phi, vel = self._planar(t_s)
         z = self._table(t_s)
