@@ -37,6 +37,12 @@ class Clock(enum.Enum):
     DAQ = "daq"  # read() blocks until the DAQ's next sample arrives (hardware-timed)
 
 
+# the members the tick compares against, as module globals: a member looked up on its Enum class costs
+# about ten times a global's lookup (0.1–0.5 µs on Python 3.11), and every read and write does several
+STATE_ARMED, STATE_CLOSED = Lifecycle.ARMED, Lifecycle.CLOSED
+CLOCK_HOST, CLOCK_SIMULATED = Clock.HOST, Clock.SIMULATED
+
+
 class StatusFlags(enum.IntFlag):
     """Status bits carried by every sample (the DAQ's status byte on a real rig)."""
 
@@ -170,7 +176,7 @@ class Backend(ABC):
 
     def read(self) -> Sample:
         """The next sample (what "next" means depends on :attr:`clock`)."""
-        if self._state is Lifecycle.CLOSED:
+        if self._state is STATE_CLOSED:
             raise LifecycleError(f"{self.name}: cannot read from a closed backend")
         return self._read()
 
@@ -183,7 +189,7 @@ class Backend(ABC):
         """Command every input, in the rig's input order and units (DAQ volts, newtons, N·m); a rig
         with one input may be given a plain number. Refused unless armed.
         """
-        if self._state is not Lifecycle.ARMED:
+        if self._state is not STATE_ARMED:
             raise LifecycleError(f"{self.name}: write refused: backend is {self._state.value}, not armed")
         self._write(command if isinstance(command, (list, tuple)) else (command,))
 

@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hw import _plant
-from hw.base import Clock, Lifecycle, Sample
+from hw.base import CLOCK_HOST, CLOCK_SIMULATED, STATE_ARMED, Sample
 from hw.sim_base import (
     _ARMED,
     _FLAGS,
@@ -181,7 +181,7 @@ class CartSimBackend(SimBackend):
         self._set_output(0.0, 0.0, 0.0)
 
     def _read(self) -> Sample:
-        if self._clock is Clock.SIMULATED:
+        if self._clock is CLOCK_SIMULATED:
             if self._first_read:
                 self._first_read = False
             else:
@@ -214,7 +214,7 @@ class CartSimBackend(SimBackend):
         else:
             daq, amp, force, saturated = self._signal_chain(v)
         self._last_write_saturated = saturated
-        if self._clock is Clock.HOST:
+        if self._clock is CLOCK_HOST:
             now_ns = time.monotonic_ns() - self._t0_ns
             self._advance_to(now_ns)
             if self._delay_ticks:
@@ -271,7 +271,7 @@ class CartSimBackend(SimBackend):
             cart += noise[0]
             pend += noise[1]
         bits = self._status_bits
-        if self._state is Lifecycle.ARMED:
+        if self._state is STATE_ARMED:
             bits |= _ARMED
         if self._last_write_saturated:
             bits |= _SATURATED

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from controllers.model_kernels import kernels_for
-from hw.base import Clock, Lifecycle, Sample
+from hw.base import CLOCK_HOST, CLOCK_SIMULATED, STATE_ARMED, Sample
 from hw.rigid_plant import MODE_FREE, MODE_STUCK, RigidPlant
 from hw.sim_base import _ARMED, _FLAGS, _SATURATED, _STUCK, MAX_PERIOD_S, SimBackend
 from hw.sim_config import SimConfig
@@ -109,7 +109,7 @@ class RigSimBackend(SimBackend):
         self._set_forces([0.0] * self.plant.m)
 
     def _read(self) -> Sample:
-        if self._clock is Clock.SIMULATED:
+        if self._clock is CLOCK_SIMULATED:
             if self._first_read:
                 self._first_read = False
             else:
@@ -145,7 +145,7 @@ class RigSimBackend(SimBackend):
         else:
             forces = [self._gain * v for v in values]
         self._last_write_saturated = saturated
-        if self._clock is Clock.HOST:
+        if self._clock is CLOCK_HOST:
             now_ns = time.monotonic_ns() - self._t0_ns
             self._advance_to(now_ns)
             if self._delay_ticks:
@@ -216,7 +216,7 @@ class RigSimBackend(SimBackend):
         else:
             counts = [count(q[axis], grid + 0.0) for count, axis, grid in self._channels]
         bits = 0
-        if self._state is Lifecycle.ARMED:
+        if self._state is STATE_ARMED:
             bits |= _ARMED
         if self._last_write_saturated:
             bits |= _SATURATED
