@@ -282,6 +282,37 @@ class WriterHandle:
             self.abort()
 
 
+def spawn_writer() -> subprocess.Popen[bytes]:
+    """A writer process, booting, not yet told its run: :func:`start_writer_process` (``spawned=``) sends
+    it the run later. Its interpreter and imports then load on another CPU while the caller builds the
+    run (a fast run's first tick comes that much sooner); it exits at once if its stdin closes unused.
+    """
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", WRITER_MODULE],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            env=_child_env(),
+            close_fds=True,
+            start_new_session=False,
+        )
+    except OSError as err:
+        raise LogError(f"cannot start the log writer process: {err}") from err
+
+
+def discard_spawned(proc: subprocess.Popen[bytes]) -> None:
+    """A spawned writer that was never started: close its stdin (it exits) and reap it."""
+    for pipe in (proc.stdin, proc.stdout):
+        if pipe is not None:
+            with contextlib.suppress(OSError):
+                pipe.close()
+    try:
+        proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def start_writer_process(
     path: str | Path,
     ring: TickRing | str,
@@ -293,6 +324,7 @@ def start_writer_process(
     start_unix_ns: int | None = None,
     avoid_cpu: int | None = None,
     timeout: float = _START_TIMEOUT_S,
+    spawned: subprocess.Popen[bytes] | None = None,
 ) -> WriterHandle:
     """Start the writer for one run; returns when the file is open and its header is written.
 
@@ -300,8 +332,9 @@ def start_writer_process(
     backend, rate_hz …; non-string values are stored as JSON) written as the ``labd`` metadata with the
     labd version; ``config``: the full resolved config (``labd.config.LabConfig`` or its plain data);
     ``params``: the parameter set in use (default: the config's ``rig.plant``); ``avoid_cpu``: the
-    CPU the run's loop pins itself to, which the writer keeps off. Raises :class:`LogError` for an
-    unwritable path or a full disk.
+    CPU the run's loop pins itself to, which the writer keeps off; ``spawned``: a process from
+    :func:`spawn_writer` to use (the caller discards it if this raises first). Raises :class:`LogError`
+    for an unwritable path or a full disk.
     """
     ring_name = ring.name if isinstance(ring, TickRing) else str(ring)
     config_data: dict[str, Any] = dict(config) if isinstance(config, Mapping) else config.to_toml_dict()
@@ -320,17 +353,9 @@ def start_writer_process(
         "start_unix_ns": time.time_ns() if start_unix_ns is None else int(start_unix_ns),
         "avoid_cpu": avoid_cpu,
     }
-    try:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", WRITER_MODULE],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            env=_child_env(),
-            close_fds=True,
-            start_new_session=False,
-        )
-    except OSError as err:
-        raise LogError(f"cannot start the log writer process: {err}") from err
+    proc = spawned if spawned is not None and spawned.poll() is None else spawn_writer()
+    if spawned is not None and proc is not spawned:
+        discard_spawned(spawned)
     handle = WriterHandle(proc, p, ring_name)
     try:
         handle._send(start)

@@ -30,7 +30,14 @@ from labd.cli import main as labd_main
 from labd.core.errors import ConfigError, LogError
 from logs.reader import open_log
 from logs.ring import TickRing
-from logs.writer import EST_BYTES_PER_TICK, MIN_FREE_BYTES, check_log_path, start_writer_process
+from logs.writer import (
+    EST_BYTES_PER_TICK,
+    MIN_FREE_BYTES,
+    check_log_path,
+    discard_spawned,
+    spawn_writer,
+    start_writer_process,
+)
 
 CONFIG = {"name": "test", "log": {"chunk_size_bytes": 65536}, "loop": {"rate_hz": 1000.0}}
 PARAMS = {"name": "lab-2026", "a4_n_per_v": 12.5, "provenance": {"fit": "step series 3"}}
@@ -61,6 +68,30 @@ def _push_all(ring: TickRing, recs: np.ndarray) -> None:
 def _same(a: np.ndarray, b: np.ndarray) -> bool:
     """Bit-for-bit equality of two TICK_DTYPE arrays (NaN included)."""
     return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def test_a_writer_spawned_before_its_run_writes_it_and_one_never_told_exits(tmp_path: Path) -> None:
+    """A fast run boots its writer while it builds the run: the booted process takes the run as a fresh
+    one would (every tick read back by the reference reader), and one the run never reaches is reaped."""
+    path = tmp_path / "run.mcap"
+    recs = _records(200)
+    ring = TickRing.create(1024, CART_SCHEMA)
+    spawned = spawn_writer()
+    try:
+        writer = start_writer_process(path, ring, metadata={"run_id": "r-2"}, config=CONFIG, spawned=spawned)
+        assert writer.pid == spawned.pid
+        _push_all(ring, recs)
+        result = writer.finish({"status": "done", "ticks": 200})
+    finally:
+        ring.close()
+        ring.unlink()
+    assert result.ticks_logged == 200 and result.status == "ok"
+    with open(path, "rb") as f:
+        ticks = list(make_reader(f).iter_messages(topics=["/tick"]))
+    assert len(ticks) == 200
+    unused = spawn_writer()
+    discard_spawned(unused)
+    assert unused.returncode is not None  # exited, and reaped: no child left behind
 
 
 def test_round_trip_through_the_reference_mcap_reader_and_protobuf_decoder(tmp_path: Path) -> None:

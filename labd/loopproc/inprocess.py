@@ -10,6 +10,7 @@ from labd.config import LabConfig, backend_setup
 from labd.loop import LoopControl, execute_run
 from labd.loopproc.runlog import ActiveRun, close_run_log, discard_run_log, open_run_log, validate_controllers
 from labd.runs import RunResult, RunSpec, resolve_run
+from logs.writer import discard_spawned, spawn_writer
 
 
 def run_in_process(
@@ -28,13 +29,26 @@ def run_in_process(
     """
     from hw.registry import open_backend
 
-    name = backend_name or config.backend
-    resolved = resolve_run(config, spec)
-    design = validate_controllers(resolved)
-    own_backend = backend is None
-    bk = open_backend(name, backend_setup(resolved.config)) if backend is None else backend
+    # the log writer's interpreter boots on another CPU meanwhile: building the run and loading its
+    # compiled kernels take about as long, so the first tick comes that much sooner
+    spawned = spawn_writer()
     try:
-        ring, writer = open_run_log(resolved, backend_name=getattr(bk, "name", name), design=design)
+        name = backend_name or config.backend
+        resolved = resolve_run(config, spec)
+        design = validate_controllers(resolved)
+        own_backend = backend is None
+        bk = open_backend(name, backend_setup(resolved.config)) if backend is None else backend
+    except BaseException:
+        discard_spawned(spawned)
+        raise
+    try:
+        try:
+            ring, writer = open_run_log(
+                resolved, backend_name=getattr(bk, "name", name), design=design, spawned=spawned
+            )
+        except BaseException:
+            discard_spawned(spawned)  # refused before the writer was told its run (or killed since)
+            raise
         active = ActiveRun(resolved, ring, writer)
         ctl = control if control is not None else LoopControl(live_fields=live_fields_for(resolved.config))
         try:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import subprocess
 import threading
 import time
 from dataclasses import dataclass, field
@@ -94,10 +95,15 @@ def run_metadata(resolved: ResolvedRun, backend_name: str, design: str | None = 
 
 
 def open_run_log(
-    resolved: ResolvedRun, *, backend_name: str, design: str | None = None
+    resolved: ResolvedRun,
+    *,
+    backend_name: str,
+    design: str | None = None,
+    spawned: subprocess.Popen[bytes] | None = None,
 ) -> tuple[TickRing, WriterHandle]:
     """The run's hand-off ring and its MCAP writer process (started before anything moves); ``design``
-    is the pipeline's (:func:`validate_controllers`)."""
+    is the pipeline's (:func:`validate_controllers`); ``spawned`` a writer booted beforehand
+    (:func:`logs.writer.spawn_writer`)."""
     check_log_path(resolved.log_path)
     ring = TickRing.create(capacity_for(resolved.rate_hz, resolved.config.loop.ring_seconds), resolved.schema)
     try:
@@ -113,6 +119,7 @@ def open_run_log(
             expected_ticks=resolved.n_ticks,
             # the CPU a clock-paced loop takes (a fast run's loop is not pinned: nothing lost there)
             avoid_cpu=loop_cpu(resolved.config.loop.cpu, Pacing.HOST),
+            spawned=spawned,
         )
     except BaseException:
         ring.close()
