@@ -12,7 +12,9 @@ Rows, each against its target:
   target no slower;
 - a 10 s real-time run at 5 kHz of each shipped rig, logging on, late ticks against a bare C loop to
   the same deadlines (bench/floor.c, compiled with the system ``cc`` into a temporary directory now)
-  run just before it, target ≤ 1.5× the floor's.
+  run just before it, target ≤ 1.5× the floor's;
+- each shipped rig's fast run, first tick (the whole command of a 4-tick run, numba's cache warm),
+  target < 1 s (bench/startup.py measures it).
 
 ``LABD_BENCH_SPEED_S`` sets the fast runs' length (default 20 s), ``LABD_BENCH_RT_S`` the real-time
 runs' (default 10 s). Timings on a shared machine are noisy: read the ratios, measured in one run.
@@ -30,6 +32,7 @@ from pathlib import Path
 
 from bench.baseline import BASELINE, REPO, _export
 from bench.common import Row
+from bench.startup import first_tick_rows
 from labd.config import load_config
 from labd.loopproc import LoopProcess, run_in_process
 from labd.replay import rerun
@@ -169,4 +172,5 @@ def run() -> list[Row]:
             rows.extend(_fast_rows(rig, tmp, fast_s, sensors=True))
         rows.extend(_cart_rows(tmp))
         rows.extend(_rt_rows(tmp, _seconds("LABD_BENCH_RT_S", 10.0)))
+    rows.extend(first_tick_rows(AREA, {rig: _config(rig) for rig in RIGS}))
     return rows

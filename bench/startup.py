@@ -60,11 +60,33 @@ def _row(figure: str, argv: list[str], cwd: str, target_s: float) -> Row:
     )
 
 
+def _fast(labd: list[str], config: Path | None = None) -> list[str]:
+    """A fast run of 4 ticks (the shipped default config, or ``config``)."""
+    cfg = ["--config", str(config)] if config is not None else []
+    return [*labd, "run", "trajectory", *cfg, "--fast", "--duration", "0.01", "--json", "--out", "r.mcap"]
+
+
+def first_tick_rows(area: str, configs: dict[str, Path]) -> list[Row]:
+    """Per named config: a fast run's first tick (its whole 4-tick run) with a warm cache, < 1 s."""
+    labd = _labd()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="labd-bench-startup-") as cwd:
+        for name, config in configs.items():
+            fast = _fast(labd, config)
+            _time(fast, cwd)  # fills numba's cache, as the install or a lab's first run would
+            wall, cpu = _measure(fast, cwd)
+            ok = "met" if wall < 1.0 else "NOT met"
+            figure = f"{name}: fast run, first tick (whole 4-tick run)"
+            note = f"{ok}; CPU {cpu:.3f} s; median of {REPEATS}, numba's cache warm"
+            rows.append(Row(area, figure, f"{wall:.3f} s", "< 1 s", note))
+    return rows
+
+
 def run() -> list[Row]:
     labd = _labd()
     with tempfile.TemporaryDirectory(prefix="labd-bench-startup-") as cwd:
         # a first fast run fills numba's cache (as the install or a lab's first run would)
-        fast = [*labd, "run", "trajectory", "--fast", "--duration", "0.01", "--json", "--out", "r.mcap"]
+        fast = _fast(labd)
         _time(fast, cwd)
         return [
             _row("labd --help", [*labd, "--help"], cwd, 0.3),
