@@ -283,6 +283,29 @@ def test_the_generic_simulator_plant_matches_the_carts_numba_kernel() -> None:
     generic.close()
 
 
+def test_the_generic_simulators_undisturbed_step_is_its_split_step_without_a_push() -> None:
+    """Without ``sim.disturbances`` the generic simulator integrates each period in one call; a
+    schedule whose only push is 0 N·m takes the general path (interval split at its edges, force
+    refreshed per piece): the same RK4 steps on the same force, so every sample is bit-identical."""
+    from hw.sim_base import SimBackend
+
+    base = ["sim.exact_states=false", "sim.encoders.noise_counts_std=0.5"]
+    zero = 'sim.disturbances=[{axis="r", start_s=0.2, end_s=0.4, value=0.0}]'
+    runs = []
+    for extra in ([], [zero]):
+        cfg = load_config(str(config_dir() / "ball-beam.toml"), overrides=[*base, *extra])
+        with SimBackend.from_setup(backend_setup(cfg)) as bk:
+            bk.configure(period_s=1e-3)
+            bk.arm()
+            out = []
+            for k in range(600):
+                s = bk.read()
+                out.append((s.counts, s.status, bk.true_state.tolist()))
+                bk.write([0.3 if k < 300 else -0.2])
+            runs.append(out)
+    assert runs[0] == runs[1]
+
+
 def test_a_disturbance_on_the_carts_simulator_is_the_force_of_5_27() -> None:
     """``sim.disturbances`` on the lab cart, on blocks (5.27): A2 ẍ + A3 ẋ = F, so ẋ after a 0.2 s push of
     F newtons is (F/A3)(1 − e^(−A3·0.2/A2)); and the cart's kernel refuses a torque on the pendulum."""
