@@ -137,8 +137,10 @@ class DisturbanceKalmanObserver:
         period_s: float,
         state_names: Sequence[str] = (),
         where: str = "observer.kalman",
+        compiled: bool = True,
     ) -> None:
         a, b, c = (np.asarray(v, dtype=float) for v in (a, b, c))
+        self._compiled = compiled  # a wide update as one compiled call (the same sums, bit for bit)
         n2, m, p = a.shape[0], b.shape[1], c.shape[0]
         if period_s <= 0:
             raise ConfigError(f"observer period {period_s} s must be > 0")
@@ -196,6 +198,17 @@ class DisturbanceKalmanObserver:
         # the tick runs on plain floats: a BLAS matrix-vector product rounds as the CPU's kernel does
         # (FMA or not, its own summation order), so the same matrix gives other estimates on another CPU
         self._rows = [tuple(float(v) for v in row) for row in update]
+        self._kernel: Any = None
+        if self._compiled and update.shape[1] != 8:  # the carts' 8 columns are written out, as fast
+            from controllers import disturbance_observer_kernel  # numba: loaded only where it runs
+
+            self._kernel = disturbance_observer_kernel.rows_times
+            self._matrix = np.ascontiguousarray(update, dtype=float)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether a tick's update is one compiled call (rows wider than the carts' 8 columns)."""
+        return self._kernel is not None
 
     def design_products(self) -> dict[str, FloatArray]:
         """The build-time results the tick reads (controllers.design): [F G L], and A_d, B_d, L."""
@@ -236,7 +249,10 @@ class DisturbanceKalmanObserver:
             self._started = True
         else:
             v = [*self._z, *map(float, model_input), *map(float, measured)]
-            z = _rows_times(self._rows, v)
+            if self._kernel is not None:
+                z = self._kernel(self._matrix, np.array(v)).tolist()
+            else:
+                z = _rows_times(self._rows, v)
         self._z = z
         self.estimate = z[:n2]
         self.disturbance = z[n2:]

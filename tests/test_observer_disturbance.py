@@ -185,8 +185,9 @@ def test_an_unobservable_augmented_system_is_refused_naming_the_mode() -> None:
 
 @pytest.mark.parametrize("config", ["lab-cart.toml", "rolling-wheel.toml"])
 def test_the_update_runs_on_plain_floats_left_to_right_and_agrees_with_the_matrix(config: str) -> None:
-    """The tick's ẑ = [F G L] [ẑ; u; y] is summed in one fixed order on Python floats (no BLAS, no FMA):
-    bit for bit what a plain left-to-right loop gives, for the carts' written-out size and any other."""
+    """The tick's ẑ = [F G L] [ẑ; u; y] is summed in one fixed order (no BLAS, no FMA): bit for bit what
+    a plain left-to-right loop on Python floats gives, for the carts' written-out size and, compiled, any
+    other (the wheel's 13 columns)."""
     cfg = load_config(config_dir() / config, overrides=['observer.kind="disturbance-kalman"'])
     rig = rig_model(cfg)
     obs = build_observer(cfg, rig, 1.0 / cfg.loop.rate_hz)
@@ -209,3 +210,37 @@ def test_the_update_runs_on_plain_floats_left_to_right_and_agrees_with_the_matri
         assert [*got, *obs.disturbance] == want
         np.testing.assert_allclose(want, update @ np.asarray(v), rtol=1e-12, atol=1e-15)
     assert (update.shape[1] == 8) == (config == "lab-cart.toml")  # both paths were taken
+    assert obs.compiled == (config == "rolling-wheel.toml")
+
+
+def test_the_wheels_compiled_update_is_the_float_loop_bit_for_bit_over_a_run() -> None:
+    """The rolling wheel's 13-column update, compiled, against the same observer on Python floats: 2000
+    ticks fed back on themselves, every estimate bit-identical, and the compiled run twice the same."""
+    cfg = load_config(config_dir() / "rolling-wheel.toml", overrides=['observer.kind="disturbance-kalman"'])
+    rig = rig_model(cfg)
+    k = cfg.observer.kalman
+    a, b = rig.linearized()
+    counts = [1.0 / abs(s.counts_per_unit) for s in rig.sensor_scales(cfg.rig.sensors)]
+
+    def observer(compiled: bool) -> DisturbanceKalmanObserver:
+        return DisturbanceKalmanObserver(
+            a, b, rig.measurement_matrix(), counts, input_noise=k.input_noise,
+            acceleration_noise=k.acceleration_noise, disturbance_walk=k.disturbance_walk,
+            period_s=1.0 / cfg.loop.rate_hz, compiled=compiled,
+        )  # fmt: skip
+
+    def run(obs: DisturbanceKalmanObserver) -> list[list[float]]:
+        rng = np.random.default_rng(11)
+        obs.reset()
+        out = []
+        for t in range(2000):
+            y = [0.1 * np.sin(0.01 * t + i) + rng.normal(scale=1e-3) for i in range(obs.c.shape[0])]
+            u = rng.normal(scale=0.5, size=obs.n_disturbances).tolist()
+            out.append([*obs.step(y, u), *obs.disturbance])
+        return out
+
+    fast, slow = observer(True), observer(False)
+    assert fast.compiled and not slow.compiled
+    want = run(slow)
+    assert run(fast) == want
+    assert run(fast) == want  # run to run
