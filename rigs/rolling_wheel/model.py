@@ -53,7 +53,7 @@ from rigs.base import (
 )
 from rigs.rolling_wheel.feedforward import FeedForwardController, WheelFeedForward
 from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, ContactPointGuidance, NavigatorParams
-from rigs.rolling_wheel.path import FigureEightPath
+from rigs.rolling_wheel.path import figure_eight
 from rigs.rolling_wheel.summary import WheelRunTracker
 from rigs.sensors import SensorScale
 
@@ -282,7 +282,7 @@ class RollingWheelRig(RigModel):
         """The figure eight (4.6)–(4.7) of ``[trajectory]`` (radius_m, omega_radps) over the run's length,
         refused where it tilts or spins the wheel beyond its limits."""
 
-        path = FigureEightPath(cfg.radius_m, cfg.omega_radps, self.p.wheel_radius_m, duration_s + 0.5)
+        path = figure_eight(cfg.radius_m, cfg.omega_radps, self.p.wheel_radius_m, duration_s + 0.5)
         pk = path.peaks()
         p = self.p
         if pk.position_m > p.max_tilt_rad:

@@ -12,6 +12,7 @@ closed form); θ̈_d is the time derivative of the φ row, solved for θ̈ (no n
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -174,3 +175,12 @@ class FigureEightPath:
         return TrajectoryPeaks(
             max(abs(p[0][1]) for p in pk), max(abs(p[1][0]) for p in pk), max(abs(p[2][0]) for p in pk)
         )
+
+
+@functools.lru_cache(maxsize=8)
+def figure_eight(
+    size_m: float, omega_radps: float, wheel_radius_m: float, duration_s: float
+) -> FigureEightPath:
+    """The path of these parameters, built once: a run's validation, the run and its replay share it
+    (integrating θ_d over a minute takes about half a second; the path never changes once built)."""
+    return FigureEightPath(size_m, omega_radps, wheel_radius_m, duration_s)
