@@ -107,16 +107,31 @@ class ExtendedObserver:
 
     def reset(self) -> None:
         self.estimate = [0.0] * (2 * self._n)
-        self._x = np.zeros(2 * self._n)
-        self.covariance = np.zeros((2 * self._n, 2 * self._n))
+        self._x: FloatArray | None = np.zeros(2 * self._n)
+        self._cov = np.zeros((2 * self._n, 2 * self._n))
         self._started = False
 
     def initialize(self, state: Sequence[float]) -> None:
-        """Start from a known estimate, known to within the measurement noise."""
-        self._x = np.asarray(state, dtype=float)
-        self.estimate = self._x.tolist()
-        self.covariance = self._cov0.copy()
+        """Start from a known estimate, known to within the measurement noise.
+
+        The exact-states mode calls this every tick and never steps: the arrays are built from the
+        estimate when a step or a reader first needs them."""
+        self.estimate = [float(v) for v in state]
+        self._x = None
         self._started = True
+
+    def _settle(self) -> FloatArray:
+        """The state array, built from an :meth:`initialize` estimate (with the starting covariance)."""
+        if self._x is None:
+            self._x = np.array(self.estimate)
+            self._cov = self._cov0.copy()
+        return self._x
+
+    @property
+    def covariance(self) -> FloatArray:
+        """The estimate's covariance P."""
+        self._settle()
+        return self._cov
 
     def _start_covariance(self) -> FloatArray:
         """Sensed coordinates as well as their sensors tell, the rest (unsensed, rates) to ~1 unit."""
@@ -169,29 +184,29 @@ class ExtendedObserver:
             for row, v in zip(self.c, y, strict=True):
                 x[int(np.argmax(row))] = v
             self._x = x
-            self.covariance = self._start_covariance()
+            self._cov = self._start_covariance()
             self._started = True
             self.estimate = x.tolist()
             return self.estimate
         force = self._b @ np.asarray(model_input, dtype=float)
+        x0 = self._settle()
         if self._kernel is not None:
-            self._x, self.covariance = self._kernel.step(
-                self._x, self.covariance, force, y, self.c, self.q_noise, self.r_noise, self._eye, self._n,
+            self._x, self._cov = self._kernel.step(
+                x0, self._cov, force, y, self.c, self.q_noise, self.r_noise, self._eye, self._n,
                 self.period_s, self._h, self.substeps, self._params,
             )  # fmt: skip
             self.estimate = self._x.tolist()
             return self.estimate
-        x0 = self._x
         x_pred, f0 = self._advance(x0, force)
         phi = self._transition(x0, force, f0)
-        p_pred = phi @ self.covariance @ phi.T + self.q_noise
+        p_pred = phi @ self._cov @ phi.T + self.q_noise
         c = self.c
         pct = p_pred @ c.T
         gain = np.linalg.solve(c @ pct + self.r_noise, pct.T).T  # K = P⁻Cᵀ S⁻¹ (S symmetric)
         x = x_pred + gain @ (y - c @ x_pred)
         i_kc = self._eye - gain @ c
         cov = i_kc @ p_pred @ i_kc.T + gain @ self.r_noise @ gain.T  # Joseph form: stays symmetric PSD
-        self.covariance = 0.5 * (cov + cov.T)
+        self._cov = 0.5 * (cov + cov.T)
         self._x = x
         self.estimate = x.tolist()
         return self.estimate
