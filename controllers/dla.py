@@ -613,6 +613,26 @@ class DlaLaw:
         self.kd, self.q_d_u, self.dq_d_u = kd_next, qdu, dqdu
         return command, block, residual
 
+    def compiled_tick_values(
+        self,
+        q: Sequence[float],
+        dq: Sequence[float],
+        q_d: Sequence[float],
+        dq_d: Sequence[float],
+        ddq_d: Sequence[float],
+        period_s: float,
+    ) -> tuple[FloatArray, FloatArray, float]:
+        """:meth:`compiled_tick` from the loop's floats, packed into one array (one conversion, not five)."""
+        x = np.array([*q, *dq, *q_d, *dq_d, *ddq_d], dtype=float)
+        kd = self.kd
+        status, info, command, block, kd_next, qdu, dqdu, residual = self._kernel.tick_packed(
+            *self._args, kd, self.q_d_u, self.dq_d_u, x, period_s, self.b
+        )
+        if status:
+            self._raise(status, info, x[: self.n], kd, command, kd_next)
+        self.kd, self.q_d_u, self.dq_d_u = kd_next, qdu, dqdu
+        return command, block, residual
+
     def _compiled_step(
         self,
         q: FloatArray,

@@ -39,14 +39,7 @@ class DlaController(Controller):
         pos, vel, acc = desired
         law = self.law
         if law.compiled:
-            command, block, self.last_residual = law.compiled_tick(
-                np.asarray(q, dtype=float),
-                np.asarray(dq, dtype=float),
-                np.asarray(pos, dtype=float),
-                np.asarray(vel, dtype=float),
-                np.asarray(acc, dtype=float),
-                period_s,
-            )
+            command, block, self.last_residual = law.compiled_tick_values(q, dq, pos, vel, acc, period_s)
             start = self.layout.desired[0]
             record[start : start + len(block)] = block.tolist()
             return command.tolist()

@@ -551,6 +551,23 @@ def tick(
 
 
 @njit(cache=True)
+def tick_packed(
+    p_model: FloatArray, damping: FloatArray, kdf: FloatArray, lam: FloatArray, lin: FloatArray,
+    fc: FloatArray, dims: Any, spec: Any, unspec: Any, lower: Any, c_rows: Any, c_cols: Any, eq_rows: Any,
+    eq_cols: Any, kd: FloatArray, q_d_u: FloatArray, dq_d_u: FloatArray, x: FloatArray, period_s: float,
+    b: float,
+) -> tuple[Any, ...]:  # fmt: skip
+    """:func:`tick` with (q, q̇, and the specified axes' q_d, q̇_d, q̈_d) in one array ``x``: one
+    conversion from the loop's floats instead of five."""
+    n, k = kd.shape[0], spec.shape[0]
+    q, dq = x[:n].copy(), x[n : 2 * n].copy()
+    s = 2 * n
+    qs, dqs, ddqs = x[s : s + k].copy(), x[s + k : s + 2 * k].copy(), x[s + 2 * k :].copy()
+    return tick(p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows,
+                eq_cols, kd, q_d_u, dq_d_u, q, dq, qs, dqs, ddqs, period_s, b)  # fmt: skip
+
+
+@njit(cache=True)
 def full(
     p_model: FloatArray, damping: FloatArray, kdf: FloatArray, lam: FloatArray, lin: FloatArray,
     fc: FloatArray, dims: Any, spec: Any, unspec: Any, lower: Any, c_rows: Any, c_cols: Any, eq_rows: Any,

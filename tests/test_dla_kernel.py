@@ -134,6 +134,25 @@ def test_compiled_law_is_bit_identical_from_run_to_run(which: str) -> None:
     assert runs[0].tobytes() == runs[1].tobytes()
 
 
+PACKED = ("ball-beam", "wheel scheme 1 (m = 2, all specified)", "wheel scheme 2 RK4")
+
+
+@pytest.mark.parametrize("which", PACKED)
+def test_the_tick_from_the_loops_floats_is_the_array_tick_bit_for_bit(which: str) -> None:
+    """The loop hands the law plain floats, packed into one array (compiled_tick_values): the same
+    kernel on the same values as the five-array tick, so the same bits, state carried over included."""
+    make, kw = LAWS[which]
+    arrays, packed = make(True, **kw), make(True, **kw)
+    rng = np.random.default_rng(5)
+    for k in range(200):
+        q, dq, *spec = _inputs(arrays, k, rng)
+        a = arrays.compiled_tick(q, dq, *spec, 0.001)
+        b = packed.compiled_tick_values(q.tolist(), dq.tolist(), *(list(v) for v in spec), 0.001)
+        assert a[0].tobytes() == b[0].tobytes() and a[1].tobytes() == b[1].tobytes() and a[2] == b[2]
+        assert arrays.kd.tobytes() == packed.kd.tobytes()
+        assert arrays.q_d_u.tobytes() == packed.q_d_u.tobytes()
+
+
 def test_compiled_faults_say_what_the_reference_says() -> None:
     """The (2.19) singularity and the thesis variant leaving the band fault with the reference's text."""
     for compiled in (False, True):
