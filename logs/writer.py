@@ -285,7 +285,7 @@ class WriterHandle:
 def spawn_writer() -> subprocess.Popen[bytes]:
     """A writer process, booting, not yet told its run: :func:`start_writer_process` (``spawned=``) sends
     it the run later. Its interpreter and imports then load on another CPU while the caller builds the
-    run (a fast run's first tick comes that much sooner); it exits at once if its stdin closes unused.
+    run (a fast run's first tick comes that much sooner); :func:`discard_spawned` if the run is refused.
     """
     try:
         return subprocess.Popen(
@@ -301,16 +301,15 @@ def spawn_writer() -> subprocess.Popen[bytes]:
 
 
 def discard_spawned(proc: subprocess.Popen[bytes]) -> None:
-    """A spawned writer that was never started: close its stdin (it exits) and reap it."""
+    """A spawned writer whose run was refused: killed at once (told no run, it has opened no file; a
+    refusal does not wait for its imports to finish) and reaped."""
+    if proc.poll() is None:
+        proc.kill()
     for pipe in (proc.stdin, proc.stdout):
         if pipe is not None:
             with contextlib.suppress(OSError):
                 pipe.close()
-    try:
-        proc.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+    proc.wait()
 
 
 def start_writer_process(
