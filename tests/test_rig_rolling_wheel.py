@@ -244,6 +244,16 @@ def _run(controller: str, disturbed: bool, dtheta0: float | None = None) -> dict
     return out
 
 
+@pytest.mark.parametrize("size_m, omega", [(10.0, 0.5), (7.3, 0.37), (12.1, 0.913)])
+def test_the_ticks_plane_rates_are_the_readable_derivatives_bit_for_bit(size_m: float, omega: float) -> None:
+    """The path's per-tick rates take their constant factors from construction: the same products in
+    the same order as the readable derivatives (4.7), so the same bits, at any size and rate."""
+    path = FigureEightPath(size_m, omega, duration_s=1.0)
+    for t in np.linspace(0.0, 40.0, 4001).tolist():
+        xs, ys = path._derivs(t)
+        assert path._plane_rates(t) == (*xs[1:], *ys[1:])
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("controller", ["feedforward", "dla-1", "dla-2"])
 def test_every_controller_tracks_the_figure_eight_without_disturbance(controller: str) -> None:

@@ -43,6 +43,11 @@ class FigureEightPath:
             )
         self.size_m, self.omega_radps, self.wheel_radius_m = size_m, omega_radps, wheel_radius_m
         self.duration_s = duration_s
+        # _derivs' constant factors for the tick's _plane_rates
+        r, w = size_m, omega_radps
+        a, b, w2 = r, 0.5 * r, 2 * w
+        self._kx = (a * w, -a * w**2, -a * w**3, a * w**4)
+        self._ky = (b * w2, -b * w2**2, -b * w2**3, b * w2**4)
         self.description = (
             f"figure eight x_d = {size_m:g} sin {omega_radps:g}t, y_d = x_d cos {omega_radps:g}t"
         )
@@ -79,13 +84,21 @@ class FigureEightPath:
         ys = (b * sy, b * w2 * cy, -b * w2**2 * sy, -b * w2**3 * cy, b * w2**4 * sy)
         return xs, ys
 
+    def _plane_rates(self, t: float) -> tuple[float, float, float, float, float, float, float, float]:
+        """(ẋ, ẍ, x⃛, x⁗, ẏ, ÿ, y⃛, y⁗) at t: :meth:`_derivs`' arithmetic, its constant factors from
+        ``__init__`` (each the product its expression forms first, so the same bits; tested)."""
+        w = self.omega_radps
+        sx, cx = math.sin(w * t), math.cos(w * t)
+        sy, cy = math.sin(2 * w * t), math.cos(2 * w * t)
+        kx1, kx2, kx3, kx4 = self._kx
+        ky1, ky2, ky3, ky4 = self._ky
+        return kx1 * cx, kx2 * sx, kx3 * cx, kx4 * sx, ky1 * cy, ky2 * sy, ky3 * cy, ky4 * sy
+
     def _planar(
         self, t: float
     ) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float]]:
         """(ψ̇, ψ̈, ψ⃛), (φ̇, φ̈, φ⃛) and (ẋ, ẏ) from the plane's derivatives (v > 0 always here)."""
-        xs, ys = self._derivs(t)
-        dx, ddx, d3x, d4x = xs[1], xs[2], xs[3], xs[4]
-        dy, ddy, d3y, d4y = ys[1], ys[2], ys[3], ys[4]
+        dx, ddx, d3x, d4x, dy, ddy, d3y, d4y = self._plane_rates(t)
         d = dx * dx + dy * dy  # v²
         v = math.sqrt(d)
         dd = 2.0 * (dx * ddx + dy * ddy)
@@ -159,9 +172,13 @@ class FigureEightPath:
         tau = (t_s - ts[i]) / h
         t2, t3 = tau * tau, tau * tau * tau
         h00, h10, h01, h11 = 2 * t3 - 3 * t2 + 1, (t3 - 2 * t2 + tau) * h, -2 * t3 + 3 * t2, (t3 - t2) * h
-        z0, z1, d0, d1 = self._z[i], self._z[i + 1], self._dz[i], self._dz[i + 1]
-        out = [h00 * z0[k] + h10 * d0[k] + h01 * z1[k] + h11 * d1[k] for k in range(3)]
-        return out[0], out[1], out[2]
+        (a0, a1, a2), (b0, b1, b2) = self._z[i], self._z[i + 1]
+        (c0, c1, c2), (e0, e1, e2) = self._dz[i], self._dz[i + 1]
+        return (
+            h00 * a0 + h10 * c0 + h01 * b0 + h11 * e0,
+            h00 * a1 + h10 * c1 + h01 * b1 + h11 * e1,
+            h00 * a2 + h10 * c2 + h01 * b2 + h11 * e2,
+        )
 
     def xy(self, t_s: float) -> tuple[float, float]:
         """The desired contact point (x_d, y_d) m (4.7)."""
