@@ -348,6 +348,7 @@ class DlaLaw:
         self.kd = self.kdf.copy()
         self.q_d_u = self.initial_q_d.copy()
         self.dq_d_u = self.initial_dq_d.copy()
+        self._outputs: tuple[FloatArray, FloatArray] | None = None  # compiled_tick_values' arrays
 
     # --- pieces -------------------------------------------------------------------------------------
     def _scaled(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -622,15 +623,22 @@ class DlaLaw:
         ddq_d: Sequence[float],
         period_s: float,
     ) -> tuple[FloatArray, FloatArray, float]:
-        """:meth:`compiled_tick` from the loop's floats, packed into one array (one conversion, not five)."""
+        """:meth:`compiled_tick` from the loop's floats, the same kernel on the same values: the inputs
+        packed into one array, the state advanced in place, and the command and record block returned
+        in the law's own arrays (read them before the next tick: it overwrites them)."""
         x = np.array([*q, *dq, *q_d, *dq_d, *ddq_d], dtype=float)
-        kd = self.kd
-        status, info, command, block, kd_next, qdu, dqdu, residual = self._kernel.tick_packed(
-            *self._args, kd, self.q_d_u, self.dq_d_u, x, period_s, self.b
+        if self._outputs is None:
+            n, m = self.n, self.m
+            self._outputs = (np.empty(m), np.empty(3 * n + n * (n + 1) // 2 + n + 3 * m + (n - m) + 6))
+        command, block = self._outputs
+        status, _, residual = self._kernel.tick_into(
+            *self._args, self.kd, self.q_d_u, self.dq_d_u, x, period_s, self.b, command, block
         )
-        if status:
-            self._raise(status, info, x[: self.n], kd, command, kd_next)
-        self.kd, self.q_d_u, self.dq_d_u = kd_next, qdu, dqdu
+        if status:  # the state is as it was: the array tick fails the same way and says why
+            n, k = self.n, len(self.spec)
+            s = 2 * n
+            self.compiled_tick(x[:n], x[n:s], x[s : s + k], x[s + k : s + 2 * k], x[s + 2 * k :], period_s)
+            raise AssertionError("the compiled DLA tick failed on the packed values only")  # unreachable
         return command, block, residual
 
     def _compiled_step(

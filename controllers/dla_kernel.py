@@ -551,20 +551,32 @@ def tick(
 
 
 @njit(cache=True)
-def tick_packed(
+def tick_into(
     p_model: FloatArray, damping: FloatArray, kdf: FloatArray, lam: FloatArray, lin: FloatArray,
     fc: FloatArray, dims: Any, spec: Any, unspec: Any, lower: Any, c_rows: Any, c_cols: Any, eq_rows: Any,
     eq_cols: Any, kd: FloatArray, q_d_u: FloatArray, dq_d_u: FloatArray, x: FloatArray, period_s: float,
-    b: float,
-) -> tuple[Any, ...]:  # fmt: skip
-    """:func:`tick` with (q, q̇, and the specified axes' q_d, q̇_d, q̈_d) in one array ``x``: one
-    conversion from the loop's floats instead of five."""
+    b: float, command: FloatArray, block: FloatArray,
+) -> tuple[int, float, float]:  # fmt: skip
+    """:func:`tick` for the loop: (q, q̇, and the specified axes' q_d, q̇_d, q̈_d) packed in one array
+    ``x`` (one conversion from the loop's floats instead of five), the command and the record block
+    written into ``command`` and ``block`` and, when the tick succeeded, the advanced (K_D, q_d,U,
+    q̇_d,U) into ``kd``, ``q_d_u`` and ``dq_d_u`` (handing five new arrays back to Python costs about
+    as much as a third of the tick's arithmetic). Returns (status, info, the (2.19) residual)."""
     n, k = kd.shape[0], spec.shape[0]
     q, dq = x[:n].copy(), x[n : 2 * n].copy()
     s = 2 * n
     qs, dqs, ddqs = x[s : s + k].copy(), x[s + k : s + 2 * k].copy(), x[s + 2 * k :].copy()
-    return tick(p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows,
-                eq_cols, kd, q_d_u, dq_d_u, q, dq, qs, dqs, ddqs, period_s, b)  # fmt: skip
+    status, info, cmd, blk, kd_next, nb, nc, residual = tick(
+        p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows, eq_cols,
+        kd, q_d_u, dq_d_u, q, dq, qs, dqs, ddqs, period_s, b,
+    )  # fmt: skip
+    if status == OK:
+        command[:] = cmd
+        block[:] = blk
+        kd[:, :] = kd_next
+        q_d_u[:] = nb
+        dq_d_u[:] = nc
+    return status, info, residual
 
 
 @njit(cache=True)

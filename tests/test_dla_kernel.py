@@ -153,6 +153,17 @@ def test_the_tick_from_the_loops_floats_is_the_array_tick_bit_for_bit(which: str
         assert arrays.q_d_u.tobytes() == packed.q_d_u.tobytes()
 
 
+def test_the_loops_tick_faults_as_the_reference_and_keeps_its_state() -> None:
+    """A fault on the loop's tick (the packed kernel) raises the reference's message and leaves K_D
+    and the desired history as they were."""
+    law = ball_beam(True, singularity_margin=1.5)  # a ratio ≤ 1 is always below it
+    before = (law.kd.copy(), law.q_d_u.copy(), law.dq_d_u.copy())
+    with pytest.raises(ControllerFault, match=r"near the \(2.19\) singularity: pivot ratio"):
+        law.compiled_tick_values([0.0, 0.1], [0.0, 0.0], [0.1], [0.0], [0.0], 0.001)
+    after = (law.kd, law.q_d_u, law.dq_d_u)
+    assert all(a.tobytes() == b.tobytes() for a, b in zip(before, after, strict=True))
+
+
 def test_compiled_faults_say_what_the_reference_says() -> None:
     """The (2.19) singularity and the thesis variant leaving the band fault with the reference's text."""
     for compiled in (False, True):
