@@ -129,9 +129,9 @@ class ExtendedObserver:
 
     @property
     def covariance(self) -> FloatArray:
-        """The estimate's covariance P."""
+        """The estimate's covariance P, a copy (the compiled tick updates the observer's own in place)."""
         self._settle()
-        return self._cov
+        return self._cov.copy()
 
     def _start_covariance(self) -> FloatArray:
         """Sensed coordinates as well as their sensors tell, the rest (unsensed, rates) to ~1 unit."""
@@ -190,12 +190,12 @@ class ExtendedObserver:
             return self.estimate
         force = self._b @ np.asarray(model_input, dtype=float)
         x0 = self._settle()
-        if self._kernel is not None:
-            self._x, self._cov = self._kernel.step(
+        if self._kernel is not None:  # the state and covariance are this observer's own arrays
+            self._kernel.step_into(
                 x0, self._cov, force, y, self.c, self.q_noise, self.r_noise, self._eye, self._n,
                 self.period_s, self._h, self.substeps, self._params,
             )  # fmt: skip
-            self.estimate = self._x.tolist()
+            self.estimate = x0.tolist()
             return self.estimate
         x_pred, f0 = self._advance(x0, force)
         phi = self._transition(x0, force, f0)

@@ -78,3 +78,14 @@ def step(x0: FloatArray, cov: FloatArray, force: FloatArray, y: FloatArray, c: F
     i_kc = eye - gain @ c
     new = i_kc @ p_pred @ np.ascontiguousarray(i_kc.T) + gain @ r_noise @ np.ascontiguousarray(gain.T)
     return x, 0.5 * (new + np.ascontiguousarray(new.T))
+
+
+@njit(cache=True)
+def step_into(x0: FloatArray, cov: FloatArray, force: FloatArray, y: FloatArray, c: FloatArray,
+              q_noise: FloatArray, r_noise: FloatArray, eye: FloatArray, n: int, period_s: float, h: float,
+              substeps: int, p: FloatArray) -> None:  # fmt: skip
+    """:func:`step` with the new estimate and covariance written over ``x0`` and ``cov``: two new arrays
+    handed back to Python cost more than the copies."""
+    x, new = step(x0, cov, force, y, c, q_noise, r_noise, eye, n, period_s, h, substeps, p)
+    x0[:] = x
+    cov[:, :] = new
