@@ -4,19 +4,28 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install run test test-realtime lint bench clean browser architecture
+.PHONY: install warm run test test-realtime lint bench clean browser architecture
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	@# a one-tick run compiles the simulator's kernels into numba's cache ($$NUMBA_CACHE_DIR, by default
-	@# ~/.cache/labd/numba), so that a lab's first run starts at once; its log goes to a scratch directory
-	scratch=$$(mktemp -d) && (cd "$$scratch" && $(abspath $(BIN))/labd run trajectory --fast --duration 0.0025 \
-		--json --out warm.mcap >/dev/null); status=$$?; rm -rf "$$scratch"; exit $$status
+	$(MAKE) --no-print-directory warm
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# A few ticks of every shipped rig, on exact states and on its sensors, two at a time: numba compiles each
+# rig's kernels into its cache ($$NUMBA_CACHE_DIR, by default ~/.cache/labd/numba; generated kernels in
+# ~/.cache/labd/kernels), so that a lab's first run, and the tests, start at once instead of compiling for
+# up to a minute. The logs go to a scratch directory. `make install` runs it; run it again after an upgrade.
+WARM_RUNS := lab-cart:true lab-cart:false chapter3-cart:true chapter3-cart:false ball-beam:true \
+	ball-beam:false rolling-wheel:true rolling-wheel:false
+warm:
+	@scratch=$$(mktemp -d) && cd "$$scratch" && printf '%s\n' $(WARM_RUNS) | xargs -P 2 -I{} sh -c \
+		'rig=$${1%%:*}; exact=$${1#*:}; $(abspath $(BIN))/labd run trajectory --fast --duration 0.01 \
+		--config $(abspath labd/configs)/$$rig.toml --set sim.exact_states=$$exact --json \
+		--out "$$rig-$$exact.mcap" >/dev/null' _ {}; status=$$?; rm -rf "$$scratch"; exit $$status
 
 run: $(STAMP)
 	$(BIN)/labd run trajectory --backend sim --duration 60 --fast --plots runs/plots
