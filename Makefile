@@ -4,13 +4,13 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install warm run test test-realtime lint bench clean browser architecture
+.PHONY: install warm warm-kernels run test test-realtime lint bench clean browser architecture
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
-	$(MAKE) --no-print-directory warm
+	$(MAKE) --no-print-directory warm-kernels
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -21,7 +21,10 @@ install: $(STAMP)
 # up to a minute. The logs go to a scratch directory. `make install` runs it; run it again after an upgrade.
 WARM_RUNS := lab-cart:true lab-cart:false chapter3-cart:true chapter3-cart:false ball-beam:true \
 	ball-beam:false rolling-wheel:true rolling-wheel:false
-warm:
+warm: $(STAMP)
+	@$(MAKE) --no-print-directory warm-kernels
+
+warm-kernels:
 	@scratch=$$(mktemp -d) && cd "$$scratch" && printf '%s\n' $(WARM_RUNS) | xargs -P 2 -I{} sh -c \
 		'rig=$${1%%:*}; exact=$${1#*:}; $(abspath $(BIN))/labd run trajectory --fast --duration 0.01 \
 		--config $(abspath labd/configs)/$$rig.toml --set sim.exact_states=$$exact --json \
