@@ -168,8 +168,12 @@ def evaluate(
     dq_d_s: FloatArray,
     ddq_d_s: FloatArray,
     period_s: float,
+    rates_only: bool = False,
 ) -> tuple[Any, ...]:
-    """(status, info, τ/b, then DlaStep's fields from kd_dot on); ``law``: DlaLaw's compiled constants."""
+    """(status, info, τ/b, then DlaStep's fields from kd_dot on); ``law``: DlaLaw's compiled constants.
+
+    ``rates_only``: an integrator stage, which reads only the status, K̇_D and the desired history: the
+    command and the Lemma 2.1 bound (two eigenvalue problems, a solve) are left at zero, not computed."""
     (
         m, b, kdf, lam, gamma, alpha1, beta, mode, spec, unspec, lower,
         lin, n_eq, n_unk, exact, n_f, c_rows, c_cols, eq_rows, eq_cols, margin, bound_theta,
@@ -256,6 +260,10 @@ def evaluate(
             return _fault_out(status, info, n, m)
         for j in range(unspec.shape[0]):
             ddq_d[unspec[j]] = acc_u[j]
+    if rates_only:
+        zm = np.zeros(m)
+        return (OK, 0.0, zm, kd_dot, q_d, dq_d, ddq_d, s, zm, u2, zm, zm, f1m, cbar, cbar, 0.0, 0.0, 0.0,
+                0.0, 0.0, ratio, residual)  # fmt: skip
     ddq_r = ddq_d - lam * de
     p1 = np.ascontiguousarray(p[:, :m])
     p2 = np.ascontiguousarray(p[:, m:])
@@ -407,7 +415,7 @@ def _stage(
 ) -> tuple[int, float, FloatArray, FloatArray, FloatArray]:  # fmt: skip
     """d/dt of (K_D, q_d,U, q̇_d,U) at controller state z (DlaLaw._rates)."""
     out = evaluate(p_model, damping, law, z0, z1, z2, q, dq, qs, dqs, ddqs,
-                   period_s)  # fmt: skip
+                   period_s, True)  # fmt: skip
     unspec = law[9]
     k = unspec.shape[0]
     dqd_u = np.empty(k)
@@ -540,6 +548,35 @@ def tick(
     out, kd_next, nb, nc = step(p_model, damping, law, guard, dims[8] != 0, kd, q_d_u, dq_d_u, q, dq, qs, dqs,
                                 ddqs, period_s)  # fmt: skip
     return out[0], out[1], out[2], record_block(out, kd, b), kd_next, nb, nc, out[21]
+
+
+@njit(cache=True)
+def tick_into(
+    p_model: FloatArray, damping: FloatArray, kdf: FloatArray, lam: FloatArray, lin: FloatArray,
+    fc: FloatArray, dims: Any, spec: Any, unspec: Any, lower: Any, c_rows: Any, c_cols: Any, eq_rows: Any,
+    eq_cols: Any, kd: FloatArray, q_d_u: FloatArray, dq_d_u: FloatArray, x: FloatArray, period_s: float,
+    b: float, command: FloatArray, block: FloatArray,
+) -> tuple[int, float, float]:  # fmt: skip
+    """:func:`tick` for the loop: (q, q̇, and the specified axes' q_d, q̇_d, q̈_d) packed in one array
+    ``x`` (one conversion from the loop's floats instead of five), the command and the record block
+    written into ``command`` and ``block`` and, when the tick succeeded, the advanced (K_D, q_d,U,
+    q̇_d,U) into ``kd``, ``q_d_u`` and ``dq_d_u`` (handing five new arrays back to Python costs about
+    as much as a third of the tick's arithmetic). Returns (status, info, the (2.19) residual)."""
+    n, k = kd.shape[0], spec.shape[0]
+    q, dq = x[:n].copy(), x[n : 2 * n].copy()
+    s = 2 * n
+    qs, dqs, ddqs = x[s : s + k].copy(), x[s + k : s + 2 * k].copy(), x[s + 2 * k :].copy()
+    status, info, cmd, blk, kd_next, nb, nc, residual = tick(
+        p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows, eq_cols,
+        kd, q_d_u, dq_d_u, q, dq, qs, dqs, ddqs, period_s, b,
+    )  # fmt: skip
+    if status == OK:
+        command[:] = cmd
+        block[:] = blk
+        kd[:, :] = kd_next
+        q_d_u[:] = nb
+        dq_d_u[:] = nc
+    return status, info, residual
 
 
 @njit(cache=True)
