@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install warm warm-kernels run test test-realtime lint bench clean browser architecture
+.PHONY: install warm warm-kernels run test test-long lint bench clean browser architecture
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -50,15 +50,18 @@ browser:
 			|| echo "make: chromium could not be installed; the browser test will be skipped"; \
 	fi
 
-# `make test`: lint, then every test not paced by the host clock, spread over every core (pytest-xdist, a
-# module per worker so module fixtures are built once, the longest modules handed out first:
-# tests/conftest.py). Under 5 minutes on 2 cores with a warm venv.
+# `make test`: lint, then every test but the longest and those paced by the host clock, spread over every
+# core (pytest-xdist, a module per worker so module fixtures are built once, the longest modules handed out
+# first: tests/conftest.py). Under 5 minutes on 2 cores with a warm venv.
 test: lint browser
-	$(BIN)/pytest -m "not realtime" -n auto --dist loadfile --no-loadscope-reorder
+	$(BIN)/pytest -m "not realtime and not long" -n auto --dist loadfile --no-loadscope-reorder
 
-# `make test-realtime`: the tests paced by the host clock (`realtime`), one at a time and alone, so that
-# their timing figures are not another test's load. CI (.ci/run) runs it after `make test`.
-test-realtime: $(STAMP)
+# `make test-long`: the rest, which CI (.ci/run) runs after `make test`. First the longest runs (`long`:
+# thesis-length reproductions, the wheel install, a daemon killed and restarted) over every core, then the
+# tests paced by the host clock (`realtime`) one at a time and alone, so that their timing figures are not
+# another test's load.
+test-long: $(STAMP)
+	$(BIN)/pytest -m "long and not realtime" -n auto --dist loadfile --no-loadscope-reorder
 	$(BIN)/pytest -m realtime
 
 # docs/architecture.md's package graphs, measured from the code (make lint fails when they are stale)

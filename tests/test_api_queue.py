@@ -170,6 +170,7 @@ def test_remove_move_and_an_estop_that_pauses(server: LiveServer, operator: str)
         _clear(c)
 
 
+@pytest.mark.long
 def test_kill_9_mid_queue_then_restart_paused_with_the_item_interrupted(tmp_path: Path) -> None:
     state = f"state.dir={json.dumps(str(tmp_path / 'state'))}"
     (tmp_path / "a").mkdir()

@@ -73,6 +73,7 @@ def test_a_config_or_a_client_never_names_a_file(bad_file: Path) -> None:
         _cfg('controller.kind="nosuch"')
 
 
+@pytest.mark.long
 def test_the_lqr_plugin_tracks_bit_identically_and_is_never_taken_over_in_60_s() -> None:
     cfg = _cfg()
     builtin = simulate(cfg, controller="lqr", duration_s=60.0)

@@ -38,6 +38,7 @@ def test_antistiction_improves_the_friction_run_at_least_5x() -> None:
     assert with_ff.rms_error_m < 0.015
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_robust_dla_survives_seven_friction_runs_with_median_rms_at_most_6_mm() -> None:
     rms = []

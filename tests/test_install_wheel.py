@@ -72,6 +72,7 @@ def test_the_shipped_configs_live_in_one_place() -> None:
     assert load_config(link / "lab-cart.toml") == load_config()
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_a_wheel_install_runs_from_an_empty_directory(tmp_path: Path) -> None:
     src = _copy_source(tmp_path / "src")

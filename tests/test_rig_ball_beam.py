@@ -160,6 +160,7 @@ def test_free_motion_without_damping_conserves_energy() -> None:
     assert np.all(np.diff(e) < 1e-12)
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_dla_reproduces_table_3_4_and_tracks_the_ball() -> None:
     """60 s at 1 kHz: δ, c1, c2 = c4, c3 of Table 3.4; ball RMS < 0.1 mm; beam within a few mrad of θ_d."""

@@ -29,6 +29,8 @@ from logs.plots import write_run_plots
 from logs.reader import RunLog, open_log
 from rigs.rolling_wheel import integrate_contact_xy
 
+pytestmark = pytest.mark.long  # the module's runs: 38 s of the figure eight at 500 Hz
+
 WHEEL = config_dir() / "rolling-wheel.toml"
 PUSH = 'sim.disturbances=[{axis="psi", start_s=1.0, end_s=1.5, value=1.0}]'
 LAW = 'rig.plant.theta_desired="law"'

@@ -79,6 +79,7 @@ def test_the_rolling_wheel_on_its_encoders_follows_the_figure_eight(
     assert _rerun_exact(capsys, tmp_path / "calm.mcap") and _rerun_exact(capsys, tmp_path / "pushed.mcap")
 
 
+@pytest.mark.long
 @pytest.mark.slow
 def test_the_chapter3_cart_on_its_encoders_recovers_from_its_15_rad_s_start(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -90,6 +90,7 @@ def _sigint_ignored() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+@pytest.mark.long
 # "ignored": started as `labd sweep … &` from a script or by a CI runner would start it; SIGINT
 # (`kill -INT`) must still stop it in order
 @pytest.mark.parametrize("sigint_at_start", ["default", "ignored"])

@@ -75,6 +75,7 @@ def _field(ticks: np.ndarray, prefix: str) -> np.ndarray:
     return np.asarray(ticks[names[0]])
 
 
+@pytest.mark.long
 @pytest.mark.parametrize("rig", list(RIGS))
 def test_the_lqr_plugin_tracks_bit_identically_to_the_built_in_and_is_never_taken_over_in_60_s(
     laws: Path, tmp_path: Path, rig: str

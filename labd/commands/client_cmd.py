@@ -13,7 +13,6 @@ import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from controllers.laws import LAWS
 from labd.cli_common import add_config_args, parse_time
 from labd.core.errors import ConfigError
 
@@ -56,7 +55,7 @@ def register(sub: Any) -> None:
         "user": "only runs this user started",
         "status": "only runs that ended so (done, failed, aborted) or are running",
         "kind": "only runs of this kind",
-        "controller": f"only runs of this control law ({', '.join(LAWS)}, or a plugin's name)",
+        "controller": "only runs of this control law: a built-in kind or a plugin (`labd controllers`)",
         "label": "only runs whose label holds this text",
         "since": "started from: Unix seconds, an ISO time (UTC unless it says), or 2h, 1d ago",
         "until": "started before: the same forms as --since",
