@@ -160,7 +160,11 @@ def test_remove_move_and_an_estop_that_pauses(server: LiveServer, operator: str)
         c.post(f"/queue/{d}/move", json={"index": 5})
         c.post(f"/queue/{a}/move", json={"index": 5})
         assert c.post("/queue/resume").status_code == 200
-        _wait_queue(c, lambda q: q["running"] is not None and q["running"]["request"]["label"] == "long")
+        running = _wait_queue(c, lambda q: q["running"] is not None and q["running"]["run_id"])["running"]
+        assert running["request"]["label"] == "long"
+        # the e-stop while its run runs (pressed between the item's claim and its run's start, it would
+        # only put the item back in its place: it never ran)
+        _wait_queue(c, lambda q: c.get("/rig").json()["run_state"] == "running")
         assert c.post("/estop").status_code == 200
         queue = _wait_queue(c, lambda q: q["running"] is None)
         assert queue["paused"] and "e-stop" in queue["reason"]
