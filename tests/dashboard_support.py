@@ -45,6 +45,26 @@ def require_chromium() -> str:
     return path
 
 
+@contextmanager
+def chromium_page(profile: Path, timeout_ms: int, **options: Any) -> Iterator[tuple[Any, list[str]]]:
+    """A headless Chromium page on a fresh profile, and the uncaught JavaScript errors it raises (for the
+    caller to check once the page is closed). Call :func:`require_chromium` at the module's top first."""
+    from playwright.sync_api import sync_playwright  # imported only where a browser test runs
+
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(profile), executable_path=require_chromium(), args=CHROMIUM_ARGS, headless=True, **options
+        )
+        context.set_default_timeout(timeout_ms)
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        try:
+            yield page, errors
+        finally:
+            context.close()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -18,16 +18,16 @@ from typing import Any
 
 import numpy as np
 import pytest
-from dashboard_support import CHROMIUM_ARGS, Served, labd_serve, require_chromium
+from dashboard_support import Served, chromium_page, labd_serve, require_chromium
 
 from labd.replay import rerun
 from logs.reader import open_log
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-CHROMIUM = require_chromium()
+require_chromium()  # the module is skipped, saying why, where there is no Chromium
 
-from playwright.sync_api import ConsoleMessage, Page, expect, sync_playwright  # noqa: E402
+from playwright.sync_api import ConsoleMessage, Page, expect  # noqa: E402
 
 TIMEOUT_MS = 30_000
 expect.set_options(timeout=TIMEOUT_MS)  # a loaded machine draws plots and ends runs slowly
@@ -55,30 +55,16 @@ def page(
     served: Served, tmp_path_factory: pytest.TempPathFactory, console_errors: list[str]
 ) -> Iterator[Page]:
     profile = tmp_path_factory.mktemp("chromium-profile")  # a fresh user-data dir
-    with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            str(profile),
-            executable_path=CHROMIUM,
-            args=CHROMIUM_ARGS,
-            headless=True,
-            accept_downloads=True,
-            viewport={"width": 1400, "height": 1000},
-        )
-        context.set_default_timeout(TIMEOUT_MS)
-        pg = context.new_page()
-        errors: list[str] = []
-        pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    options: dict[str, Any] = {"accept_downloads": True, "viewport": {"width": 1400, "height": 1000}}
+    with chromium_page(profile, TIMEOUT_MS, **options) as (pg, errors):
 
         def on_console(m: ConsoleMessage) -> None:
             if m.type == "error":
                 console_errors.append(f"{m.text} ({m.location.get('url', '')})")
 
         pg.on("console", on_console)
-        try:
-            yield pg
-        finally:
-            context.close()
-        assert not errors, errors  # no uncaught JavaScript error on any page
+        yield pg
+    assert not errors, errors  # no uncaught JavaScript error on any page
 
 
 def _shot(page: Page, shots: Path, name: str) -> None:

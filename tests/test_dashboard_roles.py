@@ -8,13 +8,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from dashboard_support import CHROMIUM_ARGS, Served, labd_serve, require_chromium
+from dashboard_support import Served, chromium_page, labd_serve, require_chromium
 
 pytestmark = [pytest.mark.slow, pytest.mark.realtime]
 
-CHROMIUM = require_chromium()
+require_chromium()  # the module is skipped, saying why, where there is no Chromium
 
-from playwright.sync_api import Page, expect, sync_playwright  # noqa: E402
+from playwright.sync_api import Page, expect  # noqa: E402
 
 TIMEOUT_MS = 30_000
 expect.set_options(timeout=TIMEOUT_MS)
@@ -29,20 +29,9 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
 @pytest.fixture(scope="module")
 def page(served: Served, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Page]:
     profile = tmp_path_factory.mktemp("chromium-profile")
-    with sync_playwright() as pw:
-        context = pw.chromium.launch_persistent_context(
-            str(profile), executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
-            viewport={"width": 1400, "height": 900},
-        )  # fmt: skip
-        context.set_default_timeout(TIMEOUT_MS)
-        pg = context.new_page()
-        errors: list[str] = []
-        pg.on("pageerror", lambda exc: errors.append(str(exc)))
-        try:
-            yield pg
-        finally:
-            context.close()
-        assert not errors, errors
+    with chromium_page(profile, TIMEOUT_MS, viewport={"width": 1400, "height": 900}) as (pg, errors):
+        yield pg
+    assert not errors, errors
 
 
 def _sign_in(page: Page, served: Served, key: str) -> None:
