@@ -111,16 +111,20 @@ class TrialCluster:
         ]
 
     def as_completed(self, futures: list[Any]) -> Iterator[tuple[Any, Any, BaseException | None]]:
-        """(future, result, None) or (future, None, error) as each finishes."""
+        """(future, result, None) or (future, None, error) as each finishes.
+
+        The results are fetched on the client's event loop, so this thread only ever waits on a
+        condition: a Ctrl-C lands there cleanly, never inside distributed's blocking ``sync`` (whose own
+        clean-up then logs a traceback of its own)."""
         from distributed import as_completed
 
-        for fut in as_completed(futures):
+        for fut, result in as_completed(futures, with_results=True, raise_errors=False):
             if fut.status == "finished":
-                yield fut, fut.result(), None
+                yield fut, result, None
             elif fut.status == "cancelled":
                 continue
             else:
-                yield fut, None, fut.exception()
+                yield fut, None, result[1]  # (type, exception, traceback)
 
     def cancel(self, futures: list[Any]) -> None:
         if self._client is not None and futures:
