@@ -12,16 +12,27 @@ editable install), with the same interpreter and libraries. Old and new alternat
 ``LABD_BENCH_REPEATS`` (default 3) each, so a noisy neighbour on the VM hits both alike. A previous
 revision that knows this tree's settings (``LABD_BENCH_SAME_SETTINGS=1``: a recent one, to measure a
 change to the loop alone) runs with ``SAME_WORK`` too.
+
+``LABD_BENCH_PAIRS=N`` measures a change to the loop instead (a recent ``LABD_BENCH_BASELINE``, both
+trees on the shipped lab-cart config): one long-lived interpreter per tree, N pairs of short runs in
+alternating order (old new, new old, …), and for each figure the median of the N per-pair ratios
+new/old with their quartiles: fast mode's per-tick work p50 and loop wall time
+(``LABD_BENCH_FAST_S``, default 20 simulated seconds at 400 Hz), and the 5 kHz real-time work p99
+(``LABD_BENCH_RT_S``, default 2 s per run, through the loop process). A neighbour's burst hits one
+pair, not one side, and the median of ratios leaves it out.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 from bench.common import Row
 
@@ -82,6 +93,114 @@ elif what == "rt5k":
 """
 
 
+# the paired mode's worker: one interpreter per tree, one short run per line on stdin, one JSON line out
+_WORKER = r"""
+import json, sys
+from pathlib import Path
+from labd.config import load_config
+from labd.loopproc import run_in_process, LoopProcess
+from labd.runs import RunSpec
+from logs.reader import open_log
+out_dir, fast_s, rt_s = Path(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+cfg = load_config(str(Path(sys.argv[4]) / "configs" / "lab-cart.toml"))
+rig = LoopProcess(cfg).start()
+try:
+    for line in sys.stdin:
+        if line.strip() == "fast":
+            res = run_in_process(cfg, RunSpec(duration_s=fast_s, realtime=False, out=out_dir / "fast.mcap"))
+            events = open_log(out_dir / "fast.mcap").events()
+            wall = (events[-1].wall_ns - events[0].wall_ns) * 1e-9
+            r = {"work_p50_us": res.summary["work_p50_us"], "wall_s": wall}
+        else:
+            spec = RunSpec(duration_s=rt_s, rate_hz=5000.0, realtime=True, out=out_dir / "rt.mcap")
+            s = rig.wait(rig.submit(spec), timeout=120).summary
+            r = {"work_p99_us": s["work_p99_us"], "late": s["late_ticks"] / max(1, s["ticks"])}
+        print(json.dumps(r), flush=True)
+finally:
+    rig.close()
+"""
+
+
+class _Worker:
+    """One tree's long-lived interpreter: :meth:`measure` runs one short run there."""
+
+    def __init__(self, tree: Path, scratch: Path, fast_s: float, rt_s: float) -> None:
+        scratch.mkdir(exist_ok=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", _WORKER, str(scratch), str(fast_s), str(rt_s), str(tree)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "PYTHONPATH": str(tree)},
+            cwd=scratch,
+        )
+
+    def measure(self, what: str) -> dict[str, float]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(what + "\n")
+        self.proc.stdin.flush()
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"the {what} worker ended (exit {self.proc.wait()})")
+        result: dict[str, float] = json.loads(line)
+        return result
+
+    def close(self) -> None:
+        if self.proc.stdin is not None:
+            self.proc.stdin.close()
+        self.proc.wait(timeout=60)
+
+
+def _spread(ratios: list[float]) -> str:
+    q1, med, q3 = (float(v) for v in np.percentile(ratios, [25, 50, 75]))
+    return f"{med:.3f} (quartiles {q1:.3f}–{q3:.3f}, {100 * (med - 1):+.1f} %)"
+
+
+def paired(pairs: int) -> list[Row]:
+    """This tree against ``LABD_BENCH_BASELINE``, ``pairs`` interleaved pairs of short runs."""
+    fast_s = float(os.environ.get("LABD_BENCH_FAST_S", "20"))
+    rt_s = float(os.environ.get("LABD_BENCH_RT_S", "2"))
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="labd-baseline-") as tmp:
+        old = Path(tmp) / "old"
+        old.mkdir()
+        if not _export(BASELINE, old):
+            return [Row("baseline", "previous revision", "not available", "", f"git archive {BASELINE}")]
+        workers = {"old": _Worker(old, Path(tmp) / "w-old", fast_s, rt_s)}
+        workers["new"] = _Worker(REPO, Path(tmp) / "w-new", fast_s, rt_s)
+        try:
+            for what in ("fast", "rt5k"):
+                for w in workers.values():
+                    w.measure(what)  # warm: imports, compiled kernels, the loop process's first run
+                got: dict[str, list[dict[str, float]]] = {"old": [], "new": []}
+                for i in range(pairs):
+                    for side in ("old", "new") if i % 2 == 0 else ("new", "old"):
+                        got[side].append(workers[side].measure(what))
+                keys = ("work_p50_us", "wall_s") if what == "fast" else ("work_p99_us",)
+                for key in keys:
+                    ratios = [n[key] / o[key] for o, n in zip(got["old"], got["new"], strict=True)]
+                    o_med = statistics.median(r[key] for r in got["old"])
+                    n_med = statistics.median(r[key] for r in got["new"])
+                    label = {
+                        "work_p50_us": f"fast mode, 400 Hz, {fast_s:g} s: work per tick p50 (µs)",
+                        "wall_s": f"fast mode, 400 Hz, {fast_s:g} s: loop wall time (s)",
+                        "work_p99_us": f"5 kHz real time, {rt_s:g} s: work per tick p99 (µs)",
+                    }[key]
+                    rows.append(
+                        Row(
+                            "baseline",
+                            label,
+                            f"{o_med:.3f} → {n_med:.3f}",
+                            "ratio ≤ 1.03",
+                            f"{BASELINE} → this tree: new/old median of {pairs} pairs {_spread(ratios)}",
+                        )
+                    )
+        finally:
+            for w in workers.values():
+                w.close()
+    return rows
+
+
 def _export(rev: str, into: Path) -> bool:
     archive = subprocess.run(["git", "-C", str(REPO), "archive", rev], capture_output=True, check=False)
     if archive.returncode != 0:
@@ -108,6 +227,9 @@ def _probe(what: str, tree: Path, scratch: Path, overrides: list[str]) -> dict[s
 
 
 def run() -> list[Row]:
+    pairs = int(os.environ.get("LABD_BENCH_PAIRS", "0"))
+    if pairs:
+        return paired(pairs)
     area = "baseline"
     with tempfile.TemporaryDirectory(prefix="labd-baseline-") as tmp:
         old = Path(tmp) / "old"

@@ -3,6 +3,7 @@ word, and the verdict they leave: how the run ended and why."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -56,3 +57,9 @@ class OwnerRequests:
             verdict.reason = "stop requested"
             verdict.state = RunState.ABORTED
         return code
+
+    def estop_done(self) -> None:
+        """The tick that latched a fault wrote 0 V: an e-stop's is stamped (``ESTOP_DONE_NS``), once."""
+        words = self.words
+        if words[Ctl.ESTOP] and not words[Ctl.ESTOP_DONE_NS]:
+            words[Ctl.ESTOP_DONE_NS] = float(time.monotonic_ns())

@@ -38,7 +38,7 @@ from labd.loop.requests import OwnerRequests, Verdict
 from labd.loop.signals import LoopSignals, _Wake
 from labd.loop.stats import TickStats
 from labd.loop.stopramp import StopRamp
-from labd.loop.tickrow import TickRow, _sim_values
+from labd.loop.tickrow import TickRow
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
 from logs.ring import TickRing
@@ -168,30 +168,23 @@ class _RunLoop:
 
     def run(self) -> None:
         """The ticks: read → observe → control → safety → write → record, until the run's last tick, a
-        fault or a stop. The pacer, the owner's requests, the stop ramp, the housekeeping, the statistics
-        and the live words are bound once, here; everything touched per tick is a local (a method or a
-        closure per phase cost 0.5 to 1.2 µs a tick at the median, 5 to 14 % at the 5 kHz p99; writing
-        the row one slice per part is no slower than field by field: ``python -m bench baseline``)."""
-        run, pipeline, safety, stats, pacer = self.run_, self.pipeline, self.safety, self.stats, self.pacer
-        read, write, push = self.backend.read, self.backend.write, self.ring.push
+        fault or a stop. The pacer, the owner's requests, the stop ramp, the housekeeping and the record
+        step (the row, the log's ring, the statistics and the live words: :meth:`TickRow.record_step`)
+        are bound once, here; everything else touched per tick is a local."""
+        run, pipeline, safety, pacer = self.run_, self.pipeline, self.safety, self.pacer
+        read, write = self.backend.read, self.backend.write
         observe, observe_state = pipeline.observe, pipeline.observe_state
         command = _commands(run, pipeline, safety)
         check_sample, check_state, latch = safety.check_sample, safety.check_state, safety.latch
         limit, serve, housekeeping = safety.limit, self.requests.serve, self.housekeeping.run
-        wait, pace, keep_up, work_from_read = pacer.wait, pacer.lateness, pacer.keep_up, pacer.work_from_read
-        late = stats.late
-        ramp, ramp_step, publish = self.ramp, self.ramp.step, self.live.publish
-        track = self.tracker.add if self.tracker is not None else None
-        perf, words, record, row = time.perf_counter_ns, self.control.words, pipeline.record, self.row.row
+        wait, pace, late, estop_done = pacer.wait, pacer.lateness, self.stats.late, self.requests.estop_done
+        ramp, ramp_step, record_tick = self.ramp, self.ramp.step, self._record_step()
+        perf, words, record = time.perf_counter_ns, self.control.words, pipeline.record
         n_ticks, last_tick, n_axes = run.n_ticks, run.n_ticks - 1, run.rig.n
         q_slice, dq_slice = slice(0, n_axes), slice(n_axes + 1, 3 * n_axes, 2)  # controllers.base layout
-        half_period_ns = run.period_ns // 2
-        live_mask = 15 if self.pacing is Pacing.SIMULATED else 0  # fast runs outpace any viewer
-        ATT, ESTOP, ESTOP_DONE = int(Ctl.ATTENTION), int(Ctl.ESTOP), int(Ctl.ESTOP_DONE_NS)
+        half_period_ns, ATT = run.period_ns // 2, int(Ctl.ATTENTION)
         zero_cmd = applied = [0.0] * run.rig.m
-        t0_sample, log_ns, due, stopping, k = 0, 0, 0, False, 0
-        head, control, n_sim, sim_at, cmd_at, applied_at, tail = self.row.parts
-        done = _after_tick(stats.tally, publish, stats.progress, live_mask)
+        t0_sample, due, stopping, k = 0, 0, False, 0
         pacer.start()
         while k < n_ticks:
             # --- read -------------------------------------------------------------------------------
@@ -199,7 +192,7 @@ class _RunLoop:
             try:
                 sample = read()
             except Exception as err:  # whatever the backend raises (a LabError, an OSError of its port …)
-                row, k = self._read_failed(err, after_a_tick=k > 0), k + 1
+                k = self._read_failed(err, k)
                 break
             t_read = perf()
             t0_sample = t0_sample if k else sample.t_ns
@@ -237,27 +230,11 @@ class _RunLoop:
             except Exception as err:  # whatever the backend raises: a hardware fault, never "internal"
                 code, applied = latch(FaultCode.HARDWARE, t_s, f"write failed: {err}"), zero_cmd
             t_write = perf()
-            if code and words[ESTOP] and not words[ESTOP_DONE]:
-                words[ESTOP_DONE] = float(time.monotonic_ns())
-            # --- record: the row in schema order (tickrow.TickRow), then the log's ring -------------
-            row[head] = (t_ns, sample.seq, *sample.counts, status)
-            row[control] = record
-            if n_sim:
-                row[sim_at] = _sim_values(sample.sim, n_sim)
-            row[cmd_at], row[applied_at] = cmd, applied
-            row[tail] = (safety.saturated, code, lateness, t_read - t_wake, t_obs - t_read, t_ctrl - t_obs,
-                         t_write - t_ctrl, log_ns)  # fmt: skip
-            if track is not None:
-                track(row)
-            if not k & 63:
-                keep_up(t_s)
-            try:
-                push(row)
-            except LogError as err:
-                code, applied = self._hand_off_failed(err, t_s, applied)
-            t_end = perf()
-            log_ns = t_end - t_write
-            done(k, lateness, t_end - (t_read if work_from_read else t_wake), applied, t_s, row)
+            if code:
+                estop_done()
+            # --- record: the row, the log's ring, then (outside the work) statistics and live words
+            code = record_tick(k, t_s, t_ns, sample, status, cmd, applied, code, lateness,
+                               t_wake, t_read, t_obs, t_ctrl, t_write)  # fmt: skip
             k += 1
             if code or (stopping and ramp.done):
                 break
@@ -266,11 +243,30 @@ class _RunLoop:
         self.ticks = k
         self.stats.finish(k)
         if k:  # the last tick's values, whatever the publishing rate
-            publish(row[self.row.i_t] * 1e-9, row)
+            row = self.row.row
+            self.live.publish(row[self.row.i_t] * 1e-9, row)
 
-    def _read_failed(self, err: Exception, *, after_a_tick: bool) -> list[float | int]:
-        """A failed read ends the run: the fault goes on a tick of its own, one period after the last
-        (or at 0), with 0 on every input."""
+    def _record_step(self) -> Any:
+        """The record step bound to this run's ring, pacer, run figures, statistics and live words."""
+        pacer, stats = self.pacer, self.stats
+        return self.row.record_step(
+            safety=self.safety,
+            control_record=self.pipeline.record,
+            push=self.ring.push,
+            keep_up=pacer.keep_up,
+            hand_off_failed=self._hand_off_failed,
+            track=self.tracker.add if self.tracker is not None else None,
+            tally=stats.tally,
+            publish=self.live.publish,
+            progress=stats.progress,
+            live_mask=15 if self.pacing is Pacing.SIMULATED else 0,  # fast runs outpace any viewer
+            work_from_read=pacer.work_from_read,
+        )
+
+    def _read_failed(self, err: Exception, k: int) -> int:
+        """A failed read at tick ``k`` ends the run: the fault goes on a tick of its own, one period after
+        the last (or at 0), with 0 on every input. Returns the ticks, that one included."""
+        after_a_tick = k > 0
         t_s = self.row.row[self.row.i_t] * 1e-9 + self.run_.period_s if after_a_tick else 0.0
         code = self.safety.latch(FaultCode.HARDWARE, t_s, f"read failed: {err}")
         _zero(self.backend)
@@ -279,7 +275,7 @@ class _RunLoop:
             self.ring.push(row)
         self.verdict.state = RunState.FAILED
         self.verdict.reason = FaultCode.HARDWARE.label
-        return row
+        return k + 1
 
     def _hand_off_failed(self, err: LogError, t_s: float, applied: list[float]) -> tuple[int, list[float]]:
         """The ring refused the tick: a log fault, and 0 V at once if anything was driven."""
@@ -346,26 +342,6 @@ class _RunLoop:
         if supervisor is not None:
             out.update(supervisor.summary())
         return out
-
-
-def _after_tick(
-    tally: Callable[[int, int, int, list[float]], None],
-    publish: Callable[[float, list[float | int]], None],
-    progress: Callable[[int, int, int], None],
-    live_mask: int,
-) -> Callable[[int, int, int, list[float], float, list[float | int]], None]:
-    """``done(k, lateness, work_ns, applied, t_s, row)``: after tick ``k`` is handed to the log (outside
-    its measured work), its statistics, and the live words every ``live_mask + 1`` ticks."""
-
-    def done(
-        k: int, lateness: int, work_ns: int, applied: list[float], t_s: float, row: list[float | int]
-    ) -> None:
-        tally(k, lateness, work_ns, applied)
-        if not (k + 1) & live_mask:
-            publish(t_s, row)
-            progress(k + 1, lateness, work_ns)
-
-    return done
 
 
 def _commands(run: ResolvedRun, pipeline: Any, safety: SafetyMonitor) -> Callable[[float, int], list[float]]:

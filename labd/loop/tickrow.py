@@ -3,9 +3,17 @@ each tick (logs/record.py defines the fields)."""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
+from labd.core.errors import LogError
+from labd.safety import SafetyMonitor
 from logs.record import TIMING_FIELDS, TickSchema
+
+#: ``record(k, t_s, t_ns, sample, status, cmd, applied, code, lateness, t_wake, t_read, t_obs, t_ctrl,
+#: t_write) -> code``: the loop's record step (:meth:`TickRow.record_step`)
+RecordStep = Callable[..., int]
 
 
 class TickRow:
@@ -40,6 +48,76 @@ class TickRow:
         sim = slice(len(schema.names) - n_sim, len(schema.names))
         self.parts = (head, cs, n_sim, sim, commands, self.applied, tail)
         self.open_loop = open_loop
+
+    def record_step(
+        self,
+        *,
+        safety: SafetyMonitor,
+        control_record: Sequence[float],
+        push: Callable[[list[float | int]], None],
+        keep_up: Callable[[float], None],
+        hand_off_failed: Callable[[LogError, float, list[float]], tuple[int, list[float]]],
+        track: Callable[[list[float | int]], None] | None,
+        tally: Callable[[int, int, int, Sequence[float]], None],
+        publish: Callable[[float, list[float | int]], None],
+        progress: Callable[[int, int, int], None],
+        live_mask: int,
+        work_from_read: bool,
+    ) -> RecordStep:
+        """The tick's record step, bound once: fill the row part by part (one slice each: the
+        pipeline's ``control_record`` as the law left it), the rig's run figures (``track``), the log's
+        ring (a fast run lets its writer keep up every 64 ticks); then, outside the tick's measured
+        work, its statistics and, every ``live_mask + 1`` ticks, the live words. Returns the tick's
+        fault code (a refused hand-off latches a log fault, 0 V).
+
+        ``log_ns``, the hand-off's time, is the next row's: a cell of the closure."""
+        row = self.row
+        head, control, n_sim, sim_at, cmd_at, applied_at, tail = self.parts
+        perf = time.perf_counter_ns
+        log_ns = 0
+
+        def record(
+            k: int,
+            t_s: float,
+            t_ns: int,
+            sample: Any,
+            status: int,
+            cmd: list[float],
+            applied: list[float],
+            code: int,
+            lateness: int,
+            t_wake: int,
+            t_read: int,
+            t_obs: int,
+            t_ctrl: int,
+            t_write: int,
+        ) -> int:
+            nonlocal log_ns
+            row[head] = (t_ns, sample.seq, *sample.counts, status)
+            row[control] = control_record
+            if n_sim:
+                row[sim_at] = _sim_values(sample.sim, n_sim)
+            row[cmd_at], row[applied_at] = cmd, applied
+            row[tail] = (safety.saturated, code, lateness, t_read - t_wake, t_obs - t_read, t_ctrl - t_obs,
+                         t_write - t_ctrl, log_ns)  # fmt: skip
+            if track is not None:
+                track(row)
+            if not k & 63:
+                keep_up(t_s)
+            try:
+                push(row)
+            except LogError as err:
+                code, applied = hand_off_failed(err, t_s, applied)
+            t_end = perf()
+            log_ns = t_end - t_write
+            work_ns = t_end - (t_read if work_from_read else t_wake)
+            tally(k, lateness, work_ns, applied)
+            if not (k + 1) & live_mask:
+                publish(t_s, row)
+                progress(k + 1, lateness, work_ns)
+            return code
+
+        return record
 
     def read_failed(self, t_ns: int | None, code: int) -> list[float | int]:
         """A tick of its own for a failed read: 0 on every input and the fault; the rest as the last
