@@ -20,6 +20,7 @@ from typing import Any
 from controllers.profile import VoltageProfile
 from labd.config import LabConfig, load_config
 from labd.core.errors import ConfigError
+from labd.runfigures import run_tracker, summary_maxima
 from labd.runkinds.registry import RunKind, run_kind
 from logs.record import TickSchema
 from rigs.base import RigModel
@@ -114,9 +115,9 @@ def summary_figures() -> tuple[str, ...]:
     for name in available_rigs():
         cls = rig_class(name)
         rig = cls(cls.plant_model())
-        tracker = rig.run_tracker(tick_schema(rig, sim=sim_fields(rig)))  # the rig's own figures
+        tracker = run_tracker(rig, tick_schema(rig, sim=sim_fields(rig)))  # the rig's own figures
         extra = tracker.summary() if tracker is not None else {}
-        for key in [*rig.summary_maxima([0.0] * rig.n, [0.0] * rig.m), *extra]:
+        for key in [*summary_maxima(rig, [0.0] * rig.n, [0.0] * rig.m), *extra]:
             if key not in out and not isinstance(extra.get(key), str):
                 out.append(key)
     return tuple(out)

@@ -134,16 +134,6 @@ class Parameter:
 
 
 @dataclass(frozen=True, slots=True)
-class PlotSpec:
-    """One panel of a run's overview plot: tick fields drawn against time on one axis."""
-
-    title: str
-    fields: tuple[str, ...]
-    unit: str
-    scale: float = 1.0  # multiply before drawing (e.g. 1000 for mm)
-
-
-@dataclass(frozen=True, slots=True)
 class AxisLimit:
     """What a run may ask of one axis (None: unbounded)."""
 
@@ -422,30 +412,10 @@ class RigModel(ABC):
     def parameters(self) -> list[Parameter]:
         """The plant constants with units and sources, for ``labd rigs show``."""
 
-    def plots(self) -> list[PlotSpec]:
-        """The overview plot's panels (default: each axis against its desired history, and the inputs)."""
-        out = [PlotSpec(ax.label, (ax.position_field, ax.desired_fields[0]), ax.unit) for ax in self.axes]
-        out.append(PlotSpec("command", tuple(f"{u.name}_applied" for u in self.inputs), self.inputs[0].unit))
-        return out
-
     @property
     def tracking_axes(self) -> tuple[str, ...]:
         """The axes whose error is the run summary's tracking error (default: the specified ones)."""
         return self.specified
-
-    def summary_maxima(self, max_abs_q: Sequence[float] | None, max_abs_u: Sequence[float]) -> dict[str, Any]:
-        """The run summary's largest |q| per axis and |u| per input, named after their fields."""
-        out: dict[str, Any] = {}
-        for i, a in enumerate(self.axes):
-            out[f"max_abs_{a.position_field}"] = max_abs_q[i] if max_abs_q is not None else None
-        for j, u in enumerate(self.inputs):
-            out[f"max_abs_{u.name}"] = max_abs_u[j]
-        return out
-
-    def run_tracker(self, schema: Any) -> Any:
-        """An object the loop hands every tick's row (``add(row)``) and whose ``summary()`` dict joins the
-        run summary, for figures a rig adds (the wheel's contact-point path error); None: none."""
-        return None
 
 
 def check_rig(rig: RigModel) -> None:

@@ -7,6 +7,7 @@ Oracles: the swing frequency of a pendulum hanging from a free trolley, ω² = g
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -89,3 +90,25 @@ def test_a_run_through_the_product_path_moves_the_load_to_the_target(site: Path,
     assert float(np.max(np.abs(x[tail] - cfg.trajectory.target_m))) < 0.01
     assert float(np.max(np.abs(theta))) < cfg.safety.limits["theta"] / 2
     assert backend_setup(cfg).rig.model == "gantry-crane"
+    # the plugin writes no presentation code: its summary's maxima are the defaults, named after its
+    # fields, and each is the log's own largest magnitude
+    summary = json.loads(done.stdout)
+    maxima = {k for k in summary if k.startswith("max_abs_") and "tracking" not in k}
+    assert maxima == {"max_abs_x_m", "max_abs_theta_rad", "max_abs_force_n"}
+    for field in ("x_m", "theta_rad"):
+        assert summary[f"max_abs_{field}"] == float(np.max(np.abs(ticks[field])))
+    assert summary["max_abs_force_n"] == float(np.max(np.abs(ticks["force_n_applied"])))
+
+
+def test_the_plugin_rig_gets_the_default_panels_from_its_description(site: Path) -> None:
+    from labd.rigview import plots
+    from rigs.schema import sim_fields, tick_schema
+
+    rig = rig_class("gantry-crane")()
+    panels = [(p.title, p.fields, p.unit) for p in plots(rig)]
+    assert panels == [
+        ("trolley position", ("x_m", "x_d_m"), "m"),
+        ("load swing from hanging down", ("theta_rad", "theta_d_rad"), "rad"),
+        ("command", ("force_n_applied",), "N"),
+    ]
+    assert {f for p in panels for f in p[1]} <= set(tick_schema(rig, sim=sim_fields(rig)).names)

@@ -15,7 +15,7 @@ from pydantic import BaseModel, Field
 from controllers.laws import law_record
 from labd.assembly import supervised
 from labd.config import LabConfig
-from labd.rigview import describe_rig
+from labd.rigview import describe_rig, plots
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,7 +124,7 @@ def rig_model(config: LabConfig, live: tuple[str, ...] = ()) -> dict[str, Any]:
             "live_fields": list(live),
             "plots": [
                 {"title": p.title, "fields": list(p.fields), "unit": p.unit, "scale": p.scale}
-                for p in rig.plots()
+                for p in plots(rig)
             ],
         }
     )

@@ -39,6 +39,7 @@ from labd.loop.signals import LoopSignals, _Wake
 from labd.loop.stats import TickStats
 from labd.loop.stopramp import StopRamp
 from labd.loop.tickrow import TickRow
+from labd.runfigures import run_tracker, summary_maxima
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
 from logs.ring import TickRing
@@ -153,7 +154,7 @@ class _RunLoop:
         )
         self.row = TickRow(schema, layout, open_loop=run.kind.open_loop)
         self.live = LiveWriter(control, schema)
-        self.tracker = None if run.kind.open_loop else rig.run_tracker(schema)
+        self.tracker = None if run.kind.open_loop else run_tracker(rig, schema)
         self.pacer = pacer_for(
             pacing, period_ns=run.period_ns, spin_ns=int(cfg.loop.spin_us * 1000), signals=signals, ring=ring
         )
@@ -320,7 +321,7 @@ class _RunLoop:
         out[f"max_abs_tracking_error_{unit}"] = stats.max_abs_err if closed and n else None
         if not linear:
             out["rms_tracking_error_m"] = out["max_abs_tracking_error_m"] = None
-        out.update(rig.summary_maxima(stats.max_abs_q if n else None, stats.max_abs_cmd))
+        out.update(summary_maxima(rig, stats.max_abs_q if n else None, stats.max_abs_cmd))
         out.update(
             {
                 "late_ticks": stats.late_ticks,

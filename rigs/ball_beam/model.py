@@ -31,7 +31,6 @@ from rigs.base import (
     FloatArray,
     Input,
     Parameter,
-    PlotSpec,
     RigLimits,
     RigModel,
     Sensor,
@@ -180,15 +179,6 @@ class BallBeamRig(RigModel):
             },
             inputs={"torque_nm": p.max_torque_nm},
         )
-
-    def plots(self) -> list[PlotSpec]:
-        """The ball against (3.4), the beam against its generated θ_d, the torque, ‖s‖ against B (2.53)."""
-        return [
-            PlotSpec("ball position", ("r_m", "r_d_m"), "mm", 1000.0),
-            PlotSpec("beam angle and its generated θ_d", ("theta_rad", "theta_d_rad"), "mrad", 1000.0),
-            PlotSpec("beam torque", ("torque_nm_applied", "torque_nm_law"), "N·m"),
-            PlotSpec("sliding vector ‖s‖ and the Lemma 2.1 bound", ("s_norm", "bound_b"), "—"),
-        ]
 
     def parameters(self) -> list[Parameter]:
         p = self.p

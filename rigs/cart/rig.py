@@ -27,7 +27,6 @@ from rigs.base import (
     FloatArray,
     Input,
     Parameter,
-    PlotSpec,
     RigLimits,
     RigModel,
     Sensor,
@@ -171,15 +170,6 @@ class LabCartRig(RigModel):
             Parameter("a4_n_per_v", p.a4_n_per_v, "N/V" if self.inputs[0].unit == "V" else "N/N", src),
         ]
 
-    def plots(self) -> list[PlotSpec]:
-        u = self.inputs[0]
-        return [
-            PlotSpec("cart position", ("x_m", "x_d_m"), "mm", 1000.0),
-            PlotSpec("pendulum angle", ("theta_rad", "theta_d_rad"), "mrad", 1000.0),
-            PlotSpec("command", (f"{u.name}_applied", f"{u.name}_antistiction"), u.unit),
-            PlotSpec("sliding vector ‖s‖ and the Lemma 2.1 bound", ("s_norm", "bound_b"), "—"),
-        ]
-
     def sensor_scales(self, sensors: Section) -> list[SensorScale]:
         assert isinstance(sensors, EncoderParams)
         return [
@@ -212,13 +202,6 @@ class LabCartRig(RigModel):
         if balancing:
             out.append(AxisSafety("theta", safety.pendulum_limit_rad, "pendulum"))
         return out + super().safety_limits(safety, balancing)
-
-    def summary_maxima(self, max_abs_q: Sequence[float] | None, max_abs_u: Sequence[float]) -> dict[str, Any]:
-        """The cart's keys as every summary since the first has had them."""
-        return {
-            "max_abs_pendulum_rad": max_abs_q[1] if max_abs_q is not None else None,
-            f"max_abs_{self.inputs[0].name}": max_abs_u[0],
-        }
 
     def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         assert isinstance(limits, LimitParams) and max_input is not None

@@ -54,7 +54,6 @@ from rigs.base import (
 from rigs.rolling_wheel.feedforward import FeedForwardController, WheelFeedForward
 from rigs.rolling_wheel.navigator import GUIDANCE_FIELDS, ContactPointGuidance, NavigatorParams
 from rigs.rolling_wheel.path import figure_eight
-from rigs.rolling_wheel.summary import WheelRunTracker
 from rigs.sensors import SensorScale
 
 
@@ -319,10 +318,6 @@ class RollingWheelRig(RigModel):
             return None, None
         q_d0, dq_d0, _ = trajectory.path.sample(0.0)
         return [float(q_d0[1])], [float(dq_d0[1])]
-
-    def run_tracker(self, schema: Any) -> Any:
-        """The contact point's path error and the orientation errors (:mod:`.summary`)."""
-        return WheelRunTracker(schema)
 
     def limits(self, limits: Any = None, max_input: float | None = None) -> RigLimits:
         p = self.p
