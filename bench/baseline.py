@@ -14,12 +14,13 @@ revision that knows this tree's settings (``LABD_BENCH_SAME_SETTINGS=1``: a rece
 change to the loop alone) runs with ``SAME_WORK`` too.
 
 ``LABD_BENCH_PAIRS=N`` measures a change to the loop instead (a recent ``LABD_BENCH_BASELINE``, both
-trees on the shipped lab-cart config): one long-lived interpreter per tree, N pairs of short runs in
-alternating order (old new, new old, …), and for each figure the median of the N per-pair ratios
-new/old with their quartiles: fast mode's per-tick work p50 and loop wall time
-(``LABD_BENCH_FAST_S``, default 20 simulated seconds at 400 Hz), and the 5 kHz real-time work p99
-(``LABD_BENCH_RT_S``, default 2 s per run, through the loop process). A neighbour's burst hits one
-pair, not one side, and the median of ratios leaves it out.
+trees on the shipped lab-cart config): long-lived interpreters per tree (replaced every
+``LABD_BENCH_PER_WORKER`` pairs), N pairs of short runs in alternating order (old new, new old, …),
+and for each figure the median of the N per-pair ratios new/old with their quartiles: fast mode's
+per-tick work p50 and loop wall time (``LABD_BENCH_FAST_S``, default 20 simulated seconds at
+400 Hz), and the 5 kHz real-time work p99 (``LABD_BENCH_RT_S``, default 2 s per run, through the
+loop process). A neighbour's burst hits one pair, not one side, and the median of ratios leaves it
+out. ``LABD_BENCH_BASELINE=HEAD`` on a clean tree measures the method's own bias and spread.
 """
 
 from __future__ import annotations
@@ -156,48 +157,64 @@ def _spread(ratios: list[float]) -> str:
     return f"{med:.3f} (quartiles {q1:.3f}–{q3:.3f}, {100 * (med - 1):+.1f} %)"
 
 
+_LABELS = {
+    "work_p50_us": "fast mode, 400 Hz, {fast_s:g} s: work per tick p50 (µs)",
+    "wall_s": "fast mode, 400 Hz, {fast_s:g} s: loop wall time (s)",
+    "work_p99_us": "5 kHz real time, {rt_s:g} s: work per tick p99 (µs)",
+}
+
+
 def paired(pairs: int) -> list[Row]:
-    """This tree against ``LABD_BENCH_BASELINE``, ``pairs`` interleaved pairs of short runs."""
+    """This tree against ``LABD_BENCH_BASELINE``, ``pairs`` interleaved pairs of short runs of each kind.
+
+    Both trees' interpreters are replaced every ``LABD_BENCH_PER_WORKER`` pairs (default 5), started in
+    alternating order: one interpreter can be a percent or more faster than another of the same code
+    (its hash seed, its memory layout, where its loop process was placed), and an old-against-old run
+    shows that bias when both sides keep one interpreter each."""
     fast_s = float(os.environ.get("LABD_BENCH_FAST_S", "20"))
     rt_s = float(os.environ.get("LABD_BENCH_RT_S", "2"))
-    rows: list[Row] = []
+    per_worker = max(1, int(os.environ.get("LABD_BENCH_PER_WORKER", "5")))
+    got: dict[tuple[str, str], list[dict[str, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="labd-baseline-") as tmp:
         old = Path(tmp) / "old"
         old.mkdir()
         if not _export(BASELINE, old):
             return [Row("baseline", "previous revision", "not available", "", f"git archive {BASELINE}")]
-        workers = {"old": _Worker(old, Path(tmp) / "w-old", fast_s, rt_s)}
-        workers["new"] = _Worker(REPO, Path(tmp) / "w-new", fast_s, rt_s)
-        try:
-            for what in ("fast", "rt5k"):
+        trees = {"old": old, "new": REPO}
+        done = 0
+        while done < pairs:
+            order = ("old", "new") if (done // per_worker) % 2 == 0 else ("new", "old")
+            workers = {side: _Worker(trees[side], Path(tmp) / f"w-{side}", fast_s, rt_s) for side in order}
+            try:
+                for what in ("fast", "rt5k"):
+                    for w in workers.values():
+                        w.measure(what)  # warm: imports, compiled kernels, the loop process's first run
+                n = min(per_worker, pairs - done)
+                for i in range(done, done + n):
+                    for what in ("fast", "rt5k"):
+                        for side in ("old", "new") if i % 2 == 0 else ("new", "old"):
+                            got.setdefault((what, side), []).append(workers[side].measure(what))
+                done += n
+            finally:
                 for w in workers.values():
-                    w.measure(what)  # warm: imports, compiled kernels, the loop process's first run
-                got: dict[str, list[dict[str, float]]] = {"old": [], "new": []}
-                for i in range(pairs):
-                    for side in ("old", "new") if i % 2 == 0 else ("new", "old"):
-                        got[side].append(workers[side].measure(what))
-                keys = ("work_p50_us", "wall_s") if what == "fast" else ("work_p99_us",)
-                for key in keys:
-                    ratios = [n[key] / o[key] for o, n in zip(got["old"], got["new"], strict=True)]
-                    o_med = statistics.median(r[key] for r in got["old"])
-                    n_med = statistics.median(r[key] for r in got["new"])
-                    label = {
-                        "work_p50_us": f"fast mode, 400 Hz, {fast_s:g} s: work per tick p50 (µs)",
-                        "wall_s": f"fast mode, 400 Hz, {fast_s:g} s: loop wall time (s)",
-                        "work_p99_us": f"5 kHz real time, {rt_s:g} s: work per tick p99 (µs)",
-                    }[key]
-                    rows.append(
-                        Row(
-                            "baseline",
-                            label,
-                            f"{o_med:.3f} → {n_med:.3f}",
-                            "ratio ≤ 1.03",
-                            f"{BASELINE} → this tree: new/old median of {pairs} pairs {_spread(ratios)}",
-                        )
-                    )
-        finally:
-            for w in workers.values():
-                w.close()
+                    w.close()
+    rows: list[Row] = []
+    for what, keys in (("fast", ("work_p50_us", "wall_s")), ("rt5k", ("work_p99_us",))):
+        o_runs, n_runs = got[(what, "old")], got[(what, "new")]
+        for key in keys:
+            ratios = [n[key] / o[key] for o, n in zip(o_runs, n_runs, strict=True)]
+            o_med = statistics.median(r[key] for r in o_runs)
+            n_med = statistics.median(r[key] for r in n_runs)
+            rows.append(
+                Row(
+                    "baseline",
+                    _LABELS[key].format(fast_s=fast_s, rt_s=rt_s),
+                    f"{o_med:.3f} → {n_med:.3f}",
+                    "ratio ≤ 1.03",
+                    f"{BASELINE} → this tree: new/old, median of {pairs} pairs (interpreters replaced every "
+                    f"{per_worker}) {_spread(ratios)}",
+                )
+            )
     return rows
 
 

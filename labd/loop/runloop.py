@@ -38,7 +38,7 @@ from labd.loop.requests import OwnerRequests, Verdict
 from labd.loop.signals import LoopSignals, _Wake
 from labd.loop.stats import TickStats
 from labd.loop.stopramp import StopRamp
-from labd.loop.tickrow import TickRow
+from labd.loop.tickrow import RecordStep, TickRow
 from labd.runfigures import run_tracker, summary_maxima
 from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
@@ -231,7 +231,7 @@ class _RunLoop:
             except Exception as err:  # whatever the backend raises: a hardware fault, never "internal"
                 code, applied = latch(FaultCode.HARDWARE, t_s, f"write failed: {err}"), zero_cmd
             t_write = perf()
-            if code:
+            if code:  # the fault's 0 V is written: an e-stop's latency ends here
                 estop_done()
             # --- record: the row, the log's ring, then (outside the work) statistics and live words
             code = record_tick(k, t_s, t_ns, sample, status, cmd, applied, code, lateness,
@@ -247,7 +247,7 @@ class _RunLoop:
             row = self.row.row
             self.live.publish(row[self.row.i_t] * 1e-9, row)
 
-    def _record_step(self) -> Any:
+    def _record_step(self) -> RecordStep:
         """The record step bound to this run's ring, pacer, run figures, statistics and live words."""
         pacer, stats = self.pacer, self.stats
         return self.row.record_step(
