@@ -18,9 +18,10 @@ trees on the shipped lab-cart config): long-lived interpreters per tree (replace
 ``LABD_BENCH_PER_WORKER`` pairs), N pairs of short runs in alternating order (old new, new old, …),
 and for each figure the median of the N per-pair ratios new/old with their quartiles: fast mode's
 per-tick work p50 and loop wall time (``LABD_BENCH_FAST_S``, default 20 simulated seconds at
-400 Hz), and the 5 kHz real-time work p99 (``LABD_BENCH_RT_S``, default 2 s per run, through the
-loop process). A neighbour's burst hits one pair, not one side, and the median of ratios leaves it
-out. ``LABD_BENCH_BASELINE=HEAD`` on a clean tree measures the method's own bias and spread.
+400 Hz), and the 5 kHz real-time work p99 and p50 (``LABD_BENCH_RT_S``, default 2 s per run,
+through the loop process; under load the p99 is the machine's: its spread says how far to trust
+it). A neighbour's burst hits one pair, not one side, and the median of ratios leaves it out.
+``LABD_BENCH_BASELINE=HEAD`` on a clean tree measures the method's own bias and spread.
 """
 
 from __future__ import annotations
@@ -115,7 +116,7 @@ try:
         else:
             spec = RunSpec(duration_s=rt_s, rate_hz=5000.0, realtime=True, out=out_dir / "rt.mcap")
             s = rig.wait(rig.submit(spec), timeout=120).summary
-            r = {"work_p99_us": s["work_p99_us"], "late": s["late_ticks"] / max(1, s["ticks"])}
+            r = {"work_p99_us": s["work_p99_us"], "work_p50_us": s["work_p50_us"]}
         print(json.dumps(r), flush=True)
 finally:
     rig.close()
@@ -161,6 +162,7 @@ _LABELS = {
     "work_p50_us": "fast mode, 400 Hz, {fast_s:g} s: work per tick p50 (µs)",
     "wall_s": "fast mode, 400 Hz, {fast_s:g} s: loop wall time (s)",
     "work_p99_us": "5 kHz real time, {rt_s:g} s: work per tick p99 (µs)",
+    "rt_work_p50_us": "5 kHz real time, {rt_s:g} s: work per tick p50 (µs)",
 }
 
 
@@ -199,7 +201,7 @@ def paired(pairs: int) -> list[Row]:
                 for w in workers.values():
                     w.close()
     rows: list[Row] = []
-    for what, keys in (("fast", ("work_p50_us", "wall_s")), ("rt5k", ("work_p99_us",))):
+    for what, keys in (("fast", ("work_p50_us", "wall_s")), ("rt5k", ("work_p99_us", "work_p50_us"))):
         o_runs, n_runs = got[(what, "old")], got[(what, "new")]
         for key in keys:
             ratios = [n[key] / o[key] for o, n in zip(o_runs, n_runs, strict=True)]
@@ -208,7 +210,9 @@ def paired(pairs: int) -> list[Row]:
             rows.append(
                 Row(
                     "baseline",
-                    _LABELS[key].format(fast_s=fast_s, rt_s=rt_s),
+                    _LABELS["rt_" + key if what == "rt5k" and key == "work_p50_us" else key].format(
+                        fast_s=fast_s, rt_s=rt_s
+                    ),
                     f"{o_med:.3f} → {n_med:.3f}",
                     "ratio ≤ 1.03",
                     f"{BASELINE} → this tree: new/old, median of {pairs} pairs (interpreters replaced every "
