@@ -1,12 +1,15 @@
 /* The machine's floor for a fixed-rate loop: a bare C loop to labd's deadlines, doing no work.
  *
- * Same pacing as labd's loop (labd/loop/tick.py with [loop] defaults): absolute CLOCK_MONOTONIC deadlines
- * t0 + k·period, sleep until spin_us before each (clock_nanosleep, TIMER_ABSTIME), then spin on the
- * clock; timer slack 1 ns; pinned to a CPU and SCHED_FIFO (priority 50) where asked and permitted.
- * A tick is late when it wakes more than half a period after its deadline (labd's definition).
+ * Same pacing as labd's host pacer (labd/loop/pacers.py, HostPacer, with the [loop] defaults): deadlines
+ * two periods after the start, then one period apart; sleep until spin_us before each (clock_nanosleep,
+ * TIMER_ABSTIME), then spin on the clock; behind by more than a period, the next deadline is re-anchored
+ * on the late wake-up instead of bursting through the missed ones; timer slack 1 ns; pinned to a CPU and
+ * SCHED_FIFO (priority 50) where asked and permitted. A tick is late when it wakes more than half a period
+ * after its deadline (labd's definition), so a stall counts the same here and in labd.
  *
  * usage: floor RATE_HZ SECONDS CPU(-1: none) FIFO(0/1) SPIN_US
- * prints one JSON line: {"ticks": N, "late_ticks": L, "lateness_p99_us": x, "fifo": 0/1, "cpu": c}
+ * prints one JSON line:
+ *   {"ticks": N, "late_ticks": L, "lateness_p99_us": x, "lateness_max_us": y, "fifo": 0/1, "cpu": c}
  * Built by bench/speed.py with the system cc into a temporary directory at bench time.
  */
 #define _GNU_SOURCE
@@ -53,9 +56,8 @@ int main(int argc, char **argv) {
         struct sched_param sp = {.sched_priority = 50};
         if (sched_setscheduler(0, SCHED_FIFO, &sp) == 0) fifo_got = 1;
     }
-    int64_t t0 = now_ns() + period, late = 0;
+    int64_t deadline = now_ns() + 2 * period, late = 0, max_ns = 0;
     for (int64_t k = 0; k < n; k++) {
-        int64_t deadline = t0 + k * period;
         int64_t wake = deadline - spin_ns;
         if (now_ns() < wake) {
             struct timespec ts = {.tv_sec = wake / 1000000000LL, .tv_nsec = wake % 1000000000LL};
@@ -66,10 +68,15 @@ int main(int argc, char **argv) {
         }
         late_ns[k] = t - deadline;
         if (late_ns[k] > period / 2) late++;
+        if (late_ns[k] > max_ns) max_ns = late_ns[k];
+        /* behind by more than a period: re-anchor rather than burst (labd's HostPacer does the same, so
+           a stall counts as the ticks it delays, not as every deadline it spans) */
+        deadline = (late_ns[k] > period ? t : deadline) + period;
     }
     qsort(late_ns, (size_t)n, sizeof(int64_t), cmp64);
-    printf("{\"ticks\": %lld, \"late_ticks\": %lld, \"lateness_p99_us\": %.1f, \"fifo\": %d, \"cpu\": %d}\n",
-           (long long)n, (long long)late, late_ns[(n * 99) / 100] / 1000.0, fifo_got, pinned);
+    printf("{\"ticks\": %lld, \"late_ticks\": %lld, \"lateness_p99_us\": %.1f, \"lateness_max_us\": %.1f, "
+           "\"fifo\": %d, \"cpu\": %d}\n",
+           (long long)n, (long long)late, late_ns[(n * 99) / 100] / 1000.0, max_ns / 1000.0, fifo_got, pinned);
     free(late_ns);
     return 0;
 }

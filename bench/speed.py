@@ -11,8 +11,8 @@ Rows, each against its target:
   (``LABD_BENCH_BASELINE``, default c36f5ce, exported as bench/baseline.py does) in the same bench run,
   target no slower;
 - a 10 s real-time run at 5 kHz of each shipped rig, logging on, late ticks against a bare C loop to
-  the same deadlines (bench/floor.c, compiled with the system ``cc`` into a temporary directory now)
-  run just before it, target ≤ 1.5× the floor's;
+  the same deadlines, paced as labd paces (bench/floor.c, compiled with the system ``cc`` into a
+  temporary directory now), run just before and just after it, target ≤ 1.5× the floor's;
 - each shipped rig's fast run, first tick (the whole command of a 4-tick run, numba's cache warm),
   target < 1 s (bench/startup.py measures it).
 
@@ -137,26 +137,31 @@ def _floor(tmp: Path, seconds: float) -> dict[str, float] | None:
 
 
 def _rt_rows(tmp: Path, seconds: float) -> list[Row]:
+    """Each rig's 5 kHz run between two runs of the C loop (the floor is their mean, so a load that
+    drifts during the bench weighs on both sides alike)."""
     rows: list[Row] = []
     for rig in RIGS:
-        floor = _floor(tmp, seconds)
+        before = _floor(tmp, seconds)
         cfg = load_config(str(_config(rig)))
         with LoopProcess(cfg) as proc:
             spec = RunSpec(duration_s=seconds, rate_hz=5000.0, realtime=True, out=tmp / f"rt-{rig}.mcap")
             s = proc.wait(proc.submit(spec), timeout=seconds * 3 + 60).summary
+        after = _floor(tmp, seconds)
         late, ticks = int(s["late_ticks"]), int(s["ticks"])
         logged = f"ticks logged {s['ticks_logged']} of {ticks}"
-        if floor is None:
+        if before is None or after is None:
             rows.append(Row(AREA, f"{rig}: 5 kHz real time, late ticks", f"{late} of {ticks}", "≤ 1.5× floor",
                             f"no C compiler: floor not measured; {logged}"))  # fmt: skip
             continue
-        f_late = int(floor["late_ticks"])
+        f_late = (before["late_ticks"] + after["late_ticks"]) / 2
+        f_max = max(before["lateness_max_us"], after["lateness_max_us"])
         ok = late <= 1.5 * f_late
         rows.append(
             Row(AREA, f"{rig}: 5 kHz real time, late ticks (labd / bare C loop)",
-                f"{late} / {f_late} of {ticks}", "≤ 1.5× the C loop's",
-                f"{'met' if ok else 'NOT met'}; {seconds:g} s, logging on, {logged}; C loop "
-                f"SCHED_FIFO {'on' if floor['fifo'] else 'off'}, CPU {floor['cpu']:.0f}")
+                f"{late} / {f_late:g} of {ticks}", "≤ 1.5× the C loop's",
+                f"{'met' if ok else 'NOT met'}; {seconds:g} s, logging on, {logged}; worst lateness "
+                f"{s['lateness_max_us'] / 1000:.1f} / {f_max / 1000:.1f} ms; C loop (mean of the runs "
+                f"before and after) SCHED_FIFO {'on' if before['fifo'] else 'off'}, CPU {before['cpu']:.0f}")
         )  # fmt: skip
     return rows
 

@@ -73,6 +73,35 @@ def test_a_clock_paced_run_runs_pinned_and_real_time_and_gives_them_back(tmp_pat
     assert plain["cpu"] is None and plain["sched_fifo"] is False
 
 
+def _kernel_throttles_rt() -> bool:
+    """The kernel's own word: real-time tasks get less than the whole of each sched_rt_period_us."""
+    try:
+        runtime = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+        period = int(Path("/proc/sys/kernel/sched_rt_period_us").read_text())
+    except (OSError, ValueError):
+        return False
+    return 0 <= runtime < period
+
+
+@pytest.mark.realtime
+@pytest.mark.skipif(len(CPUS) < 2, reason="the default pins only on a machine with two or more CPUs")
+def test_a_loop_that_spins_its_whole_period_is_told_of_the_kernels_rt_throttling(tmp_path: Path) -> None:
+    """At 1 kHz the default spin (1000 µs) is the whole period: where the kernel throttles real-time tasks
+    and SCHED_FIFO was granted, the start event says the loop may be paused and names the knob; at
+    400 Hz (spin 1 ms of 2.5 ms) it does not."""
+    for rate, spins in ((1000, True), (400, False)):
+        out = tmp_path / f"rt-{rate}.mcap"
+        run_in_process(
+            load_config(overrides=[f"loop.rate_hz={rate}"]), RunSpec(duration_s=0.2, realtime=True, out=out)
+        )
+        tuning = _start_tuning(out)
+        said = [n for n in map(str, tuning["notes"]) if "sched_rt_runtime_us" in n]  # type: ignore[call-overload]
+        expected = spins and tuning["sched_fifo"] is True and _kernel_throttles_rt()
+        assert bool(said) is expected, (rate, tuning)
+        if said:
+            assert "pause it up to" in said[0] and "docs/loop.md" in said[0] and "\n" not in said[0]
+
+
 @pytest.mark.skipif(len(CPUS) < 2, reason="the writer keeps off the loop's CPU only where there is another")
 def test_the_log_writer_keeps_off_the_cpu_the_loop_takes(tmp_path: Path) -> None:
     """open_run_log starts the writer on every CPU but the one a clock-paced loop pins itself to."""

@@ -9,6 +9,7 @@ import os
 import sys
 from contextlib import suppress
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from hw.base import Clock
@@ -91,8 +92,11 @@ def loop_sched_fifo(setting: bool | str, cpu: int | None, pacing: Pacing) -> boo
     return cpu is not None if setting == "auto" else bool(setting)
 
 
-def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int) -> ProcessTuning:
-    """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits."""
+def tune_process(
+    *, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, priority: int, spins_whole_period: bool = False
+) -> ProcessTuning:
+    """Minimise timer slack, pin to a CPU, ask for SCHED_FIFO — each only where the OS permits; a note
+    when the kernel's real-time throttling will pause a loop that spins its whole period."""
     tuning = ProcessTuning()
     if sys.platform.startswith("linux"):
         try:
@@ -116,7 +120,34 @@ def tune_process(*, timer_slack_ns: int, cpu: int | None, sched_fifo: bool, prio
             tuning.sched_fifo = True
         except (OSError, AttributeError) as err:
             tuning.notes.append(f"SCHED_FIFO not permitted: {err}")
+        else:
+            if spins_whole_period:
+                tuning.notes.extend(rt_throttling_notes())
     return tuning
+
+
+_RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+_RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
+
+
+def rt_throttling_notes() -> list[str]:
+    """The kernel's real-time throttling, when it is on: a SCHED_FIFO loop that spins its whole period
+    (``loop.spin_us`` at or above the period, as at 1 kHz and 5 kHz by default) may be paused for the
+    rest of a ``sched_rt_period_us`` once it has run ``sched_rt_runtime_us`` of it (up to 50 ms each
+    second by default), a stall no deadline survives. docs/loop.md says how a lab PC turns it off."""
+    try:
+        runtime = int(_RT_RUNTIME.read_text())
+        period = int(_RT_PERIOD.read_text())
+    except (OSError, ValueError):  # not Linux, or no such knob
+        return []
+    if runtime < 0 or runtime >= period:
+        return []
+    pause_ms = (period - runtime) / 1000
+    return [
+        f"the loop spins its whole period at SCHED_FIFO, so the kernel may pause it up to {pause_ms:g} ms "
+        f"in every {period / 1e6:g} s (kernel.sched_rt_runtime_us = {runtime} of {period}); a lab PC sets "
+        "it to -1 (docs/loop.md)"
+    ]
 
 
 def tune_daq_emulator(*, timer_slack_ns: int, sched_fifo: bool | str, loop_priority: int) -> ProcessTuning:

@@ -506,6 +506,7 @@ def _execute_prepared(
         cpu=cpu,
         sched_fifo=loop_sched_fifo(cfg.loop.sched_fifo, cpu, pacing),
         priority=cfg.loop.sched_priority,
+        spins_whole_period=pacing is Pacing.HOST and cfg.loop.spin_us * 1000 >= run.period_ns,
     )
     if pacing is not Pacing.SIMULATED:
         pipeline.follow_loop()  # an isolated plugin's process beside the tuned loop, warmed, before arming
