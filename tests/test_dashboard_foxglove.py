@@ -15,6 +15,7 @@ import pytest
 from cart_schema import TICK_SCHEMA_DATA
 from dashboard_support import Served, labd_serve
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -104,6 +105,77 @@ def test_a_websocket_client_receives_and_decodes_the_live_ticks(served: Served) 
     # log times are wall-clock ns (Foxglove's receive time): t_ns plus one fixed offset per run
     assert np.ptp(log_times - t_ns) == 0
     assert abs(int(log_times[0]) - time.time_ns()) < 120e9
+
+
+def _log_tick_schema(path: Path) -> bytes:
+    """The /tick schema the run's MCAP log carries, read with the mcap library's own reader."""
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    channel = next(c for c in summary.channels.values() if c.topic == "/tick")
+    return bytes(summary.schemas[channel.schema_id].data)
+
+
+def test_a_run_of_another_laws_layout_is_advertised_with_its_own_schema(served: Served) -> None:
+    """The served config runs the DLA; an LQR run writes its gain terms, not K_D and s (docs/logs.md).
+    Before that run's first tick /tick is advertised anew with the schema its log carries, and a client
+    that subscribes to it decodes exactly the logged ticks."""
+    dla = schema_data(schema_for(load_config()).fields)
+    with connect(
+        f"ws://127.0.0.1:{served.foxglove_port}/?token={served.token}",
+        subprotocols=["foxglove.websocket.v1"],
+        open_timeout=20,
+    ) as ws:
+        channels: dict[int, dict[str, object]] = {}
+        while not channels:
+            msg = json.loads(ws.recv(timeout=20))
+            if msg["op"] == "advertise":
+                channels.update({c["id"]: c for c in msg["channels"] if c["topic"] == "/tick"})
+        first = next(iter(channels.values()))
+        assert base64.b64decode(str(first["schema"])) == dla
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": first["id"]}]}))
+        with served.client() as c:
+            body = {"kind": "trajectory", "controller": "lqr", "duration_s": RUN_S, "rate_hz": RATE_HZ}
+            r = c.post("/runs", json=body)
+            assert r.status_code == 201, r.text
+            run_id = r.json()["run_id"]
+        ops: list[str] = []
+        lqr: dict[str, object] | None = None
+        received: list[object] = []
+        end = time.monotonic() + RUN_S * 6 + 10
+        while time.monotonic() < end:
+            try:
+                frame = ws.recv(timeout=1.0)
+            except TimeoutError:
+                with served.client() as c:
+                    if received and c.get("/rig").json()["active_run"] is None:
+                        break
+                continue
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                ops.append(msg["op"])
+                if msg["op"] == "advertise" and lqr is None:
+                    lqr = next(c for c in msg["channels"] if c["topic"] == "/tick")
+                    sub = {"id": 2, "channelId": lqr["id"]}
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+                continue
+            _, sub_id, _ = struct.unpack_from("<BIQ", frame, 0)
+            assert sub_id == 2, "a tick of the LQR run on the DLA's channel"
+            assert lqr is not None
+            received.append(_message_class(str(lqr["schema"])).FromString(frame[13:]))
+    served.wait_idle()
+
+    log_path = served.runs_dir / f"{run_id}.mcap"
+    assert ops[:2] == ["unadvertise", "advertise"], ops
+    assert lqr is not None and base64.b64decode(str(lqr["schema"])) == _log_tick_schema(log_path) != dla
+    ticks = open_log(log_path).ticks()
+    names = ticks.dtype.names or ()
+    assert "K_D" not in " ".join(names) and "s_norm" not in names  # the LQR's record, not the DLA's
+    assert len(received) >= 0.5 * len(ticks), (len(received), len(ticks))
+    by_t = {int(t): i for i, t in enumerate(ticks["t_ns"])}
+    for msg in received:
+        i = by_t[msg.t_ns]  # type: ignore[attr-defined]
+        assert all(getattr(msg, n) == ticks[n][i] for n in names)
 
 
 def _first_op(ws: object) -> dict[str, object]:

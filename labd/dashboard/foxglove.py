@@ -4,8 +4,10 @@ A thread follows the active run's tick ring (:class:`labd.dashboard.tap.RunTap`,
 publishes every tick on the topic ``/tick`` of a ``foxglove-websocket`` server (protocol
 ``foxglove.websocket.v1``), protobuf-encoded with the very FileDescriptorSet the MCAP writer stores for
 ``/tick`` (docs/logs.md), so Foxglove shows a live run with the same layouts as its logs
-(``docs/foxglove-cart-layout.json``). Nothing is encoded while no
-client is subscribed. The loop runs in its own process; this thread only reads shared memory.
+(``docs/foxglove-cart-layout.json``). A run whose law writes another record layout than the one
+advertised (the LQR's gain terms instead of the DLA's K_D and s) has ``/tick`` advertised anew with its
+own schema before its first tick is sent. Nothing is encoded while no client is subscribed. The loop
+runs in its own process; this thread only reads shared memory.
 
 The stream needs the same key as the REST API, judged by the same function
 (:meth:`labd.api.auth.KeyCheck.user_for_key`): a client names it in the URL (``ws://HOST:PORT/?token=KEY``,
@@ -33,7 +35,7 @@ import numpy as np
 from labd.core.errors import ConfigError, LabError
 from labd.dashboard.tap import RingSource, RunTap
 from logs.record import TickSchema
-from logs.tickcodec import TICK_SCHEMA_NAME, encode_ticks, fields_of, message_size, schema_data
+from logs.tickcodec import TICK_SCHEMA_NAME, Fields, encode_ticks, fields_of, message_size, schema_data
 
 log = logging.getLogger("labd.foxglove")
 
@@ -64,9 +66,15 @@ def offered_key(path: str, protocols: list[str]) -> str | None:
     return None
 
 
-def tick_schema(schema: TickSchema) -> tuple[str, str, bytes]:
-    """(schema name, encoding, data) of ``/tick``: the same FileDescriptorSet the rig's MCAP logs carry."""
-    return TICK_SCHEMA_NAME, "protobuf", schema_data(schema.fields)
+def channel_info(fields: Fields) -> dict[str, str]:
+    """The ``/tick`` channel of a record layout: the same FileDescriptorSet the run's MCAP log carries."""
+    return {
+        "topic": TOPIC,
+        "encoding": "protobuf",
+        "schemaName": TICK_SCHEMA_NAME,
+        "schema": base64.b64encode(schema_data(fields)).decode("ascii"),
+        "schemaEncoding": "protobuf",
+    }
 
 
 def tick_messages(records: np.ndarray) -> list[bytes]:
@@ -101,7 +109,9 @@ class FoxgloveBridge:
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._offset_ns = 0  # wall clock minus the run's t_ns, fixed at the run's first batch
-        self._subscribers = 0
+        self._subscribers: dict[int, int] = {}  # per channel: a channel a layout replaced has none
+        self._channel_id = -1
+        self._fields = schema.fields  # the layout of the ticks collected last
         self.published = 0
         self._thread = threading.Thread(target=self._thread_main, name="labd-foxglove", daemon=True)
         self._thread.start()
@@ -130,10 +140,10 @@ class FoxgloveBridge:
 
         class _Subscriptions(FoxgloveServerListener):
             def on_subscribe(self, server: Any, channel_id: int) -> None:
-                bridge._subscribers += 1
+                bridge._subscribers[channel_id] = bridge._subscribers.get(channel_id, 0) + 1
 
             def on_unsubscribe(self, server: Any, channel_id: int) -> None:
-                bridge._subscribers = max(0, bridge._subscribers - 1)
+                bridge._subscribers[channel_id] = max(0, bridge._subscribers.get(channel_id, 0) - 1)
 
         async def check_key(path: str, headers: Any) -> _Refusal | None:
             # before the handshake completes: a client without the key never sees a channel
@@ -143,26 +153,18 @@ class FoxgloveBridge:
             body = b"a key is required: ws://HOST:PORT/?token=KEY or the subprotocol labd.token.KEY\n"
             return HTTPStatus.UNAUTHORIZED, [("Content-Type", "text/plain")], body
 
-        name, encoding, data = tick_schema(self._schema)
         async with FoxgloveServer(
             self._host,
             self._port,
             "labd",
-            supported_encodings=[encoding],
+            supported_encodings=["protobuf"],
             logger=_quiet_logger(),
             server_kwargs={"compression": None, "process_request": check_key},
         ) as server:
             server.set_listener(_Subscriptions())
             await server.wait_opened()
-            channel = await server.add_channel(
-                {
-                    "topic": TOPIC,
-                    "encoding": encoding,
-                    "schemaName": name,
-                    "schema": base64.b64encode(data).decode("ascii"),
-                    "schemaEncoding": encoding,
-                }
-            )
+            advertised = self._fields
+            self._channel_id = await server.add_channel(channel_info(advertised))
             self._ready.set()
             while not self._stop.is_set():
                 await asyncio.sleep(POLL_S)
@@ -171,8 +173,16 @@ class FoxgloveBridge:
                 except Exception:  # the stream must never take the daemon down
                     log.exception("foxglove: reading the ring failed (continuing)")
                     continue
+                if self._fields != advertised:
+                    # a run whose law writes another record layout (docs/logs.md): /tick is advertised
+                    # anew with the run's own schema, as its log carries it; viewers subscribe again
+                    await server.remove_channel(self._channel_id)
+                    self._subscribers.pop(self._channel_id, None)
+                    advertised = self._fields
+                    self._channel_id = await server.add_channel(channel_info(advertised))
+                    continue  # this batch was encoded for nobody: the new channel has no subscriber yet
                 for message, log_time in batch:
-                    await server.send_message(channel, log_time, message)
+                    await server.send_message(self._channel_id, log_time, message)
                 self.published += len(batch)
 
     def collect(self) -> list[tuple[bytes, int]]:
@@ -183,7 +193,8 @@ class FoxgloveBridge:
         records = read.records
         if read.first_of_run or not self._offset_ns:
             self._offset_ns = time.time_ns() - int(records["t_ns"][-1])
-        if not self._subscribers:
+            self._fields = fields_of(records)  # the run's own layout (its law's record)
+        if not self._subscribers.get(self._channel_id):
             return []  # nothing is encoded while nobody listens
         records = records[:: _decimation(records)]
         log_times = (records["t_ns"].astype(np.int64) + self._offset_ns).tolist()

@@ -23,7 +23,7 @@ RingSource = Callable[[], "tuple[str, str] | None"]
 class TapRead:
     run_id: str
     records: np.ndarray  # the ring's own dtype
-    first_of_run: bool  # the first read of this run (a new run started since the last read)
+    first_of_run: bool  # the first read of this run that holds ticks (a new run started since)
 
 
 class RunTap:
@@ -60,7 +60,9 @@ class RunTap:
         if ring is None or self._run_id is None:
             return None
         records, self._cursor = ring.since(self._cursor, max_n)
-        fresh, self._fresh = self._fresh, False
+        fresh = self._fresh
+        if len(records):  # a run is new until its first ticks are read, not its first (empty) look
+            self._fresh = False
         return TapRead(self._run_id, records, fresh)
 
     def latest(self, max_n: int = 1) -> np.ndarray | None:
