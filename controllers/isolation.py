@@ -394,9 +394,11 @@ def _warm(command: Any, rig: RigInfo) -> None:
 
 
 def _place(pid: int) -> None:
-    """The plugin's process ``pid`` off this (the loop's) CPU when it is pinned to one, and just below it
-    when it runs SCHED_FIFO: woken, the plugin then runs at once on the other core instead of queueing
-    behind every ordinary process. Set from here, so it does not wait for the plugin's own next turn."""
+    """The plugin's process ``pid`` off this (the loop's) CPU when it is pinned to one, and two SCHED_FIFO
+    steps below it when it runs so: woken, the plugin then runs at once on the other core instead of
+    queueing behind every ordinary process, and a plugin that never yields still yields to the DAQ
+    emulator, one step below the loop (labd.loop.pacing.tune_daq_emulator), which stands in for a board
+    with a processor of its own. Set from here, so it does not wait for the plugin's own next turn."""
     try:
         mine = os.sched_getaffinity(0)
         others = os.sched_getaffinity(pid) - mine
@@ -404,7 +406,7 @@ def _place(pid: int) -> None:
             os.sched_setaffinity(pid, others)
         if os.sched_getscheduler(0) == os.SCHED_FIFO:
             prio = os.sched_getparam(0).sched_priority
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(max(1, prio - 1)))
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(max(1, prio - 2)))
         else:
             os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
     except OSError:

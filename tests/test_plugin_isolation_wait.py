@@ -2,7 +2,7 @@
 woken through the pipe otherwise) and follows the loop's scheduling: whenever a request comes, on time,
 early, late or after a long pause, the answer is the one the same law gives in this process; the
 warm-up before arming never touches the run's instance; and beside a pinned SCHED_FIFO loop the plugin's
-process runs on another CPU, one priority below."""
+process runs on another CPU, two priorities below (the DAQ emulator's is the one between)."""
 
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ def test_an_isolated_plugin_answers_what_it_answers_in_process_whenever_the_requ
     assert len(iso.round_trips_ns) == len(gaps)
 
 
-def test_beside_a_pinned_sched_fifo_loop_the_plugin_runs_on_another_cpu_one_priority_below(
+def test_beside_a_pinned_sched_fifo_loop_the_plugin_runs_on_another_cpu_below_the_daq_emulator(
     pipeline: ControlPipeline,
 ) -> None:
     cpus = os.sched_getaffinity(0)
@@ -107,7 +107,8 @@ def test_beside_a_pinned_sched_fifo_loop_the_plugin_runs_on_another_cpu_one_prio
         pipeline.follow_loop()
         pid = pipeline.supervisor.candidate._proc.pid
         assert os.sched_getscheduler(pid) == os.SCHED_FIFO
-        assert os.sched_getparam(pid).sched_priority == 49
+        # the DAQ emulator runs at the loop's priority less one (tune_daq_emulator): the plugin below it
+        assert os.sched_getparam(pid).sched_priority == 48
         assert max(cpus) not in os.sched_getaffinity(pid)
     finally:
         os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
