@@ -20,6 +20,7 @@ while it computes.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import mmap
@@ -55,6 +56,10 @@ EXIT_MEMORY = 70
 WARM_CALLS = 20
 #: seconds the warm-up may take in all (a slow plugin is warm sooner; a stuck one is left to the ticks)
 WARM_BUDGET_S = 0.25
+#: seconds without an answer after which a real-time plugin's process runs at ordinary priority until it
+#: answers again: one stuck in a loop that never yields cannot then hold the other CPU against the log
+#: writer, the daemon and the system (the fallback drives meanwhile)
+DEMOTE_AFTER_S = 0.010
 #: seconds the plugin's process blocks at most before it checks that its owner is still there
 IDLE_S = 0.5
 
@@ -95,6 +100,11 @@ class IsolatedLaw(Controller):
         self._dead = False
         self._out, self._size = _layout(rig)
         self.round_trips_ns: list[int] = []  # each answered call's round trip (the bench reads these)
+        self._realtime = False  # follow_loop put the process at SCHED_FIFO
+        self._late_since = 0  # perf_counter_ns of the first request of the current late streak; 0: none
+        self._demoted = False
+        #: ("plugin", payload) events, taken in place by the supervisor (a list that is never replaced)
+        self.notes: list[tuple[str, dict[str, Any]]] = []
 
     # --- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -138,12 +148,13 @@ class IsolatedLaw(Controller):
 
     def follow_loop(self) -> None:
         """Once the loop's process is tuned, before the rig is armed: the plugin's process off the loop's
-        CPU (when it is pinned to one) and one SCHED_FIFO step below it (when it runs so), where
+        CPU (when it is pinned to one) and two SCHED_FIFO steps below it (when it runs so), where
         permitted; then :data:`WARM_CALLS` round trips on a spare instance one period apart, so that
         the run's first answers are not its warm-up; then it spins ``spin_us`` around each request."""
         if self._proc is None or self._dead or self._proc.poll() is not None:
             return
-        _place(self._proc.pid)
+        self._realtime = _place(self._proc.pid)
+        self._late_since, self._demoted = 0, False
         w, perf = self._words, time.perf_counter_ns
         w[_SPIN] = self.spin_ns
         period_ns = int(self.rig.period_s * 1e9)
@@ -255,13 +266,38 @@ class IsolatedLaw(Controller):
                     code = self._proc.returncode
                     why = "its memory limit" if code == EXIT_MEMORY else f"exit code {code}"
                     raise PluginDead(f"{self.name}: its process is gone ({why})")
+                if self._realtime:
+                    self._overdue(t0)
                 raise PluginLate(f"{self.name}: no answer within {self.deadline_ns / 1000:.0f} µs")
+        if self._late_since:
+            self._answered_again()
         u = list(w[self._out : self._size])
         status = w[_STATUS]
         self.round_trips_ns.append(perf() - t0)
         if status:
             raise ControllerFault(f"{self.name}: raised, or answered with the wrong count, in its process")
         return u
+
+    def _overdue(self, t0: int) -> None:
+        """A late answer to the request sent at ``t0``: after DEMOTE_AFTER_S of them in a row, the
+        process drops to ordinary priority (once; it keeps its CPUs)."""
+        if not self._late_since:
+            self._late_since = t0
+        elif not self._demoted and t0 - self._late_since >= DEMOTE_AFTER_S * 1e9:
+            self._demoted = True
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(self._proc.pid, os.SCHED_OTHER, os.sched_param(0))
+            waited_ms = (t0 - self._late_since) * 1e-6
+            self.notes.append(("plugin", {"t_s": self.t_s, "priority": "ordinary",
+                                          "why": f"no answer for {waited_ms:.1f} ms"}))  # fmt: skip
+
+    def _answered_again(self) -> None:
+        """An answer in time after a late streak: back to the priority follow_loop gave it."""
+        self._late_since = 0
+        if self._demoted:
+            self._demoted = False
+            self._realtime = _place(self._proc.pid)
+            self.notes.append(("plugin", {"t_s": self.t_s, "priority": "real-time", "why": "answers again"}))
 
 
 def _serve(kind: str, rig: RigInfo, params: Any, words: Any, fd: int, owner: int, limit: int) -> None:
@@ -393,7 +429,7 @@ def _warm(command: Any, rig: RigInfo) -> None:
             return
 
 
-def _place(pid: int) -> None:
+def _place(pid: int) -> bool:
     """The plugin's process ``pid`` off this (the loop's) CPU when it is pinned to one, and two SCHED_FIFO
     steps below it when it runs so: woken, the plugin then runs at once on the other core instead of
     queueing behind every ordinary process, and a plugin that never yields still yields to the DAQ
@@ -407,10 +443,11 @@ def _place(pid: int) -> None:
         if os.sched_getscheduler(0) == os.SCHED_FIFO:
             prio = os.sched_getparam(0).sched_priority
             os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(max(1, prio - 2)))
-        else:
-            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+            return True
+        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
     except OSError:
         pass  # not permitted here: the plugin answers as an ordinary process
+    return False
 
 
 def _main(argv: list[str]) -> None:

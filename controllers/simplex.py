@@ -183,6 +183,8 @@ class SimplexSupervisor(Controller):
         slots: Sequence[int],
     ) -> None:
         self.candidate = candidate
+        #: the candidate's own events (an isolated plugin's priority changes), moved into :attr:`events`
+        self._candidate_notes: list[tuple[str, dict[str, Any]]] = getattr(candidate, "notes", [])
         self.fallback = fallback
         self.certificate = certificate
         self.name = candidate.name
@@ -304,6 +306,9 @@ class SimplexSupervisor(Controller):
                 self.handback = False  # a dead plugin never comes back in this run
             else:
                 reason = Reason.LATE if isinstance(err, PluginLate) else Reason.RAISED
+        if self._candidate_notes:
+            self.events.extend(self._candidate_notes)
+            self._candidate_notes.clear()
         if reason is Reason.OK:
             lim = self.input_limit
             for v in u_c:

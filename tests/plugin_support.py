@@ -84,6 +84,23 @@ class StallsOnce(LqrPlugin):
         return super().command(t_s, q, dq, desired)
 
 
+class SpinsHalfASecond(LqrPlugin):
+    """At 1 s, a loop that never yields for 0.5 s (then it answers as the LQR again)."""
+    name = "spins"
+
+    def __init__(self, rig, params):
+        super().__init__(rig, self.Params())
+        self.spun = False
+
+    def command(self, t_s, q, dq, desired):
+        if t_s >= 1.0 and not self.spun:
+            self.spun = True
+            until = time.perf_counter() + 0.5
+            while time.perf_counter() < until:
+                pass
+        return super().command(t_s, q, dq, desired)
+
+
 class Flipped(LqrPlugin):
     """The LQR with the unactuated axis's feedback (the pendulum's, the ball's) flipped: destabilising."""
     name = "flipped"

@@ -103,6 +103,35 @@ def test_a_misbehaving_isolated_plugin_in_real_time_ends_done_with_the_rig_safe(
         assert (mode[k_bad:] == Mode.FALLBACK).all()
 
 
+def test_a_plugin_that_never_yields_loses_its_real_time_priority_until_it_answers_again(
+    laws: Path, tmp_path: Path
+) -> None:
+    """A plugin that spins 0.5 s without yielding, at 1 s: the fallback drives, and from 10 ms without
+    an answer (isolation.DEMOTE_AFTER_S) its process runs at ordinary priority, so the other CPU is
+    shared again with the log writer and the daemon (every tick is logged); once it answers again it
+    gets its real-time priority back, and the log says both (``plugin`` events)."""
+    kind = registry.load_file(f"{laws}:SpinsHalfASecond")
+    summary, ticks, events = _run(kind, tmp_path)
+    assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]
+    assert len(ticks) == summary["ticks"] == 1200  # 3 s at 400 Hz, every tick in the log
+    t = ticks["t_ns"] * 1e-9
+    why = ticks["supervisor_reason"]
+    stuck = (t >= 1.0 + 2.5e-3) & (t < 1.45)
+    assert (why[stuck] == Reason.LATE).all()
+    assert (why[t > 1.6] != Reason.LATE).any()  # it answers again
+    assert np.abs(ticks["theta_rad"]).max() <= 0.5 * 0.6
+    start = next(e for e in events if e.kind == "run_start")
+    said = [e.payload for e in events if e.kind == "plugin"]
+    if not start.payload["tuning"]["sched_fifo"]:
+        assert said == []  # an ordinary process already: nothing to give up
+        return
+    assert [p["priority"] for p in said] == ["ordinary", "real-time"], said
+    # 10 ms after the first late request (the first tick at or after 1 s), judged at a request: within
+    # a few periods (2.5 ms)
+    assert 1.0 + 0.010 <= said[0]["t_s"] <= 1.0 + 0.010 + 4 * 2.5e-3, said
+    assert 1.5 - 2.5e-3 <= said[1]["t_s"] <= 1.6, said
+
+
 def test_a_plugin_that_leaks_memory_is_stopped_at_its_limit_and_the_run_goes_on_on_the_fallback(
     laws: Path, tmp_path: Path
 ) -> None:
