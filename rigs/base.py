@@ -6,7 +6,9 @@ A rig says what the rest of labd must know about the system and nothing about ru
 API: its axes (names, linear or angular, actuated or not), its inputs and the input map B, the matrices
 of (2.1), which axes a trajectory specifies and how the others get their desired history, the u₂
 stabiliser of the lower rows of (2.2), the trajectories it accepts, its sensors (counts → q), its
-limits, its tick-record fields and plots, and the energy that physics tests check.
+limits, its tick-record fields, and the energy that physics tests check. How its runs are shown (plot
+panels, the summary's maxima and figures) is the application's (``labd/rigview.py``,
+``labd/runfigures.py``), derived from this description.
 
 Conventions every rig keeps (checked by :func:`check_rig`):
 
