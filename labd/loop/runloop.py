@@ -196,7 +196,7 @@ class _RunLoop:
             try:
                 sample = read()
             except Exception as err:  # whatever the backend raises (a LabError, an OSError of its port …)
-                k = self._read_failed(err, k)
+                k = self._read_failed(err, k)  # a tick of its own: the fault, 0 V
                 break
             t_read = perf()
             t0_sample = t0_sample if k else sample.t_ns
