@@ -44,6 +44,9 @@ from labd.runs import ResolvedRun, RunState
 from labd.safety import Fault, FaultCode, SafetyMonitor, guards_for
 from logs.ring import TickRing
 
+#: a tick's commands at t_s (:func:`_commands`)
+Command = Callable[[float], list[float]]
+
 
 @dataclass
 class LoopOutcome:
@@ -178,7 +181,7 @@ class _RunLoop:
         run, pipeline, safety, pacer = self.run_, self.pipeline, self.safety, self.pacer
         read, write = self.backend.read, self.backend.write
         observe, observe_state = pipeline.observe, pipeline.observe_state
-        command = _commands(run, pipeline, safety)
+        law, faulted = _commands(run, pipeline)
         check_sample, check_state, latch = safety.check_sample, safety.check_state, safety.latch
         limit, serve, housekeeping = safety.limit, self.requests.serve, self.housekeeping.run
         wait, pace, late, estop_done = pacer.wait, pacer.lateness, self.stats.late, self.requests.estop_done
@@ -215,8 +218,10 @@ class _RunLoop:
                 code = check_state(record[q_slice], record[dq_slice], t_s)
             t_obs = perf()
             # --- control, then safety: the owner's requests, the checks due, the stop ramp, the limits
-            cmd = command(t_s, code)
-            code = safety.code  # a ControllerFault latched
+            try:
+                cmd = faulted(t_s) if code else law(t_s)
+            except ControllerFault as err:  # singularity, runaway: 0 on every input
+                code, cmd = latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}"), faulted(t_s)
             if words[ATT]:
                 code = serve(t_s, code, applied)
                 stopping = ramp.active
@@ -348,35 +353,25 @@ class _RunLoop:
         return out
 
 
-def _commands(run: ResolvedRun, pipeline: Any, safety: SafetyMonitor) -> Callable[[float, int], list[float]]:
-    """The tick's commands at t_s, given its fault code so far: an open-loop run's profile on the first
-    input (0 on the others, fault or not: the limits make it 0 V); the law, 0 on a faulted tick, and a
-    ``ControllerFault`` latched (singularity, runaway) with 0 on every input."""
+def _commands(run: ResolvedRun, pipeline: Any) -> tuple[Command, Command]:
+    """The tick's commands at t_s: ``(law, faulted)``, for a tick without a fault so far and for a
+    faulted one. An open-loop run's profile on the first input (0 on the others) is both: fault or not,
+    the limits make it 0 V. A closed-loop run's law is the pipeline's (its ``ControllerFault`` the loop
+    latches), and a faulted tick skips it: 0 on every input."""
     zero = [0.0] * run.rig.m
     if run.kind.open_loop:
         profile = run.spec.profile
         volts_at = profile.volts_at if profile is not None else lambda t_s: 0.0
         record, law_at = pipeline.record, pipeline.layout.law  # the profile is the law, no feed-forward
 
-        def open_loop(t_s: float, code: int) -> list[float]:
+        def open_loop(t_s: float) -> list[float]:
             cmd = [volts_at(t_s), *zero[1:]]
             for i, v in zip(law_at, cmd, strict=True):
                 record[i] = v
             return cmd
 
-        return open_loop
-    law, latch = pipeline.control, safety.latch
-
-    def closed_loop(t_s: float, code: int) -> list[float]:
-        if code:
-            return zero
-        try:
-            return law(t_s)
-        except ControllerFault as err:
-            latch(FaultCode.CONTROLLER, t_s, f"controller fault: {err}")
-            return zero
-
-    return closed_loop
+        return open_loop, open_loop
+    return pipeline.control, lambda t_s: zero
 
 
 def preflight(run: ResolvedRun, backend: Backend, pipeline: Any | None = None) -> tuple[Pacing, Any]:
