@@ -174,10 +174,10 @@ class _RunLoop:
         """The ticks: read → observe → control → safety → write → record, until the run's last tick, a
         fault or a stop. The pacer, the owner's requests, the stop ramp, the housekeeping and the record
         step (the row, the log's ring, the statistics and the live words: :meth:`TickRow.record_step`)
-        are bound once, here; everything else touched per tick is a local. A tick makes as many calls
-        as when the row was filled inline here (the record step took the place of the statistics'
-        closure after the hand-off): fast mode's work p50 ×1.007 against it, quartiles 0.993–1.017
-        (``LABD_BENCH_PAIRS=30 python -m bench baseline``, docs/loop.md)."""
+        are bound once, here; everything else touched per tick is a local, and the law is called from
+        here, not through a closure. Against the row filled inline and the law behind a closure:
+        fast mode's work p50 ×1.004–1.005, the 5 kHz work p50 ×0.994–1.004 (medians of 30 and 40
+        interleaved pairs, ``LABD_BENCH_PAIRS=30 python -m bench baseline``, docs/loop.md)."""
         run, pipeline, safety, pacer = self.run_, self.pipeline, self.safety, self.pacer
         read, write = self.backend.read, self.backend.write
         observe, observe_state = pipeline.observe, pipeline.observe_state
