@@ -24,6 +24,7 @@ import json
 import mmap
 import os
 import secrets
+import select
 import struct
 import time
 from collections.abc import Sequence
@@ -94,6 +95,7 @@ class TickRing:
         self._name = name
         self._owner = owner
         self._closed = False
+        self._writer_watch = _PidWatch()
         try:
             self._mmap = mmap.mmap(fd, size)
         finally:
@@ -417,7 +419,7 @@ class TickRing:
         False before the writer has started. A writer killed outright never sets WRITER_FAILED; this
         is how the loop tells, long before the ring would overflow.
         """
-        return _pid_alive(int(self._hdr[_W_WRITER_PID]))
+        return self._writer_watch.alive(int(self._hdr[_W_WRITER_PID]))
 
     def set_writer_state(self, state: int, ticks_written: int | None = None) -> None:
         self._hdr[_W_WRITER_PID] = os.getpid()
@@ -437,6 +439,7 @@ class TickRing:
         # the numpy view and the cast memoryview hold exports of the mmap; drop them before closing
         self._records = np.empty(0, dtype=np.uint8)
         self._hdr.release()
+        self._writer_watch.close()
         # BufferError: a caller still holds a view; the mapping goes when that view does
         with contextlib.suppress(BufferError):
             self._mmap.close()
@@ -463,6 +466,45 @@ def _shm_path(name: str) -> str:
         raise LogError(f"invalid tick ring name {name!r}")
     base = _SHM_DIR if _SHM_DIR is not None else Path(os.environ.get("TMPDIR", "/tmp"))
     return str(base / name)
+
+
+class _PidWatch:
+    """Whether one process lives, asked often: a pidfd opened once and polled (about 0.3 µs), where
+    reading ``/proc/<pid>/stat`` of another process costs about 40 µs in the loop, every tenth of a
+    second a spike in its work per tick. The pidfd turns readable when the process exits, zombie
+    included, and never names a later process that reuses the pid. Without pidfds (Linux < 5.3):
+    :func:`_pid_alive` each time."""
+
+    def __init__(self) -> None:
+        self._pid = 0
+        self._opener = 0  # the process that opened the pidfd: a forked child opens its own
+        self._fd = -1
+        self._poll: Any = None
+        self._fallback = not hasattr(os, "pidfd_open")
+
+    def alive(self, pid: int) -> bool:
+        if pid <= 0:
+            return False
+        if self._fallback:
+            return _pid_alive(pid)
+        if pid != self._pid or self._opener != os.getpid():
+            self.close()
+            try:
+                self._fd = os.pidfd_open(pid)
+            except ProcessLookupError:
+                return False
+            except OSError:  # no pidfds in this kernel, or not permitted
+                self._fallback = True
+                return _pid_alive(pid)
+            self._pid, self._opener = pid, os.getpid()
+            self._poll = select.poll()
+            self._poll.register(self._fd, select.POLLIN)
+        return not self._poll.poll(0)
+
+    def close(self) -> None:
+        if self._fd >= 0:  # in a forked child, its own copy of the descriptor
+            os.close(self._fd)
+        self._fd, self._pid, self._poll = -1, 0, None
 
 
 def _pid_alive(pid: int) -> bool:

@@ -145,3 +145,27 @@ def test_a_producer_in_another_process_hands_over_every_tick_and_is_seen_to_exit
     finally:
         ring.close()
         ring.unlink()
+
+
+def test_a_watched_process_is_alive_until_it_exits_zombie_or_reaped() -> None:
+    """The loop asks every tenth of a second whether the writer lives (logs.ring._PidWatch): a running
+    child is alive; once it has exited it is dead, before its parent reaps it (a zombie) and after."""
+    from logs.ring import _PidWatch
+
+    watch = _PidWatch()
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE)
+    try:
+        assert watch.alive(child.pid) and watch.alive(child.pid)
+        assert child.stdin is not None
+        child.stdin.close()  # the child exits; nobody has reaped it yet
+        deadline = time.monotonic() + 10
+        while watch.alive(child.pid) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not watch.alive(child.pid)
+        assert child.poll() == 0  # it was a zombie until now
+        assert not watch.alive(child.pid) and not _PidWatch().alive(child.pid)
+        assert not watch.alive(0)
+    finally:
+        child.kill()
+        child.wait()
+        watch.close()
