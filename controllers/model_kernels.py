@@ -56,15 +56,21 @@ def _owner(cls: type, name: str) -> type | None:
     return next((c for c in cls.__mro__ if name in c.__dict__), None)
 
 
-def kernels_for(rig: Any, methods: tuple[str, ...] = MODEL_METHODS) -> ModelKernels | None:
-    """``rig.model_kernels()`` where it has them and they are its own model's, else None."""
+def own_hook(rig: Any, hook: str, methods: tuple[str, ...]) -> Any:
+    """``rig.<hook>()`` where the class that defines ``hook`` also defines (or inherits) each of
+    ``methods`` it stands for, else None: a subclass that overrides one of them runs the reference."""
     cls = type(rig)
-    owner = _owner(cls, "model_kernels")
+    owner = _owner(cls, hook)
     if owner is None:
         return None
     for name in methods:
         defined = _owner(cls, name)
         if defined is not None and not issubclass(owner, defined):
             return None
-    kernels: ModelKernels | None = rig.model_kernels()
+    return getattr(rig, hook)()
+
+
+def kernels_for(rig: Any, methods: tuple[str, ...] = MODEL_METHODS) -> ModelKernels | None:
+    """``rig.model_kernels()`` where it has them and they are its own model's, else None."""
+    kernels: ModelKernels | None = own_hook(rig, "model_kernels", methods)
     return kernels

@@ -89,6 +89,13 @@ class ExtendedObserver:
 
                 self._kernel = bind(observer_extended_kernel, {"accelerations": kernels.accelerations})
                 self._params = kernels.params
+        # a rig without model kernels may compile the prediction alone (the carts: rigs.cart.kernels),
+        # bit for bit the methods here; the matrix products stay numpy's
+        self._predict: Any = None
+        if compiled and self._kernel is None and hasattr(rig, "ekf_prediction"):
+            from controllers.model_kernels import own_hook
+
+            self._predict = own_hook(rig, "ekf_prediction", ("accelerations",))
         self.reset()
 
     @property
@@ -172,6 +179,10 @@ class ExtendedObserver:
             dx = x.copy()
             dx[j] += step
             a[n:, j] = (acc(dx[:n], dx[n:], force) - f0[n:]) / step
+        return self._phi(a)
+
+    def _phi(self, a: FloatArray) -> FloatArray:
+        """Φ ≈ e^{A T} to third order."""
         at = a * self.period_s
         at2 = at @ at
         return np.asarray(self._eye + at + at2 / 2.0 + at2 @ at / 6.0)
@@ -197,8 +208,13 @@ class ExtendedObserver:
             )  # fmt: skip
             self.estimate = x0.tolist()
             return self.estimate
-        x_pred, f0 = self._advance(x0, force)
-        phi = self._transition(x0, force, f0)
+        if self._predict is not None and not force[1:].any():  # the force on the first row alone
+            fn, params = self._predict
+            x_pred, _, a = fn(x0, float(force[0]), self._h, self.substeps, params)
+            phi = self._phi(a)
+        else:
+            x_pred, f0 = self._advance(x0, force)
+            phi = self._transition(x0, force, f0)
         p_pred = phi @ self._cov @ phi.T + self.q_noise
         c = self.c
         pct = p_pred @ c.T

@@ -19,7 +19,7 @@ from controllers.config import ExtendedObserverParams, ScheduledObserverParams
 from controllers.observer import LinearObserver
 from controllers.observer_extended import ExtendedObserver
 from controllers.observer_scheduled import ScheduledObserver
-from labd.config import load_config
+from labd.config import config_dir, load_config
 from labd.core.errors import ConfigError
 from rigs.ball_beam import BallBeamRig, BallBeamSensors, BallCosineTrajectory
 
@@ -191,9 +191,41 @@ def test_the_compiled_ekf_of_the_rolling_wheel_is_its_readable_one() -> None:
     np.testing.assert_allclose(compiled.covariance, reference.covariance, rtol=0, atol=1e-12)
 
 
+def test_the_carts_compiled_prediction_is_its_numpy_ekf_bit_for_bit() -> None:
+    """The carts have no model kernels: their EKF compiles the prediction alone (rigs.cart.kernels), whose
+    element-wise arithmetic is the numpy methods' (the filter's matrix products stay numpy's), so every
+    estimate and the covariance are the readable filter's to the bit. The Chapter 3 cart of Table 3.2:
+    the pendulum swung out from θ̇(0) = 15 rad/s, measured on its encoders, 1 s at 1 kHz, with a push;
+    a subclass that changes the model runs the readable filter."""
+    from labd.assembly import build_observer, rig_model
+
+    path = str(config_dir() / "chapter3-cart.toml")
+    cfg = load_config(path, overrides=["sim.exact_states=false"])
+    rig, period = rig_model(cfg), 1e-3
+    compiled = build_observer(cfg, rig, period)
+    reference = build_observer(load_config(path, overrides=["observer.extended.compiled=false"]), rig, period)
+    assert isinstance(compiled, ExtendedObserver) and isinstance(reference, ExtendedObserver)
+    assert compiled._predict is not None and reference._predict is None and not compiled.compiled
+    steps = [1.0 / s.counts_per_unit for s in rig.sensor_scales(cfg.rig.encoders)]
+    for k in range(1000):
+        t = k * period
+        x, th = 0.2 * (1.0 - math.cos(0.35 * t)), 0.88 * math.sin(17.0 * t)
+        y = [d * math.floor(v / d) for v, d in zip((x, th), steps, strict=True)]
+        u = [5.0 * math.sin(3.0 * t) + (40.0 if 300 <= k < 320 else 0.0)]
+        fast, slow = compiled.step(y, u), reference.step(y, u)
+        assert fast == slow, k
+    assert compiled.covariance.tobytes() == reference.covariance.tobytes()
+
+    class Heavier(type(rig)):  # type: ignore[misc]
+        def accelerations(self, q: np.ndarray, dq: np.ndarray, force: np.ndarray) -> np.ndarray:
+            return 0.5 * super().accelerations(q, dq, force)
+
+    other = Heavier(cfg.rig.plant)
+    assert ExtendedObserver(other, period, [1.0, 1.0], [1e-4, 1e-3])._predict is None
+
+
 def test_observer_kind_is_chosen_in_the_config_and_bad_settings_name_the_key() -> None:
     from labd.assembly import build_pipeline
-    from labd.config import config_dir
 
     path = config_dir() / "ball-beam.toml"
     assert isinstance(build_pipeline(load_config(path)).observer, ExtendedObserver)  # the shipped one

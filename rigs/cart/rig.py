@@ -128,6 +128,14 @@ class LabCartRig(RigModel):
             ddq = ddq + np.linalg.solve(self.mass_matrix(q), np.array([0.0, float(force[1])]))
         return ddq
 
+    def ekf_prediction(self) -> tuple[Any, FloatArray]:
+        """The extended Kalman filter's prediction on (5.26) as one compiled call and its parameters
+        (:func:`rigs.cart.kernels.predict`, bit for bit :meth:`accelerations` under a force on the cart
+        row; controllers.observer_extended uses it)."""
+        from rigs.cart import kernels  # numba loads only where a cart's filter runs
+
+        return kernels.predict, kernels.params(self.params)
+
     def energy_j(self, q: FloatArray, dq: FloatArray) -> float:
         return self.model.energy_j(np.concatenate([q, dq]))
 
