@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -191,6 +192,51 @@ def test_generic_law_runs_a_three_dof_model() -> None:
     # robust scaling for n > 2 keeps K_D in the box and positive definite
     assert np.all(np.abs(law.kd - kdf) <= 0.1 * np.abs(kdf) + 1e-12)
     assert np.min(np.linalg.eigvalsh(law.kd)) > 0
+
+
+@pytest.mark.parametrize("integrator", ["euler", "rk4"])
+@pytest.mark.parametrize("variant", ["robust", "thesis"])
+@pytest.mark.parametrize("config", ["lab-cart", "chapter3-cart"])
+def test_the_compiled_cart_tick_is_the_readable_one_bit_for_bit(
+    integrator: str, variant: str, config: str
+) -> None:
+    """rigs.cart.kernels.dla_tick against CartDla's readable tick (``compiled=False``), which the generic
+    law and the appendix code hold above: the same command, record and state to the bit over 400
+    ticks of states spread about K_Df (the robust guard scaling K_D back included), the appendix's C₂₂
+    too; where the readable tick faults (the singularity, the thesis variant's runaway) the compiled one
+    raises the same message and keeps its state."""
+    cfg = load_config(
+        config_dir() / f"{config}.toml",
+        overrides=[f"controller.dla.integrator={integrator}", f"controller.dla.variant={variant}"],
+    )
+    params = CartPendulumParams.from_config(cfg.rig.plant)
+    rng = np.random.default_rng(5)
+    faults = 0
+    for coriolis in ("physical", "appendix"):
+        dla = cfg.controller.dla.model_copy(update={"coriolis": coriolis})
+        fast, ref = CartDla(params, dla), CartDla(params, dla, compiled=False)
+        assert fast.compiled and not ref.compiled
+        for k in range(400):
+            kd, thd, dthd, st, des = _random_case(rng, np.array(dla.kdf), spread=0.6 if k % 4 == 0 else 0.05)
+            for law in (fast, ref):
+                law.kd11, law.kd12, law.kd22 = kd[0, 0], kd[0, 1], kd[1, 1]
+                law.theta_d_rad, law.dtheta_d_radps = thd, dthd
+            rec_f, rec_r = [0.0] * len(CONTROL_FIELDS), [0.0] * len(CONTROL_FIELDS)
+            state = (*st[:1], st[1] * (8.0 if k % 50 == 7 else 1.0), *st[2:])  # now and then near θ ≈ 63°
+            try:
+                v_ref = ref.command(*state, *des, 1 / 400, rec_r)
+            except ControllerFault as err:
+                faults += 1
+                with pytest.raises(ControllerFault, match=re.escape(str(err))):
+                    fast.command(*state, *des, 1 / 400, rec_f)
+                assert (fast.kd11, fast.kd12, fast.kd22) == (kd[0, 0], kd[0, 1], kd[1, 1])
+                continue
+            v_fast = fast.command(*state, *des, 1 / 400, rec_f)
+            assert v_fast == v_ref and rec_f == rec_r
+            assert (fast.kd11, fast.kd12, fast.kd22, fast.theta_d_rad, fast.dtheta_d_radps) == (
+                ref.kd11, ref.kd12, ref.kd22, ref.theta_d_rad, ref.dtheta_d_radps
+            )  # fmt: skip
+    assert faults > 0  # the fault path was taken
 
 
 @pytest.mark.parametrize("law_kind", ["cart", "generic"])

@@ -1,5 +1,8 @@
 """The DLA tracking law specialised to the cart (n = 2, m = 1): plain floats, no per-tick allocation.
 
+Each tick is one compiled call (:func:`rigs.cart.kernels.dla_tick`, the same arithmetic as the readable
+tick here, held to it bit for bit) up to the Lemma 2.1 quantities, which stay Python's ``hypot``.
+
 Same law as :mod:`controllers.dla` (the generic n-DOF one; tests hold the two to 1e-9), written out
 in closed form. The law is formulated, as in the appendix code, on model (2.1) divided by the input
 gain b (A4 for a DAQ-volt input, 1 for the Chapter 3 force input), so the command comes out in input
@@ -24,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -64,13 +67,23 @@ def sym2_eig(a: float, b: float, d: float) -> tuple[float, float]:
     return mean - r, mean + r
 
 
+#: the methods the compiled tick stands for: a subclass that overrides one runs the readable tick
+_KERNEL_METHODS = ("_rates", "_rk4_step", "_bound_kd", "_reference_command")
+
+
 class CartDla(CartController):
     """Fast DLA law for the cart (the one the loop uses)."""
 
     name = "dla"
     record = DLA_RECORD
 
-    def __init__(self, plant: CartPendulumParams, dla: DlaParams, input_gain: float | None = None) -> None:
+    def __init__(
+        self,
+        plant: CartPendulumParams,
+        dla: DlaParams,
+        input_gain: float | None = None,
+        compiled: bool = True,
+    ) -> None:
         b = plant.a4_n_per_v if input_gain is None else input_gain
         self.plant = plant
         self.params = dla
@@ -95,7 +108,28 @@ class CartDla(CartController):
         self._robust = dla.variant == "robust"
         self._margin = dla.singularity_margin
         self._inv_theta = 1.0 / dla.bound_theta
+        self._kernel: Any = None
+        cls = type(self)
+        if compiled and all(getattr(cls, f) is getattr(CartDla, f) for f in _KERNEL_METHODS):
+            from rigs.cart import kernels  # numba loads only where a cart's law runs
+
+            self._kernel = kernels.dla_tick
+            self._lp = np.array(
+                [self._hml, self._m11, self._m22, self._margin, *self._kf, self._beta, self._c22_coef,
+                 self._l1, self._l2, self._gamma, self._hml_phys, self._g, self._j_phys, self._b,
+                 self._alpha1, self._a3, float(self._rk4), float(self._robust), dla.kd_box_ratio,
+                 dla.kd_min_det_ratio, dla.kd_fault_ratio],
+                dtype=float,
+            )  # fmt: skip
+            assert self._lp.shape == (kernels.N_LAW,)
+            self._out = np.zeros(kernels.N_OUT)
         self.reset()
+
+    @property
+    def compiled(self) -> bool:
+        """Whether a tick is one compiled call (rigs.cart.kernels.dla_tick): unless ``compiled=False`` or a
+        subclass changes the law's arithmetic."""
+        return self._kernel is not None
 
     def reset(self) -> None:
         self.kd11, self.kd12, self.kd22 = self._kf
@@ -213,6 +247,41 @@ class CartDla(CartController):
         period_s: float,
         record: list[float],
     ) -> float:
+        kernel = self._kernel
+        if kernel is None:
+            return self._reference_command(
+                cart_position_m, pendulum_angle_rad, cart_velocity_mps, pendulum_rate_radps, x_d_m, dx_d_mps,
+                ddx_d_mps2, period_s, record,
+            )  # fmt: skip
+        k1, k2, k3 = self.kd11, self.kd12, self.kd22
+        thd, dthd = self.theta_d_rad, self.dtheta_d_radps
+        z = np.array([k1, k2, k3, thd, dthd, cart_position_m, pendulum_angle_rad, cart_velocity_mps,
+                      pendulum_rate_radps, x_d_m, dx_d_mps, ddx_d_mps2, period_s])  # fmt: skip
+        out = self._out
+        if kernel(z, self._lp, out):  # a fault: the reference raises it, with its message
+            self._reference_command(
+                cart_position_m, pendulum_angle_rad, cart_velocity_mps, pendulum_rate_radps, x_d_m, dx_d_mps,
+                ddx_d_mps2, period_s, record,
+            )  # fmt: skip
+            raise AssertionError("the compiled cart DLA faulted where the reference did not")  # unreachable
+        volts, n1, n2, n3, n4, n5, thdd, s1, s2, u1, u2, f1, f2, p11, p21, i11, i12, i22 = out.tolist()
+        return self._finish(k1, k2, k3, thd, dthd, thdd, p11, p21, i11, i12, i22, s1, s2, u1, u2, f1, f2,
+                            volts, n1, n2, n3, n4, n5, record)  # fmt: skip
+
+    def _reference_command(
+        self,
+        cart_position_m: float,
+        pendulum_angle_rad: float,
+        cart_velocity_mps: float,
+        pendulum_rate_radps: float,
+        x_d_m: float,
+        dx_d_mps: float,
+        ddx_d_mps2: float,
+        period_s: float,
+        record: list[float],
+    ) -> float:
+        """The readable tick, in plain floats (the compiled one, :mod:`rigs.cart.kernels`, is tested equal
+        to it bit for bit)."""
         k1, k2, k3 = self.kd11, self.kd12, self.kd22
         thd, dthd = self.theta_d_rad, self.dtheta_d_radps
         th, dth = pendulum_angle_rad, pendulum_rate_radps
@@ -264,15 +333,6 @@ class CartDla(CartController):
             + f1
             + f2
         )
-        # Lemma 2.1: c1 = λ_min(K_D), c2 = c4 = ‖K_D‖, c3 = λ_min(K_v), δ = ‖M⁻¹u‖, B (2.53)
-        c1, c2 = sym2_eig(k1, k2, k3)
-        a3 = self._a3
-        kv11 = alpha1 * p11 * p11 + gamma * k1 + a3 * p11
-        kv12 = alpha1 * p11 * p21 + gamma * k2 + 0.5 * a3 * p21
-        kv22 = alpha1 * p21 * p21 + gamma * k3
-        c3 = sym2_eig(kv11, kv12, kv22)[0]
-        delta = math.hypot(i11 * u1 + i12 * u2, i12 * u1 + i22 * u2)
-        bound = c2 / c3 * math.sqrt(c2 / c1) * delta * self._inv_theta if c3 > 0.0 and c1 > 0.0 else 0.0
         # advance the controller state
         T = period_s
         if self._rk4:
@@ -283,6 +343,26 @@ class CartDla(CartController):
             n1, n2, n3 = k1 + T * dk1, k2 + T * dk2, k3 + T * dk3
             n4, n5 = thd + T * dthd, dthd + T * thdd
         n1, n2, n3 = self._bound_kd(n1, n2, n3)
+        del e2, m22
+        return self._finish(k1, k2, k3, thd, dthd, thdd, p11, p21, i11, i12, i22, s1, s2, u1, u2, f1, f2,
+                            volts, n1, n2, n3, n4, n5, record)  # fmt: skip
+
+    def _finish(
+        self, k1: float, k2: float, k3: float, thd: float, dthd: float, thdd: float, p11: float, p21: float,
+        i11: float, i12: float, i22: float, s1: float, s2: float, u1: float, u2: float, f1: float, f2: float,
+        volts: float, n1: float, n2: float, n3: float, n4: float, n5: float, record: list[float],
+    ) -> float:  # fmt: skip
+        """The Lemma 2.1 quantities, the finiteness check, the state advanced and the record written."""
+        # Lemma 2.1: c1 = λ_min(K_D), c2 = c4 = ‖K_D‖, c3 = λ_min(K_v), δ = ‖M⁻¹u‖, B (2.53)
+        gamma, alpha1 = self._gamma, self._alpha1
+        c1, c2 = sym2_eig(k1, k2, k3)
+        a3 = self._a3
+        kv11 = alpha1 * p11 * p11 + gamma * k1 + a3 * p11
+        kv12 = alpha1 * p11 * p21 + gamma * k2 + 0.5 * a3 * p21
+        kv22 = alpha1 * p21 * p21 + gamma * k3
+        c3 = sym2_eig(kv11, kv12, kv22)[0]
+        delta = math.hypot(i11 * u1 + i12 * u2, i12 * u1 + i22 * u2)
+        bound = c2 / c3 * math.sqrt(c2 / c1) * delta * self._inv_theta if c3 > 0.0 and c1 > 0.0 else 0.0
         if not math.isfinite(volts + n1 + n2 + n3 + n4 + n5 + bound):
             raise ControllerFault(
                 f"DLA produced a non-finite value (command {volts!r}, K_D next ({n1!r}, {n2!r}, {n3!r}))"
@@ -308,7 +388,6 @@ class CartDla(CartController):
         record[I_C3] = c3
         record[I_DELTA] = delta
         record[I_BOUND] = bound
-        del e2, m22
         return volts
 
     def _rk4_step(
