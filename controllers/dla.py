@@ -327,6 +327,7 @@ class DlaLaw:
                          dtype=np.int64),
                 *(np.ascontiguousarray(v, dtype=np.int64) for v in ints),
             )  # fmt: skip
+            self._packed = dla_kernel.pack(self._args)  # the loop's tick: two arrays instead of fourteen
         self.reset()
 
     @property
@@ -348,7 +349,7 @@ class DlaLaw:
         self.kd = self.kdf.copy()
         self.q_d_u = self.initial_q_d.copy()
         self.dq_d_u = self.initial_dq_d.copy()
-        self._outputs: tuple[FloatArray, FloatArray] | None = None  # compiled_tick_values' arrays
+        self._outputs: tuple[FloatArray, FloatArray, FloatArray] | None = None  # compiled_tick_values'
 
     # --- pieces -------------------------------------------------------------------------------------
     def _scaled(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -629,10 +630,11 @@ class DlaLaw:
         x = np.array([*q, *dq, *q_d, *dq_d, *ddq_d], dtype=float)
         if self._outputs is None:
             n, m = self.n, self.m
-            self._outputs = (np.empty(m), np.empty(3 * n + n * (n + 1) // 2 + n + 3 * m + (n - m) + 6))
-        command, block = self._outputs
-        status, _, residual = self._kernel.tick_into(
-            *self._args, self.kd, self.q_d_u, self.dq_d_u, x, period_s, self.b, command, block
+            out = np.empty(m + 3 * n + n * (n + 1) // 2 + n + 3 * m + (n - m) + 6)  # command, block
+            self._outputs = (out, out[:m], out[m:])
+        out, command, block = self._outputs
+        status, _, residual = self._kernel.tick_packed(
+            *self._packed, self.kd, self.q_d_u, self.dq_d_u, x, period_s, self.b, out
         )
         if status:  # the state is as it was: the array tick fails the same way and says why
             n, k = self.n, len(self.spec)

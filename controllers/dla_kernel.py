@@ -580,6 +580,66 @@ def tick_into(
 
 
 @njit(cache=True)
+def tick_packed(
+    consts: FloatArray, ints: Any, kd: FloatArray, q_d_u: FloatArray, dq_d_u: FloatArray, x: FloatArray,
+    period_s: float, b: float, out: FloatArray,
+) -> tuple[int, float, float]:  # fmt: skip
+    """:func:`tick_into` with the law's constants in two flat arrays (:func:`pack`) and the command and
+    the record block in one: numba unboxes each array argument at every call (about 0.1 µs each), and
+    the constants are fourteen of them. The same arrays, as views, so the same bits."""
+    n, n_p, n_lin, n_c = ints[0], ints[1], ints[2], ints[3]
+    n_e, n_s, n_u, n_l = ints[4], ints[5], ints[6], ints[7]
+    o = 0
+    p_model = consts[o : o + n_p]
+    o += n_p
+    damping = consts[o : o + n * n].reshape((n, n))
+    o += n * n
+    kdf = consts[o : o + n * n].reshape((n, n))
+    o += n * n
+    lam = consts[o : o + n]
+    o += n
+    lin = consts[o : o + n_lin * n * n].reshape((n_lin, n * n))
+    o += n_lin * n * n
+    fc = consts[o : o + 10]
+    i = 8
+    dims = ints[i : i + 9]
+    i += 9
+    spec = ints[i : i + n_s]
+    i += n_s
+    unspec = ints[i : i + n_u]
+    i += n_u
+    lower = ints[i : i + n_l]
+    i += n_l
+    c_rows = ints[i : i + n_c]
+    i += n_c
+    c_cols = ints[i : i + n_c]
+    i += n_c
+    eq_rows = ints[i : i + n_e]
+    i += n_e
+    eq_cols = ints[i : i + n_e]
+    m = dims[0]
+    return tick_into(
+        p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows, eq_cols,
+        kd, q_d_u, dq_d_u, x, period_s, b, out[:m], out[m:],
+    )  # fmt: skip
+
+
+def pack(args: tuple[Any, ...]) -> tuple[FloatArray, Any]:
+    """The law's fourteen constant arrays (DlaLaw's ``_args``, in :func:`tick`'s order) as
+    :func:`tick_packed`'s two: the floats end to end, the integers after a header of the lengths."""
+    p_model, damping, kdf, lam, lin, fc, dims, spec, unspec, lower, c_rows, c_cols, eq_rows, eq_cols = args
+    n = kdf.shape[0]
+    assert lin.shape[1] == n * n and fc.shape == (10,) and dims.shape == (9,)
+    consts = np.concatenate([p_model, damping.ravel(), kdf.ravel(), lam, lin.ravel(), fc]).astype(float)
+    header = [n, p_model.shape[0], lin.shape[0], c_rows.shape[0], eq_rows.shape[0], spec.shape[0],
+              unspec.shape[0], lower.shape[0]]  # fmt: skip
+    ints = np.concatenate(
+        [np.array(header, dtype=np.int64), dims, spec, unspec, lower, c_rows, c_cols, eq_rows, eq_cols]
+    ).astype(np.int64)
+    return consts, ints
+
+
+@njit(cache=True)
 def full(
     p_model: FloatArray, damping: FloatArray, kdf: FloatArray, lam: FloatArray, lin: FloatArray,
     fc: FloatArray, dims: Any, spec: Any, unspec: Any, lower: Any, c_rows: Any, c_cols: Any, eq_rows: Any,
