@@ -18,22 +18,14 @@ import numpy as np
 from numba import njit
 
 from rigs.base import FloatArray
+from rigs.cart.model import CartPendulumParams
 
 P_M11, P_HALF_ML, P_INERTIA, P_A3, P_G = range(5)
 
 
-def params(p: object) -> FloatArray:
-    """The parameter array of a ``CartPendulumParams`` (its properties, computed as they compute)."""
-    return np.array(
-        [
-            p.cart_mass_kg,  # type: ignore[attr-defined]
-            p.half_ml,  # type: ignore[attr-defined]
-            p.pendulum_inertia_kgm2,  # type: ignore[attr-defined]
-            p.a3_ns_per_m,  # type: ignore[attr-defined]
-            p.gravity_mps2,  # type: ignore[attr-defined]
-        ],
-        dtype=float,
-    )
+def params(p: CartPendulumParams) -> FloatArray:
+    """The parameter array of the cart's constants (its properties, computed as they compute them)."""
+    return np.array([p.cart_mass_kg, p.half_ml, p.pendulum_inertia_kgm2, p.a3_ns_per_m, p.gravity_mps2])
 
 
 @njit(cache=True)
