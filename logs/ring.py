@@ -414,7 +414,7 @@ class TickRing:
         return int(self._hdr[_W_WRITER_PID])
 
     def writer_alive(self) -> bool:
-        """Whether the writer process still exists (reads /proc: call it every ~100 ms, not every tick).
+        """Whether the writer process still exists (a pidfd polled, ~0.3 µs; the loop asks every ~100 ms).
 
         False before the writer has started. A writer killed outright never sets WRITER_FAILED; this
         is how the loop tells, long before the ring would overflow.
