@@ -49,6 +49,10 @@ class IntegralAction(Controller):
         self.slots = tuple(slots)
         if len(self.slots) != len(self.specified):
             raise ValueError(f"integral action needs one record slot per specified axis, got {self.slots}")
+        self._one: tuple[int, int, int, int] | None = None  # one specified axis: its indices
+        if len(self.specified) == 1:
+            i0 = self.specified[0]
+            self._one = (i0, layout.desired[i0], layout.desired_rate[i0], self.slots[0])
         self.reset()
 
     @classmethod
@@ -86,6 +90,8 @@ class IntegralAction(Controller):
     def update(
         self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float]
     ) -> list[float]:
+        if self._one is not None:
+            return self._update_one(q, dq, desired, period_s, record, *self._one)
         pos, vel, acc = desired
         k_i, z_max, at_rest = self.k_i, self.z_max, self.rest_fraction
         shifted_pos: list[float] = []
@@ -112,6 +118,31 @@ class IntegralAction(Controller):
             z = self.z[j] + period_s * rates[j]
             self.z[j] = min(max(z, -z_max), z_max)  # np.clip's value, without its ~3 µs per scalar call
         self.held = any(abs(v) >= self.saturation for v in out)
+        return out
+
+    def _update_one(
+        self, q: Sequence[float], dq: Sequence[float], desired: Desired, period_s: float, record: list[float],
+        i: int, i_desired: int, i_rate: int, i_slot: int,
+    ) -> list[float]:  # fmt: skip
+        """:meth:`update` with one specified axis (the carts, the ball and beam): the same operations on
+        scalars, without the per-axis lists (about a microsecond of a tick)."""
+        pos, vel, acc = desired
+        z_max, z, p0, v0 = self.z_max, self.z[0], pos[0], vel[0]
+        err = q[i] - p0
+        pinned = (z >= z_max and err > 0.0) or (z <= -z_max and err < 0.0)
+        rate = 0.0 if self.held or pinned else err
+        at_rest = self.rest_fraction
+        if at_rest != 1.0 and v0 == 0.0 and acc[0] == 0.0:
+            rate *= at_rest
+        k_i = self.k_i
+        out = self.law.update(q, dq, ([p0 - k_i * z], [v0 - k_i * rate], acc), period_s, record)
+        record[i_desired] = p0
+        record[i_rate] = v0
+        record[i_slot] = z
+        z_next = z + period_s * rate
+        self.z[0] = min(max(z_next, -z_max), z_max)
+        sat = self.saturation
+        self.held = any(abs(v) >= sat for v in out)
         return out
 
 
