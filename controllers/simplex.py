@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from controllers.base import Controller, Desired
 from controllers.observer import discretize
@@ -142,6 +141,8 @@ def lqr_certificate(
         )
     qm = np.diag(np.asarray(q_diag, dtype=float))
     rm = float(r) * np.eye(b.shape[1])
+    import scipy.linalg  # when a supervisor is designed, not with the module: a run's start needs none
+
     try:
         p = scipy.linalg.solve_discrete_are(a_d, b_d, qm, rm)
         k = np.linalg.solve(rm + b_d.T @ p @ b_d, b_d.T @ p @ a_d)

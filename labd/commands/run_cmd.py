@@ -9,6 +9,7 @@ loop, run manager) is imported when the command runs, not when ``labd`` builds i
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 import threading
@@ -74,6 +75,29 @@ def _spec_from_args(args: argparse.Namespace) -> RunSpec:
 
 
 def _run_trajectory(args: argparse.Namespace) -> int:
+    with _start_uncollected():
+        return _run_command(args)
+
+
+@contextmanager
+def _start_uncollected() -> Iterator[None]:
+    """No cyclic garbage collection while the command starts, and what it built frozen before the run.
+
+    The start imports numpy, numba, scipy and the config models: some 300 k objects, which each of the
+    collector's full passes would rescan (a tenth of a fast run's start), and the loop's own collection
+    before arming once more. A one-shot command keeps its few cyclic leftovers instead; the loop runs
+    with the collector off in any case (labd.loop).
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def _run_command(args: argparse.Namespace) -> int:
     from controllers import registry
     from labd.runs import RunState, resolve_run
 
@@ -146,6 +170,7 @@ def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progr
     from labd.loopproc import run_in_process
 
     control = LoopControl()
+    gc.freeze()  # the start's objects (_start_uncollected): the loop's collection before arming skips them
     with _progress(control, n_ticks, progress):
         return run_in_process(config, spec, backend_name, control=control)
 

@@ -98,32 +98,43 @@ def check(config: LabConfig) -> None:
 
 _CACHE: dict[str, str] = {}
 
+#: the source the verdict depends on (labd.core.memo): the laws, the integral action, the rigs' models
+_CHECK_CODE = ("controllers", "rigs", "labd/config/dla_sets.py")
+
 
 def _problem(key: str, config: LabConfig) -> str:
-    """'' or the refusal (cached per rig, plant, constants and rate: configs are validated often)."""
+    """'' or the refusal, cached per rig, plant, constants and rate: configs are validated often, in
+    this process and in every command (on disk, labd.core.memo: the linearisation loads scipy and the
+    law's compiled kernels, most of a fast run's start)."""
     if key in _CACHE:
         return _CACHE[key]
+    from labd.core.memo import remembered
+
+    problem = remembered("dla-check", key, lambda: _linearised_problem(config), code=_CHECK_CODE)
+    if len(_CACHE) > 512:
+        _CACHE.clear()
+    _CACHE[key] = problem
+    return problem
+
+
+def _linearised_problem(config: LabConfig) -> str:
     from controllers.linear_tuning import check_stable
     from labd.core.errors import ControllerFault
     from rigs.base import check_rig
     from rigs.registry import rig_class
 
     period_s = 1.0 / config.loop.rate_hz
-    problem = ""
     if not 1e-6 <= period_s <= 1.0:
-        return problem  # no loop to linearise at such a rate: [loop] and the run refuse it, not this check
+        return ""  # no loop to linearise at such a rate: [loop] and the run refuse it, not this check
     try:
         rig = rig_class(config.rig.model)(config.rig.plant)
         check_rig(rig)
         check_stable(rig, config.controller.dla, period_s, strict=False)
     except ConfigError as err:
-        problem = str(err)
+        return str(err)
     except (ControllerFault, ValueError, ArithmeticError):
         pass  # not linearisable at the operating point (a rig's singular rest): no verdict
-    if len(_CACHE) > 512:
-        _CACHE.clear()
-    _CACHE[key] = problem
-    return problem
+    return ""
 
 
 def constants_table(dla: Any) -> dict[str, Any]:

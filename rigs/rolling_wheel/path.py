@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import numpy as np
 
 from controllers.trajectory import TrajectoryPeaks
 from labd.core.errors import TrajectoryError
+from labd.core.memo import remembered
 from rigs.base import FloatArray
 
 
@@ -51,26 +53,45 @@ class FigureEightPath:
         self.description = (
             f"figure eight x_d = {size_m:g} sin {omega_radps:g}t, y_d = x_d cos {omega_radps:g}t"
         )
-        # state (ψ_d, φ_d, θ_d): ψ̇_d = v/R, φ̇_d = curvature·v, θ̇_d from the φ row of (4.1)
+        self.theta0_rad = theta0_rad
+        # the table depends on these numbers and this module only: remembered between commands
+        # (labd.core.memo), a run's start neither integrates θ_d again nor loads scipy's integrators
+        key = [size_m, omega_radps, wheel_radius_m, duration_s, theta0_rad, self.GRID_S]
+        table = remembered("figure-eight", key, self._tabulate, code=("rigs/rolling_wheel/path.py",))
+        self._ts: list[float] = table["ts"].tolist()
+        self._z: list[list[float]] = table["z"].tolist()
+        self._dz: list[list[float]] = table["dz"].tolist()
+
+    @functools.cached_property
+    def _solution(self) -> Any:
+        """(ψ_d, φ_d, θ_d) integrated with dense output: ψ̇_d = v/R, φ̇_d = curvature·v, θ̇_d from the φ
+        row of (4.1) (on first use: a remembered table needs none)."""
         _, _, phi0 = self._planar(0.0)
-        z0 = np.array([0.0, math.atan2(phi0[1], phi0[0]), theta0_rad])
+        z0 = np.array([0.0, math.atan2(phi0[1], phi0[0]), self.theta0_rad])
         from scipy.integrate import solve_ivp  # when a path is built, not when the rig is described
 
         sol = solve_ivp(
-            self._rates, (0.0, duration_s), z0, method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True
+            self._rates,
+            (0.0, self.duration_s),
+            z0,
+            method="DOP853",
+            rtol=1e-12,
+            atol=1e-12,
+            dense_output=True,
         )
         if not sol.success:
             raise TrajectoryError(f"figure eight: θ_d did not integrate ({sol.message})")
-        # a cubic Hermite table of (ψ_d, φ_d, θ_d) with their exact rates: per-sample cost without the
-        # dense-output call; error ≤ h⁴/384·max|z⁗| ≈ 1e-11 rad at h = 2 ms
-        steps = math.ceil(duration_s / self.GRID_S)
+        return sol
+
+    def _tabulate(self) -> dict[str, FloatArray]:
+        """A cubic Hermite table of (ψ_d, φ_d, θ_d) with their exact rates: per-sample cost without the
+        dense-output call; error ≤ h⁴/384·max|z⁗| ≈ 1e-11 rad at h = 2 ms."""
+        steps = math.ceil(self.duration_s / self.GRID_S)
         ts = np.linspace(0.0, steps * self.GRID_S, steps + 1)
-        ts[-1] = min(ts[-1], duration_s)
-        self._solution = sol  # kept for checks against the dense output
-        zs = sol.sol(ts).T
-        self._z: list[list[float]] = zs.tolist()
-        self._dz: list[list[float]] = [self._rates(float(t), z).tolist() for t, z in zip(ts, zs, strict=True)]
-        self._ts: list[float] = ts.tolist()
+        ts[-1] = min(ts[-1], self.duration_s)
+        zs = self._solution.sol(ts).T
+        dz = np.array([self._rates(float(t), z) for t, z in zip(ts, zs, strict=True)]).reshape(-1, 3)
+        return {"ts": ts, "z": zs, "dz": dz}
 
     # --- the plane ---------------------------------------------------------------------------------
     def _derivs(self, t: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
