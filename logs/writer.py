@@ -253,9 +253,7 @@ class WriterHandle:
 
     def join(self, timeout: float | None = None) -> int | None:
         try:
-            return self._proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            return None
+            return _wait_exit(self._proc, timeout)
         finally:
             if self._proc.poll() is not None:
                 for stream in (self._proc.stdin, self._proc.stdout):
@@ -280,6 +278,27 @@ class WriterHandle:
     def __exit__(self, *exc: object) -> None:
         if self.alive:
             self.abort()
+
+
+def _wait_exit(proc: subprocess.Popen[bytes], timeout: float | None) -> int | None:
+    """``proc``'s exit status, or None after ``timeout`` s. Woken by the exit itself (a pidfd, Linux):
+    ``Popen.wait(timeout)`` polls with sleeps growing to 50 ms, as long as a whole fast run's start
+    takes for its last step, the writer's exit after its final answer."""
+    if timeout is not None and proc.returncode is None and hasattr(os, "pidfd_open"):
+        try:
+            fd = os.pidfd_open(proc.pid)
+        except OSError:  # reaped meanwhile, or no pidfd in this kernel: Popen's own wait
+            pass
+        else:
+            try:
+                ready, _, _ = select.select([fd], [], [], timeout)
+            finally:
+                os.close(fd)
+            return proc.wait() if ready else None
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def spawn_writer() -> subprocess.Popen[bytes]:

@@ -325,6 +325,13 @@ def _main() -> int:
         return 1
     _say({"event": "ready"})
     proc.run(fd, buf)
+    if proc.file.finished:
+        # written, closed and answered: exit now instead of tearing the interpreter down (numpy and
+        # all, some 30 ms), which the command that waits for this exit (a fast run's end) would wait for
+        with contextlib.suppress(OSError, ValueError):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -166,10 +166,12 @@ def _expected_wall_s(duration_s: float, fast: bool) -> float:
 
 
 def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool) -> RunResult:
+    from hw.registry import backend_class
     from labd.loop import LoopControl
     from labd.loopproc import run_in_process
 
     control = LoopControl()
+    backend_class(backend_name)  # its modules (the simulator's: numba) loaded before the freeze
     gc.freeze()  # the start's objects (_start_uncollected): the loop's collection before arming skips them
     with _progress(control, n_ticks, progress):
         return run_in_process(config, spec, backend_name, control=control)
