@@ -17,8 +17,8 @@ install: $(STAMP)
 
 # A few ticks of every shipped rig, on exact states and on its sensors, two at a time: numba compiles each
 # rig's kernels into its cache ($$NUMBA_CACHE_DIR, by default ~/.cache/labd/numba; generated kernels in
-# ~/.cache/labd/kernels), so that a lab's first run, and the tests, start at once instead of compiling for
-# up to a minute. The logs go to a scratch directory. `make install` runs it; run it again after an upgrade.
+# ~/.cache/labd/kernels) and labd remembers each config's DLA check (~/.cache/labd/memo), so that a lab's
+# first run, and the tests, start at once instead of compiling for up to a minute. The logs go to a scratch directory. `make install` runs it; run it again after an upgrade.
 WARM_RUNS := lab-cart:true lab-cart:false chapter3-cart:true chapter3-cart:false ball-beam:true \
 	ball-beam:false rolling-wheel:true rolling-wheel:false
 warm: $(STAMP)

@@ -4,7 +4,9 @@ Each command runs in a fresh interpreter, as a user types it. Wall time is the f
 about; the CPU time of the child (user + system) is printed beside it because it hardly depends on what
 else the machine is doing, so a loaded machine still shows whether the start-up itself got heavier.
 A fast run of 4 ticks stands for its first tick: its whole command (start, config, pipeline, compiled
-kernels from numba's cache, log, summary) is an upper bound on the time to the first tick.
+kernels from numba's cache, log, summary) is an upper bound on the time to the first tick. Its first run
+(untimed) fills numba's cache and labd's memo (labd.core.memo: the DLA check's verdict, the wheel's path
+table), as the install or a lab's first run would.
 """
 
 from __future__ import annotations
@@ -73,7 +75,7 @@ def first_tick_rows(area: str, configs: dict[str, Path]) -> list[Row]:
     with tempfile.TemporaryDirectory(prefix="labd-bench-startup-") as cwd:
         for name, config in configs.items():
             fast = _fast(labd, config)
-            _time(fast, cwd)  # fills numba's cache, as the install or a lab's first run would
+            _time(fast, cwd)  # fills numba's cache and labd's memo, as the install or a first run would
             wall, cpu = _measure(fast, cwd)
             ok = "met" if wall < 1.0 else "NOT met"
             figure = f"{name}: fast run, first tick (whole 4-tick run)"
@@ -85,7 +87,7 @@ def first_tick_rows(area: str, configs: dict[str, Path]) -> list[Row]:
 def run() -> list[Row]:
     labd = _labd()
     with tempfile.TemporaryDirectory(prefix="labd-bench-startup-") as cwd:
-        # a first fast run fills numba's cache (as the install or a lab's first run would)
+        # a first fast run fills numba's cache and labd's memo (as the install or a first run would)
         fast = _fast(labd)
         _time(fast, cwd)
         return [

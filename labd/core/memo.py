@@ -83,8 +83,8 @@ def remembered(kind: str, key: Any, compute: Callable[[], T], *, code: tuple[str
         with open(path, "rb") as f:
             stored_key, value = pickle.load(f)
         if stored_key == text:  # not a hash collision
-            return value  # type: ignore[no-any-return]
-    except (OSError, EOFError, ValueError, TypeError, pickle.UnpicklingError):
+            return value
+    except (OSError, EOFError, ValueError, TypeError, AttributeError, ImportError, pickle.UnpicklingError):
         pass  # not stored yet (or unreadable): computed, then stored
     value = compute()
     try:
