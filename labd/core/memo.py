@@ -48,7 +48,7 @@ def code_stamp(packages: tuple[str, ...]) -> str:
         spec = importlib.util.find_spec(dist)
         origin = Path(spec.origin) if spec is not None and spec.origin else None
         h.update(f"{dist} {_stat(origin.with_name('version.py')) if origin else 'none'}\n".encode())
-    root = Path(__file__).resolve().parents[2]
+    root = _root()
     for package in packages:
         if package.endswith(".py"):
             h.update(f"{package} {_stat(root / package)}\n".encode())
@@ -60,6 +60,11 @@ def code_stamp(packages: tuple[str, ...]) -> str:
                 if name.endswith(".py"):
                     h.update(f"{rel}/{name} {_stat(Path(dirpath, name))}\n".encode())
     return h.hexdigest()
+
+
+def _root() -> Path:
+    """The folder that holds labd's top-level packages (the checkout, or site-packages)."""
+    return Path(__file__).resolve().parents[2]
 
 
 def _stat(path: Path) -> str:
