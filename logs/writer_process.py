@@ -231,7 +231,10 @@ class _WriterProcess:
                         self._fail(err)
                 producer_dead_at = time.monotonic()
                 continue
-            time.sleep(POLL_S)
+            if parent_gone_at is None:
+                select.select([fd], [], [], POLL_S)  # the owner's finish wakes it at once (a run's end)
+            else:
+                time.sleep(POLL_S)  # the pipe is at its end: it would wake at once, every time
 
     def _finish_orphaned(self, *, parent_gone: bool = False) -> None:
         """Finish alone, saying who went away: the writer's parent (``labd serve``, ``labd run`` …,
