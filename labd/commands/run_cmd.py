@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import subprocess
 import sys
 import threading
 from collections.abc import Iterator
@@ -98,28 +99,19 @@ def _start_uncollected() -> Iterator[None]:
 
 
 def _run_command(args: argparse.Namespace) -> int:
-    from controllers import registry
-    from labd.runs import RunState, resolve_run
+    # a fast run's log writer boots on the other CPU while this process imports and builds the run
+    # (its interpreter and numpy take about as long as the build alone: it would be waited for)
+    spawned = _spawn_writer() if args.fast else None
+    try:
+        config, spec, backend_name = _checked(args)
+    except BaseException:
+        if spawned is not None:
+            _discard(spawned)  # refused before the run took it: killed (told no run, it opened no file)
+        raise
+    from labd.runs import RunState
 
-    if args.controller is not None and registry.is_file_spec(args.controller):
-        # a local user's own file: loaded here, by the command line only (never named over the network)
-        args.controller = registry.load_file(args.controller)
-        if args.realtime:
-            raise ConfigError(
-                "--controller FILE.py:CLASS runs in simulated-clock runs only; install it as a plugin "
-                "(entry point labd.controllers) to run it in real time"
-            )
-    config = config_from_args(args)
-    backend_name = args.backend or config.backend
-    spec = _spec_from_args(args)
-    resolve_run(config, spec)  # every ConfigError before anything starts
-    if args.plots:
-        plots_dir = Path(args.plots)
-        try:
-            plots_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise ConfigError(f"--plots {plots_dir}: cannot create the directory: {err}") from err
-    result = run_trajectory(config, spec, backend_name, progress=not args.json and sys.stderr.isatty())
+    show = not args.json and sys.stderr.isatty()
+    result = run_trajectory(config, spec, backend_name, progress=show, spawned=spawned)
     plots: list[str] = []
     if args.plots and result.log_path is not None and result.log_path.exists():
         plots = _write_plots(result.log_path, Path(args.plots))
@@ -133,22 +125,72 @@ def _run_command(args: argparse.Namespace) -> int:
     return 0 if result.state is RunState.DONE else 1
 
 
+def _checked(args: argparse.Namespace) -> tuple[Any, RunSpec, str]:
+    """The run the command line asks for, every ConfigError raised before anything starts."""
+    from controllers import registry
+    from labd.runs import resolve_run
+
+    if args.controller is not None and registry.is_file_spec(args.controller):
+        # a local user's own file: loaded here, by the command line only (never named over the network)
+        args.controller = registry.load_file(args.controller)
+        if args.realtime:
+            raise ConfigError(
+                "--controller FILE.py:CLASS runs in simulated-clock runs only; install it as a plugin "
+                "(entry point labd.controllers) to run it in real time"
+            )
+    config = config_from_args(args)
+    backend_name = args.backend or config.backend
+    spec = _spec_from_args(args)
+    resolve_run(config, spec)
+    if args.plots:
+        plots_dir = Path(args.plots)
+        try:
+            plots_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--plots {plots_dir}: cannot create the directory: {err}") from err
+    return config, spec, backend_name
+
+
+def _spawn_writer() -> subprocess.Popen[bytes]:
+    from logs.writer import spawn_writer
+
+    return spawn_writer()
+
+
+def _discard(spawned: subprocess.Popen[bytes]) -> None:
+    from logs.writer import discard_spawned
+
+    discard_spawned(spawned)
+
+
 def run_trajectory(
-    config: Any, spec: RunSpec, backend_name: str | None = None, *, progress: bool = False
+    config: Any,
+    spec: RunSpec,
+    backend_name: str | None = None,
+    *,
+    progress: bool = False,
+    spawned: subprocess.Popen[bytes] | None = None,
 ) -> RunResult:
     """One run, as ``labd run trajectory`` makes it: fast runs here, real-time ones in a rig process.
 
     The log (MCAP) and the summary come back in the result. Study trials (:mod:`labd.studies`) call
     this too, so a trial and the command give the same numbers. ``progress`` allows the bar (stderr).
+    ``spawned``: a log writer already booting (logs.writer.spawn_writer), for a fast run's log; this call
+    owns it (a real-time run's loop process starts its own: it is discarded).
     """
     from labd.runs import resolve_run
 
-    name = backend_name or config.backend
-    resolved = resolve_run(config, spec)
-    fast = _runs_fast(config, name, spec)
-    show = progress and _expected_wall_s(resolved.duration_s, fast) > PROGRESS_MIN_S
-    if fast:
-        return _run_here(config, spec, name, resolved.n_ticks, show)
+    try:
+        name = backend_name or config.backend
+        resolved = resolve_run(config, spec)
+        fast = _runs_fast(config, name, spec)
+        show = progress and _expected_wall_s(resolved.duration_s, fast) > PROGRESS_MIN_S
+        if fast:
+            writer, spawned = spawned, None  # _run_here's from here on
+            return _run_here(config, spec, name, resolved.n_ticks, show, writer)
+    finally:
+        if spawned is not None:
+            _discard(spawned)
     return _run_in_rig_process(config, spec, name, resolved.n_ticks, show)
 
 
@@ -165,16 +207,28 @@ def _expected_wall_s(duration_s: float, fast: bool) -> float:
     return duration_s / 40.0 if fast else duration_s
 
 
-def _run_here(config: Any, spec: RunSpec, backend_name: str, n_ticks: int, progress: bool) -> RunResult:
-    from hw.registry import backend_class
-    from labd.loop import LoopControl
-    from labd.loopproc import run_in_process
+def _run_here(
+    config: Any,
+    spec: RunSpec,
+    backend_name: str,
+    n_ticks: int,
+    progress: bool,
+    spawned: subprocess.Popen[bytes] | None = None,
+) -> RunResult:
+    try:
+        from hw.registry import backend_class
+        from labd.loop import LoopControl
+        from labd.loopproc import run_in_process
 
-    control = LoopControl()
-    backend_class(backend_name)  # its modules (the simulator's: numba) loaded before the freeze
+        control = LoopControl()
+        backend_class(backend_name)  # its modules (the simulator's: numba) loaded before the freeze
+    except BaseException:
+        if spawned is not None:
+            _discard(spawned)
+        raise
     gc.freeze()  # the start's objects (_start_uncollected): the loop's collection before arming skips them
     with _progress(control, n_ticks, progress):
-        return run_in_process(config, spec, backend_name, control=control)
+        return run_in_process(config, spec, backend_name, control=control, spawned=spawned)
 
 
 def _run_in_rig_process(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 from collections.abc import Callable
 from typing import Any
 
@@ -21,17 +22,19 @@ def run_in_process(
     backend: Any | None = None,
     control: LoopControl | None = None,
     on_armed: Callable[[dict[str, Any]], None] | None = None,
+    spawned: subprocess.Popen[bytes] | None = None,
 ) -> RunResult:
     """Run one run in this process (its own writer process still writes the log); 0 V on every exit.
 
     ``labd run trajectory --fast`` uses this: a simulated-clock run needs no isolation from an API, and
-    skipping the loop process saves its start-up. ``backend`` may be a ready instance (tests).
+    skipping the loop process saves its start-up. ``backend`` may be a ready instance (tests);
+    ``spawned``: a writer process already booting (logs.writer.spawn_writer), which this call owns.
     """
     from hw.registry import open_backend
 
     # the log writer's interpreter boots on another CPU meanwhile: building the run and loading its
     # compiled kernels take about as long, so the first tick comes that much sooner
-    spawned = spawn_writer()
+    spawned = spawn_writer() if spawned is None else spawned
     try:
         name = backend_name or config.backend
         resolved = resolve_run(config, spec)
