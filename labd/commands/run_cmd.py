@@ -76,18 +76,15 @@ def _spec_from_args(args: argparse.Namespace) -> RunSpec:
 
 
 def _run_trajectory(args: argparse.Namespace) -> int:
-    with _start_uncollected():
-        return _run_command(args)
+    return _run_command(args)
 
 
 @contextmanager
 def _start_uncollected() -> Iterator[None]:
-    """No cyclic garbage collection while the command starts, and what it built frozen before the run.
-
-    The start imports numpy, numba, scipy and the config models: some 300 k objects, which each of the
-    collector's full passes would rescan (a tenth of a fast run's start), and the loop's own collection
-    before arming once more. A one-shot command keeps its few cyclic leftovers instead; the loop runs
-    with the collector off in any case (labd.loop).
+    """No cyclic garbage collection while the command imports and checks (numpy, numba, scipy, the config
+    models: some 300 k objects, which each of the collector's full passes would rescan, a tenth of a fast
+    run's start); :func:`_run_here` then freezes them, so the loop's own collection before arming skips
+    them too. A one-shot command keeps its few cyclic leftovers instead.
     """
     was_enabled = gc.isenabled()
     gc.disable()
@@ -103,7 +100,8 @@ def _run_command(args: argparse.Namespace) -> int:
     # (its interpreter and numpy take about as long as the build alone: it would be waited for)
     spawned = _spawn_writer() if args.fast else None
     try:
-        config, spec, backend_name = _checked(args)
+        with _start_uncollected():
+            config, spec, backend_name = _checked(args)
     except BaseException:
         if spawned is not None:
             _discard(spawned)  # refused before the run took it: killed (told no run, it opened no file)
@@ -216,18 +214,20 @@ def _run_here(
     spawned: subprocess.Popen[bytes] | None = None,
 ) -> RunResult:
     try:
-        from hw.registry import backend_class
-        from labd.loop import LoopControl
-        from labd.loopproc import run_in_process
+        with _start_uncollected():
+            from hw.registry import backend_class
+            from labd.loop import LoopControl
+            from labd.loopproc import run_in_process
 
-        control = LoopControl()
-        backend_class(backend_name)  # its modules (the simulator's: numba) loaded before the freeze
+            control = LoopControl()
+            backend_class(backend_name)  # its modules (the simulator's: numba) loaded before the freeze
     except BaseException:
         if spawned is not None:
             _discard(spawned)
         raise
     gc.freeze()  # the start's objects (_start_uncollected): the loop's collection before arming skips them
-    with _progress(control, n_ticks, progress):
+    # nor during the build (numba's first cached load makes ~100 k more): the loop runs without it anyway
+    with _start_uncollected(), _progress(control, n_ticks, progress):
         return run_in_process(config, spec, backend_name, control=control, spawned=spawned)
 
 
