@@ -231,7 +231,10 @@ class _WriterProcess:
                         self._fail(err)
                 producer_dead_at = time.monotonic()
                 continue
-            time.sleep(POLL_S)
+            if parent_gone_at is None:
+                select.select([fd], [], [], POLL_S)  # the owner's finish wakes it at once (a run's end)
+            else:
+                time.sleep(POLL_S)  # the pipe is at its end: it would wake at once, every time
 
     def _finish_orphaned(self, *, parent_gone: bool = False) -> None:
         """Finish alone, saying who went away: the writer's parent (``labd serve``, ``labd run`` …,
@@ -325,6 +328,13 @@ def _main() -> int:
         return 1
     _say({"event": "ready"})
     proc.run(fd, buf)
+    if proc.file.finished:
+        # written, closed and answered: exit now instead of tearing the interpreter down (numpy and
+        # all, some 30 ms), which the command that waits for this exit (a fast run's end) would wait for
+        with contextlib.suppress(OSError, ValueError):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(0)
     return 0
 
 
