@@ -61,11 +61,11 @@ def _config(rig: str, tmp: Path, *extra: str) -> object:
 
 
 def _run(
-    rig: str, kind: str, tmp: Path, duration_s: float, *, realtime: bool = False
+    rig: str, kind: str, tmp: Path, duration_s: float, *overrides: str, realtime: bool = False
 ) -> tuple[dict, np.ndarray]:
     extra = ("sim.clock='host'",) if realtime else ()
     spec = RunSpec(kind="trajectory", controller=kind, duration_s=duration_s, realtime=realtime)
-    result = run_in_process(_config(rig, tmp, *extra), spec, "sim")  # type: ignore[arg-type]
+    result = run_in_process(_config(rig, tmp, *extra, *overrides), spec, "sim")  # type: ignore[arg-type]
     return result.summary, open_log(result.log_path).ticks()
 
 
@@ -131,7 +131,10 @@ def test_a_misbehaving_isolated_plugin_in_real_time_on_the_rig_ends_done_with_th
     reason: Reason,
 ) -> None:
     kind = registry.load_file(f"{laws}:{law}")
-    summary, ticks = _run(rig, kind, tmp_path / "law", 3.0, realtime=True)
+    # the flipped law is the certificate's case: in the loop's own process, so that no late answer (a
+    # stall of the VM's other CPU) hands the rig to the fallback before the certificate has spoken
+    extra = ("supervisor.isolation='none'",) if reason is Reason.CERTIFICATE else ()
+    summary, ticks = _run(rig, kind, tmp_path / "law", 3.0, *extra, realtime=True)
     baseline, ticks0 = baselines(rig)
     assert summary["status"] == "done" and summary["faults"] == [], summary["faults"]  # no fault latches
     assert baseline["status"] == "done", baseline["faults"]

@@ -123,6 +123,9 @@ class CartDla(CartController):
             )  # fmt: skip
             assert self._lp.shape == (kernels.N_LAW,)
             self._out = np.zeros(kernels.N_OUT)
+            # loaded from numba's cache now, while the law is built, not on a run's first tick: a
+            # DAQ-paced run's samples would queue behind a load of a few hundred milliseconds
+            self._kernel(np.array([*self._kf, *[0.0] * 9, 1e-3]), self._lp, self._out)  # at rest
         self.reset()
 
     @property
