@@ -96,7 +96,8 @@ class ExtendedObserver:
             from controllers.model_kernels import own_hook
 
             self._predict = own_hook(rig, "ekf_prediction", ("accelerations",))
-            fn, params = self._predict  # loaded now, while the filter is built, not on a run's first tick
+        if self._predict is not None:  # loaded now, while the filter is built, not on a run's first tick
+            fn, params = self._predict
             fn(np.zeros(2 * self._n), 0.0, self._h, self.substeps, params)
         self.reset()
 
