@@ -34,9 +34,13 @@ class LiveFrames:
         """``{"t_s": …, field: value, …}`` of the newest tick; None when no run is active."""
         records = self._tap.latest(1)
         if records is None or len(records) == 0:
+            # the ring is not (or no longer) mapped: the live words, where they carry every field shown
+            # (they hold positions, rates and commands, not the law's terms: a sample is all or nothing)
             words = self._daemon.live()
             t_s = words.get("t_s") if words is not None else None
-            return words if isinstance(t_s, float) and math.isfinite(t_s) else None  # no tick yet
+            if words is None or not (isinstance(t_s, float) and math.isfinite(t_s)):
+                return None  # no tick yet
+            return words if all(f in words for f in self.fields) else None
         tick = records[-1]
         names = tick.dtype.names or ()
         frame: dict[str, Any] = {"t_s": int(tick["t_ns"]) * 1e-9}
