@@ -21,14 +21,12 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from labd.core import cache_dir
+
 
 def kernel_dir() -> Path:
     """Where generated kernels and their numba cache live."""
-    env = os.environ.get("LABD_KERNEL_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "labd" / "kernels"
+    return Path(cache_dir("kernels", "LABD_KERNEL_DIR"))
 
 
 def bind(template: ModuleType, functions: dict[str, Any]) -> ModuleType:

@@ -10,17 +10,23 @@ from __future__ import annotations
 import functools
 import os
 
-__all__ = ["__version__", "numba_cache_dir"]
+__all__ = ["__version__", "cache_dir", "numba_cache_dir"]
+
+
+def cache_dir(name: str, env: str) -> str:
+    """This user's cache folder ``name`` of labd: ``$<env>`` when set, else ``$XDG_CACHE_HOME/labd/<name>``
+    (``~/.cache/labd/<name>``), never the source tree."""
+    if os.environ.get(env):
+        return os.environ[env]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "labd", name)
 
 
 def numba_cache_dir() -> str:
     """Where numba keeps the kernels it compiles (``cache=True``): ``$NUMBA_CACHE_DIR`` when set, else
     ``$XDG_CACHE_HOME/labd/numba`` (``~/.cache/labd/numba``) — never the source tree or the installed
     package, which may be read-only and must not change when a run starts."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return os.environ["NUMBA_CACHE_DIR"]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "labd", "numba")
+    return cache_dir("numba", "NUMBA_CACHE_DIR")
 
 
 # numba reads it once, when it is first imported; set here, it holds for every package that compiles

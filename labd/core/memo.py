@@ -23,6 +23,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from labd.core import cache_dir
+
 T = TypeVar("T")
 
 #: the distributions whose numerics a memoised result may depend on (their version files' stat)
@@ -31,11 +33,7 @@ _DISTRIBUTIONS = ("numpy", "scipy")
 
 def memo_dir() -> Path:
     """Where memoised results live."""
-    env = os.environ.get("LABD_MEMO_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "labd" / "memo"
+    return Path(cache_dir("memo", "LABD_MEMO_DIR"))
 
 
 @functools.cache
